@@ -1,0 +1,186 @@
+"""Time-parameterised RealNVP coupling layer (paper Sec. 4.2, Eq. 7-9) and its masks.
+
+Notation (paper Sec. 4.2): a point x in R^d is split into a kept block x_I and a changed block x_J.
+One layer is
+
+    psi~_t(x) = ( x_I ,  exp(s(x_I, t)) * x_J + v(x_I, t) )                      Eq. (8)
+    psi~_t^{-1}(y) = ( y_I ,  (y_J - v(y_I, t)) * exp(-s(y_I, t)) )               Eq. (9)
+    log|det d psi~_t / dx| = sum_J s(x_I, t)                                       (Sec. 5.1)
+
+where s (log-scale) and v (translation) are two separate sine-activated MLPs (SIREN) of ``depth`` hidden
+layers of ``width`` units, fed with (x_I, t). The two networks are *evaluated* together, as one batched
+matrix product per layer (``torch.baddbmm`` over a leading axis of size 2), which keeps the paper's
+parameterisation (two independent networks) while halving the number of kernel launches.
+
+Forward-mode derivatives. :meth:`TimeCoupling.forward` optionally propagates tangents ``T`` of shape
+``(D, N, d)`` (D directions: typically the d spatial directions and the time direction) through the layer
+with the chain rule written out for sin / tanh / exp. This gives the spatial Jacobian and d psi_t/dt of the
+whole stack in one pass, with the autograd graph kept (so losses on them can be trained), without finite
+differences and without d reverse passes.
+
+Bounded log-scale. The raw network output is soft-clamped, s = s_max * tanh(s_raw / s_max), so each layer
+scales a coordinate by a factor in [exp(-s_max), exp(s_max)] (default s_max = 3: [0.050, 20.1]) and exp
+never overflows. Near 0 the clamp is the identity to first order, so it does not change small scales.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+
+#: kept blocks I of the paper's 3D default (Sec. 4.2): x; y; z; xy; yz; xz (repeated twice for 12 layers).
+PAPER_MASKS_3D = ((0,), (1,), (2,), (0, 1), (1, 2), (0, 2))
+
+
+def default_masks(dim: int, n_layers: int) -> tuple[tuple[int, ...], ...]:
+    """Kept blocks I for ``n_layers`` coupling layers in dimension ``dim``.
+
+    d = 2: x; y alternating. d = 3: the paper's x; y; z; xy; yz; xz, cycled. d >= 4: every single
+    coordinate, then every complement of a single coordinate, cycled. Every coordinate is changed by
+    some layer of each cycle, so the stack can move all of them.
+    """
+    if dim < 2:
+        raise ValueError(f"coupling flows need dim >= 2, got dim={dim}")
+    if dim == 2:
+        cycle = ((0,), (1,))
+    elif dim == 3:
+        cycle = PAPER_MASKS_3D
+    else:
+        singles = tuple((i,) for i in range(dim))
+        complements = tuple(tuple(c) for c in itertools.combinations(range(dim), dim - 1))
+        cycle = singles + complements[::-1]
+    return tuple(cycle[i % len(cycle)] for i in range(n_layers))
+
+
+class TimeCoupling(nn.Module):
+    """One coupling layer psi~_t of Eq. (8), with its inverse Eq. (9).
+
+    Parameters
+    ----------
+    dim : int
+        Dimension d of the points.
+    kept : tuple of int
+        The kept block I (indices of the coordinates fed to s and v and left unchanged).
+    width, depth : int
+        Hidden width and number of hidden layers of each of the two MLPs s and v (paper: 128, 2).
+    w0 : float
+        SIREN frequency: every hidden layer computes sin(w0 (W h + b)) (paper and authors' code: 60).
+    s_max : float
+        Bound of the soft-clamped log-scale (see module docstring).
+    """
+
+    def __init__(self, dim: int, kept, width: int = 128, depth: int = 2, w0: float = 60.0,
+                 s_max: float = 3.0):
+        super().__init__()
+        kept = tuple(sorted(int(i) for i in kept))
+        if not kept or len(kept) >= dim or len(set(kept)) != len(kept) or min(kept) < 0 or max(kept) >= dim:
+            raise ValueError(f"kept block must be a non-empty proper subset of range({dim}), got {kept}")
+        if depth < 1 or width < 1:
+            raise ValueError(f"depth and width must be >= 1, got depth={depth}, width={width}")
+        self.dim, self.width, self.depth, self.w0, self.s_max = dim, width, depth, float(w0), float(s_max)
+        self.kept = kept
+        self.changed = tuple(i for i in range(dim) if i not in kept)
+        self.register_buffer("_I", torch.tensor(self.kept), persistent=False)
+        self.register_buffer("_J", torch.tensor(self.changed), persistent=False)
+        n_in, n_out = len(kept) + 1, len(self.changed)
+        # Leading axis 2: index 0 is the log-scale network s, index 1 the translation network v.
+        # Weights are stored transposed, (2, fan_in, fan_out), ready for baddbmm.
+        self.w_in = nn.Parameter(torch.empty(2, n_in, width))
+        self.b_in = nn.Parameter(torch.empty(2, 1, width))
+        self.w_hid = nn.ParameterList(
+            [nn.Parameter(torch.empty(2, width, width)) for _ in range(depth - 1)])
+        self.b_hid = nn.ParameterList([nn.Parameter(torch.empty(2, 1, width)) for _ in range(depth - 1)])
+        self.w_out = nn.Parameter(torch.zeros(2, width, n_out))
+        self.b_out = nn.Parameter(torch.zeros(2, 1, n_out))
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self):
+        """SIREN initialisation (Sitzmann et al. 2020), last layers zero: psi~_t = id for every t."""
+        n_in = self.w_in.shape[1]
+        self.w_in.uniform_(-1.0 / n_in, 1.0 / n_in)
+        self.b_in.uniform_(-1.0 / math.sqrt(n_in), 1.0 / math.sqrt(n_in))
+        bound = math.sqrt(6.0 / self.width) / self.w0
+        for w, b in zip(self.w_hid, self.b_hid):
+            w.uniform_(-bound, bound)
+            b.uniform_(-1.0 / math.sqrt(self.width), 1.0 / math.sqrt(self.width))
+        self.w_out.zero_()
+        self.b_out.zero_()
+
+    @torch.no_grad()
+    def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None):
+        """Give the zero-initialised last layers random weights N(0, scale^2 / width): psi~_t != id."""
+        std = scale / math.sqrt(self.width)
+        for p in (self.w_out, self.b_out):
+            noise = torch.randn(p.shape, generator=generator, dtype=p.dtype, device="cpu") * std
+            p.copy_(noise.to(p.device))
+        return self
+
+    def _nets(self, u, du=None):
+        """Evaluate s and v on u = (x_I, t), shape (N, |I|+1); tangents du (D, N, |I|+1) optional.
+
+        Returns s, v (N, |J|) and, with ``du``, their tangents ds, dv (D, N, |J|).
+        """
+        w0 = self.w0
+        z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), self.w_in * w0)      # (2, N, W)
+        h = torch.sin(z)
+        if du is not None:
+            D, N = du.shape[0], du.shape[1]
+            dz = torch.matmul(du.reshape(1, D * N, -1), self.w_in * w0)                # (2, D*N, W)
+            dh = dz.view(2, D, N, -1) * torch.cos(z).unsqueeze(1)                       # (2, D, N, W)
+        for w, b in zip(self.w_hid, self.b_hid):
+            z = torch.baddbmm(b * w0, h, w * w0)
+            h = torch.sin(z)
+            if du is not None:
+                dz = torch.bmm(dh.reshape(2, D * N, -1), w * w0)
+                dh = dz.view(2, D, N, -1) * torch.cos(z).unsqueeze(1)
+        out = torch.baddbmm(self.b_out, h, self.w_out)                                  # (2, N, |J|)
+        th = torch.tanh(out[0] / self.s_max)
+        s, v = self.s_max * th, out[1]
+        if du is None:
+            return s, v, None, None
+        dout = torch.bmm(dh.reshape(2, D * N, -1), self.w_out).view(2, D, N, -1)        # (2, D, N, |J|)
+        ds = dout[0] * (1.0 - th * th)
+        return s, v, ds, dout[1]
+
+    def forward(self, x, t, tangents=None, dt=None):
+        """Apply psi~_t, Eq. (8).
+
+        Parameters
+        ----------
+        x : (N, d) tensor
+        t : (N, 1) tensor
+        tangents : (D, N, d) tensor, optional
+            Forward-mode tangents dx of x along D directions.
+        dt : (D, N, 1) tensor, optional
+            Tangent of t along the same directions (required with ``tangents``).
+
+        Returns
+        -------
+        y : (N, d), logdet : (N,) = sum_J s, and the tangents dy (D, N, d) (None without ``tangents``).
+        """
+        I, J = self._I, self._J
+        xI, xJ = x[:, I], x[:, J]
+        u = torch.cat([xI, t], dim=1)
+        du = None if tangents is None else torch.cat([tangents[:, :, I], dt], dim=2)
+        s, v, ds, dv = self._nets(u, du)
+        es = torch.exp(s)
+        y = x.index_copy(1, J, es * xJ + v)
+        dy = None
+        if tangents is not None:
+            dxJ = tangents[:, :, J]
+            dy = tangents.index_copy(2, J, es * (ds * xJ + dxJ) + dv)
+        return y, s.sum(dim=1), dy
+
+    def inverse(self, y, t):
+        """Apply psi~_t^{-1}, Eq. (9). Returns x (N, d) and logdet (N,) = -sum_J s (inverse map)."""
+        I, J = self._I, self._J
+        s, v, _, _ = self._nets(torch.cat([y[:, I], t], dim=1))
+        x = y.index_copy(1, J, (y[:, J] - v) * torch.exp(-s))
+        return x, -s.sum(dim=1)
+
+    def extra_repr(self) -> str:
+        return (f"dim={self.dim}, kept={self.kept}, width={self.width}, depth={self.depth}, "
+                f"w0={self.w0}, s_max={self.s_max}")

@@ -1,0 +1,285 @@
+"""EFISFlow: the explicit flow of the paper (Sec. 4, Eq. 1, 4, 7-9).
+
+Contract (the tests in tests/test_flow.py check exactly these, in float64)
+-------------------------------------------------------------------------
+Notation: a space-time point p = (x, t0), x in R^d. psi_t is a stack of time-parameterised coupling
+layers (efis_nb.coupling), a diffeomorphism of R^d for every t. The flow is
+
+    phi((x, t0), t) = ( psi_{t0+t}( psi_{t0}^{-1}(x) ), t0 + t )                    Eq. (4)
+
+and satisfies, for all x, t0, s, t (Definition 1, Theorem 1), to floating-point precision:
+
+    phi(p, 0) = p                                     (identity at t = 0)
+    phi(phi(p, s), t) = phi(p, s + t)                 (group law)
+    phi^{-1}(p, t) = phi(p, -t)                       (inverse)
+
+psi_t itself need not be the identity at any t; only the composition is. (At initialisation psi_t is the
+identity for every t, exactly, because the last layer of every s and v network is zero: training starts
+from the identity flow without the authors' 500-step warm-up.)
+
+Log-determinants: ``psi(x, t)`` returns log|det d psi_t/dx (x)| = sum over layers of sum_J s (Sec. 5.1);
+``psi_inv(y, t)`` returns log|det d psi_t^{-1}/dy (y)|, which is minus the forward log-det at
+x = psi_t^{-1}(y); ``phi(..., with_logdet=True)`` returns log|det d_x phi((x, t0), t)| = the inverse's
+log-det at x plus the forward log-det at psi_{t0}^{-1}(x). All log-dets are natural logarithms, shape (N,).
+
+Shapes: x (N, d); times t, t0 are python floats, 0-d tensors, or per-point tensors of shape (N,) or (N, 1).
+All methods work on CPU or GPU, float32 or float64 (the flow follows its parameters' dtype/device; inputs
+must match them) and are differentiable w.r.t. the inputs and the parameters.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .coupling import TimeCoupling, default_masks
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Architecture of an EFISFlow. Paper defaults (Sec. 4.2) are the ``paper`` preset.
+
+    Attributes
+    ----------
+    dim : int             dimension d of space (>= 2).
+    n_layers : int        number of coupling layers (paper: 12).
+    width, depth : int    hidden width / number of hidden layers of each s and v MLP (paper: 128, 2).
+    w0 : float            SIREN frequency (paper and authors' code: 60).
+    s_max : float         bound of the soft-clamped log-scale per layer (see efis_nb.coupling).
+    masks : tuple         kept blocks I per layer; None -> :func:`efis_nb.coupling.default_masks`.
+    """
+
+    dim: int = 3
+    n_layers: int = 12
+    width: int = 128
+    depth: int = 2
+    w0: float = 60.0
+    s_max: float = 3.0
+    masks: tuple | None = None
+
+    def resolved_masks(self) -> tuple[tuple[int, ...], ...]:
+        if self.masks is None:
+            return default_masks(self.dim, self.n_layers)
+        masks = tuple(tuple(int(i) for i in m) for m in self.masks)
+        if len(masks) != self.n_layers:
+            raise ValueError(f"masks must give one kept block per layer: expected {self.n_layers}, "
+                             f"got {len(masks)}")
+        return masks
+
+
+#: Flow presets. ``paper``: Sec. 4.2 (12 layers, 2 x 128, w0 = 60). In 3D this has 411,684 parameters,
+#: against 421,302 in Table 2: each of our s and v networks takes (x_I, t) and returns |J| values, whereas
+#: the authors' code feeds the masked full position (x with x_J zeroed, d inputs) and returns d values
+#: masked to J. The extra weights multiply zeros or produce discarded outputs (9,252 of them in 3D, which
+#: gives 420,936); the remaining 366 of Table 2 we cannot account for. The maps the two can represent
+#: are the same. ``laptop`` and ``ci`` are smaller flows for a 2-core CPU.
+PRESETS = {
+    "paper": dict(n_layers=12, width=128, depth=2, w0=60.0),
+    "laptop": dict(n_layers=6, width=64, depth=2, w0=30.0),
+    "ci": dict(n_layers=6, width=32, depth=2, w0=30.0),
+}
+
+
+def make_config(dim: int = 3, preset: str = "paper", **overrides) -> FlowConfig:
+    """A :class:`FlowConfig` from a preset name and keyword overrides (unknown keys are errors)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown flow preset {preset!r}; expected one of {sorted(PRESETS)}")
+    valid = {f.name for f in dataclasses.fields(FlowConfig)} - {"dim"}
+    unknown = set(overrides) - valid
+    if unknown:
+        raise TypeError(f"unknown EFISFlow option(s) {sorted(unknown)}; valid options: {sorted(valid)}")
+    if overrides.get("masks") is not None:
+        overrides["masks"] = tuple(tuple(int(i) for i in m) for m in overrides["masks"])
+        overrides.setdefault("n_layers", len(overrides["masks"]))
+    cfg = FlowConfig(dim=int(dim), **{**PRESETS[preset], **overrides})
+    if cfg.dim < 2:
+        raise ValueError(f"EFISFlow needs dim >= 2, got dim={cfg.dim}")
+    cfg.resolved_masks()  # validate now
+    return cfg
+
+
+class EFISFlow(nn.Module):
+    """Explicit flow phi((x, t0), t) = (psi_{t0+t}(psi_{t0}^{-1}(x)), t0 + t), Eq. (4).
+
+    See the module docstring for the contract (identity, group law, inverse, log-det conventions).
+
+    Parameters
+    ----------
+    dim : int
+        Dimension d of space (2 and 3 in the notebooks; any d >= 2 works).
+    preset : str
+        ``"paper"`` (Sec. 4.2), ``"laptop"`` or ``"ci"``; see :data:`PRESETS`.
+    **overrides
+        Any :class:`FlowConfig` field: ``n_layers``, ``width``, ``depth``, ``w0``, ``s_max``, ``masks``.
+
+    Examples
+    --------
+    >>> flow = EFISFlow(dim=3, preset="paper")
+    >>> x = torch.rand(5, 3) * 2 - 1
+    >>> y = flow(x, 0.0, 1.0)                     # phi((x, 0), 1), shape (5, 3)
+    """
+
+    def __init__(self, dim: int = 3, preset: str = "paper", **overrides):
+        super().__init__()
+        self.config = make_config(dim, preset, **overrides)
+        self.preset = preset
+        c = self.config
+        self.layers = nn.ModuleList(
+            TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max) for kept in c.resolved_masks())
+
+    @classmethod
+    def from_config(cls, config: FlowConfig | dict) -> "EFISFlow":
+        """Rebuild a flow from a :class:`FlowConfig` (or its ``dataclasses.asdict``)."""
+        d = dataclasses.asdict(config) if isinstance(config, FlowConfig) else dict(config)
+        dim = d.pop("dim")
+        return cls(dim=dim, preset="paper", **d)
+
+    @property
+    def dim(self) -> int:
+        return self.config.dim
+
+    def num_parameters(self) -> int:
+        """Number of trainable parameters."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    @torch.no_grad()
+    def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None) -> "EFISFlow":
+        """Randomise the zero-initialised last layers (std ``scale / sqrt(width)``), in place.
+
+        After this the flow really deforms space (psi_t != id), which is what checks of the group law,
+        inverse and log-det need: on the identity initialisation they would pass trivially.
+        """
+        for layer in self.layers:
+            layer.perturb_(scale, generator)
+        return self
+
+    # ------------------------------------------------------------------ input checks
+    def _ref(self) -> torch.Tensor:
+        return self.layers[0].w_in
+
+    def _check_x(self, x, name="x") -> torch.Tensor:
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor of shape (N, {self.dim}), got {type(x).__name__}")
+        if x.dim() != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"{name} must have shape (N, {self.dim}) for this {self.dim}D flow, "
+                             f"got {tuple(x.shape)}")
+        ref = self._ref()
+        if x.dtype != ref.dtype or x.device != ref.device:
+            raise TypeError(f"{name} has dtype {x.dtype} on {x.device}, but the flow's parameters are "
+                            f"{ref.dtype} on {ref.device}: use flow.to(x) or x.to(...)")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or infinite values "
+                             f"({int((~torch.isfinite(x)).any(dim=1).sum())} of {x.shape[0]} points)")
+        return x
+
+    def _time(self, t, n: int, name="t") -> torch.Tensor:
+        """Times as an (N, 1) tensor: accepts floats, 0-d tensors, (N,) or (N, 1)."""
+        ref = self._ref()
+        t = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
+        if t.dim() == 0:
+            t = t.expand(n, 1)
+        elif t.dim() == 1 and t.shape[0] == n:
+            t = t[:, None]
+        elif not (t.dim() == 2 and t.shape == (n, 1)):
+            raise ValueError(f"{name} must be a scalar or have shape ({n},) or ({n}, 1) to match {n} points, "
+                             f"got shape {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name} contains NaN or infinite values")
+        return t
+
+    # ------------------------------------------------------------------ psi_t and its inverse
+    def psi(self, x: torch.Tensor, t) -> tuple[torch.Tensor, torch.Tensor]:
+        """psi_t(x) and log|det d psi_t/dx|: x (N, d), t scalar/(N,)/(N, 1) -> ((N, d), (N,))."""
+        x = self._check_x(x)
+        return self._psi(x, self._time(t, x.shape[0]))
+
+    def psi_inv(self, y: torch.Tensor, t) -> tuple[torch.Tensor, torch.Tensor]:
+        """psi_t^{-1}(y) (Eq. 9 per layer) and log|det d psi_t^{-1}/dy|: ((N, d), (N,))."""
+        y = self._check_x(y, "y")
+        return self._psi_inv(y, self._time(t, y.shape[0]))
+
+    def _psi(self, x, t):
+        logdet = x.new_zeros(x.shape[0])
+        for layer in self.layers:
+            x, ld, _ = layer(x, t)
+            logdet = logdet + ld
+        return x, logdet
+
+    def _psi_inv(self, y, t):
+        logdet = y.new_zeros(y.shape[0])
+        for layer in reversed(self.layers):
+            y, ld = layer.inverse(y, t)
+            logdet = logdet + ld
+        return y, logdet
+
+    # ------------------------------------------------------------------ the flow phi
+    def phi(self, x: torch.Tensor, t0, t, with_logdet: bool = False):
+        """Spatial part of phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)), Eq. (4).
+
+        Returns y (N, d), or (y, logdet) with logdet = log|det d_x phi| (N,) when ``with_logdet``.
+        """
+        x = self._check_x(x)
+        n = x.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n, "t")
+        z, ld_inv = self._psi_inv(x, t0)
+        y, ld = self._psi(z, t0 + t)
+        return (y, ld_inv + ld) if with_logdet else y
+
+    def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
+        """``flow(x, t0, t)``: the spatial part of phi((x, t0), t), shape (N, d). See :meth:`phi`."""
+        return self.phi(x, t0, t)
+
+    # ------------------------------------------------------------------ derivatives of psi_t
+    def psi_derivatives(self, x: torch.Tensor, t):
+        """psi_t(x) with its log-det, spatial Jacobian and time derivative, in one forward-mode pass.
+
+        Tangents along the d spatial directions and the time direction are pushed through every
+        coupling layer with the chain rule (see efis_nb.coupling), so this costs about (d + 2) times
+        one evaluation of psi_t, with no finite differences and no reverse passes. The result stays
+        differentiable w.r.t. the parameters (the losses Eq. 15-17 train through it).
+
+        Returns
+        -------
+        y : (N, d)          psi_t(x)
+        logdet : (N,)       log|det d psi_t/dx|
+        J : (N, d, d)       J[n, i, j] = d psi_t(x_n)_i / d x_j
+        dy_dt : (N, d)      d psi_t(x) / dt
+        """
+        x = self._check_x(x)
+        n, d = x.shape
+        t = self._time(t, n)
+        D = d + 1
+        tangents = torch.eye(D, d, dtype=x.dtype, device=x.device)[:, None, :].expand(D, n, d)
+        dt = torch.zeros(D, 1, 1, dtype=x.dtype, device=x.device)
+        dt[d] = 1.0
+        dt = dt.expand(D, n, 1)
+        logdet = x.new_zeros(n)
+        y = x
+        for layer in self.layers:
+            y, ld, tangents = layer(y, t, tangents, dt)
+            logdet = logdet + ld
+        J = tangents[:d].permute(1, 2, 0)          # (N, d_out, d_in)
+        return y, logdet, J, tangents[d]
+
+    def jacobian(self, x: torch.Tensor, t) -> torch.Tensor:
+        """Spatial Jacobian of psi_t at x, (N, d, d), J[n, i, j] = d psi_t(x_n)_i / d x_j."""
+        return self.psi_derivatives(x, t)[2]
+
+    def dpsi_dt(self, x: torch.Tensor, t) -> torch.Tensor:
+        """d psi_t(x) / dt at fixed x, (N, d) (forward mode in t alone)."""
+        x = self._check_x(x)
+        n, d = x.shape
+        t = self._time(t, n)
+        tangents = x.new_zeros(1, n, d)
+        dt = x.new_ones(1, n, 1)
+        y = x
+        for layer in self.layers:
+            y, _, tangents = layer(y, t, tangents, dt)
+        return tangents[0]
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return (f"dim={c.dim}, preset={self.preset!r}, n_layers={c.n_layers}, width={c.width}, "
+                f"depth={c.depth}, w0={c.w0}, parameters={self.num_parameters():,}")
