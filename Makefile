@@ -1,0 +1,50 @@
+# efis-notebooks: two commands do all the set-up.
+#   make lab    creates .venv, installs the package with its notebook dependencies, opens JupyterLab
+#   make test   creates the same .venv and runs every test, the notebooks (nbval, ci preset) included
+# Both are idempotent: the venv is rebuilt only when pyproject.toml changes.
+
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+# torch==2.13.0 is the CPU wheel on this kind of machine; elsewhere set TORCH_SPEC (e.g. TORCH_SPEC=torch)
+# to get your usual build. pyproject.toml only asks for a lower bound.
+TORCH_SPEC ?= torch==2.13.0
+# Preset of the notebooks under `make test`: ci (small, fast). `make lab` leaves the notebooks' default.
+TEST_PRESET ?= ci
+PYTEST_ARGS ?=
+
+.PHONY: lab test test-fast demo bench clean-venv help
+
+help:
+	@echo "make lab    - set up .venv and open JupyterLab on notebooks/"
+	@echo "make test   - set up .venv and run every test, notebooks included"
+	@echo "make demo   - train the built-in sphere -> rounded box morph (laptop preset) into out/"
+	@echo "make bench  - run the side-by-side benchmarks (writes benchmarks/results/)"
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install -e ".[test,lab]"
+	touch $(STAMP)
+
+lab: $(STAMP)
+	$(BIN)/python -m jupyter lab notebooks/
+
+test: $(STAMP)
+	EFIS_PRESET=$(TEST_PRESET) $(BIN)/python -m pytest -p no:cacheprovider tests notebooks \
+		--nbval-lax --nbval-current-env --nbval-sanitize-with notebooks/sanitize.cfg $(PYTEST_ARGS)
+
+# Library tests only (no notebooks, no browser): the quick loop while editing efis_nb/.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -p no:cacheprovider tests -m "not browser" $(PYTEST_ARGS)
+
+demo: $(STAMP)
+	$(BIN)/python -m efis_nb morph configs/sphere_to_roundedbox.yaml --preset laptop --out out/sphere_to_roundedbox
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_flow.py
+	$(BIN)/python benchmarks/bench_train_step.py
+
+clean-venv:
+	rm -rf $(VENV)

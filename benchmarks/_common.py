@@ -1,0 +1,102 @@
+"""Shared timing, peak-memory and machine-floor helpers for the benchmarks (not part of the library)."""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def timeit(fn, repeats=7, warmup=2):
+    """Median and min wall time of fn() in seconds."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts), min(ts)
+
+
+def _peak_child(q, builder, args):
+    torch.set_num_threads(int(os.environ.get("BENCH_THREADS", torch.get_num_threads())))
+    fn = builder(*args)
+    rss_before = _rss_kb()
+    fn()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss    # kB on Linux
+    q.put(max(peak - rss_before, 0) / 1024.0)
+
+
+def _rss_kb():
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 1024
+
+
+def peak_memory_mb(builder, *args):
+    """Peak resident-memory increase (MB) of one call of the function ``builder(*args)`` returns.
+
+    Measured in a fresh spawned process (CPU: ru_maxrss high-water mark minus the resident size just
+    before the call), so earlier allocations of this process cannot hide or inflate it. On CUDA use
+    torch.cuda.max_memory_allocated instead (see the scripts).
+    """
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_peak_child, args=(q, builder, args))
+    p.start()
+    out = q.get()
+    p.join()
+    return out
+
+
+def machine_floor(width=128, n=5000, repeats=7):
+    """Measured throughput of this machine for the flow's two kinds of work.
+
+    Returns GFLOP/s of a float32 (2, n, w) x (2, w, w) batched matmul (the hidden layers' shape) and
+    ns per float32 sine on a (2, n, w) tensor, each the best of ``repeats``.
+    """
+    a = torch.randn(2, n, width)
+    b = torch.randn(2, width, width)
+    out = torch.empty(2, n, width)
+    _, tmin = timeit(lambda: torch.bmm(a, b, out=out), repeats=repeats * 3)
+    gflops = 2 * 2 * n * width * width / tmin / 1e9
+    s = torch.empty_like(a)
+    _, smin = timeit(lambda: torch.sin(a, out=s), repeats=repeats * 3)
+    ns_per_sin = smin / a.numel() * 1e9
+    return gflops, ns_per_sin
+
+
+def flow_cost(config, n):
+    """FLOPs (multiply-adds x 2) and sines of one evaluation of psi_t for an EFISFlow config on n points."""
+    flops = sines = 0
+    for kept in config.resolved_masks():
+        n_in, n_out = len(kept) + 1, config.dim - len(kept)
+        w = config.width
+        per_net = n_in * w + (config.depth - 1) * w * w + w * n_out
+        flops += 2 * 2 * n * per_net
+        sines += 2 * n * w * config.depth
+    return flops, sines
+
+
+def machine_info():
+    return dict(python=platform.python_version(), torch=torch.__version__, threads=torch.get_num_threads(),
+                cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
+                cuda=torch.cuda.get_device_name() if torch.cuda.is_available() else None)
+
+
+def save(name, payload):
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    os.replace(tmp, path)
+    return path
