@@ -122,28 +122,34 @@ class TimeCoupling(nn.Module):
         """Evaluate s and v on u = (x_I, t), shape (N, |I|+1); tangents du (D, N, |I|+1) optional.
 
         Returns s, v (N, |J|) and, with ``du``, their tangents ds, dv (D, N, |J|).
+
+        Tangents are not pushed through the MLPs direction by direction: the MLPs' own Jacobians
+        d(s, v)/du, (N, |J|, |I|+1), are propagated along the |I|+1 <= d input directions (one
+        ``bmm`` per hidden layer for all of them, the first layer's tangents being rows of W_in), then
+        contracted with ``du``. That costs |I|+1 instead of D tangent passes through the hidden layers.
         """
         w0 = self.w0
-        z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), self.w_in * w0)      # (2, N, W)
+        w_in = self.w_in * w0
+        z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), w_in)                  # (2, N, W)
         h = torch.sin(z)
         if du is not None:
-            D, N = du.shape[0], du.shape[1]
-            dz = torch.matmul(du.reshape(1, D * N, -1), self.w_in * w0)                # (2, D*N, W)
-            dh = dz.view(2, D, N, -1) * torch.cos(z).unsqueeze(1)                       # (2, D, N, W)
+            # d h / d u_k = cos(z) * w0 W_in[k]: (2, K, N, W) with K = |I|+1 input directions.
+            dh = torch.cos(z).unsqueeze(1) * w_in.unsqueeze(2)
+            K, N = dh.shape[1], dh.shape[2]
         for w, b in zip(self.w_hid, self.b_hid):
-            z = torch.baddbmm(b * w0, h, w * w0)
+            w = w * w0
+            z = torch.baddbmm(b * w0, h, w)
             h = torch.sin(z)
             if du is not None:
-                dz = torch.bmm(dh.reshape(2, D * N, -1), w * w0)
-                dh = dz.view(2, D, N, -1) * torch.cos(z).unsqueeze(1)
+                dh = torch.bmm(dh.reshape(2, K * N, -1), w).view(2, K, N, -1) * torch.cos(z).unsqueeze(1)
         out = torch.baddbmm(self.b_out, h, self.w_out)                                  # (2, N, |J|)
         th = torch.tanh(out[0] / self.s_max)
         s, v = self.s_max * th, out[1]
         if du is None:
             return s, v, None, None
-        dout = torch.bmm(dh.reshape(2, D * N, -1), self.w_out).view(2, D, N, -1)        # (2, D, N, |J|)
-        ds = dout[0] * (1.0 - th * th)
-        return s, v, ds, dout[1]
+        m = torch.bmm(dh.reshape(2, K * N, -1), self.w_out).view(2, K, N, -1)           # d(s_raw, v)/du_k
+        dsv = torch.einsum("aknj,dnk->adnj", m, du)                                     # (2, D, N, |J|)
+        return s, v, dsv[0] * (1.0 - th * th), dsv[1]
 
     def forward(self, x, t, tangents=None, dt=None):
         """Apply psi~_t, Eq. (8).

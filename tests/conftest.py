@@ -1,0 +1,11 @@
+"""Test-wide settings.
+
+One torch thread: the tests use small tensors, for which thread start-up costs more than it saves (and
+on a shared 2-core machine two threads per process make tiny ops 10-25x slower). Progress bars off.
+"""
+import os
+
+import torch
+
+torch.set_num_threads(1)
+os.environ.setdefault("EFIS_PROGRESS", "0")
