@@ -1,0 +1,631 @@
+"""The morphing losses of EFIS (Sec. 5, 5.1): one function per term, weights in one dataclass.
+
+Notation
+--------
+g0, g1 : implicits of S0 and S1 (negative inside, zero on the surface), ``g(x)``: (N, d) -> (N,).
+phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x))  (Eq. 4), ``flow(x, t0, t)``.
+psi_t : the time-parameterised diffeomorphism, ``flow.psi(x, t)`` / ``flow.psi_inv(y, t)``.
+Every term is a Monte Carlo estimate of an integral of the paper: the mean over the samples given
+(the paper's sums over landmarks, Eq. 14, are means here too, so the weights do not scale with K).
+
+Terms (keys of the ``terms`` dict of :func:`morph_losses`, and fields of :class:`LossWeights`):
+
+==============  =========  ===============================================================  ==========
+key             Eq.        integrand                                                        samples
+==============  =========  ===============================================================  ==========
+``dirichlet``   (11)       g1(phi((x,0),1))^2  +  g0(phi((y,1),-1))^2                       x0 / x1
+``neumann``     (12)       1 - cos(n_x, grad_x g1(phi((x,0),1)))  (+ the same from S1)      x0 / x1
+``sign``        (13)       BCE(sigma(g1(phi((x,0),1))), sigma(g0(x))) (+ the same back)     xu
+``landmarks``   (14)       |phi((a,0),1) - b|^2 + |phi((b,1),-1) - a|^2                      pairs
+``iso``         (15)       |J_psi_t(x)^T J_psi_t(x) - I|_F^2                                (xu, tu)+
+``vol``         (16)       (log det J_psi_t(x))^2                                           (xu, tu)+
+``time``        (17)       |d psi_t(x) / dt|^2                                              (xu, tu)+
+==============  =========  ===============================================================  ==========
+
+sigma(g) = sigmoid(5 g) (Sec. 5). "+" : the regularisers are also evaluated near the surfaces, on S0
+samples carried along their trajectories to random times (Sec. 5.1, 6.1); see :func:`morph_losses`.
+
+The public per-term functions (:func:`dirichlet_loss` ...) take the flow and evaluate it the plain
+way, one term at a time: they are the reference. :func:`morph_losses` computes the same numbers while
+sharing the network passes between terms: every point given at t0 = 0 goes through psi_0^{-1} once
+(one batched call for the S0 samples, the uniform points and the landmarks), then through psi_1 once;
+the same at t0 = 1; the three regularisers come out of one forward-mode call of
+``flow.psi_derivatives``. tests/test_losses.py checks that both give the same values.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "SIGN_SHARPNESS",
+    "LossWeights",
+    "MorphBatch",
+    "dirichlet_loss",
+    "isometry_loss",
+    "landmark_loss",
+    "morph_losses",
+    "neumann_loss",
+    "sample_morph_batch",
+    "sign_loss",
+    "time_loss",
+    "volume_loss",
+]
+
+Implicit = Callable[[torch.Tensor], torch.Tensor]
+
+#: sigma(g) = sigmoid(SIGN_SHARPNESS * g), the smooth sign of the interior/exterior loss (Sec. 5).
+SIGN_SHARPNESS = 5.0
+
+
+# ---------------------------------------------------------------------------------------- weights
+@dataclass
+class LossWeights:
+    """Weights lambda_k of the morphing loss sum_k lambda_k L_k (paper values, Sec. 6.1 and 6.2).
+
+    A weight of 0 switches its term off: it is neither computed nor reported (ablations, Fig. 24).
+
+    Attributes
+    ----------
+    dirichlet : float   lambda_D, Eq. (11). Paper: 1e4.
+    neumann : float     lambda_N, Eq. (12). Paper: 1e2.
+    sign : float        lambda_S, interior/exterior, Eq. (13). Paper: 1e2.
+    iso : float         lambda_iso, isometry, Eq. (15). Paper: 1e1.
+    vol : float         lambda_vol, volume, Eq. (16). Paper: 1.
+    time : float        lambda_T, time regularisation, Eq. (17). Paper: 1e1.
+    landmarks : float   lambda_lm, Eq. (14). Paper: 1e4 (only used when the batch has landmarks).
+    """
+
+    dirichlet: float = 1e4
+    neumann: float = 1e2
+    sign: float = 1e2
+    iso: float = 1e1
+    vol: float = 1.0
+    time: float = 1e1
+    landmarks: float = 1e4
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"LossWeights.{f.name} must be a finite number >= 0, got {v!r}")
+            setattr(self, f.name, float(v))
+
+    def as_dict(self) -> dict[str, float]:
+        """``{name: weight}`` for every term."""
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------------------------- batch
+@dataclass
+class MorphBatch:
+    """One Monte Carlo batch of the morphing losses (all tensors of one dtype, on one device).
+
+    Attributes
+    ----------
+    x0, n0 : (N0, d)   points on S0 and their unit normals (Dirichlet, Neumann from S0).
+    x1, n1 : (N1, d)   points on S1 and their unit normals (Dirichlet, Neumann from S1).
+    xu : (Nu, d)       points uniform in the box [-bound, bound]^d (interior/exterior loss, both
+                       directions, and regularisers).
+    tu : (Nu,)         times uniform in [0, 1], paired with ``xu`` for the regularisers.
+    xs : (Ns, d) or None
+                       further points on S0, carried to the random times ``ts`` for the near-surface
+                       regularisers (Sec. 5.1: "applying the flow to points sampled on the initial
+                       surface"): x_t = phi((xs, 0), ts).
+    ts : (Ns,) or None times in [0, 1] for ``xs`` (given together with ``xs``).
+    landmarks : (x0_lm, x1_lm) or None
+                       K corresponding pairs, each (K, d): x0_lm on S0, x1_lm on S1 (Eq. 14).
+
+    Times may also be given as (N, 1); they are stored as (N,).
+    """
+
+    x0: torch.Tensor
+    n0: torch.Tensor
+    x1: torch.Tensor
+    n1: torch.Tensor
+    xu: torch.Tensor
+    tu: torch.Tensor
+    xs: torch.Tensor | None = None
+    ts: torch.Tensor | None = None
+    landmarks: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.x0, torch.Tensor) or self.x0.ndim != 2:
+            raise ValueError(f"MorphBatch.x0 must be a (N0, d) tensor, got "
+                             f"{getattr(self.x0, 'shape', type(self.x0).__name__)}")
+        d = self.x0.shape[1]
+        ref = self.x0
+        for name in ("x0", "n0", "x1", "n1", "xu"):
+            _check_points(f"MorphBatch.{name}", getattr(self, name), d, ref)
+        for a, b in (("x0", "n0"), ("x1", "n1")):
+            if getattr(self, a).shape != getattr(self, b).shape:
+                raise ValueError(f"MorphBatch.{b} must have the shape of {a}, {tuple(getattr(self, a).shape)}, "
+                                 f"got {tuple(getattr(self, b).shape)}")
+        self.tu = _check_times("MorphBatch.tu", self.tu, self.xu.shape[0], ref)
+        if (self.xs is None) != (self.ts is None):
+            raise ValueError("MorphBatch.xs and MorphBatch.ts must be given together (points on S0 and "
+                             f"their times), got xs={'None' if self.xs is None else 'tensor'}, "
+                             f"ts={'None' if self.ts is None else 'tensor'}")
+        if self.xs is not None:
+            _check_points("MorphBatch.xs", self.xs, d, ref)
+            self.ts = _check_times("MorphBatch.ts", self.ts, self.xs.shape[0], ref)
+        if self.landmarks is not None:
+            if not isinstance(self.landmarks, (tuple, list)) or len(self.landmarks) != 2:
+                raise ValueError("MorphBatch.landmarks must be a pair (x0_lm, x1_lm) of (K, d) tensors, got "
+                                 f"{type(self.landmarks).__name__}")
+            a, b = self.landmarks
+            _check_points("MorphBatch.landmarks[0]", a, d, ref)
+            _check_points("MorphBatch.landmarks[1]", b, d, ref)
+            if a.shape != b.shape:
+                raise ValueError(f"landmark pairs must match: x0_lm has shape {tuple(a.shape)}, "
+                                 f"x1_lm {tuple(b.shape)}")
+            self.landmarks = (a, b)
+
+    @property
+    def dim(self) -> int:
+        return self.x0.shape[1]
+
+    def to(self, device=None, dtype=None) -> MorphBatch:
+        """A copy with every tensor moved to ``device`` / cast to ``dtype``."""
+        def mv(t):
+            return None if t is None else t.to(device=device, dtype=dtype)
+        lm = None if self.landmarks is None else (mv(self.landmarks[0]), mv(self.landmarks[1]))
+        return MorphBatch(mv(self.x0), mv(self.n0), mv(self.x1), mv(self.n1), mv(self.xu), mv(self.tu),
+                          mv(self.xs), mv(self.ts), lm)
+
+
+def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Generator | None = None,
+                       landmarks=None, bound: float = 1.0, fractions=(0.45, 0.45, 0.10),
+                       dtype: torch.dtype = torch.float32, device=None) -> MorphBatch:
+    """Draw a :class:`MorphBatch` of ``n`` points in all, split as the authors do.
+
+    The authors' batches are 45% surface, 45% off-surface and 10% random-time points. Here:
+
+    * surface: ``round(0.45 n)`` points uniform by area on the shapes (with normals), half on S0
+      (the odd one there), half on S1 (:func:`efis_nb.sampling.sample_surface`);
+    * off-surface: ``round(0.45 n)`` points uniform in ``[-bound, bound]^d``, each with a uniform time
+      in [0, 1]; they serve the interior/exterior loss in both directions and the regularisers;
+    * random-time: the rest (about 10%) are further points on S0 with uniform times, carried along
+      their trajectories for the near-surface regularisers (``xs``, ``ts``).
+
+    Parameters
+    ----------
+    shape0, shape1 : Shape or trimesh.Trimesh (3D) / closed curves (2D)
+        Anything :func:`efis_nb.sampling.sample_surface` accepts.
+    n : int
+        Total number of samples (at least 10).
+    seed : int, optional
+        Seed of a fresh generator. Give ``seed`` or ``generator`` (a CPU generator advanced in
+        place, for a stream of batches); with neither, seed 0.
+    landmarks : (x0_lm, x1_lm), optional
+        (K, d) arrays or tensors of corresponding points, included as they are in every batch.
+    bound : float
+        Half-width of the sampling box (paper: 1, the shapes being normalised into it).
+    fractions : (surface, off-surface, random-time)
+        Shares of ``n``; the random-time share is what is left after rounding the other two.
+    dtype, device
+        Of the returned tensors (default device: ``efis_nb.device.default_device()``).
+
+    Returns
+    -------
+    MorphBatch
+    """
+    from efis_nb import sampling
+
+    if seed is not None and generator is not None:
+        raise ValueError("give seed or generator, not both")
+    gen = generator if generator is not None else torch.Generator().manual_seed(0 if seed is None else int(seed))
+    if isinstance(n, bool) or int(n) != n or n < 10:
+        raise ValueError(f"n must be an integer >= 10 (the batch is split into surface, off-surface and "
+                         f"random-time points), got {n!r}")
+    n = int(n)
+    if len(fractions) != 3 or not (fractions[0] > 0 and fractions[1] > 0
+                                   and fractions[0] + fractions[1] <= 1 + 1e-12):
+        raise ValueError(f"fractions must be (surface, off-surface, random-time) shares with positive "
+                         f"first two summing to at most 1, got {tuple(fractions)}")
+    fs, fu = float(fractions[0]), float(fractions[1])
+    n_surf = max(2, round(fs * n))
+    n_unif = max(1, round(fu * n))
+    n_time = max(0, n - n_surf - n_unif)
+    dim0, dim1 = _shape_dim(shape0), _shape_dim(shape1)
+    if dim0 is not None and dim1 is not None and dim0 != dim1:
+        raise ValueError(f"shape0 and shape1 must have the same dimension, got {dim0} and {dim1}")
+
+    kw = {"dtype": dtype, "device": device}
+    x0, n0 = sampling.sample_surface(shape0, (n_surf + 1) // 2, gen, **kw)
+    x1, n1 = sampling.sample_surface(shape1, n_surf // 2, gen, **kw)
+    d = x0.shape[1]
+    xu = sampling.sample_volume(n_unif, d, bound, gen, **kw)
+    tu = sampling.sample_times(n_unif, gen, **kw)
+    xs = ts = None
+    if n_time > 0:
+        xs, _ = sampling.sample_surface(shape0, n_time, gen, **kw)
+        ts = sampling.sample_times(n_time, gen, **kw)
+    lm = None
+    if landmarks is not None:
+        a, b = landmarks
+        lm = (torch.as_tensor(a).to(device=x0.device, dtype=dtype),
+              torch.as_tensor(b).to(device=x0.device, dtype=dtype))
+    return MorphBatch(x0, n0, x1, n1, xu, tu, xs, ts, lm)
+
+
+# ---------------------------------------------------------------------------------------- per-term (reference)
+def dirichlet_loss(flow, g0: Implicit, g1: Implicit, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    """Dirichlet loss, Eq. (11): mean g1(phi((x0, 0), 1))^2 + mean g0(phi((x1, 1), -1))^2.
+
+    phi((x, 0), 1) is evaluated directly (psi_1 o psi_0^{-1}); the authors go through a middle time,
+    which the group law makes equal at twice the cost.
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    g0, g1 : implicits of S0, S1
+    x0 : (N0, d) points on S0;  x1 : (N1, d) points on S1
+
+    Returns
+    -------
+    0-d tensor
+    """
+    return _dirichlet(g1(flow(x0, 0.0, 1.0)), g0(flow(x1, 1.0, -1.0)))
+
+
+def neumann_loss(flow, g0: Implicit, g1: Implicit, x0: torch.Tensor, n0: torch.Tensor, x1: torch.Tensor,
+                 n1: torch.Tensor, *, orientation_agnostic: bool = True) -> torch.Tensor:
+    """Neumann loss, Eq. (12): mean 1 - cos(n_x, grad_x [g1(phi((x, 0), 1))]) over S0, plus the same
+    with g0(phi((y, 1), -1)) over S1.
+
+    The gradient is the spatial gradient of the deformed implicit f1(x, 0) (Eq. 19) at x, through the
+    flow; it is the normal the deformed target implies at x.
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    g0, g1 : implicits
+    x0, n0 : (N0, d) points on S0 and unit normals;  x1, n1 : (N1, d) on S1
+    orientation_agnostic : bool
+        True (default, as the authors' code): the predicted normal is flipped to agree with the given
+        one before the cosine, i.e. the integrand is 1 - |cos|, so normals with inconsistent
+        orientation (scanned meshes) do no harm. False: the signed 1 - cos of Eq. (12), which also
+        penalises inverted normals.
+
+    Returns
+    -------
+    0-d tensor
+    """
+    grad0 = _spatial_grad(lambda x: g1(flow(x, 0.0, 1.0)), x0)
+    grad1 = _spatial_grad(lambda x: g0(flow(x, 1.0, -1.0)), x1)
+    return _neumann(grad0, n0, orientation_agnostic) + _neumann(grad1, n1, orientation_agnostic)
+
+
+def sign_loss(flow, g0: Implicit, g1: Implicit, x: torch.Tensor, *,
+              sharpness: float = SIGN_SHARPNESS, kl: bool = False) -> torch.Tensor:
+    """Interior/exterior loss, Eq. (13), on points x uniform in the box, both directions:
+
+    mean BCE(sigma(g1(phi((x, 0), 1))), sigma(g0(x))) + mean BCE(sigma(g0(phi((x, 1), -1))), sigma(g1(x)))
+
+    with sigma(g) = sigmoid(sharpness * g) (paper: 5) standing for the sign. The target is soft, so
+    the minimum is not 0 but the mean binary entropy of the targets, reached when the advected signs
+    equal the targets. Computed from logits (``binary_cross_entropy_with_logits``), which is the same
+    value without the log(sigmoid) round-off.
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    g0, g1 : implicits
+    x : (N, d) points
+    kl : bool
+        False (default): the BCE of Eq. (13). True: BCE minus the entropy of the targets, i.e. the KL
+        divergence KL(target || prediction) >= 0, zero at the minimum. The gradient w.r.t. the flow is
+        the same; the value loses the floor, which depends on the batch (of order 1 for shapes of size
+        about 1 in [-1, 1]^d, so of order lambda_S = 100 in the total) and otherwise dominates the
+        total loss late in training, and with it best-loss checkpoint selection.
+
+    Returns
+    -------
+    0-d tensor
+    """
+    with torch.no_grad():                         # the targets are data, not trained
+        s0, s1 = g0(x), g1(x)
+    return (_sign(g1(flow(x, 0.0, 1.0)), s0, sharpness, kl)
+            + _sign(g0(flow(x, 1.0, -1.0)), s1, sharpness, kl))
+
+
+def landmark_loss(flow, x0_lm: torch.Tensor, x1_lm: torch.Tensor) -> torch.Tensor:
+    """Landmark loss, Eq. (14): mean over pairs of |phi((a, 0), 1) - b|^2 + |phi((b, 1), -1) - a|^2.
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    x0_lm, x1_lm : (K, d) corresponding points a on S0 and b on S1
+
+    Returns
+    -------
+    0-d tensor (the paper sums over pairs; the mean keeps lambda_lm independent of K)
+    """
+    return _landmarks(flow(x0_lm, 0.0, 1.0), flow(x1_lm, 1.0, -1.0), x0_lm, x1_lm)
+
+
+def isometry_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
+    """Isometry regularisation, Eq. (15): mean |J_psi_t(x)^T J_psi_t(x) - I|_F^2.
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    x : (N, d);  t : scalar or (N,) times
+
+    Returns
+    -------
+    0-d tensor
+    """
+    return _isometry(flow.jacobian(x, t))
+
+
+def volume_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
+    """Volume regularisation, Eq. (16): mean (log det J_psi_t(x))^2, the log-det being the analytic
+    sum of the coupling log-scales (Sec. 5.1).
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    x : (N, d);  t : scalar or (N,) times
+
+    Returns
+    -------
+    0-d tensor
+    """
+    return _volume(flow.psi(x, t)[1])
+
+
+def time_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
+    """Time regularisation, Eq. (17): mean |d psi_t(x) / dt|^2 at fixed x (forward mode in t).
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    x : (N, d);  t : scalar or (N,) times
+
+    Returns
+    -------
+    0-d tensor
+    """
+    return _time(flow.dpsi_dt(x, t))
+
+
+# ---------------------------------------------------------------------------------------- all terms, shared passes
+def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: LossWeights | None = None, *,
+                 orientation_agnostic: bool = True, surface_points: str = "trajectory",
+                 sharpness: float = SIGN_SHARPNESS, sign_kl: bool = False
+                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The morphing loss sum_k lambda_k L_k (Sec. 5, 5.1) with the network passes shared.
+
+    Passes (N0, N1, Nu, Ns, K the sizes of the batch parts, only the parts active terms need):
+
+    1. ``psi_inv(., 0)`` on [x0; xs; xu; x0_lm] (one call), then ``psi(., 1)`` on [z0; zu; z_lm]:
+       phi((x, 0), 1) for Dirichlet, Neumann, sign and landmarks from S0.
+    2. ``psi_inv(., 1)`` on [x1; xu; x1_lm], then ``psi(., 0)``: phi((y, 1), -1) for the way back.
+    3. ``psi_derivatives`` on [xu; zs] at times [tu; ts]: J, log-det and d psi/dt at once for
+       Eq. (15)-(17). With ``surface_points="advected"`` the second block is x_t instead (see below),
+       which costs one more psi call on Ns points.
+    4. One reverse pass per side for the Neumann gradients (grad_x of g(phi(x))).
+
+    Near-surface regularisers. The S0 samples ``xs`` sit on S_t = phi((S0, 0), t) at x_t = psi_t(zs),
+    zs = psi_0^{-1}(xs). Two readings of "apply Eq. (15)-(17) to the advected points":
+
+    * ``"trajectory"`` (default): the derivatives of psi_t at zs, the point that psi_t sends onto the
+      surface S_t. The Jacobian of the surface motion phi((., 0), t) at xs is
+      J_psi_t(zs) J_psi_0(zs)^{-1}, so this is where isometry of psi_t matters for the shapes.
+    * ``"advected"``: the derivatives of psi_t at x_t itself, the integrand of Eq. (15) read with x
+      ranging over samples of the intermediate shapes.
+
+    Parameters
+    ----------
+    flow : EFISFlow
+    g0, g1 : implicits of S0 and S1 (keep their parameters frozen: only the flow is trained)
+    batch : MorphBatch
+    weights : LossWeights, optional (paper values by default)
+    orientation_agnostic : bool
+        Neumann normals up to sign (default, as the authors); see :func:`neumann_loss`.
+    surface_points : ``"trajectory"`` or ``"advected"``
+        Where the regularisers are evaluated for the ``xs`` samples (above).
+    sharpness : float
+        sigma(g) = sigmoid(sharpness g) in Eq. (13) (paper: 5).
+    sign_kl : bool
+        Report the sign term as a KL divergence (its BCE minus the targets' entropy): same gradient,
+        floor 0 instead of a batch-dependent entropy; see :func:`sign_loss` (``kl``).
+
+    Returns
+    -------
+    total : 0-d tensor
+        sum_k weights.k * terms[k], differentiable w.r.t. the flow parameters.
+    terms : dict[str, 0-d tensor]
+        Unweighted values of the terms computed: the keys of :class:`LossWeights` whose weight is
+        positive (``landmarks`` only when the batch has landmarks).
+    """
+    w = LossWeights() if weights is None else weights
+    if not isinstance(w, LossWeights):
+        raise TypeError(f"weights must be a LossWeights, got {type(w).__name__}")
+    if not isinstance(batch, MorphBatch):
+        raise TypeError(f"batch must be a MorphBatch, got {type(batch).__name__}")
+    if surface_points not in ("trajectory", "advected"):
+        raise ValueError(f"surface_points must be 'trajectory' or 'advected', got {surface_points!r}")
+    if batch.dim != flow.dim:
+        raise ValueError(f"batch points are {batch.dim}D but the flow is {flow.dim}D")
+    on = {k: v > 0 for k, v in w.as_dict().items()}
+    on["landmarks"] = on["landmarks"] and batch.landmarks is not None
+    if not any(on.values()):
+        raise ValueError("every loss weight is zero (or only landmarks are weighted and the batch has none): "
+                         "nothing to compute")
+    outer_grad = torch.is_grad_enabled()
+    terms: dict[str, torch.Tensor] = {}
+
+    surf = on["dirichlet"] or on["neumann"]
+    regs = on["iso"] or on["vol"] or on["time"]
+    # the Neumann gradients need autograd even when the caller evaluates under no_grad
+    with torch.enable_grad() if on["neumann"] else contextlib.nullcontext():
+        ways = []                                 # way 0: from S0 at t0 = 0 to t = 1; way 1: back from S1
+        for side, (x_surf, g_dst, t_from, t_to) in enumerate(((batch.x0, g1, 0.0, 1.0),
+                                                              (batch.x1, g0, 1.0, 0.0))):
+            parts = {}
+            if surf:
+                parts["surf"] = x_surf.detach().requires_grad_(True) if on["neumann"] else x_surf
+            if on["sign"]:
+                parts["unif"] = batch.xu
+            if on["landmarks"]:
+                parts["lm"] = batch.landmarks[side]
+            if side == 0 and regs and batch.xs is not None:
+                parts["adv"] = batch.xs           # only needs psi_0^{-1}: shares the first pass
+            ways.append(_one_way(flow, g_dst, parts, t_from, t_to, on["neumann"], outer_grad))
+        if on["dirichlet"]:
+            terms["dirichlet"] = _dirichlet(ways[0]["g_surf"], ways[1]["g_surf"])
+        if on["neumann"]:
+            terms["neumann"] = (_neumann(ways[0]["grad"], batch.n0, orientation_agnostic)
+                                + _neumann(ways[1]["grad"], batch.n1, orientation_agnostic))
+    if on["sign"]:
+        with torch.no_grad():                     # the targets are data, not trained
+            s0, s1 = g0(batch.xu), g1(batch.xu)
+        terms["sign"] = (_sign(ways[0]["g_unif"], s0, sharpness, sign_kl)
+                         + _sign(ways[1]["g_unif"], s1, sharpness, sign_kl))
+    if on["landmarks"]:
+        a, b = batch.landmarks
+        terms["landmarks"] = _landmarks(ways[0]["y_lm"], ways[1]["y_lm"], a, b)
+    if regs:
+        xr, tr = batch.xu, batch.tu
+        zs = ways[0].get("z_adv")
+        if zs is not None:
+            pts = zs if surface_points == "trajectory" else flow.psi(zs, batch.ts)[0]
+            xr, tr = torch.cat([xr, pts]), torch.cat([tr, batch.ts])
+        _, logdet, J, dy_dt = flow.psi_derivatives(xr, tr)
+        if on["iso"]:
+            terms["iso"] = _isometry(J)
+        if on["vol"]:
+            terms["vol"] = _volume(logdet)
+        if on["time"]:
+            terms["time"] = _time(dy_dt)
+
+    wd = w.as_dict()
+    terms = {k: terms[k] for k in wd if k in terms}                                   # canonical order
+    total = sum(wd[k] * v for k, v in terms.items())
+    if not outer_grad:
+        total = total.detach()
+        terms = {k: v.detach() for k, v in terms.items()}
+    return total, terms
+
+
+def _one_way(flow, g_dst, parts: dict[str, torch.Tensor], t_from: float, t_to: float, neumann: bool,
+             create_graph: bool) -> dict[str, torch.Tensor]:
+    """phi((x, t_from), t_to - t_from) = psi_{t_to}(psi_{t_from}^{-1}(x)) for every part in two batched
+    passes, g_dst at the surface and uniform images, and grad_x g_dst(phi(x)) for the Neumann term.
+
+    Returns a dict with ``z_<part>`` (latent points), ``y_<part>`` (images), ``g_surf``, ``g_unif``
+    and ``grad`` where they apply. The ``adv`` part only goes through the first pass.
+    """
+    out = {}
+    if not parts:
+        return out
+    z = _batched(lambda x: flow.psi_inv(x, t_from)[0], parts)                     # psi_{t_from}^{-1}(x)
+    out.update({f"z_{k}": v for k, v in z.items()})
+    z.pop("adv", None)
+    y = _batched(lambda x: flow.psi(x, t_to)[0], z)                                # psi_{t_to}(z)
+    out.update({f"y_{k}": v for k, v in y.items()})
+    gy = _batched(g_dst, {k: y[k] for k in ("surf", "unif") if k in y})
+    out.update({f"g_{k}": v for k, v in gy.items()})
+    if neumann:
+        (out["grad"],) = torch.autograd.grad(gy["surf"].sum(), parts["surf"], create_graph=create_graph)
+    return out
+
+
+# ---------------------------------------------------------------------------------------- kernels (private)
+def _dirichlet(g1_y0: torch.Tensor, g0_y1: torch.Tensor) -> torch.Tensor:
+    return g1_y0.pow(2).mean() + g0_y1.pow(2).mean()
+
+
+def _neumann(grad: torch.Tensor, normal: torch.Tensor, orientation_agnostic: bool) -> torch.Tensor:
+    cos = F.cosine_similarity(grad, normal, dim=-1, eps=1e-12)                          # (N,)
+    if orientation_agnostic:
+        cos = cos.abs()            # flip the predicted normal to agree with the given one
+    return (1.0 - cos).mean()
+
+
+def _sign(pred_g: torch.Tensor, target_g: torch.Tensor, sharpness: float, kl: bool = False) -> torch.Tensor:
+    target = torch.sigmoid(sharpness * target_g)
+    bce = F.binary_cross_entropy_with_logits(sharpness * pred_g, target)
+    if kl:   # minus the entropy of the soft targets (a constant for the flow): KL(target || prediction)
+        bce = bce - F.binary_cross_entropy_with_logits(sharpness * target_g, target).detach()
+    return bce
+
+
+def _landmarks(y0: torch.Tensor, y1: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return ((y0 - b).pow(2).sum(-1) + (y1 - a).pow(2).sum(-1)).mean()
+
+
+def _isometry(J: torch.Tensor) -> torch.Tensor:
+    d = J.shape[-1]
+    JtJ = J.transpose(-1, -2) @ J                                                      # (N, d, d)
+    eye = torch.eye(d, dtype=J.dtype, device=J.device)
+    return (JtJ - eye).pow(2).sum((-1, -2)).mean()
+
+
+def _volume(logdet: torch.Tensor) -> torch.Tensor:
+    return logdet.pow(2).mean()
+
+
+def _time(dy_dt: torch.Tensor) -> torch.Tensor:
+    return dy_dt.pow(2).sum(-1).mean()
+
+
+def _spatial_grad(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """grad_x fn(x) for fn: (N, d) -> (N,), (N, d); a graph is kept only if the caller records one."""
+    create = torch.is_grad_enabled()
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(fn(xg).sum(), xg, create_graph=create)
+    return grad
+
+
+def _batched(fn, parts: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Apply ``fn`` once to the concatenation of ``parts`` (along dim 0) and split its output back."""
+    if not parts:
+        return {}
+    keys = list(parts)
+    sizes = [parts[k].shape[0] for k in keys]
+    out = fn(torch.cat([parts[k] for k in keys]) if len(keys) > 1 else parts[keys[0]])
+    return dict(zip(keys, torch.split(out, sizes)))
+
+
+def _check_points(name: str, x, d: int, ref: torch.Tensor) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape (N, {d}), got {type(x).__name__}")
+    if x.ndim != 2 or x.shape[1] != d:
+        raise ValueError(f"{name} must have shape (N, {d}), got {tuple(x.shape)}")
+    if x.dtype != ref.dtype or x.device != ref.device:
+        raise TypeError(f"{name} is {x.dtype} on {x.device} but MorphBatch.x0 is {ref.dtype} on {ref.device}")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _check_times(name: str, t, n: int, ref: torch.Tensor) -> torch.Tensor:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a tensor of shape ({n},), got {type(t).__name__}")
+    if t.shape == (n, 1):
+        t = t[:, 0]
+    if t.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},) or ({n}, 1) to match its {n} points, got {tuple(t.shape)}")
+    if t.dtype != ref.dtype or t.device != ref.device:
+        raise TypeError(f"{name} is {t.dtype} on {t.device} but MorphBatch.x0 is {ref.dtype} on {ref.device}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return t
+
+
+def _shape_dim(shape) -> int | None:
+    if hasattr(shape, "dim") and isinstance(shape.dim, int):
+        return shape.dim
+    if hasattr(shape, "vertices"):
+        return 3
+    return None

@@ -1,0 +1,259 @@
+"""Evaluation of flows and morphs (Sec. 9): flow errors, surface distances, landmarks, topology.
+
+* :func:`inversion_error` E_inv (Eq. 20) and :func:`group_error` E_group (Eq. 21), by Monte Carlo, for
+  any model ``model(x, t0, t)`` (EFIS or a baseline);
+* :func:`chamfer_distance`, :func:`hausdorff_distance` between point sets or meshes (Table 4);
+* :func:`landmark_error`, the mean squared landmark error (Table 3);
+* :func:`volume_over_time`, :func:`topology_over_time`, :func:`assert_topology_constant` for mesh
+  sequences (a flow cannot change topology, Sec. 10; the blend of Sec. 5.2 can).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "assert_topology_constant",
+    "chamfer_distance",
+    "group_error",
+    "hausdorff_distance",
+    "inversion_error",
+    "landmark_error",
+    "topology_over_time",
+    "volume_over_time",
+]
+
+
+# ---------------------------------------------------------------------------------------- flow errors
+def inversion_error(model, n: int = 5000, dim: int | None = None, bound: float = 1.0, seed: int = 0, *,
+                    t0: float = 0.0, inverse: Callable | None = None, reduce: bool = True,
+                    dtype=None, device=None):
+    """E_inv, Eq. (20): E_{t, x} |phi^{-1}(phi(x, t), t) - x|^2, x ~ U[-bound, bound]^d, t ~ U[0, 1].
+
+    For a flow, phi^{-1}(., t) = phi(., -t) from time t0 + t, so the default inverse is
+    ``model(y, t0 + t, -t)``; that the two compose to the identity is then a property of the model.
+
+    Parameters
+    ----------
+    model : callable ``model(x, t0, t)`` -> (N, d), x (N, d), t0 a float, t (N,) per-point times
+    n : int, Monte Carlo samples (Table 2: 5000)
+    dim : int, the dimension d (default ``model.dim``)
+    bound : float
+    seed : int, for the samples
+    t0 : float, start time of phi
+    inverse : callable ``inverse(y, t0, t)`` -> x with ``model(x, t0, t) = y``, optional
+        For models that are not flows (e.g. Neural Flows, iResNet): their own inverse.
+    reduce : bool, True: the mean (a float); False: the (n,) per-sample squared errors (for a std)
+    dtype, device : of the samples (default: those of the model's parameters, else float32 / CPU)
+
+    Returns
+    -------
+    float, or (n,) tensor
+    """
+    dim, dtype, device = _model_spec(model, dim, dtype, device)
+    gen = torch.Generator().manual_seed(int(seed))
+    x = _uniform(n, dim, bound, gen).to(device=device, dtype=dtype)
+    t = torch.rand(n, generator=gen, dtype=torch.float64).to(device=device, dtype=dtype)
+    inv = inverse if inverse is not None else (lambda y, s0, s: model(y, s0 + s, -s))
+    with torch.no_grad():
+        y = model(x, t0, t)
+        back = inv(y, t0, t)
+        err = (back - x).pow(2).sum(-1)
+    return float(err.mean()) if reduce else err
+
+
+def group_error(model, n: int = 5000, dim: int | None = None, bound: float = 1.0, seed: int = 0, *,
+                t0: float = 0.0, reduce: bool = True, dtype=None, device=None):
+    """E_group, Eq. (21): E |phi(phi(x, t), s) - phi(x, t + s)|^2 over s, t >= 0 with t + s <= 1.
+
+    (t, s) is uniform on that triangle, x uniform in [-bound, bound]^d; phi(x, t) starts at time t0,
+    so the outer step starts at t0 + t: ``model(model(x, t0, t), t0 + t, s)``.
+
+    Parameters and returns as :func:`inversion_error`.
+    """
+    dim, dtype, device = _model_spec(model, dim, dtype, device)
+    gen = torch.Generator().manual_seed(int(seed))
+    x = _uniform(n, dim, bound, gen).to(device=device, dtype=dtype)
+    u = torch.rand(n, 2, generator=gen, dtype=torch.float64)
+    flip = u.sum(1) > 1                      # fold the unit square onto the triangle t + s <= 1
+    u[flip] = 1.0 - u[flip]
+    t, s = (u[:, 0].to(device=device, dtype=dtype), u[:, 1].to(device=device, dtype=dtype))
+    with torch.no_grad():
+        two_steps = model(model(x, t0, t), t0 + t, s)
+        one_step = model(x, t0, t + s)
+        err = (two_steps - one_step).pow(2).sum(-1)
+    return float(err.mean()) if reduce else err
+
+
+# ---------------------------------------------------------------------------------------- surface distances
+def chamfer_distance(a, b, *, n_samples: int = 30000, seed: int = 0) -> float:
+    """Chamfer distance: mean_a min_b |a - b|^2 + mean_b min_a |a - b|^2 (squared, both ways summed).
+
+    Shapes are compared in the normalised frame of the experiments ([-1, 1]^3). Table 4 reports
+    Chamfer x 1e3 (and Hausdorff x 1e2): compare ``1e3 * chamfer_distance(...)`` with it, keeping in mind
+    that papers differ in the definition (squared or not, sum or mean of the two directions) and in the
+    normalisation, so only numbers computed the same way compare.
+
+    Parameters
+    ----------
+    a, b : (N, d) ndarray / tensor of points, or trimesh.Trimesh (then ``n_samples`` points are drawn
+        uniformly by area with ``seed``)
+    n_samples : int, points per mesh
+    seed : int
+
+    Returns
+    -------
+    float
+    """
+    d_ab, d_ba = _nearest(a, b, n_samples, seed)
+    return float(np.mean(d_ab ** 2) + np.mean(d_ba ** 2))
+
+
+def hausdorff_distance(a, b, *, n_samples: int = 30000, seed: int = 0) -> float:
+    """Hausdorff distance: max(max_a min_b |a - b|, max_b min_a |a - b|) (not squared).
+
+    For meshes this is the Hausdorff distance of ``n_samples`` surface samples, a lower estimate of
+    the surfaces' one. Table 4 reports it x 1e2. Inputs as :func:`chamfer_distance`.
+    """
+    d_ab, d_ba = _nearest(a, b, n_samples, seed)
+    return float(max(d_ab.max(), d_ba.max()))
+
+
+def landmark_error(pred, target, *, reduce: bool = True):
+    """Mean squared landmark error (Table 3): mean_k |pred_k - target_k|^2.
+
+    Parameters
+    ----------
+    pred : (K, d) advected landmarks, e.g. ``flow(x0_lm, 0., 1.)``
+    target : (K, d) their known correspondences (held out of training, Sec. 9)
+    reduce : bool, True: the mean (float); False: the (K,) squared errors (Table 3 also gives the std)
+
+    Returns
+    -------
+    float, or (K,) ndarray
+    """
+    p, q = _points(pred, "pred"), _points(target, "target")
+    if p.shape != q.shape:
+        raise ValueError(f"pred and target must have the same shape, got {p.shape} and {q.shape}")
+    err = ((p - q) ** 2).sum(-1)
+    return float(err.mean()) if reduce else err
+
+
+# ---------------------------------------------------------------------------------------- sequences
+def volume_over_time(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray:
+    """Enclosed volume of each mesh of a sequence, (T,) (Eq. 16 drives it to stay constant).
+
+    Raises ValueError for a mesh that is not watertight (its volume is undefined), naming its index.
+    """
+    out = []
+    for k, m in enumerate(meshes):
+        _check_mesh(m, k)
+        if not m.is_watertight:
+            raise ValueError(f"mesh {k} is not watertight, its volume is undefined (is the surface cut by "
+                             "the meshing box? enlarge bound)")
+        out.append(float(m.volume))
+    return np.asarray(out)
+
+
+def topology_over_time(meshes: Sequence[trimesh.Trimesh]) -> list[tuple[int, int]]:
+    """(components, genus) of each mesh of a sequence.
+
+    Genus from the Euler characteristic, component by component: a closed orientable surface with
+    chi = V - E + F has genus (2 - chi) / 2; the genus reported is the sum over components (a sphere
+    and a torus: (2, 1)). Duplicate vertices are merged first, as marching cubes may leave them.
+
+    Raises ValueError (naming the index) for a mesh with boundary edges, for which this formula
+    does not give the genus.
+    """
+    out = []
+    for k, m in enumerate(meshes):
+        _check_mesh(m, k)
+        if len(m.faces) == 0:
+            out.append((0, 0))
+            continue
+        m = trimesh.Trimesh(vertices=m.vertices, faces=m.faces, process=True)     # merge duplicates
+        comps = m.split(only_watertight=False)
+        genus = 0
+        for c in comps:
+            edges = np.sort(c.edges, axis=1)
+            _, counts = np.unique(edges, axis=0, return_counts=True)
+            if (counts != 2).any():
+                raise ValueError(f"mesh {k} is not a closed manifold surface ({int((counts == 1).sum())} "
+                                 f"boundary and {int((counts > 2).sum())} non-manifold edges): its genus is "
+                                 "undefined (is the surface cut by the meshing box? enlarge bound)")
+            chi = len(c.vertices) - len(counts) + len(c.faces)
+            genus += (2 - chi) // 2
+        out.append((len(comps), int(genus)))
+    return out
+
+
+def assert_topology_constant(meshes: Sequence[trimesh.Trimesh], times: Sequence[float] | None = None) -> None:
+    """Raise AssertionError when (components, genus) changes along a sequence, naming where.
+
+    Parameters
+    ----------
+    meshes : sequence of trimesh.Trimesh
+    times : optional times of the meshes, quoted in the message
+    """
+    topo = topology_over_time(meshes)
+    for k in range(1, len(topo)):
+        if topo[k] != topo[k - 1]:
+            when = "" if times is None else f" (t = {float(times[k - 1]):g} -> {float(times[k]):g})"
+            raise AssertionError(
+                f"topology changes between mesh {k - 1} and mesh {k}{when}: (components, genus) "
+                f"{topo[k - 1]} -> {topo[k]}; full sequence: {topo}")
+
+
+# ---------------------------------------------------------------------------------------- helpers
+def _model_spec(model, dim, dtype, device):
+    params = [p for p in model.parameters() if p.is_floating_point()] if isinstance(model, torch.nn.Module) else []
+    if dim is None:
+        dim = getattr(model, "dim", None)
+        if dim is None:
+            raise ValueError("dim is needed for a model without a .dim attribute")
+    dtype = dtype if dtype is not None else (params[0].dtype if params else torch.float32)
+    device = device if device is not None else (params[0].device if params else torch.device("cpu"))
+    return int(dim), dtype, device
+
+
+def _uniform(n: int, dim: int, bound: float, gen: torch.Generator) -> torch.Tensor:
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    return (2.0 * torch.rand(int(n), dim, generator=gen, dtype=torch.float64) - 1.0) * float(bound)
+
+
+def _points(x, name: str, n_samples: int | None = None, seed: int = 0) -> np.ndarray:
+    if isinstance(x, trimesh.Trimesh):
+        if n_samples is None:
+            raise TypeError(f"{name}: expected points, got a mesh")
+        if len(x.faces) == 0:
+            raise ValueError(f"{name}: the mesh is empty")
+        pts, _ = trimesh.sample.sample_surface(x, int(n_samples), seed=seed)
+        return np.asarray(pts, dtype=np.float64)
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] == 0:
+        raise ValueError(f"{name}: expected a non-empty (N, d) array of points, got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name}: points contain NaN or infinite values")
+    return x
+
+
+def _nearest(a, b, n_samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances from each point of a to its nearest in b, and back."""
+    pa, pb = _points(a, "a", n_samples, seed), _points(b, "b", n_samples, seed + 1)
+    if pa.shape[1] != pb.shape[1]:
+        raise ValueError(f"a and b must have the same dimension, got {pa.shape[1]} and {pb.shape[1]}")
+    d_ab, _ = cKDTree(pb).query(pa)
+    d_ba, _ = cKDTree(pa).query(pb)
+    return d_ab, d_ba
+
+
+def _check_mesh(m, k: int) -> None:
+    if not isinstance(m, trimesh.Trimesh):
+        raise TypeError(f"item {k} must be a trimesh.Trimesh, got {type(m).__name__}")

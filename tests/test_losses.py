@@ -1,0 +1,272 @@
+"""Morphing losses (Sec. 5, 5.1): zero at known minimisers, positive elsewhere, shared = per-term."""
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from efis_nb import EFISFlow
+from efis_nb.implicit import Sphere
+from efis_nb.losses import (
+    LossWeights,
+    MorphBatch,
+    dirichlet_loss,
+    isometry_loss,
+    landmark_loss,
+    morph_losses,
+    neumann_loss,
+    sample_morph_batch,
+    sign_loss,
+    time_loss,
+    volume_loss,
+)
+
+# Tiny tensors: one thread avoids the thread-pool spin that costs 10x on a loaded 2-core machine.
+D = torch.float64
+R = 0.5
+SHIFT = (0.15, -0.05, 0.1)
+
+
+def sphere_samples(n, seed, radius=R, centre=(0.0, 0.0, 0.0)):
+    g = torch.Generator().manual_seed(seed)
+    v = torch.randn(n, 3, generator=g, dtype=D)
+    v = v / v.norm(dim=1, keepdim=True)
+    return radius * v + torch.tensor(centre, dtype=D), v
+
+
+def make_batch(centre1=(0.0, 0.0, 0.0), landmarks=True, seed=0, same_landmarks=False):
+    g = torch.Generator().manual_seed(seed + 100)
+    x0, n0 = sphere_samples(64, seed)
+    x1, n1 = sphere_samples(48, seed + 1, centre=centre1)
+    xu = (2 * torch.rand(80, 3, generator=g, dtype=D) - 1)
+    tu = torch.rand(80, generator=g, dtype=D)
+    xs, _ = sphere_samples(24, seed + 2)
+    ts = torch.rand(24, generator=g, dtype=D)
+    lm = (x0[:6].clone(), (x0 if same_landmarks else x1)[:6].clone()) if landmarks else None
+    return MorphBatch(x0, n0, x1, n1, xu, tu, xs, ts, lm)
+
+
+def identity_flow():
+    torch.manual_seed(0)
+    return EFISFlow(dim=3, preset="ci").to(D)
+
+
+def perturbed_flow(seed=1, scale=0.05):
+    return identity_flow().perturb_(scale, torch.Generator().manual_seed(seed))
+
+
+def entropy(p):
+    return -(p * torch.log(p) + (1 - p) * torch.log1p(-p))
+
+
+ALL = ("dirichlet", "neumann", "sign", "iso", "vol", "time", "landmarks")
+
+
+def test_identity_flow_same_shape_is_at_the_floor():
+    flow, g = identity_flow(), Sphere(R)
+    b = make_batch(same_landmarks=True)
+    _, terms = morph_losses(flow, g, g, b)
+    assert set(terms) == set(ALL)
+    assert terms["dirichlet"] < 1e-28          # x on {g = 0} up to the sampling round-off
+    assert terms["neumann"] < 1e-14
+    assert terms["landmarks"] == 0.0           # identical pairs, identity flow: exactly
+    for k in ("iso", "vol", "time"):           # psi_t = id exactly at initialisation
+        assert terms[k] == 0.0, k
+    floor = 2 * entropy(torch.sigmoid(5 * g(b.xu))).mean()   # soft targets: BCE floor = entropy
+    assert abs(terms["sign"] - floor) < 1e-12
+    assert floor > 0.1
+
+
+def test_every_term_positive_when_flow_or_target_differs():
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    _, terms = morph_losses(perturbed_flow(), g0, g0, make_batch())
+    for k in ALL:
+        assert terms[k] > 1e-6, (k, float(terms[k]))
+    # identity flow, shifted target: the data terms see it, the regularisers do not
+    b = make_batch(centre1=SHIFT, landmarks=False)
+    _, terms = morph_losses(identity_flow(), g0, g1, b)
+    floor = (entropy(torch.sigmoid(5 * g0(b.xu))).mean() + entropy(torch.sigmoid(5 * g1(b.xu))).mean())
+    assert terms["dirichlet"] > 1e-3 and terms["neumann"] > 1e-3 and terms["sign"] > floor + 1e-3
+    assert "landmarks" not in terms
+
+
+def test_dirichlet_matches_brute_force():
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT)
+    x0, x1 = b.x0[:7], b.x1[:5]
+    c = torch.tensor(SHIFT, dtype=D)
+    s0 = sum((torch.linalg.norm(flow(x0[i:i + 1], 0.0, 1.0)[0] - c) - R) ** 2 for i in range(7)) / 7
+    s1 = sum((torch.linalg.norm(flow(x1[i:i + 1], 1.0, -1.0)[0]) - R) ** 2 for i in range(5)) / 5
+    assert torch.allclose(dirichlet_loss(flow, g0, g1, x0, x1), s0 + s1, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("surface_points", ["trajectory", "advected"])
+def test_shared_passes_equal_per_term_evaluation(surface_points):
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT)
+    _, terms = morph_losses(flow, g0, g1, b, surface_points=surface_points)
+    zs = flow.psi_inv(b.xs, 0.0)[0]
+    ps = zs if surface_points == "trajectory" else flow.psi(zs, b.ts)[0]
+    xr, tr = torch.cat([b.xu, ps]), torch.cat([b.tu, b.ts])
+    ref = {
+        "dirichlet": dirichlet_loss(flow, g0, g1, b.x0, b.x1),
+        "neumann": neumann_loss(flow, g0, g1, b.x0, b.n0, b.x1, b.n1),
+        "sign": sign_loss(flow, g0, g1, b.xu),
+        "landmarks": landmark_loss(flow, *b.landmarks),
+        "iso": isometry_loss(flow, xr, tr),
+        "vol": volume_loss(flow, xr, tr),
+        "time": time_loss(flow, xr, tr),
+    }
+    for k in ALL:
+        assert torch.allclose(terms[k], ref[k], rtol=1e-10, atol=1e-300), (k, float(terms[k]), float(ref[k]))
+
+
+def test_gradients_of_shared_total_equal_per_term_gradients():
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT, landmarks=False)
+    b = MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu)     # no advected points: regularisers on (xu, tu)
+    w = LossWeights()
+    total, _ = morph_losses(flow, g0, g1, b, w)
+    grads = torch.autograd.grad(total, list(flow.parameters()))
+    ref = (w.dirichlet * dirichlet_loss(flow, g0, g1, b.x0, b.x1)
+           + w.neumann * neumann_loss(flow, g0, g1, b.x0, b.n0, b.x1, b.n1)
+           + w.sign * sign_loss(flow, g0, g1, b.xu) + w.iso * isometry_loss(flow, b.xu, b.tu)
+           + w.vol * volume_loss(flow, b.xu, b.tu) + w.time * time_loss(flow, b.xu, b.tu))
+    ref_grads = torch.autograd.grad(ref, list(flow.parameters()))
+    norm = math.sqrt(sum(float(r.pow(2).sum()) for r in ref_grads))
+    assert norm > 1e-3
+    for gr, rr in zip(grads, ref_grads):
+        assert torch.allclose(gr, rr, rtol=1e-8, atol=1e-10 * norm)
+
+
+def test_neumann_gradient_is_trained_through():
+    """The Neumann term alone must give non-zero parameter gradients (create_graph on grad_x)."""
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    w = LossWeights(dirichlet=0, neumann=1, sign=0, iso=0, vol=0, time=0, landmarks=0)
+    total, terms = morph_losses(flow, g0, g1, make_batch(centre1=SHIFT), w)
+    assert list(terms) == ["neumann"]
+    grads = torch.autograd.grad(total, list(flow.parameters()), allow_unused=True)
+    assert sum(float(gr.abs().sum()) for gr in grads if gr is not None) > 1e-6
+
+
+def test_no_grad_evaluation_gives_same_values():
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT)
+    total, terms = morph_losses(flow, g0, g1, b)
+    with torch.no_grad():
+        total_ng, terms_ng = morph_losses(flow, g0, g1, b)
+    assert not total_ng.requires_grad and total.requires_grad
+    for k in terms:
+        assert torch.allclose(terms[k].detach(), terms_ng[k], rtol=1e-12, atol=0)
+
+
+def test_zero_weights_switch_terms_off_and_skip_work():
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT)
+    w_all = LossWeights()
+    _, full = morph_losses(flow, g0, g1, b, w_all)
+    for k in ALL:
+        w = LossWeights(**{**w_all.as_dict(), k: 0.0})
+        total, terms = morph_losses(flow, g0, g1, b, w)
+        assert k not in terms and set(terms) == set(ALL) - {k}
+        expect = sum(w_all.as_dict()[j] * full[j] for j in terms)
+        assert torch.allclose(total, expect, rtol=1e-10)
+
+    calls = {"psi_derivatives": 0, "psi_inv": 0, "psi": 0}
+
+    def counting(name):
+        fn = getattr(flow, name)
+
+        def wrapped(*a, **kw):
+            calls[name] += 1
+            return fn(*a, **kw)
+        return wrapped
+
+    for name in calls:
+        setattr(flow, name, counting(name))
+    regs_off = LossWeights(iso=0, vol=0, time=0)
+    morph_losses(flow, g0, g1, b, regs_off)
+    assert calls["psi_derivatives"] == 0
+    assert calls["psi_inv"] == 2 and calls["psi"] == 2     # one batched pass per direction and step
+    for name in calls:
+        calls[name] = 0
+    only_regs = LossWeights(dirichlet=0, neumann=0, sign=0, landmarks=0)
+    morph_losses(flow, g0, g1, b, only_regs)
+    assert calls == {"psi_derivatives": 1, "psi_inv": 1, "psi": 0}   # psi_0^{-1}(xs), then one forward-mode pass
+    with pytest.raises(ValueError, match="zero"):
+        morph_losses(flow, g0, g1, MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu),
+                     LossWeights(0, 0, 0, 0, 0, 0, 1.0))
+
+
+def test_sign_kl_option_removes_the_floor_not_the_gradient():
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT)
+    ident = identity_flow()
+    assert abs(sign_loss(ident, g0, g0, b.xu, kl=True)) < 1e-14          # at the minimiser: 0, not H
+    flow = perturbed_flow()
+    bce, kl = sign_loss(flow, g0, g1, b.xu), sign_loss(flow, g0, g1, b.xu, kl=True)
+    floor = entropy(torch.sigmoid(5 * g0(b.xu))).mean() + entropy(torch.sigmoid(5 * g1(b.xu))).mean()
+    assert torch.allclose(bce - kl, floor, rtol=1e-12) and kl > 1e-4
+    params = list(flow.parameters())
+    for a, c in zip(torch.autograd.grad(bce, params), torch.autograd.grad(kl, params)):
+        assert torch.allclose(a, c, rtol=1e-12, atol=1e-15)
+    _, terms = morph_losses(flow, g0, g1, b, sign_kl=True)
+    assert torch.allclose(terms["sign"], kl, rtol=1e-10)
+
+
+def test_neumann_orientation_option():
+    flow, g = identity_flow(), Sphere(R)
+    b = make_batch()
+    assert neumann_loss(flow, g, g, b.x0, -b.n0, b.x1, -b.n1) < 1e-14
+    flipped = neumann_loss(flow, g, g, b.x0, -b.n0, b.x1, -b.n1, orientation_agnostic=False)
+    assert abs(flipped - 4.0) < 1e-12     # 1 - cos = 2 on each side
+
+
+def test_batch_validation_and_weights():
+    b = make_batch()
+    with pytest.raises(ValueError, match="n0"):
+        MorphBatch(b.x0, b.n0[:-1], b.x1, b.n1, b.xu, b.tu)
+    with pytest.raises(ValueError, match="together"):
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu, xs=b.xs)
+    with pytest.raises(ValueError, match="tu"):
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu[:-1])
+    with pytest.raises(ValueError, match="NaN"):
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu.clone().fill_(float("nan")), b.tu)
+    with pytest.raises(ValueError, match="iso"):
+        LossWeights(iso=-1.0)
+    assert LossWeights().as_dict() == {"dirichlet": 1e4, "neumann": 1e2, "sign": 1e2, "iso": 1e1, "vol": 1.0,
+                                       "time": 1e1, "landmarks": 1e4}
+    b32 = b.to(dtype=torch.float32)
+    assert b32.x0.dtype == torch.float32 and b32.landmarks[1].dtype == torch.float32
+    with pytest.raises(ValueError, match="2D"):
+        morph_losses(EFISFlow(dim=2, preset="ci").to(D), Sphere(R), Sphere(R), b)
+
+
+def test_sample_morph_batch_split_and_determinism():
+    m0 = trimesh.creation.icosphere(subdivisions=3, radius=R)
+    m1 = trimesh.creation.box(extents=(0.8, 0.6, 0.7))
+    lm = (np.zeros((3, 3)), np.ones((3, 3)) * 0.1)
+    b = sample_morph_batch(m0, m1, 1000, seed=3, landmarks=lm, dtype=D, device="cpu")
+    assert (len(b.x0), len(b.x1), len(b.xu), len(b.xs)) == (225, 225, 450, 100)
+    assert b.x0.dtype == D and b.landmarks[0].shape == (3, 3)
+    r = b.x0.norm(dim=1)
+    assert float(r.max()) <= R + 1e-9 and float(r.min()) > 0.98 * R        # on the icosphere
+    assert float(b.xs.norm(dim=1).min()) > 0.98 * R
+    assert torch.allclose(b.x1.abs().max(0).values, torch.tensor([0.4, 0.3, 0.35], dtype=D), atol=0.02)
+    assert float(b.xu.abs().max()) <= 1.0 and 0 <= float(b.tu.min()) and float(b.tu.max()) <= 1
+    assert torch.allclose(b.n0.norm(dim=1), torch.ones(225, dtype=D))
+    again = sample_morph_batch(m0, m1, 1000, seed=3, dtype=D, device="cpu")
+    assert torch.equal(again.x0, b.x0) and torch.equal(again.ts, b.ts)
+    gen = torch.Generator().manual_seed(3)
+    first = sample_morph_batch(m0, m1, 100, generator=gen, dtype=D, device="cpu")
+    second = sample_morph_batch(m0, m1, 100, generator=gen, dtype=D, device="cpu")
+    assert not torch.equal(first.x0, second.x0)
+    with pytest.raises(ValueError, match=">= 10"):
+        sample_morph_batch(m0, m1, 5)
