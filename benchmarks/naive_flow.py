@@ -102,6 +102,8 @@ class NaiveFlow(nn.Module):
         return y, ld
 
     def forward(self, x, t0, t):
+        t0, t = (torch.as_tensor(v, dtype=x.dtype).expand(x.shape[0], 1) if not torch.is_tensor(v)
+                 or v.dim() == 0 else v.reshape(-1, 1) for v in (t0, t))
         z, _ = self.psi_inv(x, t0)
         return self.psi(z, t0 + t)[0]
 

@@ -1,0 +1,153 @@
+"""Prepare real meshes for the notebooks: check, normalise into [-1, 1]^3, fit a SIREN SDF (Sec. 6).
+
+Nothing here is needed by the notebooks' built-in shapes; this is for users who have meshes of their own
+or a dataset. Each prepared shape is a folder ``data/prepared/NAME/`` with
+
+    mesh.ply      the normalised mesh (binary PLY, opens in MeshLab / Blender)
+    sdf.pt        the fitted SirenSDF (CPU-loadable; efis_nb.implicit.load_siren)
+    report.json   mesh checks (watertight, components, genus), the normalisation, the fit report
+
+which ``efis_nb.shapes.load_prepared(NAME)`` turns back into a Shape, and notebook 02 picks up.
+
+Commands
+--------
+  python data_scripts/prepare.py mesh INPUT.ply --name NAME [--pair OTHER.ply --pair-name NAME2]
+  python data_scripts/prepare.py faust FAUST_DIR [--ids 80 81 ...]   # MPI-FAUST training registrations
+  python data_scripts/prepare.py fetch URL --name NAME [--sha256 HASH] # download with pooch, then `mesh`
+
+FAUST needs a (free) registration at its website, so it cannot be downloaded by a script: download and
+extract it yourself and pass the folder holding ``training/registrations/tr_reg_0XX.ply``. As in the
+paper (App. D) the default pairs are tr_reg_080 with 081..089, normalised jointly with feet aligned; the
+registered meshes share their vertex order, so vertex i of one corresponds to vertex i of the other
+(landmarks and held-out correspondences for Table 3).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from efis_nb import shapes
+from efis_nb.implicit import fit_siren_sdf, save_siren
+from efis_nb.meshing import export_ply
+
+DEFAULT_OUT = Path("data/prepared")
+
+
+def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, steps=3000, tol=1e-3, seed=0,
+                hidden=128, layers=6, w0=60.0, progress=True):
+    """Check a (normalised) mesh, fit its SIREN SDF and write the prepared folder. Returns its path."""
+    report = shapes.check_mesh(mesh, name=name)
+    sdf, fit = fit_siren_sdf(mesh, steps=steps, tol=tol, seed=seed, hidden=hidden, layers=layers, w0=w0,
+                             progress=progress, normalise=False)
+    folder = Path(out) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    export_ply(mesh, folder / "mesh.ply")
+    save_siren(sdf, folder / "sdf.pt")
+    info = dict(name=name, check=dict(vars(report)), fit={k: _plain(v) for k, v in fit.items()})
+    if transform is not None:
+        info["normalisation"] = dict(scale=float(transform.scale),
+                                     translation=np.asarray(transform.translation).tolist())
+    tmp = folder / "report.json.tmp"
+    tmp.write_text(json.dumps(info, indent=2, default=_plain))
+    os.replace(tmp, folder / "report.json")
+    return folder
+
+
+def _plain(v):
+    if isinstance(v, (np.generic,)):
+        return v.item()
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    return v
+
+
+def cmd_mesh(args):
+    a = shapes.load_mesh(args.input)
+    if args.pair:
+        b = shapes.load_mesh(args.pair)
+        shapes.check_pair(a, b)                     # genus mismatch: no flow can morph them (Sec. 10)
+        a, b, ta, tb = shapes.normalise_pair(a, b, align_feet=args.align_feet)
+        out = [prepare_one(a, args.name, args.out, transform=ta, steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers),
+               prepare_one(b, args.pair_name or args.name + "_pair", args.out, transform=tb,
+                           steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers)]
+    else:
+        a, ta = shapes.normalise(a)
+        out = [prepare_one(a, args.name, args.out, transform=ta, steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers)]
+    for p in out:
+        print(f"prepared {p}")
+
+
+def cmd_faust(args):
+    reg = Path(args.faust_dir) / "training" / "registrations"
+    if not reg.is_dir():
+        raise FileNotFoundError(f"expected the FAUST folder holding training/registrations/, "
+                                f"got {args.faust_dir!r} (no {reg})")
+    src_id, *dst_ids = args.ids
+    src = shapes.load_mesh(reg / f"tr_reg_{src_id:03d}.ply")
+    for i in dst_ids:
+        dst = shapes.load_mesh(reg / f"tr_reg_{i:03d}.ply")
+        if len(dst.vertices) != len(src.vertices):
+            raise ValueError(f"tr_reg_{i:03d} has {len(dst.vertices)} vertices, tr_reg_{src_id:03d} has "
+                             f"{len(src.vertices)}: registered FAUST meshes share their vertex order")
+        shapes.check_pair(src, dst)
+        a, b, ta, tb = shapes.normalise_pair(src, dst, align_feet=True)
+        for mesh, name, T in ((a, f"faust_{src_id:03d}_{i:03d}_src", ta), (b, f"faust_{src_id:03d}_{i:03d}_dst", tb)):
+            print(f"prepared {prepare_one(mesh, name, args.out, transform=T, steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers)}")
+
+
+def cmd_fetch(args):
+    import pooch  # a well-kept downloader with hashing and caching
+
+    path = pooch.retrieve(args.url, known_hash=(f"sha256:{args.sha256}" if args.sha256 else None),
+                          path=args.cache, progressbar=True)
+    args.input, args.pair = path, None
+    cmd_mesh(args)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    def common(p):
+        p.add_argument("--out", default=str(DEFAULT_OUT), help="folder of prepared shapes")
+        p.add_argument("--steps", type=int, default=3000, help="SIREN fitting steps (early stop at tol)")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--hidden", type=int, default=128, help="SIREN width (paper: 128)")
+        p.add_argument("--layers", type=int, default=6, help="SIREN hidden layers (paper: 6)")
+
+    p = sub.add_parser("mesh", help="prepare one mesh (or a pair, normalised jointly)")
+    p.add_argument("input")
+    p.add_argument("--name", required=True)
+    p.add_argument("--pair")
+    p.add_argument("--pair-name")
+    p.add_argument("--align-feet", action="store_true")
+    common(p)
+    p.set_defaults(fn=cmd_mesh)
+
+    p = sub.add_parser("faust", help="prepare MPI-FAUST registration pairs (App. D)")
+    p.add_argument("faust_dir")
+    p.add_argument("--ids", type=int, nargs="+", default=list(range(80, 90)),
+                   help="first id is the source, the others targets (default 80 -> 81..89)")
+    common(p)
+    p.set_defaults(fn=cmd_faust)
+
+    p = sub.add_parser("fetch", help="download a mesh with pooch, then prepare it")
+    p.add_argument("url")
+    p.add_argument("--name", required=True)
+    p.add_argument("--sha256")
+    p.add_argument("--cache", default="data/downloads")
+    p.add_argument("--align-feet", action="store_true")
+    common(p)
+    p.set_defaults(fn=cmd_fetch)
+
+    args = ap.parse_args(argv)
+    args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,907 @@
+"""Implicit surfaces g : R^d -> R, the inputs g0 and g1 that EFIS deforms (Sec. 3.2, 6, 9).
+
+Protocol. An implicit is a :class:`Implicit` (a ``torch.nn.Module``) with an attribute ``dim``.
+``g(x)`` takes points ``x`` of shape ``(N, d)`` and returns values ``(N,)``: negative inside, zero on
+the surface S = {g = 0}, positive outside. Values are computed in the dtype and on the device of ``x``
+and are differentiable with respect to ``x`` (the Neumann loss, Eq. 12, needs grad_x g), except
+:class:`MeshSDF`, which is a numpy ground truth. The paper only asks g to be Lipschitz (Sec. 3.2);
+its experiments use SIREN neural SDFs of 6 x 128 (Sec. 6) and also Gaussian RBF sums (Fig. 25).
+
+Contents
+--------
+* Analytic SDFs. 2D: :class:`Circle`, :class:`Polygon`, :class:`Star`, :class:`Glyph`;
+  3D: :class:`Sphere`, :class:`Torus`, :class:`Cylinder`; any d: :class:`Box`, :class:`RoundedBox`,
+  :class:`Capsule`. All are exact signed distances (|grad g| = 1 away from the medial axis).
+* CSG: ``a | b`` (union, min), ``a & b`` (intersection, max), ``a - b`` (difference, max(a, -b)),
+  :func:`union`, :func:`intersection`, :func:`difference` with ``k > 0`` for the quadratic polynomial
+  smooth minimum ``smin_k(a, b) = min(a, b) - max(k - |a - b|, 0)^2 / (4k)`` (Quilez). Sharp CSG of
+  exact SDFs is exact outside a union (inside an intersection) and elsewhere a conservative bound,
+  |g| <= distance; smooth CSG adds a fillet of size ~k where the operands meet (not an SDF there)
+  and equals the sharp result where |a - b| >= k.
+* Transforms: :class:`Translate`, :class:`Rotate`, :class:`Scale` (uniform, s * g(x / s), keeps an SDF
+  exact) and the methods ``g.translate(offset)``, ``g.rotate(rotation)``, ``g.scale(s)``.
+* :class:`RBFImplicit` (Fig. 25), :class:`SirenSDF` with :func:`fit_siren_sdf`, :func:`save_siren`,
+  :func:`load_siren`, and :class:`MeshSDF`, the ground-truth signed distance of a watertight mesh.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from .device import default_device, progress_disabled
+
+__all__ = [
+    "Box", "Capsule", "Circle", "Cylinder", "Difference", "Glyph", "Implicit", "Intersection",
+    "MeshSDF", "Polygon", "RBFImplicit", "Rotate", "RoundedBox", "Scale", "SirenSDF", "Sphere", "Star",
+    "Torus", "Translate", "Union", "difference", "fit_siren_sdf", "intersection", "load_siren",
+    "save_siren", "smooth_difference", "smooth_intersection", "smooth_union", "union",
+]
+
+
+def _check_points(x, dim: int, who: str) -> None:
+    """Raise unless ``x`` is a floating tensor of shape (N, dim) without NaN."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{who}: expected a torch.Tensor of shape (N, {dim}), given {type(x).__name__}")
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise ValueError(f"{who}: expected points of shape (N, {dim}), given shape {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise TypeError(f"{who}: expected a floating-point tensor, given dtype {x.dtype}")
+    if torch.isnan(x).any():
+        raise ValueError(f"{who}: expected points without NaN, given {int(torch.isnan(x).any(1).sum())} "
+                         f"point(s) with NaN")
+
+
+def _vector(v, dim: int | None, name: str) -> torch.Tensor:
+    """A finite float64 vector (d,), checked against ``dim`` when given."""
+    t = torch.as_tensor(np.asarray(v, dtype=np.float64))
+    if t.ndim != 1 or (dim is not None and t.shape[0] != dim) or not torch.isfinite(t).all():
+        want = f"({dim},)" if dim is not None else "(d,)"
+        raise ValueError(f"{name}: expected a finite vector of shape {want}, given {np.asarray(v).tolist()}")
+    return t
+
+
+def _positive(v, name: str) -> float:
+    v = float(v)
+    if not (v > 0 and math.isfinite(v)):
+        raise ValueError(f"{name}: expected a positive finite number, given {v}")
+    return v
+
+
+class Implicit(nn.Module):
+    """Base class of implicit functions g : R^d -> R (Sec. 3.2: S = {g = 0}, negative inside).
+
+    Subclasses set ``self.dim`` and implement ``_eval(x)`` (no validation needed there);
+    :meth:`forward` checks the input. Contract, checked by tests/test_implicit.py:
+
+    * g < 0 inside, g = 0 on S, g > 0 outside; for an exact SDF |g(x)| = dist(x, S) and
+      |grad g| = 1 wherever g is differentiable (off the medial axis);
+    * (a | b)(x) = min(a(x), b(x)), (a & b)(x) = max(a(x), b(x)), (a - b)(x) = max(a(x), -b(x));
+    * g.translate(c)(x) = g(x - c), g.rotate(R)(x) = g(R^T x), g.scale(s)(x) = s g(x / s).
+
+    Parameters of ``forward``
+    -------------------------
+    x : (N, d) floating tensor without NaN, d = ``self.dim``.
+
+    Returns
+    -------
+    (N,) tensor in the dtype/device of ``x``, differentiable w.r.t. ``x``.
+    """
+
+    dim: int
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _check_points(x, self.dim, type(self).__name__)
+        return self._eval(x)
+
+    def _eval(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError(f"{type(self).__name__} must implement _eval(x)")
+
+    def _buf(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        """A stored float64 buffer cast to the dtype/device of ``x``."""
+        return getattr(self, name).to(dtype=x.dtype, device=x.device)
+
+    # CSG operators (sharp) and transforms
+    def __or__(self, other):
+        return Union(self, other) if isinstance(other, Implicit) else NotImplemented
+
+    def __and__(self, other):
+        return Intersection(self, other) if isinstance(other, Implicit) else NotImplemented
+
+    def __sub__(self, other):
+        return Difference(self, other) if isinstance(other, Implicit) else NotImplemented
+
+    def translate(self, offset) -> Translate:
+        return Translate(self, offset)
+
+    def rotate(self, rotation) -> Rotate:
+        return Rotate(self, rotation)
+
+    def scale(self, s: float) -> Scale:
+        return Scale(self, s)
+
+
+# --------------------------------------------------------------------------------------------------
+# Analytic signed distances
+# --------------------------------------------------------------------------------------------------
+
+class _Ball(Implicit):
+    def __init__(self, dim: int, radius: float, centre=None):
+        super().__init__()
+        self.dim, self.radius = dim, _positive(radius, "radius")
+        self.register_buffer("centre", _vector(np.zeros(dim) if centre is None else centre, dim, "centre"))
+
+    def _eval(self, x):
+        return torch.linalg.vector_norm(x - self._buf("centre", x), dim=1) - self.radius
+
+    def extra_repr(self):
+        return f"radius={self.radius}, centre={self.centre.tolist()}"
+
+
+class Circle(_Ball):
+    """Exact SDF of a disc in 2D: g(x) = |x - c| - r.  radius r > 0, centre c (2,) (default 0)."""
+
+    def __init__(self, radius: float = 0.5, centre=None):
+        super().__init__(2, radius, centre)
+
+
+class Sphere(_Ball):
+    """Exact SDF of a ball in 3D: g(x) = |x - c| - r.  radius r > 0, centre c (3,) (default 0)."""
+
+    def __init__(self, radius: float = 0.5, centre=None):
+        super().__init__(3, radius, centre)
+
+
+class Box(Implicit):
+    """Exact SDF of an axis-aligned box in any dimension d = len(half_extents).
+
+    g(x) = |max(q, 0)| + min(max_i q_i, 0) with q = |x - c| - h (componentwise).
+
+    Parameters
+    ----------
+    half_extents : (d,) positive half side lengths h.
+    centre : (d,) box centre c, default the origin.
+    """
+
+    def __init__(self, half_extents=(0.5, 0.5, 0.5), centre=None):
+        super().__init__()
+        h = _vector(half_extents, None, "half_extents")
+        if (h <= 0).any():
+            raise ValueError(f"half_extents: expected positive values, given {h.tolist()}")
+        self.dim = int(h.shape[0])
+        self.register_buffer("half_extents", h)
+        self.register_buffer("centre", _vector(np.zeros(self.dim) if centre is None else centre, self.dim,
+                                               "centre"))
+
+    def _eval(self, x):
+        q = (x - self._buf("centre", x)).abs() - self._buf("half_extents", x)   # (N, d)
+        outside = torch.linalg.vector_norm(q.clamp(min=0), dim=1)
+        return outside + q.max(dim=1).values.clamp(max=0)
+
+    def extra_repr(self):
+        return f"half_extents={self.half_extents.tolist()}, centre={self.centre.tolist()}"
+
+
+class RoundedBox(Box):
+    """Exact SDF of a box with rounded edges (a box of half extents h - r, offset by r), any d.
+
+    Parameters
+    ----------
+    half_extents : (d,) outer half side lengths h (the rounded box fits in the box h).
+    radius : rounding radius r, 0 < r <= min(h).
+    centre : (d,) default the origin.
+    """
+
+    def __init__(self, half_extents=(0.5, 0.5, 0.5), radius: float = 0.1, centre=None):
+        super().__init__(half_extents, centre)
+        self.radius = _positive(radius, "radius")
+        if self.radius > float(self.half_extents.min()):
+            raise ValueError(f"radius: expected at most min(half_extents) = "
+                             f"{float(self.half_extents.min())}, given {self.radius}")
+
+    def _eval(self, x):
+        q = (x - self._buf("centre", x)).abs() - (self._buf("half_extents", x) - self.radius)
+        outside = torch.linalg.vector_norm(q.clamp(min=0), dim=1)
+        return outside + q.max(dim=1).values.clamp(max=0) - self.radius
+
+    def extra_repr(self):
+        return super().extra_repr() + f", radius={self.radius}"
+
+
+class Torus(Implicit):
+    """Exact SDF of a torus around the z axis: g(x) = |(|x_xy| - R, z)| - r.
+
+    Parameters
+    ----------
+    major : R, distance from the z axis to the centre of the tube.
+    minor : r, tube radius, 0 < r < R.
+    """
+
+    dim = 3
+
+    def __init__(self, major: float = 0.5, minor: float = 0.2):
+        super().__init__()
+        self.major, self.minor = _positive(major, "major"), _positive(minor, "minor")
+        if self.minor >= self.major:
+            raise ValueError(f"minor: expected less than major = {self.major}, given {self.minor}")
+
+    def _eval(self, x):
+        ring = torch.linalg.vector_norm(x[:, :2], dim=1) - self.major
+        return torch.sqrt(ring ** 2 + x[:, 2] ** 2) - self.minor
+
+    def extra_repr(self):
+        return f"major={self.major}, minor={self.minor}"
+
+
+class Capsule(Implicit):
+    """Exact SDF of a capsule (segment [a, b] thickened by r) in any d = len(a).
+
+    g(x) = |x - a - clamp(<x - a, b - a> / |b - a|^2, 0, 1) (b - a)| - r.
+    """
+
+    def __init__(self, a=(0.0, 0.0, -0.5), b=(0.0, 0.0, 0.5), radius: float = 0.25):
+        super().__init__()
+        a = _vector(a, None, "a")
+        self.dim = int(a.shape[0])
+        b = _vector(b, self.dim, "b")
+        if torch.equal(a, b):
+            raise ValueError(f"a and b: expected distinct end points, given a = b = {a.tolist()}")
+        self.radius = _positive(radius, "radius")
+        self.register_buffer("a", a)
+        self.register_buffer("b", b)
+
+    def _eval(self, x):
+        a, e = self._buf("a", x), self._buf("b", x) - self._buf("a", x)
+        t = (((x - a) @ e) / (e @ e)).clamp(0, 1)                 # (N,)
+        return torch.linalg.vector_norm(x - a - t[:, None] * e, dim=1) - self.radius
+
+    def extra_repr(self):
+        return f"a={self.a.tolist()}, b={self.b.tolist()}, radius={self.radius}"
+
+
+class Cylinder(Implicit):
+    """Exact SDF of a capped cylinder around the z axis, z in [-h, h], radius r.
+
+    With q = (|x_xy| - r, |z| - h): g(x) = min(max(q), 0) + |max(q, 0)|.
+    """
+
+    dim = 3
+
+    def __init__(self, radius: float = 0.4, half_height: float = 0.5):
+        super().__init__()
+        self.radius, self.half_height = _positive(radius, "radius"), _positive(half_height, "half_height")
+
+    def _eval(self, x):
+        q = torch.stack([torch.linalg.vector_norm(x[:, :2], dim=1) - self.radius,
+                         x[:, 2].abs() - self.half_height], dim=1)   # (N, 2)
+        return q.max(dim=1).values.clamp(max=0) + torch.linalg.vector_norm(q.clamp(min=0), dim=1)
+
+    def extra_repr(self):
+        return f"radius={self.radius}, half_height={self.half_height}"
+
+
+class Polygon(Implicit):
+    """Exact SDF of a 2D region bounded by one or more closed polygonal loops.
+
+    |g(x)| is the distance to the nearest edge (exact); the sign is negative where the point is inside
+    by the fill rule: ``"evenodd"`` (odd number of crossings; holes need no orientation) or
+    ``"nonzero"`` (winding number != 0).
+
+    Parameters
+    ----------
+    loops : (M, 2) array of vertices of one closed loop, or a list of such arrays (M_i >= 3 each).
+        A repeated closing vertex is dropped.
+    fill : ``"evenodd"`` (default) or ``"nonzero"``.
+    """
+
+    dim = 2
+    _CHUNK = 2 ** 21   # points x edges per block, bounds the (n, M, 2) temporaries
+
+    def __init__(self, loops, fill: str = "evenodd"):
+        super().__init__()
+        if fill not in ("evenodd", "nonzero"):
+            raise ValueError(f"fill: expected 'evenodd' or 'nonzero', given {fill!r}")
+        try:
+            arr = np.asarray(loops, dtype=np.float64)
+        except (ValueError, TypeError):
+            arr = None                                        # ragged: a list of loops
+        if arr is not None and arr.ndim == 2:
+            loops = [arr]
+        starts, ends = [], []
+        for i, loop in enumerate(loops):
+            v = np.asarray(loop, dtype=np.float64)
+            if v.ndim != 2 or v.shape[1] != 2 or not np.isfinite(v).all():
+                raise ValueError(f"loop {i}: expected finite vertices of shape (M, 2), given shape {v.shape}")
+            if len(v) > 1 and np.array_equal(v[0], v[-1]):
+                v = v[:-1]
+            if len(v) < 3:
+                raise ValueError(f"loop {i}: expected at least 3 distinct vertices, given {len(v)}")
+            w = np.roll(v, -1, axis=0)
+            keep = np.any(v != w, axis=1)                     # drop zero-length edges
+            starts.append(v[keep])
+            ends.append(w[keep])
+        if not starts:
+            raise ValueError("loops: expected at least one loop, given none")
+        self.fill = fill
+        self.register_buffer("a", torch.as_tensor(np.concatenate(starts)))   # (M, 2) edge starts
+        self.register_buffer("b", torch.as_tensor(np.concatenate(ends)))     # (M, 2) edge ends
+
+    def _eval(self, x):
+        a, b = self._buf("a", x), self._buf("b", x)
+        n = max(1, self._CHUNK // a.shape[0])
+        return torch.cat([self._block(x[i:i + n], a, b) for i in range(0, x.shape[0], n)])
+
+    def _block(self, x, a, b):
+        e = b - a                                             # (M, 2)
+        w = x[:, None, :] - a[None]                           # (n, M, 2)
+        t = ((w * e).sum(-1) / (e * e).sum(-1)).clamp(0, 1)   # (n, M)
+        dist = torch.sqrt(((w - t[..., None] * e) ** 2).sum(-1).min(dim=1).values)
+        with torch.no_grad():
+            px, py = x[:, None, 0], x[:, None, 1]
+            up = (a[:, 1] <= py) & (py < b[:, 1])             # edge crosses the ray y = py upwards
+            down = (b[:, 1] <= py) & (py < a[:, 1])
+            left = e[:, 0] * (py - a[:, 1]) - e[:, 1] * (px - a[:, 0])   # > 0: point left of edge
+            if self.fill == "evenodd":
+                # crossing of the ray to +x: (up and point left) or (down and point right)
+                inside = ((up & (left > 0)) | (down & (left < 0))).sum(1) % 2 == 1
+            else:
+                inside = ((up & (left > 0)).sum(1) - (down & (left < 0)).sum(1)) != 0
+        return torch.where(inside, -dist, dist)
+
+    def extra_repr(self):
+        return f"edges={self.a.shape[0]}, fill={self.fill!r}"
+
+
+class Star(Polygon):
+    """Exact SDF of a regular star: a polygon of 2n vertices alternating radii r_out and r_in.
+
+    Parameters
+    ----------
+    n : number of branches (>= 2).  r_out > r_in > 0 : tip and notch radii.
+    angle : rotation in radians; at 0 the first tip points along +y.  centre : (2,).
+    """
+
+    def __init__(self, n: int = 5, r_out: float = 0.8, r_in: float = 0.35, angle: float = 0.0, centre=None):
+        if int(n) < 2 or not (0 < r_in < r_out):
+            raise ValueError(f"Star: expected n >= 2 and 0 < r_in < r_out, given n={n}, r_in={r_in}, "
+                             f"r_out={r_out}")
+        theta = math.pi / 2 + angle + np.arange(2 * int(n)) * math.pi / int(n)
+        r = np.where(np.arange(2 * int(n)) % 2 == 0, r_out, r_in)
+        c = np.zeros(2) if centre is None else _vector(centre, 2, "centre").numpy()
+        super().__init__(c + np.stack([r * np.cos(theta), r * np.sin(theta)], 1))
+
+
+class Glyph(Polygon):
+    """Exact SDF of the outline of a text glyph (e.g. a letter), even-odd fill so holes work.
+
+    The outline comes from ``matplotlib.textpath.TextPath`` (font DejaVu Sans, shipped with
+    matplotlib), its Bezier curves flattened into ``curve_steps`` segments each; the polygon is then
+    centred on ``centre`` and scaled so that the larger side of its bounding box equals ``size``.
+    The SDF is exact for the flattened outline.
+    """
+
+    def __init__(self, text: str = "A", size: float = 1.5, centre=None, family: str = "DejaVu Sans",
+                 curve_steps: int = 8):
+        from matplotlib.font_manager import FontProperties
+        from matplotlib.path import Path as MplPath
+        from matplotlib.textpath import TextPath
+
+        if not isinstance(text, str) or not text.strip():
+            raise ValueError(f"text: expected a non-empty string, given {text!r}")
+        size = _positive(size, "size")
+        path = TextPath((0, 0), text, size=1.0, prop=FontProperties(family=family))
+        ts = np.linspace(0, 1, int(curve_steps) + 1)[1:]
+        loops, cur = [], []
+        for seg, code in path.iter_bezier():
+            if code == MplPath.MOVETO:
+                loops.append(cur)
+                cur = [seg.control_points[0]]
+            elif code in (MplPath.CURVE3, MplPath.CURVE4):
+                cur.extend(seg(ts))
+            else:                                          # LINETO / CLOSEPOLY: straight edge
+                cur.append(seg.control_points[-1])
+        loops.append(cur)
+        loops = [np.asarray(v) for v in loops if len(v) >= 3]
+        if not loops:
+            raise ValueError(f"text: {text!r} has no closed outline in font {family!r}")
+        allv = np.concatenate(loops)
+        lo, hi = allv.min(0), allv.max(0)
+        c = np.zeros(2) if centre is None else _vector(centre, 2, "centre").numpy()
+        s = size / float((hi - lo).max())
+        super().__init__([(v - (lo + hi) / 2) * s + c for v in loops], fill="evenodd")
+        self.text = text
+
+
+# --------------------------------------------------------------------------------------------------
+# CSG and transforms
+# --------------------------------------------------------------------------------------------------
+
+def _smin(a: torch.Tensor, b: torch.Tensor, k: float) -> torch.Tensor:
+    """Quadratic polynomial smooth minimum: min(a, b) - max(k - |a - b|, 0)^2 / (4k) (<= min)."""
+    if k <= 0:
+        return torch.minimum(a, b)
+    h = (k - (a - b).abs()).clamp(min=0)
+    return torch.minimum(a, b) - h * h / (4 * k)
+
+
+class _CSG(Implicit):
+    def __init__(self, parts, k: float):
+        super().__init__()
+        parts = list(parts)
+        if len(parts) < 2 or not all(isinstance(g, Implicit) for g in parts):
+            raise TypeError(f"{type(self).__name__}: expected at least two Implicit operands, given "
+                            f"{[type(g).__name__ for g in parts]}")
+        dims = {g.dim for g in parts}
+        if len(dims) != 1:
+            raise ValueError(f"{type(self).__name__}: expected operands of one dimension, given dims "
+                             f"{[g.dim for g in parts]}")
+        k = float(k)
+        if not (k >= 0 and math.isfinite(k)):
+            raise ValueError(f"k: expected a finite smoothing radius >= 0, given {k}")
+        self.dim, self.k, self.parts = dims.pop(), k, nn.ModuleList(parts)
+
+    def extra_repr(self):
+        return f"k={self.k}"
+
+
+class Union(_CSG):
+    """Union: min_i g_i (k = 0), or the folded polynomial smooth min of radius k (a lower bound)."""
+
+    def __init__(self, *parts: Implicit, k: float = 0.0):
+        super().__init__(parts, k)
+
+    def _eval(self, x):
+        out = self.parts[0](x)
+        for g in self.parts[1:]:
+            out = _smin(out, g(x), self.k)
+        return out
+
+
+class Intersection(_CSG):
+    """Intersection: max_i g_i (k = 0), or smooth max -smin(-a, -b) of radius k (an upper bound)."""
+
+    def __init__(self, *parts: Implicit, k: float = 0.0):
+        super().__init__(parts, k)
+
+    def _eval(self, x):
+        out = self.parts[0](x)
+        for g in self.parts[1:]:
+            out = -_smin(-out, -g(x), self.k)
+        return out
+
+
+class Difference(_CSG):
+    """Difference a \\ b: max(g_a, -g_b) (k = 0), or its smooth max of radius k."""
+
+    def __init__(self, a: Implicit, b: Implicit, k: float = 0.0):
+        super().__init__((a, b), k)
+
+    def _eval(self, x):
+        return -_smin(-self.parts[0](x), self.parts[1](x), self.k)
+
+
+def union(*gs: Implicit, k: float = 0.0) -> Union:
+    """Union of implicits, sharp (k = 0) or smooth with polynomial smooth min of radius k."""
+    return Union(*gs, k=k)
+
+
+def intersection(*gs: Implicit, k: float = 0.0) -> Intersection:
+    """Intersection of implicits, sharp (k = 0) or smooth (radius k)."""
+    return Intersection(*gs, k=k)
+
+
+def difference(a: Implicit, b: Implicit, k: float = 0.0) -> Difference:
+    """a minus b, sharp (k = 0) or smooth (radius k)."""
+    return Difference(a, b, k=k)
+
+
+def smooth_union(a: Implicit, b: Implicit, k: float) -> Union:
+    return Union(a, b, k=k)
+
+
+def smooth_intersection(a: Implicit, b: Implicit, k: float) -> Intersection:
+    return Intersection(a, b, k=k)
+
+
+def smooth_difference(a: Implicit, b: Implicit, k: float) -> Difference:
+    return Difference(a, b, k=k)
+
+
+class _Transform(Implicit):
+    def __init__(self, g: Implicit):
+        super().__init__()
+        if not isinstance(g, Implicit):
+            raise TypeError(f"{type(self).__name__}: expected an Implicit, given {type(g).__name__}")
+        self.dim, self.g = g.dim, g
+
+
+class Translate(_Transform):
+    """g(x - offset): moves the shape by ``offset`` (d,). Keeps an SDF exact."""
+
+    def __init__(self, g: Implicit, offset):
+        super().__init__(g)
+        self.register_buffer("offset", _vector(offset, g.dim, "offset"))
+
+    def _eval(self, x):
+        return self.g(x - self._buf("offset", x))
+
+
+def _rotation_matrix(rotation, dim: int) -> torch.Tensor:
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape == (dim, dim):
+        if not np.allclose(r.T @ r, np.eye(dim), atol=1e-6) or np.linalg.det(r) < 0:
+            raise ValueError(f"rotation: expected an orthogonal matrix with det +1, given {r.tolist()}")
+        return torch.as_tensor(r)
+    if dim == 2 and r.size == 1:
+        c, s = math.cos(float(r)), math.sin(float(r))
+        return torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    if dim == 3 and r.shape == (3,):
+        cx, cy, cz = np.cos(r)
+        sx, sy, sz = np.sin(r)
+        rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+        ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+        rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+        return torch.as_tensor(rz @ ry @ rx)
+    raise ValueError(f"rotation: expected a ({dim}, {dim}) matrix or "
+                     f"{'one angle' if dim == 2 else '3 Euler angles (x, y, z)'}, given shape {r.shape}")
+
+
+class Rotate(_Transform):
+    """Rotated shape g(R^T x). Keeps an SDF exact.
+
+    rotation : (d, d) rotation matrix R, or an angle in radians (2D), or Euler angles (ax, ay, az)
+    in radians (3D), R = Rz(az) Ry(ay) Rx(ax).
+    """
+
+    def __init__(self, g: Implicit, rotation):
+        super().__init__(g)
+        self.register_buffer("R", _rotation_matrix(rotation, g.dim))
+
+    def _eval(self, x):
+        return self.g(x @ self._buf("R", x))      # row vectors: (R^T x)^T = x^T R
+
+
+class Scale(_Transform):
+    """Uniformly scaled shape s * g(x / s), s > 0. Keeps an SDF exact (distances scale by s)."""
+
+    def __init__(self, g: Implicit, s: float):
+        super().__init__(g)
+        self.s = _positive(s, "s")
+
+    def _eval(self, x):
+        return self.s * self.g(x / self.s)
+
+    def extra_repr(self):
+        return f"s={self.s}"
+
+
+# --------------------------------------------------------------------------------------------------
+# Gaussian RBF implicit (Fig. 25)
+# --------------------------------------------------------------------------------------------------
+
+class RBFImplicit(Implicit):
+    """Level set of a Gaussian RBF sum (Fig. 25): g(x) = level - sum_k w_k exp(-|x - c_k|^2 / (2 sigma^2)).
+
+    Negative inside, where the Gaussian sum exceeds ``level``. Not an SDF, but Lipschitz with
+    constant at most sum_k |w_k| / (sigma sqrt(e)) (:attr:`lipschitz_bound`), which is all EFIS needs
+    (Sec. 3.2).
+
+    Parameters
+    ----------
+    centres : (K, d).  weights : (K,).  sigma : Gaussian width > 0.  level : iso value > 0.
+    """
+
+    def __init__(self, centres, weights, sigma: float = 0.2, level: float = 0.5):
+        super().__init__()
+        c = torch.as_tensor(np.asarray(centres, dtype=np.float64))
+        w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
+        finite = bool(torch.isfinite(c).all() and torch.isfinite(w).all())
+        if c.ndim != 2 or w.shape != (c.shape[0],) or not finite:
+            raise ValueError(f"RBFImplicit: expected finite centres (K, d) and weights (K,), given shapes "
+                             f"{tuple(c.shape)} and {tuple(w.shape)}")
+        self.dim, self.sigma, self.level = int(c.shape[1]), _positive(sigma, "sigma"), float(level)
+        self.register_buffer("centres", c)
+        self.register_buffer("weights", w)
+
+    @property
+    def lipschitz_bound(self) -> float:
+        return float(self.weights.abs().sum()) / (self.sigma * math.sqrt(math.e))
+
+    def _eval(self, x):
+        d2 = torch.cdist(x, self._buf("centres", x)) ** 2                # (N, K)
+        return self.level - torch.exp(-d2 / (2 * self.sigma ** 2)) @ self._buf("weights", x)
+
+
+# --------------------------------------------------------------------------------------------------
+# SIREN neural SDF (Sec. 6: 6 x 128, w0 = 60)
+# --------------------------------------------------------------------------------------------------
+
+class SirenSDF(Implicit):
+    """SIREN network g(u) = W_L h_L + b_L, h_{l+1} = sin(w0 (W_l h_l + b_l)) (Sitzmann et al. 2020).
+
+    The network lives in normalised coordinates u = (x - centre) / scale, the box where the flow is
+    trained; :meth:`forward` takes u. :meth:`normalise` maps mesh coordinates x to u and
+    :meth:`mesh_sdf` gives the distance in mesh units, scale * g((x - centre) / scale).
+
+    Parameters
+    ----------
+    dim : d.  hidden : width (paper 128).  layers : number of sine layers (paper 6).
+    w0 : frequency factor (paper 60).  centre : (d,), scale : > 0, the stored normalisation
+        (buffers ``norm_centre``, ``norm_scale``).
+    generator : torch.Generator for the SIREN initialisation: first layer W ~ U(-1/d, 1/d), later
+        layers W ~ U(-sqrt(6/n)/w0, sqrt(6/n)/w0), biases ~ U(-1/sqrt(n), 1/sqrt(n)) (n = fan-in).
+
+    Points are cast to the parameters' dtype and the values back to the dtype of the input; the
+    device must match the parameters'.
+    """
+
+    def __init__(self, dim: int = 3, hidden: int = 128, layers: int = 6, w0: float = 60.0, centre=None,
+                 scale: float = 1.0, generator: torch.Generator | None = None):
+        super().__init__()
+        if int(dim) < 1 or int(hidden) < 1 or int(layers) < 1:
+            raise ValueError(f"SirenSDF: expected positive dim, hidden, layers, given {dim}, {hidden}, "
+                             f"{layers}")
+        self.dim, self.hidden, self.layers, self.w0 = int(dim), int(hidden), int(layers), _positive(w0, "w0")
+        sizes = [self.dim] + [self.hidden] * self.layers + [1]
+        self.linears = nn.ModuleList(nn.Linear(m, n) for m, n in itertools.pairwise(sizes))
+        with torch.no_grad():
+            for i, lin in enumerate(self.linears):
+                n = lin.in_features
+                bound = 1.0 / n if i == 0 else math.sqrt(6.0 / n) / self.w0
+                lin.weight.uniform_(-bound, bound, generator=generator)
+                lin.bias.uniform_(-1 / math.sqrt(n), 1 / math.sqrt(n), generator=generator)
+        self.register_buffer("norm_centre", _vector(np.zeros(self.dim) if centre is None else centre,
+                                                    self.dim, "centre"))
+        self.register_buffer("norm_scale", torch.tensor(_positive(scale, "scale"), dtype=torch.float64))
+
+    def _eval(self, u):
+        w = self.linears[0].weight
+        if u.device != w.device:
+            raise ValueError(f"SirenSDF: parameters are on {w.device}, points on {u.device}; "
+                             f"move one with .to()")
+        h = u.to(w.dtype)
+        for lin in self.linears[:-1]:
+            h = torch.sin(self.w0 * lin(h))
+        return self.linears[-1](h)[:, 0].to(u.dtype)
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """Mesh coordinates (N, d) -> normalised coordinates (N, d)."""
+        return (x - self._buf("norm_centre", x)) / self._buf("norm_scale", x)
+
+    def mesh_sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance in mesh units at mesh coordinates x (N, d) -> (N,)."""
+        _check_points(x, self.dim, "SirenSDF.mesh_sdf")
+        return self._buf("norm_scale", x) * self._eval(self.normalise(x))
+
+    def extra_repr(self):
+        return f"dim={self.dim}, hidden={self.hidden}, layers={self.layers}, w0={self.w0}"
+
+
+def _value_and_grad(g: Implicit, x: torch.Tensor):
+    """g(x) (N,) and grad_x g (N, d), keeping the graph for the optimiser."""
+    x = x.detach().requires_grad_(True)
+    v = g(x)
+    (grad,) = torch.autograd.grad(v.sum(), x, create_graph=True)
+    return v, grad
+
+
+def fit_siren_sdf(mesh, *, hidden: int = 128, layers: int = 6, w0: float = 60.0, steps: int = 3000,
+                  batch: int = 4096, lr: float = 1e-4, tol: float = 1e-3, seed: int = 0, device=None,
+                  progress: bool = True, normalise: bool = True, extent: float = 0.9,
+                  weights: dict | None = None, alpha: float = 100.0, sign_supervision: bool = False,
+                  dtype: torch.dtype = torch.float32, pool: int = 100_000):
+    """Fit a :class:`SirenSDF` to a mesh with the SIREN/IGR losses (the paper's g0, g1, Sec. 6).
+
+    Each step draws ``batch`` surface points (uniform by area, with face normals) and ``batch``
+    uniform points in [-1, 1]^d (normalised coordinates) and minimises the weighted sum of
+
+    * ``surface``   mean |g(p)| on surface points (Dirichlet),
+    * ``normal``    mean 1 - cos(grad g(p), n_p) (Neumann),
+    * ``eikonal``   mean | |grad g| - 1 | on surface and uniform points,
+    * ``off``       mean exp(-alpha |g(q)|) on uniform points (no spurious zero level sets),
+    * ``sign``      (with ``sign_supervision``) mean |g(q) - d(q)| against :class:`MeshSDF` d,
+                    precomputed on ``pool // 10`` uniform points (the mesh must be watertight).
+
+    Default weights (SIREN's): surface 3e3, normal 1e2, eikonal 5e1, off 1e2, sign 1e2. Stops early
+    once mean |g| on 4096 held-out surface points is below ``tol`` (default 1e-3 in normalised units,
+    checked every 25 steps). Adam with learning rate ``lr``; ``seed`` fixes initialisation and samples.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh (3D).  normalise : map the bounding box centre to 0 and its largest half
+        side to ``extent``; otherwise the identity normalisation.  dtype : parameter dtype.
+    pool : number of surface samples drawn once, batches are drawn from them.
+
+    Returns
+    -------
+    (SirenSDF, report) with report keys ``surface_error`` (mean |g| on held-out surface points),
+    ``eikonal_error`` (mean ||grad g| - 1| on held-out surface and uniform points),
+    ``normal_error`` (mean 1 - cos(grad g, n) on held-out surface points), ``steps``,
+    ``converged`` (tol reached), ``tol``, ``losses`` (last step's terms).
+    """
+    import trimesh
+
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise TypeError(f"fit_siren_sdf: expected a non-empty trimesh.Trimesh, given {type(mesh).__name__}")
+    device = torch.device(device) if device is not None else default_device()
+    w = {"surface": 3e3, "normal": 1e2, "eikonal": 5e1, "off": 1e2, "sign": 1e2}
+    if weights:
+        unknown = set(weights) - set(w)
+        if unknown:
+            raise ValueError(f"weights: expected keys among {sorted(w)}, given unknown {sorted(unknown)}")
+        w.update(weights)
+    d = int(mesh.vertices.shape[1])
+    lo, hi = mesh.bounds
+    centre, scale = ((lo + hi) / 2, float((hi - lo).max()) / 2 / extent) if normalise else (np.zeros(d), 1.0)
+    gen = torch.Generator().manual_seed(seed)
+    sdf = SirenSDF(d, hidden, layers, w0, centre=centre, scale=scale, generator=gen)
+    sdf = sdf.to(dtype=dtype, device=device)
+
+    pts, fid = trimesh.sample.sample_surface(mesh, pool + 4096, seed=seed)
+    pts = sdf.normalise(torch.as_tensor(pts, dtype=torch.float64)).to(dtype=dtype, device=device)
+    nrm = torch.as_tensor(mesh.face_normals[fid], dtype=dtype, device=device)
+    held_p, held_n, pts, nrm = pts[:4096], nrm[:4096], pts[4096:], nrm[4096:]
+    held_q = (torch.rand(4096, d, generator=gen, dtype=torch.float64) * 2 - 1).to(dtype=dtype, device=device)
+    if sign_supervision:
+        sq = torch.rand(max(pool // 10, batch), d, generator=gen, dtype=torch.float64) * 2 - 1
+        sd = MeshSDF(mesh)(sq * scale + torch.as_tensor(centre)) / scale      # normalised units
+        sq, sd = sq.to(dtype=dtype, device=device), sd.to(dtype=dtype, device=device)
+
+    opt = torch.optim.Adam(sdf.parameters(), lr=lr)
+    converged, step, terms = False, 0, {}
+    bar = tqdm(range(steps), desc="fit SIREN SDF", disable=(not progress) or progress_disabled())
+    for step in bar:
+        idx = torch.randint(0, pts.shape[0], (batch,), generator=gen).to(device)
+        q = (torch.rand(batch, d, generator=gen, dtype=torch.float64) * 2 - 1).to(dtype=dtype, device=device)
+        vp, gp = _value_and_grad(sdf, pts[idx])
+        vq, gq = _value_and_grad(sdf, q)
+        terms = {
+            "surface": vp.abs().mean(),
+            "normal": (1 - torch.cosine_similarity(gp, nrm[idx], dim=1)).mean(),
+            "eikonal": (torch.cat([gp, gq]).norm(dim=1) - 1).abs().mean(),
+            "off": torch.exp(-alpha * vq.abs()).mean(),
+        }
+        if sign_supervision:
+            j = torch.randint(0, sq.shape[0], (batch,), generator=gen).to(device)
+            terms["sign"] = (sdf(sq[j]) - sd[j]).abs().mean()
+        loss = sum(w[k] * v for k, v in terms.items())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        bar.set_postfix({k: f"{float(v.detach()):.2e}" for k, v in terms.items()}, refresh=False)
+        if step % 25 == 24 or step == steps - 1:
+            with torch.no_grad():
+                err = float(sdf(held_p).abs().mean())
+            if err < tol:
+                converged = True
+                break
+    bar.close()
+    vp, gp = _value_and_grad(sdf, held_p)
+    _, gq = _value_and_grad(sdf, held_q)
+    report = {
+        "surface_error": float(vp.detach().abs().mean()),
+        "normal_error": float((1 - torch.cosine_similarity(gp.detach(), held_n, dim=1)).mean()),
+        "eikonal_error": float((torch.cat([gp, gq]).detach().norm(dim=1) - 1).abs().mean()),
+        "steps": step + 1 if steps > 0 else 0,
+        "converged": converged,
+        "tol": tol,
+        "losses": {k: float(v.detach()) for k, v in terms.items()},
+    }
+    return sdf, report
+
+
+_FORMAT = "efis_nb.SirenSDF/v1"
+
+
+def save_siren(sdf: SirenSDF, path) -> Path:
+    """Save a :class:`SirenSDF` (sizes, w0, normalisation, weights, format tag), atomically."""
+    if not isinstance(sdf, SirenSDF):
+        raise TypeError(f"save_siren: expected a SirenSDF, given {type(sdf).__name__}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": _FORMAT, "dim": sdf.dim, "hidden": sdf.hidden, "layers": sdf.layers, "w0": sdf.w0,
+               "centre": sdf.norm_centre.tolist(), "scale": float(sdf.norm_scale),
+               "state_dict": {k: v.detach().cpu() for k, v in sdf.state_dict().items()}}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return path
+
+
+def load_siren(path, map_location="cpu") -> SirenSDF:
+    """Load a checkpoint written by :func:`save_siren` onto ``map_location``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"load_siren: no SirenSDF checkpoint at {path} (file does not exist)")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:
+        raise ValueError(f"load_siren: {path} is not a SirenSDF checkpoint "
+                         f"({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+        tag = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"load_siren: {path} is not a SirenSDF checkpoint: expected format {_FORMAT!r}, "
+                         f"given {tag!r}")
+    state = payload["state_dict"]
+    sdf = SirenSDF(payload["dim"], payload["hidden"], payload["layers"], payload["w0"],
+                   centre=payload["centre"], scale=payload["scale"])
+    sdf = sdf.to(dtype=state["linears.0.weight"].dtype)
+    sdf.load_state_dict(state)
+    return sdf.to(map_location)
+
+
+# --------------------------------------------------------------------------------------------------
+# Ground truth from a mesh
+# --------------------------------------------------------------------------------------------------
+
+def _winding_number(v: np.ndarray, f: np.ndarray, p: np.ndarray, chunk: int = 2 ** 18) -> np.ndarray:
+    """Generalized winding number (N,) of points p (N, 3) w.r.t. triangles v[f]: sum of solid angles / 4 pi.
+
+    Solid angle of a triangle seen from p (Van Oosterom and Strackee 1983), with a, b, c = corners - p:
+    tan(Omega / 2) = det[a, b, c] / (|a||b||c| + (a.b)|c| + (b.c)|a| + (c.a)|b|).
+    """
+    tri = np.asarray(v, dtype=np.float64)[np.asarray(f)]          # (F, 3, 3)
+    out = np.empty(len(p))
+    n = max(1, chunk // len(tri))
+    for i in range(0, len(p), n):
+        q = p[i:i + n, None, :]                                      # (n, 1, 3)
+        a, b, c = tri[None, :, 0] - q, tri[None, :, 1] - q, tri[None, :, 2] - q   # (n, F, 3)
+        la, lb, lc = (np.sqrt(np.einsum("nfi,nfi->nf", r, r)) for r in (a, b, c))
+        det = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("nfi,nfi->nf", a, b) * lc + np.einsum("nfi,nfi->nf", b, c) * la
+               + np.einsum("nfi,nfi->nf", c, a) * lb)
+        out[i:i + n] = np.arctan2(det, den).sum(1) / (2 * np.pi)
+    return out
+
+
+class MeshSDF(Implicit):
+    """Ground-truth signed distance of a closed triangle mesh (3D), negative inside.
+
+    |g| is the distance to the closest point (``trimesh.proximity.closest_point``); the sign comes from
+    ``mesh.contains`` (``sign="contains"``, the mesh must be watertight) or from the generalized
+    winding number w > 1/2 (``sign="winding"``, robust to small holes, O(N F) memory in chunks).
+
+    Computed in numpy float64 and returned in the dtype/device of x. NOT differentiable: the result
+    carries no gradient with respect to x, even if x requires grad.
+    """
+
+    dim = 3
+
+    def __init__(self, mesh, sign: str = "contains"):
+        super().__init__()
+        import trimesh
+
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise TypeError(f"MeshSDF: expected a non-empty trimesh.Trimesh, given {type(mesh).__name__}")
+        if sign not in ("contains", "winding"):
+            raise ValueError(f"sign: expected 'contains' or 'winding', given {sign!r}")
+        if sign == "contains" and not mesh.is_watertight:
+            raise ValueError("MeshSDF: expected a watertight mesh for sign='contains', given a mesh that is "
+                             "not watertight (repair it, or use sign='winding')")
+        self.mesh, self.sign = mesh, sign
+
+    def _eval(self, x):
+        import trimesh
+
+        p = x.detach().cpu().double().numpy()
+        _, dist, _ = trimesh.proximity.closest_point(self.mesh, p)
+        if self.sign == "contains":
+            inside = self.mesh.contains(p)
+        else:
+            inside = _winding_number(np.asarray(self.mesh.vertices), np.asarray(self.mesh.faces), p) > 0.5
+        return torch.as_tensor(np.where(inside, -dist, dist), dtype=x.dtype, device=x.device)
+
+    def extra_repr(self):
+        return f"vertices={len(self.mesh.vertices)}, faces={len(self.mesh.faces)}, sign={self.sign!r}"
