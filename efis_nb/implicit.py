@@ -342,7 +342,8 @@ class Polygon(Implicit):
         e = b - a                                             # (M, 2)
         w = x[:, None, :] - a[None]                           # (n, M, 2)
         t = ((w * e).sum(-1) / (e * e).sum(-1)).clamp(0, 1)   # (n, M)
-        dist = torch.sqrt(((w - t[..., None] * e) ** 2).sum(-1).min(dim=1).values)
+        # clamp before sqrt: exactly on an edge the distance's gradient is undefined, not NaN
+        dist = torch.sqrt(((w - t[..., None] * e) ** 2).sum(-1).min(dim=1).values.clamp_min(1e-30))
         with torch.no_grad():
             px, py = x[:, None, 0], x[:, None, 1]
             up = (a[:, 1] <= py) & (py < b[:, 1])             # edge crosses the ray y = py upwards

@@ -1,0 +1,379 @@
+"""From implicit fields to meshes and curves: chunked grid evaluation, marching cubes, contours, export.
+
+The reconstruction of a zero level set (Sec. 9: the morph at time t is the zero level set of
+f0(., t), f1(., t) or their blend, Sec. 5.2) is done the way the authors do it: evaluate the field on a
+regular grid over ``[-bound, bound]^d`` (``bound = 1.2`` by default, resolution 128 in the paper) and run
+scikit-image's marching cubes (3D) or marching squares (2D) at level 0.
+
+Grid convention (used everywhere in this module)
+------------------------------------------------
+For resolution ``res`` the grid has ``res`` nodes per axis at
+
+    x_i = -bound + 2 * bound * i / (res - 1),    i = 0, ..., res - 1,
+
+computed as ``bound * (2 i - (res - 1)) / (res - 1)`` from *integer* indices, so that the corners are
+exactly ``-bound`` and ``bound``, the centre node (odd ``res``) is exactly 0 and the grid is exactly
+symmetric. ``grid[i, j, k]`` is the field at ``(x_i, x_j, x_k)`` ("ij" indexing: axis 0 is x). The
+authors' code divides integer indices with true division on a flattened index, which shears sample
+positions by up to a voxel; here every node is rebuilt from its own integer index per chunk.
+
+Sign convention: fields are negative inside. Meshes come out with outward normals (the gradient
+direction of the field), 2D contours are oriented with the inside on their left (counter-clockwise
+around solid regions, clockwise around holes).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+import torch
+import trimesh
+from skimage import measure
+from tqdm.auto import tqdm
+
+from efis_nb.device import default_device, progress_disabled
+
+__all__ = [
+    "evaluate_grid",
+    "export_ply",
+    "extract_contours",
+    "extract_mesh",
+    "grid_coordinates",
+]
+
+Field = Callable[[torch.Tensor], torch.Tensor]
+
+
+def grid_coordinates(res: int, bound: float = 1.2, dtype=np.float64) -> np.ndarray:
+    """The node coordinates ``x_i = -bound + 2 bound i / (res - 1)`` of one grid axis.
+
+    Parameters
+    ----------
+    res : int
+        Number of nodes per axis, at least 2.
+    bound : float
+        Half-width of the box ``[-bound, bound]``.
+
+    Returns
+    -------
+    x : (res,) ndarray
+        Exactly ``-bound`` at ``i = 0``, ``bound`` at ``i = res - 1``, 0 at the centre of an odd grid.
+    """
+    res = _check_res(res)
+    bound = _check_bound(bound)
+    i = np.arange(res, dtype=np.int64)
+    # integer numerator -> one correctly rounded division -> exact ends, centre and symmetry
+    return (bound * ((2 * i - (res - 1)) / (res - 1))).astype(dtype)
+
+
+def evaluate_grid(
+    field: Field,
+    res: int,
+    bound: float = 1.2,
+    dim: int = 3,
+    chunk: int = 65536,
+    device=None,
+    dtype=None,
+    progress: bool | None = None,
+) -> np.ndarray:
+    """Evaluate ``field`` on the regular grid ``{x_i}^dim`` over ``[-bound, bound]^dim``.
+
+    The grid is never materialised as points: each chunk of flat node indices is unravelled into
+    integer (i, j, k) and mapped to coordinates by table look-up, so memory is ``O(chunk * dim)`` plus
+    the output array. Evaluation runs under ``torch.no_grad()``.
+
+    Parameters
+    ----------
+    field : callable
+        ``field(x)`` with x (N, dim) -> (N,) or (N, 1) values (an implicit, or a lambda over a
+        space-time field at a fixed t).
+    res : int
+        Nodes per axis (at least 2).
+    bound : float
+        Half-width of the box.
+    dim : int
+        2 or 3.
+    chunk : int
+        Points per field call.
+    device, dtype
+        Where and in which precision to evaluate. Default device: that of the field's parameters or
+        buffers when it is a ``torch.nn.Module`` that has any, else ``default_device()``. Default
+        dtype: that of its floating parameters, else float32.
+    progress : bool, optional
+        Show a progress bar. Default: only for grids of more than 16 chunks, and never when
+        ``$EFIS_PROGRESS=0``.
+
+    Returns
+    -------
+    grid : ndarray, shape ``(res,) * dim``
+        ``grid[i, j(, k)] = field((x_i, x_j(, x_k)))``, float32 (float64 when ``dtype`` is float64).
+
+    Raises
+    ------
+    ValueError
+        For a bad ``res``/``dim``/``chunk``, a field output of the wrong shape, or NaN/inf values.
+    """
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+    if not callable(field):
+        raise TypeError(f"field must be a callable x (N, {dim}) -> (N,), got {type(field).__name__}")
+    res = _check_res(res)
+    if int(chunk) < 1:
+        raise ValueError(f"chunk must be a positive number of points, got {chunk!r}")
+    chunk = int(chunk)
+    device, dtype = _resolve_device_dtype(field, device, dtype)
+    axis = torch.as_tensor(grid_coordinates(res, bound), dtype=dtype, device=device)  # (res,)
+
+    total = res**dim
+    out = np.empty(total, dtype=np.float64 if dtype == torch.float64 else np.float32)
+    starts = range(0, total, chunk)
+    if progress is None:
+        progress = len(starts) > 16
+    bar = tqdm(starts, desc="grid", unit="chunk", disable=(not progress) or progress_disabled(),
+               leave=False)
+    with torch.no_grad():
+        for start in bar:
+            stop = min(start + chunk, total)
+            flat = torch.arange(start, stop, dtype=torch.int64, device=device)  # (n,)
+            idx = []
+            for _ in range(dim):  # unravel, last axis fastest (C order)
+                idx.append(flat % res)
+                flat = torch.div(flat, res, rounding_mode="floor")
+            x = torch.stack([axis[i] for i in reversed(idx)], dim=1)  # (n, dim)
+            values = field(x)
+            if not isinstance(values, torch.Tensor):
+                raise TypeError(f"field must return a torch.Tensor, got {type(values).__name__}")
+            if values.dim() == 2 and values.shape[1] == 1:
+                values = values[:, 0]
+            if values.shape != (stop - start,):
+                raise ValueError(
+                    f"field must map x of shape ({stop - start}, {dim}) to ({stop - start},) or "
+                    f"({stop - start}, 1) values, got shape {tuple(values.shape)}"
+                )
+            out[start:stop] = values.detach().to("cpu", torch.float64 if dtype == torch.float64
+                                                 else torch.float32).numpy()
+    grid = out.reshape((res,) * dim)
+    _check_finite(grid, res, bound)
+    return grid
+
+
+def extract_mesh(
+    field_or_grid,
+    res: int = 128,
+    bound: float = 1.2,
+    level: float = 0.0,
+    allow_empty: bool = False,
+    chunk: int = 65536,
+    device=None,
+    dtype=None,
+    progress: bool | None = None,
+) -> trimesh.Trimesh:
+    """Marching cubes of the ``level`` set of a 3D field, as a mesh in world coordinates.
+
+    Parameters
+    ----------
+    field_or_grid : callable or ndarray / tensor (n0, n1, n2)
+        A field ``x (N, 3) -> (N,)`` (evaluated with :func:`evaluate_grid` at ``res``), or grid values
+        laid out as :func:`evaluate_grid` returns them (then ``res`` is ignored; each axis
+        ``a`` spans ``[-bound, bound]`` with ``n_a`` nodes).
+    res : int
+        Grid nodes per axis for a callable (paper: 128).
+    bound : float
+        The grid covers ``[-bound, bound]^3`` (paper: 1.2).
+    level : float
+        Iso-value (0 for the surface).
+    allow_empty : bool
+        When the level is not crossed: False (default) raises; True warns and returns an empty mesh.
+    chunk, device, dtype, progress
+        Passed to :func:`evaluate_grid` for a callable.
+
+    Returns
+    -------
+    mesh : trimesh.Trimesh
+        Vertices (V, 3) in world coordinates, faces (F, 3) wound so that normals point outward, i.e.
+        towards increasing field values (negative inside). Watertight when the level set is closed and
+        stays inside the box (a warning says when the inside reaches the box boundary).
+
+    Raises
+    ------
+    ValueError
+        Non-finite grid values, a grid that is not 3D, or a level that the grid values do not cross.
+    """
+    grid = _as_grid(field_or_grid, 3, res, bound, chunk, device, dtype, progress)
+    empty = _level_not_crossed(grid, level, bound, allow_empty)
+    if empty:
+        return trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64),
+                               process=False)
+    _warn_if_cut(grid, level, bound)
+    spacing = tuple(2.0 * bound / (n - 1) for n in grid.shape)
+    # 'descent' orients faces towards increasing values = outward for negative-inside fields
+    verts, faces, _, _ = measure.marching_cubes(grid, level=level, spacing=spacing,
+                                                gradient_direction="descent", allow_degenerate=False)
+    verts = verts.astype(np.float64) - bound  # index * h - bound = grid coordinate
+    return trimesh.Trimesh(vertices=verts, faces=faces.astype(np.int64), process=False)
+
+
+def extract_contours(
+    field_or_grid,
+    res: int = 256,
+    bound: float = 1.2,
+    level: float = 0.0,
+    allow_empty: bool = False,
+    chunk: int = 65536,
+    device=None,
+    dtype=None,
+    progress: bool | None = None,
+) -> list[np.ndarray]:
+    """Marching squares of the ``level`` set of a 2D field, as curves in world coordinates.
+
+    Parameters
+    ----------
+    field_or_grid : callable or ndarray / tensor (n0, n1)
+        A field ``x (N, 2) -> (N,)`` or grid values as :func:`evaluate_grid` returns them.
+    res, bound, level, allow_empty, chunk, device, dtype, progress
+        As in :func:`extract_mesh`.
+
+    Returns
+    -------
+    curves : list of (M_i, 2) ndarray
+        Polylines ``(x, y)``. A closed curve repeats its first point at the end; curves are oriented
+        with the inside (values below ``level``) on their left: counter-clockwise around solid
+        regions, clockwise around holes. Curves cut by the box boundary are returned open.
+    """
+    grid = _as_grid(field_or_grid, 2, res, bound, chunk, device, dtype, progress)
+    if _level_not_crossed(grid, level, bound, allow_empty):
+        return []
+    _warn_if_cut(grid, level, bound)
+    # 'low': counter-clockwise around values below the level in (axis 0, axis 1) = (x, y)
+    curves = measure.find_contours(grid, level=level, positive_orientation="low")
+    out = []
+    for c in curves:
+        scale = np.array([2.0 * bound / (n - 1) for n in grid.shape])
+        out.append(c.astype(np.float64) * scale - bound)
+    return out
+
+
+def export_ply(mesh: trimesh.Trimesh, path) -> str:
+    """Write ``mesh`` as a binary PLY (opens in MeshLab and Blender), atomically.
+
+    The file is written to a temporary file in the same folder and moved into place with
+    ``os.replace``, so a crash never leaves a half-written mesh under ``path``.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Vertices (V, 3), faces (F, 3).
+    path : str or path-like
+        Target file, must end in ``.ply``; its folder must exist.
+
+    Returns
+    -------
+    path : str
+    """
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TypeError(f"export_ply expects a trimesh.Trimesh, got {type(mesh).__name__}")
+    path = os.fspath(path)
+    if not path.lower().endswith(".ply"):
+        raise ValueError(f"export_ply writes PLY files; the path must end in .ply, got {path!r}")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"folder {folder!r} for {path!r} does not exist")
+    if len(mesh.faces) == 0:
+        warnings.warn(f"writing an empty mesh (0 faces) to {path!r}", stacklevel=2)
+    data = trimesh.exchange.ply.export_ply(mesh, encoding="binary")
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".ply", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------------------- helpers
+
+
+def _check_res(res) -> int:
+    if isinstance(res, bool) or int(res) != res or int(res) < 2:
+        raise ValueError(f"res must be an integer number of grid nodes per axis >= 2, got {res!r}")
+    return int(res)
+
+
+def _check_bound(bound) -> float:
+    bound = float(bound)
+    if not np.isfinite(bound) or bound <= 0:
+        raise ValueError(f"bound must be a positive finite half-width, got {bound!r}")
+    return bound
+
+
+def _resolve_device_dtype(field, device, dtype):
+    # parameters decide the dtype (analytic implicits keep float64 buffers but compute in the dtype
+    # of x); parameters or buffers decide the device
+    params, tensors = [], []
+    if isinstance(field, torch.nn.Module):
+        params = [p for p in field.parameters() if p.is_floating_point()]
+        tensors = params + list(field.buffers())
+    if device is None:
+        device = tensors[0].device if tensors else default_device()
+    if dtype is None:
+        dtype = params[0].dtype if params else torch.float32
+    if not dtype.is_floating_point:
+        raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+    return torch.device(device), dtype
+
+
+def _check_finite(grid: np.ndarray, res, bound) -> None:
+    bad = ~np.isfinite(grid)
+    if bad.any():
+        first = np.unravel_index(int(np.flatnonzero(bad)[0]), grid.shape)
+        coords = [float(grid_coordinates(n, bound)[i]) for n, i in zip(grid.shape, first)]
+        raise ValueError(
+            f"field returned {int(bad.sum())} NaN/inf values on the {'x'.join(map(str, grid.shape))} "
+            f"grid over [-{bound}, {bound}]; first at index {tuple(int(i) for i in first)}, "
+            f"x = {tuple(round(c, 6) for c in coords)}"
+        )
+
+
+def _as_grid(field_or_grid, dim, res, bound, chunk, device, dtype, progress) -> np.ndarray:
+    bound = _check_bound(bound)
+    if callable(field_or_grid) and not isinstance(field_or_grid, (np.ndarray, torch.Tensor)):
+        return evaluate_grid(field_or_grid, res, bound=bound, dim=dim, chunk=chunk, device=device,
+                             dtype=dtype, progress=progress)
+    if isinstance(field_or_grid, torch.Tensor):
+        field_or_grid = field_or_grid.detach().cpu().numpy()
+    grid = np.asarray(field_or_grid)
+    if grid.ndim != dim or min(grid.shape) < 2:
+        raise ValueError(f"expected a {dim}D grid of values with at least 2 nodes per axis (or a "
+                         f"callable field), got an array of shape {grid.shape}")
+    if not np.issubdtype(grid.dtype, np.floating):
+        grid = grid.astype(np.float64)
+    _check_finite(grid, res, bound)
+    return grid
+
+
+def _warn_if_cut(grid: np.ndarray, level: float, bound: float) -> None:
+    """Warn when the inside reaches the faces of the box: the result is then open (not closed)."""
+    faces = [np.take(grid, i, axis=a) for a in range(grid.ndim) for i in (0, -1)]
+    if min(float(f.min()) for f in faces) < level:
+        warnings.warn(f"the surface is cut by the grid box [-{bound}, {bound}]^{grid.ndim}: values below "
+                      f"level {level} on its boundary, so the result is open; enlarge bound",
+                      stacklevel=3)
+
+
+def _level_not_crossed(grid: np.ndarray, level: float, bound: float, allow_empty: bool) -> bool:
+    lo, hi = float(grid.min()), float(grid.max())
+    if lo < level < hi:
+        return False
+    where = "above" if lo >= level else "below"
+    msg = (f"level {level} is not crossed: all field values on the grid over [-{bound}, {bound}] lie "
+           f"{where} it (min {lo:.4g}, max {hi:.4g}); the surface is empty or outside the box")
+    if allow_empty:
+        warnings.warn(msg + "; returning an empty result", stacklevel=3)
+        return True
+    raise ValueError(msg)
