@@ -40,10 +40,14 @@ DEFAULT_OUT = Path("data/prepared")
 
 def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, steps=3000, tol=1e-3, seed=0,
                 hidden=128, layers=6, w0=60.0, progress=True):
-    """Check a (normalised) mesh, fit its SIREN SDF and write the prepared folder. Returns its path."""
+    """Check a (normalised) mesh, fit its SIREN SDF and write the prepared folder. Returns its path.
+
+    The fit is sign-supervised by the mesh's own signed distance (efis_nb.implicit.MeshSDF), so the
+    SDF is negative inside away from the surface too, which the interior/exterior loss (Eq. 13) needs.
+    """
     report = shapes.check_mesh(mesh, name=name)
     sdf, fit = fit_siren_sdf(mesh, steps=steps, tol=tol, seed=seed, hidden=hidden, layers=layers, w0=w0,
-                             progress=progress, normalise=False)
+                             progress=progress, normalise=False, sign_supervision=True)
     folder = Path(out) / name
     folder.mkdir(parents=True, exist_ok=True)
     export_ply(mesh, folder / "mesh.ply")

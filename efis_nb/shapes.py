@@ -28,6 +28,7 @@ import os
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -51,6 +52,7 @@ __all__ = [
     "get",
     "interpolate_pose",
     "load_mesh",
+    "load_prepared",
     "names",
     "normalise",
     "normalise_pair",
@@ -940,3 +942,32 @@ def _transformed(mesh: trimesh.Trimesh, T: Similarity) -> trimesh.Trimesh:
     out = mesh.copy()
     out.vertices = T.apply(np.asarray(mesh.vertices, dtype=np.float64))
     return out
+
+
+def load_prepared(name, root="data/prepared") -> Shape:
+    """A real mesh prepared by ``data_scripts/prepare.py`` as a :class:`Shape`.
+
+    Parameters
+    ----------
+    name : str or path-like
+        The prepared folder's name under ``root`` (or a path to the folder itself) holding
+        ``mesh.ply`` (normalised into [-1, 1]^3) and ``sdf.pt`` (its fitted SIREN SDF).
+
+    Raises
+    ------
+    FileNotFoundError
+        When the folder or one of its files is missing, with the command that makes them.
+    """
+    folder = Path(name) if Path(name).is_dir() else Path(root) / str(name)
+    missing = [f for f in ("mesh.ply", "sdf.pt") if not (folder / f).is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"no prepared shape at {folder} (missing {', '.join(missing)}); make one with "
+            f"`python data_scripts/prepare.py mesh YOUR_MESH.ply --name {Path(str(name)).name}`")
+    mesh = load_mesh(folder / "mesh.ply")
+    report = check_mesh(mesh, name=str(folder / "mesh.ply"))
+    g = imp.load_siren(folder / "sdf.pt")
+    for p in g.parameters():
+        p.requires_grad_(False)
+    return Shape(folder.name, 3, g, mesh=mesh, genus=report.genus,
+                 description=f"prepared mesh from {folder}", resolution=None)

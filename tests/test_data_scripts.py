@@ -1,0 +1,72 @@
+"""data_scripts/prepare.py on small local stand-ins (no download: the machine has no internet)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import trimesh
+
+from efis_nb import shapes
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "data_scripts"))
+import prepare  # noqa: E402
+
+SMALL = ["--steps", "300", "--hidden", "32", "--layers", "2"]
+
+
+def test_prepare_mesh_writes_a_loadable_shape(tmp_path, monkeypatch):
+    src = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=2, radius=3.0).apply_translation([5, 0, 0]).export(src)
+    out = tmp_path / "prepared"
+    monkeypatch.setattr(prepare, "fit_siren_sdf", _small_fit(prepare.fit_siren_sdf))
+    prepare.main(["mesh", str(src), "--name", "ball", "--out", str(out), *SMALL])
+    folder = out / "ball"
+    report = json.loads((folder / "report.json").read_text())
+    assert report["check"]["watertight"] and report["check"]["genus"] == 0
+    shape = shapes.load_prepared("ball", root=out)
+    v = torch.as_tensor(shape.mesh.vertices, dtype=torch.float32)
+    assert v.abs().max() <= 1.0                       # normalised into the paper's box
+    assert v.abs().max() > 0.8
+    with torch.no_grad():
+        assert shape.implicit(v).abs().mean() < 0.05   # the fitted SDF vanishes on the mesh
+        assert shape.implicit(torch.zeros(1, 3)) < 0    # inside is negative
+
+
+def test_prepare_faust_pairs_on_figure_stand_ins(tmp_path, monkeypatch):
+    reg = tmp_path / "FAUST" / "training" / "registrations"
+    reg.mkdir(parents=True)
+    for i, pose in ((80, "figure_rest"), (81, "figure_walk")):
+        shapes.get(pose, res=48).mesh.export(reg / f"tr_reg_{i:03d}.ply")
+    monkeypatch.setattr(prepare, "fit_siren_sdf", _small_fit(prepare.fit_siren_sdf))
+    out = tmp_path / "prepared"
+    prepare.main(["faust", str(tmp_path / "FAUST"), "--ids", "80", "81", "--out", str(out), *SMALL])
+    a = shapes.load_prepared("faust_080_081_src", root=out)
+    b = shapes.load_prepared("faust_080_081_dst", root=out)
+    assert len(a.mesh.vertices) == len(b.mesh.vertices)          # registered: same vertex order
+    assert abs(a.mesh.vertices[:, 1].min() - b.mesh.vertices[:, 1].min()) < 1e-9   # feet aligned
+
+
+def test_missing_inputs_say_what_is_expected(tmp_path):
+    with pytest.raises(FileNotFoundError, match="training/registrations"):
+        prepare.main(["faust", str(tmp_path)])
+    with pytest.raises(FileNotFoundError, match="no mesh file"):
+        prepare.main(["mesh", str(tmp_path / "nope.ply"), "--name", "x"])
+    with pytest.raises(FileNotFoundError, match="data_scripts/prepare.py mesh"):
+        shapes.load_prepared("nothing", root=tmp_path)
+
+
+def test_cli_help_runs():
+    r = subprocess.run([sys.executable, str(ROOT / "data_scripts" / "prepare.py"), "--help"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "faust" in r.stdout
+
+
+def _small_fit(fit):
+    """The real fitting routine with a low SIREN frequency and a loose tolerance, to stay fast here."""
+    def wrapped(mesh, **kw):
+        kw.update(w0=15.0, batch=256, lr=1e-3, tol=5e-3, pool=4000, progress=False)
+        return fit(mesh, **kw)
+    return wrapped
