@@ -1,0 +1,320 @@
+"""The comparison backbones of Sec. 9 / Table 2 (efis_nb/baselines.py), in float64 on small models.
+
+What each backbone should and should not satisfy (module docstring of efis_nb.baselines):
+Neural Flow: identity at t = 0 and inverse exact, group law broken; NODE: flow laws up to the solver
+tolerance, at a cost in velocity evaluations; iResNet: flow laws up to the fixed-point error, residuals
+1/coeff-contractive. Every model is perturbed first, and each test checks that it really moves points.
+Costs are compared by counting evaluations, never by wall-clock time.
+"""
+import functools
+import itertools
+import math
+
+import pytest
+import torch
+
+from efis_nb import EFISFlow
+from efis_nb.baselines import (
+    IResNetFlow,
+    NeuralFlow,
+    NODEFlow,
+    compare_backbones,
+    format_table,
+    similar_size_models,
+)
+
+N = 64
+
+
+def points(dim, n=N, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, dim, generator=g, dtype=torch.float64) * 2 - 1
+
+
+def times_ts(n=N, seed=2):
+    """t uniform in [0, 1] and s with t + s in [0, 1] (the domain of Eq. 21)."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(n, generator=g, dtype=torch.float64)
+    s = torch.rand(n, generator=g, dtype=torch.float64) * (1 - t)
+    return t, s
+
+
+def sq(a, b):
+    """Mean squared distance, the Monte Carlo form of Eq. (20, 21)."""
+    return float(((a - b) ** 2).sum(dim=1).mean().detach())
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def neural_flow(dim, scale=0.5, seed=0):
+    torch.manual_seed(seed)
+    return NeuralFlow(dim, "ci", n_layers=4, width=16).double().perturb_(scale, gen(seed))
+
+
+def node(dim=2, tol=1e-6, seed=0, **kw):
+    torch.manual_seed(seed)
+    return NODEFlow(dim, width=16, depth=2, rtol=tol, atol=tol, **kw).double().perturb_(1.0, gen(seed))
+
+
+def iresnet(dim=2, seed=0, **kw):
+    torch.manual_seed(seed)
+    return IResNetFlow(dim, n_blocks=3, width=16, depth=2, **kw).double().perturb_(2.0, gen(seed))
+
+
+# ---------------------------------------------------------------------------------------------- Neural Flow
+@pytest.mark.parametrize("dim", [2, 3])
+def test_neural_flow_identity_at_zero_inverse_exact_group_law_broken(dim):
+    m = neural_flow(dim)
+    x = points(dim)
+    t, s = times_ts()
+    y = m(x, 0.0, t)
+    assert (y - x).norm(dim=1).mean() > 0.05, "the perturbed Neural Flow barely moves points"
+    assert torch.equal(m(x, 0.0, 0.0), x), "u(0) = 0 must make F(., 0) the identity exactly"
+    assert sq(m.inverse(y, 0.0, t), x) < 1e-20                          # E_inv at round-off
+    e_group = sq(m(m(x, 0.0, t), t, s), m(x, 0.0, t + s))               # F(F(x,t),s) vs F(x,t+s)
+    assert e_group > 1e-4, f"Neural Flows have no group law, yet E_group = {e_group:.2e}"
+    # phi_NF((x, t0), t) = F(x, t) for any t0 (Table 2's evaluation)
+    assert torch.equal(m(x, 0.7, t), m(x, 0.0, t))
+
+
+def test_neural_flow_logdet_matches_autograd_jacobian():
+    m = neural_flow(3)
+    x = points(3, n=8)
+    t = torch.full((8,), 0.6, dtype=torch.float64)
+    y, logdet = m.F(x, t)
+    J = torch.stack([torch.autograd.functional.jacobian(lambda p: m.F(p[None], 0.6)[0][0], xi) for xi in x])
+    assert torch.allclose(logdet, torch.linalg.slogdet(J)[1], atol=1e-10)
+    x_back, logdet_inv = m.F_inv(y, t)
+    assert torch.allclose(x_back, x, atol=1e-12)
+    assert torch.allclose(logdet_inv, -logdet, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------------- NODE
+def test_node_identity_at_zero_and_flow_laws_improve_with_tolerance():
+    loose = node(tol=1e-4)
+    tight = node(tol=1e-10)
+    tight.load_state_dict(loose.state_dict())                            # same velocity field
+    x = points(2)
+    t, s = times_ts()
+    assert torch.equal(loose(x, 0.3, 0.0), x)                            # zero velocity over zero time
+    errors, nfes = {}, {}
+    for name, m in (("loose", loose), ("tight", tight)):
+        y = m(x, 0.0, t)
+        nfes[name] = m.nfe
+        assert (y - x).norm(dim=1).mean() > 0.05
+        errors[name] = (sq(m.inverse(y, 0.0, t), x), sq(m(m(x, 0.0, t), t, s), m(x, 0.0, t + s)))
+    e_inv, e_group = errors["tight"]
+    assert e_inv < 1e-16 and e_group < 1e-16, errors                     # tolerance 1e-10 -> ~1e-18
+    assert e_inv < 1e-3 * errors["loose"][0] and e_group < 1e-3 * errors["loose"][1], errors
+    assert nfes["tight"] > nfes["loose"] > 2, nfes                       # EFIS: 2 network passes
+
+
+def test_node_adjoint_gradients_match_direct_backprop():
+    direct = node(tol=1e-10)
+    adj = node(tol=1e-10, adjoint=True)
+    adj.load_state_dict(direct.state_dict())
+    x = points(2, n=32)
+    t = torch.linspace(0.1, 1.0, 32, dtype=torch.float64)
+    grads = []
+    for m in (direct, adj):
+        xg = x.clone().requires_grad_(True)
+        m(xg, 0.0, t).pow(2).sum().backward()
+        grads.append([xg.grad] + [p.grad for p in m.parameters()])
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-6)
+    t_grad = t.clone().requires_grad_(True)
+    with pytest.raises(ValueError, match="adjoint"):
+        adj(x, 0.0, t_grad)
+
+
+# ---------------------------------------------------------------------------------------------- iResNet
+def _jacobian_spectral_norm(g, x, n_iter=60):
+    """Largest singular value of d g / dx at each point (N,), by power iteration on J^T J (autograd)."""
+    v = torch.randn(x.shape, generator=gen(5), dtype=x.dtype)
+    v = v / v.norm(dim=1, keepdim=True)
+    for _ in range(n_iter):
+        xg = x.detach().requires_grad_(True)
+        _, Jv = torch.autograd.functional.jvp(g, xg, v)
+        _, JtJv = torch.autograd.functional.vjp(g, xg, Jv)
+        v = JtJv / JtJv.norm(dim=1, keepdim=True)
+    _, Jv = torch.autograd.functional.jvp(g, x, v)
+    return Jv.norm(dim=1)
+
+
+def test_iresnet_residuals_are_contractions():
+    m = iresnet(3, coeff=0.9)
+    m.eval()
+    x = points(3, n=32)
+    t = torch.full((32, 1), 0.4, dtype=torch.float64)
+    bounds = m.lipschitz_bounds()
+    assert all(0.0 < b <= 0.9 * (1 + 1e-6) for b in bounds), bounds
+    for block, bound in zip(m.blocks, bounds):
+        sigma = _jacobian_spectral_norm(functools.partial(block.g, t=t), x)
+        assert float(sigma.max()) <= bound * (1 + 1e-9), (float(sigma.max()), bound)
+        assert float(sigma.max()) > 1e-3, "the perturbed residual is (nearly) zero"
+
+
+def test_iresnet_lipschitz_bound_is_attained_and_below_one():
+    """A residual where the bound is tight: g = c tanh(gamma) A^T A x / ||A||^2 (ELU in its linear part)."""
+    torch.manual_seed(0)
+    m = IResNetFlow(2, n_blocks=1, width=5, depth=1, coeff=0.9).double().eval()
+    first, last = m.blocks[0].linears
+    A = torch.randn(5, 2, generator=gen(4), dtype=torch.float64)
+    with torch.no_grad():
+        first.parametrizations.weight.original.copy_(torch.cat([A, torch.zeros(5, 1, dtype=A.dtype)], 1))
+        first.bias.fill_(10.0)                             # pre-activations > 0 on [-1, 1]^2: ELU' = 1
+        last.parametrizations.weight.original.copy_(A.T)
+        last.bias.zero_()
+        m.blocks[0].gain.fill_(20.0)                       # tanh(gamma) = 1 to round-off
+    m.refresh_spectral_norms_()
+    x = points(2, n=16)
+    t = torch.full((16, 1), 0.5, dtype=torch.float64)
+    sigma = _jacobian_spectral_norm(functools.partial(m.blocks[0].g, t=t), x)
+    assert torch.allclose(sigma, torch.full_like(sigma, 0.9), atol=1e-9), sigma
+    assert m.lipschitz_bounds()[0] == pytest.approx(0.9, abs=1e-9)
+
+
+def test_iresnet_errors_decrease_with_fixed_point_iterations():
+    x = points(2)
+    t, s = times_ts()
+    base = iresnet(2, tol=0.0)
+    e_inv, e_group = [], []
+    for n_iter in (1, 3, 10, 40):
+        m = iresnet(2, n_iter=n_iter, tol=0.0)
+        m.load_state_dict(base.state_dict())
+        y = m(x, 0.0, t)
+        assert m.fixed_point_iterations == [n_iter] * 3
+        e_inv.append(sq(m.inverse(y, 0.0, t), x))
+        e_group.append(sq(m(m(x, 0.0, t), t, s), m(x, 0.0, t + s)))
+    assert sq(m(x, 0.0, t), x) > 1e-3, "the perturbed iResNet barely moves points"
+    for errs in (e_inv, e_group):
+        assert all(b < a for a, b in itertools.pairwise(errs)), errs
+        assert errs[0] > 1e-6 and errs[-1] < 1e-20, errs
+    # with the default tolerance the iteration stops early, at round-off
+    m = iresnet(2)
+    m.load_state_dict(base.state_dict())
+    y = m(x, 0.0, t)
+    assert max(m.fixed_point_iterations) < m.n_iter and sq(m.inverse(y, 0.0, t), x) < 1e-24
+
+
+# ---------------------------------------------------------------------------------------------- sizes, table
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("preset", ["ci", "laptop"])
+def test_similar_size_models_match_efis_parameter_count(dim, preset):
+    models = similar_size_models(dim, preset)
+    assert list(models) == ["EFIS", "NeuralFlow", "NODE", "iResNet"]
+    n_ref = EFISFlow(dim, preset).num_parameters()
+    for name, m in models.items():
+        assert m.dim == dim
+        assert abs(m.num_parameters() - n_ref) <= 0.1 * n_ref, (name, m.num_parameters(), n_ref)
+        # identity initialisation: every model starts as the identity map
+        x = points(dim, n=8).float()
+        assert torch.allclose(m(x, 0.0, 0.7), x, atol=1e-6), name
+
+
+def test_compare_backbones_rows_and_robust_orderings():
+    torch.manual_seed(0)
+    models = {"EFIS": EFISFlow(2, "ci", n_layers=4, width=16).double().perturb_(0.5, gen(0)),
+              "NeuralFlow": neural_flow(2),
+              "NODE": node(2),
+              "iResNet": iresnet(2),
+              "iResNet (2 it.)": iresnet(2, n_iter=2)}
+    rows = compare_backbones(models, dim=2, n=200, seed=0, repeats=1)
+    assert [r["model"] for r in rows] == list(models)
+    by = {r["model"]: r for r in rows}
+    keys = {"model", "parameters", "E_inv", "E_group", "forward_ms", "forward_ms_std", "autodiff_ms",
+            "autodiff_ms_std", "saved_mb", "peak_mb", "nfe", "displacement", "device", "dtype"}
+    for r in rows:
+        assert keys <= set(r), keys - set(r)
+        assert r["parameters"] == models[r["model"]].num_parameters()
+        for k in ("forward_ms", "autodiff_ms", "saved_mb", "displacement"):
+            assert math.isfinite(r[k]) and r[k] > 0, (r["model"], k, r[k])
+        assert math.isfinite(r["E_inv"]) and math.isfinite(r["E_group"]) and r["E_inv"] >= 0
+        assert r["dtype"] == "float64" and r["peak_mb"] is None                       # CPU
+    assert by["EFIS"]["E_group"] < 1e-3 * by["NeuralFlow"]["E_group"]
+    assert by["EFIS"]["E_inv"] < 1e-3 * by["iResNet (2 it.)"]["E_inv"]
+    assert by["NODE"]["nfe"] > 2 and by["EFIS"]["nfe"] is None                       # EFIS: 2 passes
+    table = format_table(rows)
+    lines = table.splitlines()
+    assert len(lines) == 2 + len(rows) and all(name in table for name in models)
+
+
+def test_adjoint_node_saves_less_for_backward():
+    x_models = {"NODE": node(), "adjoint NODE": node(adjoint=True)}
+    x_models["adjoint NODE"].load_state_dict(x_models["NODE"].state_dict())
+    rows = compare_backbones(x_models, dim=2, n=100, seed=0, repeats=1)
+    assert rows[1]["saved_mb"] < 0.1 * rows[0]["saved_mb"], rows
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("make", [lambda: neural_flow(2), lambda: node(2), lambda: iresnet(2)],
+                         ids=["NeuralFlow", "NODE", "iResNet"])
+def test_bad_arguments_raise_clear_errors(make):
+    m = make()
+    x = points(2, n=5)
+    with pytest.raises(ValueError, match=r"shape \(N, 2\)"):
+        m(points(3, n=5), 0.0, 0.5)
+    bad = x.clone()
+    bad[2, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        m(bad, 0.0, 0.5)
+    with pytest.raises(ValueError, match="NaN"):
+        m.inverse(x, 0.0, torch.full((5,), float("nan"), dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"\(5,\) or \(5, 1\)"):
+        m(x, 0.0, torch.zeros(4, dtype=torch.float64))
+    with pytest.raises(TypeError, match="dtype"):
+        m(x.float(), 0.0, 0.5)
+
+
+def test_bad_constructor_and_comparison_arguments():
+    with pytest.raises(ValueError, match="coeff"):
+        IResNetFlow(2, "ci", coeff=1.0)
+    with pytest.raises(ValueError, match="n_iter"):
+        IResNetFlow(2, "ci", n_iter=0)
+    with pytest.raises(ValueError, match="rtol"):
+        NODEFlow(2, "ci", rtol=0.0)
+    with pytest.raises(ValueError, match="preset"):
+        NeuralFlow(2, "huge")
+    with pytest.raises(ValueError, match="dim=3"):
+        compare_backbones({"nf": neural_flow(2)}, dim=3, n=10, repeats=1)
+    with pytest.raises(KeyError, match="compare_backbones"):
+        format_table([{"model": "x"}])
+    with pytest.raises(RuntimeError, match="parameters"):
+        similar_size_models(2, "ci", options={"NODE": {"width": 8}})
+    with pytest.raises(KeyError, match="unknown models"):
+        similar_size_models(2, "ci", perturb={"NCF": 0.1})
+
+
+def test_similar_size_models_are_reproducible():
+    a = similar_size_models(2, "ci", perturb=0.3, seed=7)
+    torch.rand(3)                                       # the global generator plays no part
+    b = similar_size_models(2, "ci", perturb=0.3, seed=7)
+    for name in a:
+        sa, sb = a[name].state_dict(), b[name].state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa), name
+
+
+def test_neural_flow_psi_interface_trains_with_morph_losses():
+    """psi_derivatives equals torch.func references, and the paper's losses run on a Neural Flow."""
+    from efis_nb import shapes
+    from efis_nb.losses import morph_losses, sample_morph_batch
+
+    nf = NeuralFlow(dim=2, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(0))
+    x = torch.rand(12, 2, dtype=torch.float64) * 2 - 1
+    t = torch.rand(12, dtype=torch.float64)
+    y, logdet, J, dt = nf.psi_derivatives(x, t)
+    full = torch.func.jacrev(lambda X: nf.psi(X, t)[0])(x)
+    idx = torch.arange(12)
+    assert torch.allclose(J, full[idx, :, idx, :], rtol=1e-10, atol=1e-12)
+    _, d_ref = torch.func.jvp(lambda s: nf.psi(x, s)[0], (t,), (torch.ones_like(t),))
+    assert torch.allclose(dt, d_ref, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(logdet, torch.linalg.slogdet(J)[1], rtol=1e-8, atol=1e-10)
+    assert (J - torch.eye(2, dtype=J.dtype)).abs().max() > 1e-2
+    s0, s1 = shapes.get("circle"), shapes.get("star")
+    batch = sample_morph_batch(s0, s1, 64, seed=0, dtype=torch.float64)
+    total, terms = morph_losses(nf, s0.implicit, s1.implicit, batch)
+    total.backward()
+    assert torch.isfinite(total) and set(terms) >= {"dirichlet", "iso", "time"}
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in nf.parameters())
