@@ -304,7 +304,7 @@ def test_neural_flow_psi_interface_trains_with_morph_losses():
     nf = NeuralFlow(dim=2, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(0))
     x = torch.rand(12, 2, dtype=torch.float64) * 2 - 1
     t = torch.rand(12, dtype=torch.float64)
-    y, logdet, J, dt = nf.psi_derivatives(x, t)
+    _, logdet, J, dt = nf.psi_derivatives(x, t)
     full = torch.func.jacrev(lambda X: nf.psi(X, t)[0])(x)
     idx = torch.arange(12)
     assert torch.allclose(J, full[idx, :, idx, :], rtol=1e-10, atol=1e-12)
