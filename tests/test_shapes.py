@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import shapes
+from efis_nb import figure, shapes
 
 # genus expected for each shape, independent of what the registry declares
 GENUS_3D = {"sphere": 0, "rounded_box": 0, "blob": 0, "torus": 1, "square_ring": 1, "double_torus": 2,
@@ -114,10 +114,10 @@ POSED = ["t_pose", "arms_up", "walk", "wave"]
 
 
 def test_figure_same_connectivity_and_on_the_posed_surface():
-    rest = shapes.figure_pose("rest")
+    rest = figure.figure_pose("rest")
     with warnings.catch_warnings():
         warnings.simplefilter("error")               # named poses have no folded face
-        posed = {p: shapes.figure_pose(p) for p in POSED}
+        posed = {p: figure.figure_pose(p) for p in POSED}
     for p, s in posed.items():
         assert np.array_equal(s.mesh.faces, rest.mesh.faces)
         assert s.mesh.vertices.shape == rest.mesh.vertices.shape
@@ -125,14 +125,14 @@ def test_figure_same_connectivity_and_on_the_posed_surface():
         assert s.mesh.is_watertight and np.abs(s.mesh.vertices).max() < 0.95
         assert not np.allclose(s.mesh.vertices, rest.mesh.vertices)   # the pose moved something
     # the rest pose reproduces the rest mesh
-    fig = shapes._figure(128)
+    fig = figure._figure(128)
     assert np.array_equal(rest.mesh.vertices, fig.rest_mesh.vertices)
     # shapes.get("figure_<pose>") is the same figure
     assert np.array_equal(shapes.get("figure_walk").mesh.vertices, posed["walk"].mesh.vertices)
 
 
 def test_figure_vertex_order_follows_the_bones():
-    fig = shapes._figure(128)
+    fig = figure._figure(128)
     rest = fig.rest_mesh.vertices
     w = fig.weights
     assert w.shape == (len(rest), len(fig.bone_names)) and np.allclose(w.sum(1), 1.0)
@@ -151,7 +151,7 @@ def test_figure_vertex_order_follows_the_bones():
 
 
 def test_figure_joints_and_root_rotation():
-    fig = shapes._figure(128)
+    fig = figure._figure(128)
     j0, j1 = fig.joints("rest"), fig.joints({"root": 90.0})
     # a quarter turn about +y maps (x, y, z) to (z, y, -x)
     for k in j0:
@@ -164,28 +164,28 @@ def test_figure_joints_and_root_rotation():
 
 
 def test_interpolated_poses():
-    mid = shapes.interpolate_pose("rest", "walk", 0.5)
+    mid = figure.interpolate_pose("rest", "walk", 0.5)
     assert mid["hip_l"] == pytest.approx(12.5) and mid["root"] == 0.0
-    assert shapes.interpolate_pose("rest", "walk", 1.0) == shapes.Figure._angles("walk")
-    seq = shapes.figure_sequence("rest", "arms_up", [0.0, 0.5, 1.0])
-    assert np.array_equal(seq[0].mesh.vertices, shapes.figure_pose("rest").mesh.vertices)
-    assert np.allclose(seq[2].mesh.vertices, shapes.figure_pose("arms_up").mesh.vertices)
+    assert figure.interpolate_pose("rest", "walk", 1.0) == figure.Figure._angles("walk")
+    seq = figure.figure_sequence("rest", "arms_up", [0.0, 0.5, 1.0])
+    assert np.array_equal(seq[0].mesh.vertices, figure.figure_pose("rest").mesh.vertices)
+    assert np.allclose(seq[2].mesh.vertices, figure.figure_pose("arms_up").mesh.vertices)
     assert np.abs(g64(seq[1], seq[1].mesh.vertices)).max() < 1e-3
     # the in-between pose lies between the end poses (the hand height is monotone)
-    hand = np.argmax(shapes._figure(128).weights[:, shapes._figure(128).bone_names.index("forearm_l")])
+    hand = np.argmax(figure._figure(128).weights[:, figure._figure(128).bone_names.index("forearm_l")])
     ys = [s.mesh.vertices[hand, 1] for s in seq]
     assert ys[0] < ys[1] < ys[2]
 
 
 def test_figure_bad_inputs_and_folding_warning():
     with pytest.raises(ValueError, match="unknown joint angle"):
-        shapes.figure_pose({"tail": 10.0})
+        figure.figure_pose({"tail": 10.0})
     with pytest.raises(KeyError, match="unknown pose"):
-        shapes.figure_pose("dance")
+        figure.figure_pose("dance")
     with pytest.raises(ValueError, match="must be finite"):
-        shapes.figure_pose({"hip_l": float("nan")})
+        figure.figure_pose({"hip_l": float("nan")})
     with pytest.warns(UserWarning, match="fold over"):
-        shapes.figure_pose({"hip_l": 100.0, "knee_l": 100.0})
+        figure.figure_pose({"hip_l": 100.0, "knee_l": 100.0})
 
 
 # --------------------------------------------------------------------------------------- editing
