@@ -18,7 +18,7 @@ CASES = [
     (2, dict(preset="paper"), 0.1),
     (3, dict(preset="paper"), 0.1),
     (2, dict(preset="laptop"), 0.2),
-    (3, dict(preset="ci", n_layers=7, width=24, depth=3), 0.3),
+    (3, dict(preset="ci", n_layers=7, width=24, depth=3), 0.15),
 ]
 IDS = [f"{d}d-{o['preset']}" for d, o, _ in CASES]
 N = 40
@@ -173,7 +173,7 @@ def test_per_point_times_equal_scalar_times():
     y = flow(x, t0, t)
     for i in (0, 17, N - 1):
         yi = flow(x[i:i + 1], float(t0[i]), float(t[i]))
-        assert torch.allclose(y[i:i + 1], yi, rtol=0, atol=1e-13)
+        assert torch.allclose(y[i:i + 1], yi, rtol=0, atol=1e-11)   # batched vs single-row BLAS order
     assert torch.equal(flow(x, t0[:, None], t[:, None]), y)
 
 
