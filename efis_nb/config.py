@@ -1,0 +1,308 @@
+"""YAML run configurations for headless experiments (``python -m efis_nb morph CONFIG.yaml``).
+
+A run config names the two shapes, the presets and any overrides, and how to reconstruct the result::
+
+    name: sphere_to_roundedbox          # optional, defaults to the file's stem
+    source: sphere                      # a built-in shape (efis_nb.shapes.names()) or a mesh file path,
+    target: rounded_box                 #   relative to this file's folder
+    dim: 3                              # optional: checked against the shapes
+    preset: laptop                      # training preset: ci, laptop or paper (efis_nb.train)
+    train: {steps: 600, lr: 3.0e-3}     # any TrainConfig field
+    flow: {n_layers: 6}                 # any EFISFlow option (FlowConfig field but dim)
+    weights: {dirichlet: 1.0e+4}        # any LossWeights field (default: the paper's weights)
+    sdf: {steps: 2000}                  # mesh files only: SIREN fitting options (efis_nb.train.SDF_OPTIONS)
+    reconstruction:                     # what the CLI meshes after training
+      times: [0, 0.25, 0.5, 0.75, 1]
+      res: 64
+      modes: [forw, backw, meanw]
+      bound: 1.2
+
+Validation is strict: unknown keys are errors naming the key and the valid ones, a missing mesh file
+is an error naming the path, wrong types are errors. :meth:`RunConfig.resolved` gives the fully resolved
+configuration (every training field, shapes as ``{name: ...}`` or ``{path: ..., sha256: ...}``), which is
+itself a valid run config: the CLI writes it as ``RUN_DIR/config.yaml`` and compares it to decide whether
+a run folder holds the same run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from efis_nb.train import SDF_OPTIONS, TRAIN_PRESETS, TrainConfig, _plain, file_sha256, train_config
+
+__all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES"]
+
+#: Top-level keys of a run config.
+RUN_KEYS = ("name", "source", "target", "dim", "preset", "train", "flow", "weights", "sdf", "reconstruction")
+#: Reconstruction modes (Sec. 5.2): f0 (forw), f1 (backw), their blend (meanw).
+MODES = ("forw", "backw", "meanw")
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that also reads ``1e-3`` as a float (YAML 1.1 wants ``1.0e-3``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                    |\.[0-9_]+(?:[eE][-+][0-9]+)?
+                    |[-+]?\.(?:inf|Inf|INF)
+                    |\.(?:nan|NaN|NAN))$""", re.VERBOSE),
+    list("-+0123456789."))
+
+
+@dataclass
+class ReconstructionConfig:
+    """What to mesh after training: ``modes`` x ``times`` on a ``res``^d grid over [-bound, bound]^d."""
+
+    times: list = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
+    res: int = 64
+    modes: list = field(default_factory=lambda: list(MODES))
+    bound: float = 1.2
+
+    def __post_init__(self):
+        if not isinstance(self.times, (list, tuple)) or not self.times:
+            raise TypeError(f"reconstruction.times must be a non-empty list of numbers in [0, 1], "
+                            f"got {self.times!r}")
+        times = []
+        for t in self.times:
+            if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= t <= 1.0:
+                raise ValueError(f"reconstruction.times must hold numbers in [0, 1], got {t!r}")
+            times.append(float(t))
+        self.times = times
+        if isinstance(self.res, bool) or not isinstance(self.res, int) or self.res < 8:
+            raise TypeError(f"reconstruction.res must be an int >= 8, got {self.res!r}")
+        if isinstance(self.modes, str):
+            self.modes = [self.modes]
+        if not isinstance(self.modes, (list, tuple)) or not self.modes:
+            raise TypeError(f"reconstruction.modes must be a non-empty list of {list(MODES)}, got {self.modes!r}")
+        bad = [m for m in self.modes if m not in MODES]
+        if bad:
+            raise ValueError(f"unknown reconstruction mode(s) {bad}; valid modes: {list(MODES)}")
+        self.modes = list(self.modes)
+        if isinstance(self.bound, bool) or not isinstance(self.bound, (int, float)) or not self.bound > 0:
+            raise TypeError(f"reconstruction.bound must be a positive number, got {self.bound!r}")
+        self.bound = float(self.bound)
+
+
+@dataclass
+class RunConfig:
+    """A validated run configuration (see the module docstring for the YAML keys).
+
+    Attributes
+    ----------
+    name : str
+    source, target : dict      ``{"name": builtin}`` or ``{"path": absolute path, "sha256": hex}``.
+    dim : int                  2 or 3, from the shapes.
+    preset : str               training preset.
+    train : TrainConfig        the resolved training configuration (preset + overrides).
+    train_overrides : dict     the overrides as given.
+    flow : dict                EFISFlow overrides.
+    weights : dict             LossWeights overrides.
+    sdf : dict                 SIREN fitting options for mesh-file shapes.
+    reconstruction : ReconstructionConfig
+    path : Path | None         the YAML file it was read from.
+    """
+
+    name: str
+    source: dict
+    target: dict
+    dim: int
+    preset: str
+    train: TrainConfig
+    train_overrides: dict
+    flow: dict
+    weights: dict
+    sdf: dict
+    reconstruction: ReconstructionConfig
+    path: Path | None = None
+
+    @classmethod
+    def from_dict(cls, data: dict, *, base_dir=None, name: str | None = None,
+                  where: str = "run config") -> RunConfig:
+        """Validate a plain dict (as read from YAML); relative mesh paths are taken from ``base_dir``."""
+        if not isinstance(data, dict):
+            raise TypeError(f"{where}: expected a mapping of {list(RUN_KEYS)}, got {type(data).__name__}")
+        unknown = [k for k in data if k not in RUN_KEYS]
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {list(RUN_KEYS)}")
+        for key in ("source", "target"):
+            if key not in data:
+                raise ValueError(f"{where}: missing required key {key!r} (a built-in shape name or a mesh path)")
+        base = Path(base_dir) if base_dir is not None else Path.cwd()
+        source = _shape_spec(data["source"], base, f"{where}: source")
+        target = _shape_spec(data["target"], base, f"{where}: target")
+        dims = {k: _spec_dim(s) for k, s in (("source", source), ("target", target))}
+        if dims["source"] != dims["target"]:
+            raise ValueError(f"{where}: source and target must have the same dimension, got "
+                             f"{dims['source']}D and {dims['target']}D")
+        dim = data.get("dim", dims["source"])
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim not in (2, 3):
+            raise TypeError(f"{where}: dim must be 2 or 3, got {dim!r}")
+        if dim != dims["source"]:
+            raise ValueError(f"{where}: dim is {dim} but the shapes are {dims['source']}D")
+        preset = data.get("preset", "laptop")
+        if preset not in TRAIN_PRESETS:
+            raise ValueError(f"{where}: preset must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")
+        train_over = _mapping(data.get("train"), f"{where}: train")
+        try:
+            train = train_config(preset, **train_over)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{where}: train: {e}") from e
+        flow = _mapping(data.get("flow"), f"{where}: flow")
+        try:
+            from efis_nb.flow import make_config
+            make_config(dim, train.flow_preset, **flow)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{where}: flow: {e}") from e
+        weights = _mapping(data.get("weights"), f"{where}: weights")
+        from efis_nb.losses import LossWeights
+        valid_w = [f.name for f in dataclasses.fields(LossWeights)]
+        bad_w = [k for k in weights if k not in valid_w]
+        if bad_w:
+            raise ValueError(f"{where}: weights: unknown key(s) {bad_w}; valid keys: {valid_w}")
+        for k, v in weights.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TypeError(f"{where}: weights.{k} must be a number, got {v!r}")
+        sdf = _mapping(data.get("sdf"), f"{where}: sdf")
+        bad_s = [k for k in sdf if k not in SDF_OPTIONS]
+        if bad_s:
+            raise ValueError(f"{where}: sdf: unknown key(s) {bad_s}; valid keys: {list(SDF_OPTIONS)}")
+        for k, v in sdf.items():
+            if k == "sign_supervision":
+                if not isinstance(v, bool):
+                    raise TypeError(f"{where}: sdf.sign_supervision must be true or false, got {v!r}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TypeError(f"{where}: sdf.{k} must be a number, got {v!r}")
+        recon = _mapping(data.get("reconstruction"), f"{where}: reconstruction")
+        valid_r = [f.name for f in dataclasses.fields(ReconstructionConfig)]
+        bad_r = [k for k in recon if k not in valid_r]
+        if bad_r:
+            raise ValueError(f"{where}: reconstruction: unknown key(s) {bad_r}; valid keys: {valid_r}")
+        try:
+            reconstruction = ReconstructionConfig(**recon)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{where}: {e}") from e
+        run_name = data.get("name", name or "run")
+        if not isinstance(run_name, str) or not run_name:
+            raise TypeError(f"{where}: name must be a non-empty string, got {run_name!r}")
+        return cls(name=run_name, source=source, target=target, dim=dim, preset=preset, train=train,
+                   train_overrides=train_over, flow=flow, weights=dict(weights), sdf=sdf,
+                   reconstruction=reconstruction)
+
+    def with_preset(self, preset: str) -> RunConfig:
+        """The same run with another training preset (the file's overrides still apply)."""
+        data = self.to_input_dict()
+        data["preset"] = preset
+        out = RunConfig.from_dict(data, where=str(self.path or "run config"))
+        out.path = self.path
+        return out
+
+    def to_input_dict(self) -> dict:
+        """The config as given (overrides only), with shapes resolved."""
+        return {"name": self.name, "source": dict(self.source), "target": dict(self.target), "dim": self.dim,
+                "preset": self.preset, "train": dict(self.train_overrides), "flow": dict(self.flow),
+                "weights": dict(self.weights), "sdf": dict(self.sdf),
+                "reconstruction": dataclasses.asdict(self.reconstruction)}
+
+    def resolved(self) -> dict:
+        """Fully resolved plain dict: every TrainConfig field, shapes with path + sha256. Valid input."""
+        out = self.to_input_dict()
+        out["train"] = self.train.to_dict()
+        return _plain(out)
+
+    def shape_args(self) -> tuple[str, str]:
+        """``(source, target)`` as accepted by :func:`efis_nb.train.morph` (names or mesh paths)."""
+        return _spec_arg(self.source), _spec_arg(self.target)
+
+
+def _spec_arg(spec: dict) -> str:
+    return spec["name"] if "name" in spec else spec["path"]
+
+
+def _mapping(value, where: str) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise TypeError(f"{where}: expected a mapping, got {type(value).__name__} ({value!r})")
+    bad = [k for k in value if not isinstance(k, str)]
+    if bad:
+        raise TypeError(f"{where}: keys must be strings, got {bad}")
+    return dict(value)
+
+
+def _shape_spec(value, base: Path, where: str) -> dict:
+    """``{"name": builtin}`` or ``{"path": abs, "sha256": hex}`` from a YAML value."""
+    from efis_nb import shapes
+    if isinstance(value, dict):
+        unknown = [k for k in value if k not in ("name", "path", "sha256")]
+        if unknown or not (("name" in value) ^ ("path" in value)):
+            raise ValueError(f"{where}: expected a shape name, a mesh path, {{name: ...}} or "
+                             f"{{path: ..., sha256: ...}}, got {value!r}")
+        if "name" in value:
+            value = value["name"]
+        else:
+            spec = _shape_spec(value["path"], base, where)
+            if "sha256" in value and spec.get("sha256") != value["sha256"]:
+                raise ValueError(f"{where}: mesh file {spec['path']} has changed: sha256 {spec['sha256']}, "
+                                 f"expected {value['sha256']}")
+            return spec
+    if not isinstance(value, (str, os.PathLike)):
+        raise TypeError(f"{where}: expected a built-in shape name or a mesh file path, got {value!r}")
+    value = str(value)
+    if value in shapes.names():
+        return {"name": value}
+    path = Path(value).expanduser()
+    path = path if path.is_absolute() else base / path
+    if path.suffix or "/" in value or os.sep in value:
+        if not path.is_file():
+            raise FileNotFoundError(f"{where}: mesh file not found: {path}")
+        return {"path": str(path.resolve()), "sha256": file_sha256(path)}
+    raise ValueError(f"{where}: unknown built-in shape {value!r}; built-in shapes: {shapes.names()} "
+                     "(or give a mesh file path)")
+
+
+def _spec_dim(spec: dict) -> int:
+    from efis_nb import shapes
+    if "name" in spec:
+        return shapes.get(spec["name"]).dim
+    return 3  # mesh files are triangle meshes
+
+
+def load_run_config(path) -> RunConfig:
+    """Read and validate a YAML run config; mesh paths are relative to the file's folder."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"run config not found: {path}")
+    try:
+        data = yaml.load(path.read_text(), Loader=_Loader)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: not valid YAML: {e}") from e
+    rc = RunConfig.from_dict(data if data is not None else {}, base_dir=path.parent, name=path.stem,
+                             where=str(path))
+    rc.path = path
+    return rc
+
+
+def save_run_config(data: dict | RunConfig, path) -> Path:
+    """Write a (resolved) run config as YAML, atomically."""
+    if isinstance(data, RunConfig):
+        data = data.resolved()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(yaml.safe_dump(_plain(data), sort_keys=False))
+    os.replace(tmp, path)
+    return path
+
+
+def read_yaml(path) -> Any:
+    """YAML with the float fix of this module (``1e-3`` is a float)."""
+    return yaml.load(Path(path).read_text(), Loader=_Loader)

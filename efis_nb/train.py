@@ -1,0 +1,990 @@
+"""Training loop: presets, progress, loss history, guards, best weights, checkpoints and resume.
+
+Two levels of API:
+
+* :class:`Trainer` optimises *any* ``nn.Module`` against a loss closure
+  ``loss_fn(model, step, generator) -> (total, terms)``: ``total`` is a 0-d tensor to minimise, ``terms``
+  a dict of named scalars (tensors or floats) shown in the progress bar and stored in the history. The
+  closure draws its fresh batch for step ``step`` from ``generator`` (a CPU ``torch.Generator`` seeded by
+  ``config.seed``), so the batch of step k depends only on the generator state: this is what makes a
+  resumed run *exactly* the continuation of an uninterrupted one. Morphing, editing and landmark tasks
+  only differ by their closure.
+* :func:`morph` trains an :class:`~efis_nb.flow.EFISFlow` from a source to a target shape with the
+  morphing losses of Sec. 5 (Eq. 11-17) in one call and returns a :class:`MorphResult`.
+
+Optimisation follows the authors' implementation (see the ``paper`` preset): Adam with L2 weight decay,
+a global gradient-norm clip, one fresh batch per step, the best-loss weights kept and, at 80 % of the
+steps, a restart from the best weights with Adam re-created at a tenth of the learning rate.
+
+Guard. A step is rejected when the loss is not finite, when the gradient norm is not finite, or when
+the loss exceeds ``explosion_factor`` times the median of the last ``guard_window`` accepted losses.
+The model and the optimiser are then rolled back to the last good state (the parameters of the most
+recent snapshot, taken every ``snapshot_every`` accepted steps *before* their update, i.e. at parameters
+whose loss and gradients were checked), the learning rate is multiplied by ``rollback_lr_factor`` and a
+:class:`TrainingWarning` says what happened at which step. After ``max_rollbacks`` rollbacks the run stops
+with :class:`TrainingDiverged` (the best weights are put back into the model first).
+
+Checkpoints (:func:`save_checkpoint`, :func:`load_checkpoint`) hold everything needed to rebuild the
+flow and continue the run bit for bit; they are written atomically and always loadable on a CPU.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import math
+import os
+import statistics
+import tempfile
+import time
+import types
+import typing
+import warnings
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from efis_nb import __version__
+from efis_nb.device import default_device, progress_disabled
+
+__all__ = [
+    "TrainConfig",
+    "TRAIN_PRESETS",
+    "train_config",
+    "Trainer",
+    "TrainResult",
+    "TrainingWarning",
+    "TrainingDiverged",
+    "MorphResult",
+    "morph",
+    "build_morph_trainer",
+    "load_shape",
+    "shape_identity",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_flow",
+    "history_arrays",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+]
+
+#: Format tag and version written into every checkpoint of this package.
+CHECKPOINT_FORMAT = "efis_nb.checkpoint"
+CHECKPOINT_VERSION = 1
+
+LossFn = Callable[[nn.Module, int, torch.Generator], "tuple[torch.Tensor, dict]"]
+Callback = Callable[[int, "Trainer"], Any]
+
+
+class TrainingWarning(RuntimeWarning):
+    """A training step was rejected (non-finite or exploding loss/gradients) and rolled back."""
+
+
+class TrainingDiverged(RuntimeError):
+    """Training kept failing after ``max_rollbacks`` rollbacks."""
+
+
+# ---------------------------------------------------------------------------------------------------- config
+@dataclass
+class TrainConfig:
+    """Every knob of a training run; the defaults are the ``laptop`` preset (but ``num_threads``).
+
+    Attributes
+    ----------
+    steps : int                 number of optimisation steps (one fresh batch each; paper: 45001).
+    batch_size : int            points per batch, handed to the loss closure (paper: 20000).
+    lr : float                  Adam learning rate (paper: 5e-5).
+    weight_decay : float        Adam's L2 weight decay (paper: 1e-5).
+    grad_clip : float | None    global gradient-norm clip (paper: 1.0); None disables it.
+    restart_at : float | None   fraction of ``steps`` at which the best weights are reloaded and Adam is
+                                re-created at ``lr * restart_lr_factor`` (paper: 0.8); None disables it.
+    restart_lr_factor : float   (paper: 0.1).
+    seed : int                  seeds the batch generator (and, in :func:`morph`, the flow's SIREN
+                                initialisation; the flow still starts at the identity exactly).
+    flow_preset : str           EFISFlow preset used by :func:`morph` ("paper", "laptop", "ci").
+    device : str | None         "cpu", "cuda", ...; None -> :func:`efis_nb.device.default_device`.
+    dtype : str                 "float32" (default) or "float64".
+    num_threads : int | None    torch CPU threads during ``fit`` (restored afterwards); None leaves
+                                torch's setting. The ci and laptop presets use 1: their small networks
+                                gain little from more threads and lose a lot (10x and more, measured)
+                                when the cores are shared with other processes.
+    time_budget_s : float | None  stop cleanly after this many seconds of training in one ``fit``.
+    checkpoint_every : int | None  write the checkpoint every this many steps (when a path is given);
+                                the checkpoint is always written at the end of ``fit``.
+    callback_every : int        call the callbacks every this many steps (and after the last one).
+    explosion_factor : float | None  reject a step whose loss exceeds this times the running median.
+    guard_window : int          number of recent accepted losses in the running median.
+    guard_warmup : int          accepted steps before the explosion test starts.
+    snapshot_every : int        accepted steps between snapshots of the last good state.
+    max_rollbacks : int         rollbacks allowed before :class:`TrainingDiverged`.
+    rollback_lr_factor : float  learning-rate factor applied at each rollback.
+    """
+
+    steps: int = 200
+    batch_size: int = 1000
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    grad_clip: float | None = 1.0
+    restart_at: float | None = 0.8
+    restart_lr_factor: float = 0.1
+    seed: int = 0
+    flow_preset: str = "laptop"
+    device: str | None = None
+    dtype: str = "float32"
+    num_threads: int | None = None
+    time_budget_s: float | None = None
+    checkpoint_every: int | None = None
+    callback_every: int = 50
+    explosion_factor: float | None = 100.0
+    guard_window: int = 50
+    guard_warmup: int = 10
+    snapshot_every: int = 10
+    max_rollbacks: int = 5
+    rollback_lr_factor: float = 0.5
+
+    def __post_init__(self):
+        _check_field_types(self)
+        positive_int = ("steps", "batch_size", "callback_every", "guard_window", "snapshot_every")
+        for name in positive_int:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lr", "restart_lr_factor", "rollback_lr_factor"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("grad_clip", "time_budget_s", "explosion_factor"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0 or None, got {v}")
+        if self.weight_decay < 0:
+            raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.restart_at is not None and not 0 < self.restart_at < 1:
+            raise ValueError(f"TrainConfig.restart_at must be in (0, 1) or None, got {self.restart_at}")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ValueError(f"TrainConfig.checkpoint_every must be >= 1 or None, got {self.checkpoint_every}")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ValueError(f"TrainConfig.num_threads must be >= 1 or None, got {self.num_threads}")
+        if self.guard_warmup < 0 or self.max_rollbacks < 0:
+            raise ValueError("TrainConfig.guard_warmup and max_rollbacks must be >= 0, got "
+                             f"{self.guard_warmup} and {self.max_rollbacks}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"TrainConfig.dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        from efis_nb.flow import PRESETS as _FLOW_PRESETS
+        if self.flow_preset not in _FLOW_PRESETS:
+            raise ValueError(f"TrainConfig.flow_preset must be one of {sorted(_FLOW_PRESETS)}, "
+                             f"got {self.flow_preset!r}")
+
+    def replace(self, **overrides) -> TrainConfig:
+        """A copy with some fields changed (unknown fields are errors naming the valid ones)."""
+        _check_known(overrides, TrainConfig, "TrainConfig")
+        return dataclasses.replace(self, **overrides)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+#: Training presets (overrides of the :class:`TrainConfig` defaults).
+#:
+#: ``paper``: the authors' setting (paper network, batch 20000, 45001 steps, Adam 5e-5, weight decay 1e-5,
+#: clip 1.0, best-reload + lr/10 restart at 80 %); days on a CPU, hours on a GPU.
+#: ``laptop``: flow preset "laptop" (6 layers, 2 x 64), batch 1000, 200 steps, Adam 1e-3, one thread.
+#: Measured on a shared 2-core CPU: about 0.12 s of CPU per step (25 s in all); sphere -> rounded box
+#: reaches Chamfer 1.7e-4 after 25 steps (4 s of CPU) and 1e-4 at the end (30000-sample Chamfer of
+#: the res-64 forward mesh at t = 1, whose own sampling floor is 9e-5); lr 3e-3 diverged there.
+#: ``ci``: flow preset "ci" (6 layers, 2 x 32), batch 400, 100 steps: the smallest run that still shows
+#: the effect (sphere -> rounded box: Chamfer 1.8e-4 after 25 steps, 2 s of CPU), for tests and
+#: ``EFIS_PRESET=ci`` notebooks.
+TRAIN_PRESETS: dict[str, dict] = {
+    "paper": dict(steps=45001, batch_size=20000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
+                  restart_at=0.8, restart_lr_factor=0.1, flow_preset="paper", callback_every=500),
+    "laptop": dict(num_threads=1),
+    "ci": dict(steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25, num_threads=1),
+}
+
+
+def train_config(preset: str = "laptop", **overrides) -> TrainConfig:
+    """The :class:`TrainConfig` of a preset (``"paper"``, ``"laptop"``, ``"ci"``) with overrides.
+
+    >>> train_config("ci", steps=20).steps
+    20
+    """
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown training preset {preset!r}; expected one of {sorted(TRAIN_PRESETS)}")
+    _check_known(overrides, TrainConfig, "TrainConfig")
+    return TrainConfig(**{**TRAIN_PRESETS[preset], **overrides})
+
+
+def _check_known(overrides: dict, cls, what: str) -> None:
+    valid = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise TypeError(f"unknown {what} field(s) {unknown}; valid fields: {valid}")
+
+
+def _type_ok(value, tp) -> bool:
+    """Whether ``value`` fits the (resolved) annotation ``tp``: int, float, str, bool, X | None."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, a) for a in typing.get_args(tp))
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if tp is float:
+        return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if tp is str:
+        return isinstance(value, str)
+    return True  # containers etc. are validated by their owners
+
+
+def _type_name(tp) -> str:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    return "None" if tp is type(None) else getattr(tp, "__name__", str(tp))
+
+
+def _check_field_types(obj) -> None:
+    """Type-check and normalise (int -> float, numpy -> python) the fields of a dataclass instance."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value, tp = getattr(obj, f.name), hints[f.name]
+        if not _type_ok(value, tp):
+            raise TypeError(f"{type(obj).__name__}.{f.name} must be {_type_name(tp)}, "
+                            f"got {value!r} ({type(value).__name__})")
+        if isinstance(value, (np.integer, np.floating)):
+            value = value.item()
+        if isinstance(value, int) and not isinstance(value, bool) and _accepts_float_only(tp):
+            value = float(value)
+        object.__setattr__(obj, f.name, value)
+
+
+def _accepts_float_only(tp) -> bool:
+    args = typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)
+    return float in args and int not in args
+
+
+# ---------------------------------------------------------------------------------------------------- trainer
+@dataclass
+class TrainResult:
+    """What :meth:`Trainer.fit` returns.
+
+    Attributes
+    ----------
+    model : nn.Module       the trained model, holding the best weights.
+    history : list of dict  one record per accepted step: ``step``, ``total``, the loss terms, ``lr``,
+                            ``grad_norm``, ``time_s`` (see :func:`history_arrays` for plotting).
+    best_loss, best_step    best total loss seen and the step it was evaluated at.
+    steps : int             number of steps done so far (over resumed runs too).
+    stop_reason : str       "completed", a time-budget message, or an interruption message.
+    interrupted : bool      True when stopped by KeyboardInterrupt.
+    elapsed_s : float       training time, summed over resumed runs.
+    events : list of dict   rollbacks, restarts and stops: ``{"step", "event", "message"}``.
+    """
+
+    model: nn.Module
+    history: list
+    best_loss: float
+    best_step: int | None
+    steps: int
+    stop_reason: str
+    interrupted: bool
+    elapsed_s: float
+    events: list
+
+
+class Trainer:
+    """Optimise ``model`` against ``loss_fn(model, step, generator) -> (total, terms)``.
+
+    Parameters
+    ----------
+    model : nn.Module
+        Moved to ``config.device`` and ``config.dtype``.
+    loss_fn : callable
+        ``loss_fn(model, step, generator)`` returns ``(total, terms)``: ``total`` a 0-d tensor, ``terms``
+        a dict of named scalars. It must draw all its randomness from ``generator`` (a CPU
+        ``torch.Generator``) for runs to be reproducible and resumable.
+    config : TrainConfig, optional
+        Default: the ``laptop`` preset.
+    callbacks : sequence of callables
+        ``fn(step, trainer)`` called every ``config.callback_every`` steps and after the last step
+        (e.g. a live plot of ``trainer.history``).
+    checkpoint_path : path, optional
+        Where :func:`save_checkpoint` writes (every ``config.checkpoint_every`` steps and at the end).
+    meta : dict, optional
+        JSON-like description of the task stored in checkpoints (shapes' identity, loss weights...).
+
+    Examples
+    --------
+    >>> model = torch.nn.Linear(2, 1)
+    >>> def loss_fn(model, step, generator):
+    ...     x = torch.rand(64, 2, generator=generator)
+    ...     err = ((model(x)[:, 0] - x.sum(1)) ** 2).mean()
+    ...     return err, {"mse": err}
+    >>> result = Trainer(model, loss_fn, train_config("ci", steps=50)).fit()   # doctest: +SKIP
+    """
+
+    def __init__(self, model: nn.Module, loss_fn: LossFn, config: TrainConfig | None = None, *,
+                 callbacks: Sequence[Callback] = (), checkpoint_path=None, meta: dict | None = None):
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        if not callable(loss_fn):
+            raise TypeError(f"loss_fn must be callable as loss_fn(model, step, generator), got {loss_fn!r}")
+        config = train_config("laptop") if config is None else config
+        if not isinstance(config, TrainConfig):
+            raise TypeError(f"config must be a TrainConfig (see train_config), got {type(config).__name__}")
+        for cb in callbacks:
+            if not callable(cb):
+                raise TypeError(f"callbacks must be callables fn(step, trainer), got {cb!r}")
+        self.config = config
+        self.device = torch.device(config.device) if config.device else default_device()
+        self.dtype = _DTYPES[config.dtype]
+        self.model = model.to(device=self.device, dtype=self.dtype)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        if not self.params:
+            raise ValueError("the model has no trainable parameters")
+        self.loss_fn = loss_fn
+        self.callbacks = list(callbacks)
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.meta = dict(meta or {})
+        self.generator = torch.Generator(device="cpu").manual_seed(config.seed)
+        self.lr = config.lr
+        self.optimizer = self._make_optimizer(self.lr)
+        self.step = 0                       # number of steps done (accepted or rolled back)
+        self.history: list[dict] = []
+        self.events: list[dict] = []
+        self.best_loss = math.inf
+        self.best_step: int | None = None
+        self.best_state: dict | None = None
+        self.restarted = False
+        self.rollbacks = 0
+        self.accepted = 0
+        self.elapsed_s = 0.0
+        self.stop_reason: str | None = None
+        self.interrupted = False
+        self._recent: deque = deque(maxlen=config.guard_window)
+        self._snapshot = self._take_snapshot()
+        self._live_state: dict | None = None   # training state kept aside while the best is shown
+        self.summary = ""                      # one line about the last fit, printed at its end
+
+    # ------------------------------------------------------------------ public
+    def fit(self) -> TrainResult:
+        """Run (or continue) training up to ``config.steps`` steps; restore the best weights at the end.
+
+        Stops early, cleanly, on the time budget or on KeyboardInterrupt (``interrupted=True``); the
+        checkpoint (when a path is set) is written in every case. Raises :class:`TrainingDiverged`
+        after too many rollbacks. Calling ``fit`` again continues from the training state, not from the
+        restored best weights. Resuming is bit-exact from checkpoints written between steps (periodic,
+        time budget, end of run, an interrupt raised by a callback); a Ctrl-C that lands inside a step
+        may leave that step's update half applied.
+        """
+        cfg = self.config
+        if self._live_state is not None:
+            self.model.load_state_dict(self._live_state)
+            self._live_state = None
+        self.stop_reason, self.interrupted = None, False
+        restart_step = None if cfg.restart_at is None else round(cfg.restart_at * cfg.steps)
+        start = time.perf_counter()
+        elapsed0 = self.elapsed_s
+        bar = tqdm(total=cfg.steps, initial=self.step, desc="train", leave=True, dynamic_ncols=True,
+                   disable=progress_disabled())
+        postfix_every = max(1, cfg.steps // 200)
+        threads = torch.get_num_threads()
+        if cfg.num_threads is not None:
+            torch.set_num_threads(cfg.num_threads)
+        try:
+            while self.step < cfg.steps:
+                if cfg.time_budget_s is not None and time.perf_counter() - start >= cfg.time_budget_s:
+                    self.stop_reason = (f"time budget of {cfg.time_budget_s:g} s reached after "
+                                        f"{self.step} of {cfg.steps} steps")
+                    self._event("stop", self.stop_reason)
+                    break
+                if restart_step is not None and not self.restarted and self.step >= restart_step:
+                    self._restart()
+                self.elapsed_s = elapsed0 + time.perf_counter() - start
+                self._one_step()
+                self.step += 1
+                bar.update(1)
+                if self.history and (self.step % postfix_every == 0 or self.step == cfg.steps):
+                    bar.set_postfix(_postfix(self.history[-1]), refresh=False)
+                if (self.checkpoint_path is not None and cfg.checkpoint_every is not None
+                        and self.step % cfg.checkpoint_every == 0 and self.step < cfg.steps):
+                    self.elapsed_s = elapsed0 + time.perf_counter() - start
+                    save_checkpoint(self.checkpoint_path, self)
+                if self.callbacks and (self.step % cfg.callback_every == 0 or self.step == cfg.steps):
+                    for cb in self.callbacks:
+                        cb(self.step, self)
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self.stop_reason = f"interrupted by the user after {self.step} of {cfg.steps} steps"
+            self._event("stop", self.stop_reason)
+        finally:
+            bar.close()
+            torch.set_num_threads(threads)
+            self.elapsed_s = elapsed0 + time.perf_counter() - start
+        if self.stop_reason is None:
+            self.stop_reason = "completed"
+        if self.checkpoint_path is not None:
+            save_checkpoint(self.checkpoint_path, self)
+        message = f"{self.step} of {cfg.steps} steps in {self.elapsed_s:.1f} s ({self.stop_reason})"
+        if self._restore_best():
+            message += f"; restored the best weights (step {self.best_step}, total loss {self.best_loss:.4g})"
+        self.summary = message
+        if not progress_disabled():
+            tqdm.write(message)
+        return self.result()
+
+    def result(self) -> TrainResult:
+        """The current :class:`TrainResult` (model, history, best loss, stop reason...)."""
+        return TrainResult(model=self.model, history=self.history, best_loss=self.best_loss,
+                           best_step=self.best_step, steps=self.step, stop_reason=self.stop_reason or "",
+                           interrupted=self.interrupted, elapsed_s=self.elapsed_s, events=self.events)
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue the run exactly (tensors moved to the CPU)."""
+        model_state = self._live_state if self._live_state is not None else self.model.state_dict()
+        flow_config, model_class = _model_description(self.model)
+        return _to_cpu({
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "package_version": __version__,
+            "model_class": model_class,
+            "flow_config": flow_config,
+            "train_config": self.config.to_dict(),
+            "meta": copy.deepcopy(self.meta),
+            "seed": self.config.seed,
+            "step": self.step,
+            "model_state": model_state,
+            "optimizer_state": self.optimizer.state_dict(),
+            "best_state": self.best_state,
+            "best_loss": self.best_loss,
+            "best_step": self.best_step,
+            "history": self.history,
+            "events": self.events,
+            "generator_state": self.generator.get_state(),
+            "guard": {"lr": self.lr, "rollbacks": self.rollbacks, "accepted": self.accepted,
+                      "restarted": self.restarted, "recent": list(self._recent),
+                      "snapshot": self._snapshot},
+            "elapsed_s": self.elapsed_s,
+            "stop_reason": self.stop_reason,
+        })
+
+    def resume(self, path, map_location="cpu") -> Trainer:
+        """Load a checkpoint written by :func:`save_checkpoint` into this trainer, to continue the run.
+
+        The model must have the checkpoint's architecture (differing flow-config keys are named in the
+        error) and the training configuration must match, except for the run-time keys ``steps``,
+        ``time_budget_s``, ``checkpoint_every``, ``callback_every``, ``device`` and ``num_threads``. With the same
+        configuration, ``fit`` then continues exactly as the uninterrupted run would have.
+        """
+        ckpt = load_checkpoint(path, map_location=map_location)
+        _check_model_matches(self.model, ckpt, path)
+        mine, theirs = self.config.to_dict(), dict(ckpt["train_config"])
+        differing = sorted(k for k in mine if k not in _RUNTIME_KEYS and mine[k] != theirs.get(k))
+        if differing:
+            details = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs trainer {mine[k]!r}" for k in differing)
+            raise ValueError(f"cannot resume {path}: its training configuration differs in {details}. "
+                             "Build the Trainer with the checkpoint's configuration "
+                             "(TrainConfig(**load_checkpoint(path)['train_config'])) or start a new run.")
+        if self.meta and ckpt["meta"] and _plain(self.meta) != _plain(ckpt["meta"]):
+            raise ValueError(f"cannot resume {path}: it was written for a different task "
+                             f"(checkpoint meta {ckpt['meta']!r}, trainer meta {self.meta!r})")
+        self.model.load_state_dict(ckpt["model_state"])
+        guard = ckpt["guard"]
+        self.lr = guard["lr"]
+        self.optimizer = self._make_optimizer(self.lr)
+        self.optimizer.load_state_dict(ckpt["optimizer_state"])
+        self.generator.set_state(ckpt["generator_state"])
+        self.step = int(ckpt["step"])
+        self.history = list(ckpt["history"])
+        self.events = list(ckpt["events"])
+        self.best_loss, self.best_step = float(ckpt["best_loss"]), ckpt["best_step"]
+        self.best_state = ckpt["best_state"]
+        self.rollbacks, self.accepted = int(guard["rollbacks"]), int(guard["accepted"])
+        self.restarted = bool(guard["restarted"])
+        self._recent = deque(guard["recent"], maxlen=self.config.guard_window)
+        self._snapshot = guard["snapshot"]
+        self.elapsed_s = float(ckpt["elapsed_s"])
+        self.stop_reason = ckpt["stop_reason"]
+        self._live_state = None
+        return self
+
+    # ------------------------------------------------------------------ internals
+    def _make_optimizer(self, lr: float) -> torch.optim.Optimizer:
+        return torch.optim.Adam(self.params, lr=lr, weight_decay=self.config.weight_decay)
+
+    def _set_lr(self, lr: float) -> None:
+        self.lr = lr
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
+    def _event(self, kind: str, message: str) -> None:
+        self.events.append({"step": self.step, "event": kind, "message": message})
+
+    def _take_snapshot(self) -> dict:
+        return {"step": self.step, "model": _clone_state(self.model.state_dict()),
+                "optimizer": copy.deepcopy(self.optimizer.state_dict())}
+
+    def _one_step(self) -> None:
+        cfg, step = self.config, self.step
+        self.optimizer.zero_grad(set_to_none=True)
+        out = self.loss_fn(self.model, step, self.generator)
+        if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[0], torch.Tensor)
+                and out[0].numel() == 1 and isinstance(out[1], dict)):
+            raise TypeError("loss_fn(model, step, generator) must return (total, terms) with total a "
+                            f"0-d tensor and terms a dict, got {type(out).__name__}: {out!r:.200}")
+        total, terms = out
+        value = float(total.detach())
+        problem = None
+        if not math.isfinite(value):
+            problem = f"non-finite loss ({value})"
+        elif (cfg.explosion_factor is not None and len(self._recent) >= max(1, cfg.guard_warmup)):
+            median = statistics.median(self._recent)
+            if value > cfg.explosion_factor * median:
+                problem = (f"loss exploded ({value:.4g} > {cfg.explosion_factor:g} x the running median "
+                           f"{median:.4g})")
+        grad_norm = math.nan
+        if problem is None:
+            total.backward()
+            max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
+            if not math.isfinite(grad_norm):
+                problem = f"non-finite gradient norm ({grad_norm})"
+        if problem is not None:
+            self._rollback(step, problem)
+            return
+        # the parameters at which this loss was evaluated are good: best / snapshot them before the update
+        if value < self.best_loss:
+            self.best_loss, self.best_step = value, step
+            self.best_state = _clone_state(self.model.state_dict())
+        if self.accepted % cfg.snapshot_every == 0:
+            self._snapshot = self._take_snapshot()
+        self.optimizer.step()
+        self.accepted += 1
+        self._recent.append(value)
+        record = {"step": step, "total": value}
+        for k, v in terms.items():
+            record[str(k)] = float(v.detach()) if isinstance(v, torch.Tensor) else float(v)
+        record.update(lr=self.lr, grad_norm=grad_norm, time_s=self.elapsed_s)
+        self.history.append(record)
+
+    def _rollback(self, step: int, problem: str) -> None:
+        cfg = self.config
+        self.optimizer.zero_grad(set_to_none=True)
+        self.rollbacks += 1
+        if self.rollbacks > cfg.max_rollbacks:
+            restored = self._restore_best()
+            msg = (f"training diverged: {problem} at step {step}, after {cfg.max_rollbacks} rollbacks "
+                   f"(learning rate now {self.lr:.3g}). ")
+            msg += (f"The best weights (step {self.best_step}, total loss {self.best_loss:.4g}) were put back "
+                    "into the model. " if restored else "")
+            msg += "Try a lower lr, a smaller batch-to-weight ratio, or check the loss for NaN sources."
+            self._event("diverged", msg)
+            raise TrainingDiverged(msg)
+        snap = self._snapshot
+        self.model.load_state_dict(snap["model"])
+        self.optimizer.load_state_dict(copy.deepcopy(snap["optimizer"]))
+        old = self.lr
+        self._set_lr(old * cfg.rollback_lr_factor)
+        msg = (f"step {step}: {problem}; rolled back to the last good state (parameters of step "
+               f"{snap['step']}) and lowered the learning rate {old:.3g} -> {self.lr:.3g} "
+               f"(rollback {self.rollbacks} of at most {cfg.max_rollbacks})")
+        self._event("rollback", msg)
+        warnings.warn(msg, TrainingWarning, stacklevel=4)
+
+    def _restart(self) -> None:
+        """The authors' schedule: reload the best weights and re-create Adam at lr * restart_lr_factor."""
+        if self.best_state is not None:
+            self.model.load_state_dict(self.best_state)
+        self.optimizer = self._make_optimizer(self.lr * self.config.restart_lr_factor)
+        self.lr = self.lr * self.config.restart_lr_factor
+        self.restarted = True
+        self._snapshot = self._take_snapshot()
+        self._event("restart", f"step {self.step}: reloaded the best weights (step {self.best_step}, total "
+                               f"loss {self.best_loss:.4g}) and restarted Adam at lr {self.lr:.3g}")
+
+    def _restore_best(self) -> bool:
+        """Put the best weights into the model, keeping the training state aside for a later fit."""
+        if self.best_state is None:
+            return False
+        if self._live_state is None:
+            self._live_state = _clone_state(self.model.state_dict())
+        self.model.load_state_dict(self.best_state)
+        return True
+
+
+_RUNTIME_KEYS = frozenset({"steps", "time_budget_s", "checkpoint_every", "callback_every", "device",
+                           "num_threads"})
+
+
+def _postfix(record: dict) -> dict:
+    skip = {"step", "lr", "grad_norm", "time_s"}
+    return {k: f"{v:.3g}" for k, v in record.items() if k not in skip}
+
+
+def _clone_state(state: dict) -> dict:
+    return {k: v.detach().clone() for k, v in state.items()}
+
+
+def _to_cpu(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().clone()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
+def _plain(obj):
+    """Tuples -> lists, recursively (checkpoints and YAML hold plain containers)."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _model_description(model: nn.Module) -> tuple[dict | None, str]:
+    cls = f"{type(model).__module__}.{type(model).__qualname__}"
+    cfg = getattr(model, "config", None)
+    if cfg is not None and dataclasses.is_dataclass(cfg):
+        return _plain(dataclasses.asdict(cfg)), cls
+    return None, cls
+
+
+def _check_model_matches(model: nn.Module, ckpt: dict, path) -> None:
+    mine, cls = _model_description(model)
+    theirs = ckpt.get("flow_config")
+    if cls != ckpt.get("model_class"):
+        raise ValueError(f"checkpoint {path} holds a {ckpt.get('model_class')}, "
+                         f"it cannot be loaded into a {cls}")
+    if mine is None and theirs is None:
+        return
+    mine, theirs = mine or {}, theirs or {}
+    differing = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    if differing:
+        details = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs model {mine.get(k)!r}" for k in differing)
+        raise ValueError(f"checkpoint {path} was saved from a flow with a different configuration "
+                         f"({details}); build the flow with EFISFlow.from_config(load_checkpoint(path)"
+                         f"['flow_config']) or use load_flow(path)")
+
+
+def history_arrays(history: list[dict]) -> dict[str, np.ndarray]:
+    """A list of history records as a dict of arrays (missing values are NaN), for plotting.
+
+    >>> h = history_arrays(result.history)                            # doctest: +SKIP
+    >>> plt.semilogy(h["step"], h["total"])                          # doctest: +SKIP
+    """
+    keys: list[str] = []
+    for rec in history:
+        keys.extend(k for k in rec if k not in keys)
+    return {k: np.array([rec.get(k, np.nan) for rec in history], dtype=float) for k in keys}
+
+
+# ---------------------------------------------------------------------------------------------------- checkpoints
+def save_checkpoint(path, trainer: Trainer) -> Path:
+    """Write ``trainer``'s full state to ``path`` atomically (temporary file in the same folder, then
+    ``os.replace``), so an interruption never leaves a half-written checkpoint.
+
+    The file holds: format tag and version, the model class and flow config, the train config, the task
+    description (``meta``: shapes' identity, loss weights...), seed, step, model, optimizer and best
+    states, history, events, generator state, guard state and elapsed time. Returns the path.
+    """
+    if not isinstance(trainer, Trainer):
+        raise TypeError(f"save_checkpoint expects a Trainer, got {type(trainer).__name__}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = trainer.state_dict()
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+_REQUIRED_KEYS = ("version", "model_class", "flow_config", "train_config", "meta", "step", "model_state",
+                  "optimizer_state", "best_state", "best_loss", "best_step", "history", "events",
+                  "generator_state", "guard", "elapsed_s", "stop_reason")
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint` (on a CPU by default, whatever saved it).
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a file that is not a
+    checkpoint of this package (unreadable, no or wrong format tag, newer version, missing entries).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # re-raised with the path and what was expected
+        raise ValueError(f"{path} is not an efis_nb checkpoint: torch.load could not read it "
+                         f"({type(e).__name__}: {str(e)[:200]})") from e
+    if not isinstance(ckpt, dict) or "format" not in ckpt:
+        what = f"a dict with keys {sorted(ckpt)[:8]}" if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"{path} is not an efis_nb checkpoint: expected a dict with format tag "
+                         f"{CHECKPOINT_FORMAT!r}, got {what}")
+    if ckpt["format"] != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not an efis_nb checkpoint: format tag {ckpt['format']!r}, "
+                         f"expected {CHECKPOINT_FORMAT!r}")
+    if not isinstance(ckpt.get("version"), int) or ckpt["version"] > CHECKPOINT_VERSION:
+        raise ValueError(f"{path} has checkpoint version {ckpt.get('version')!r}; this efis_nb "
+                         f"({__version__}) reads versions up to {CHECKPOINT_VERSION}")
+    missing = [k for k in _REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise ValueError(f"{path} is an incomplete efis_nb checkpoint: missing {missing}")
+    return ckpt
+
+
+def load_flow(path, which: str = "best", map_location="cpu"):
+    """Rebuild the :class:`~efis_nb.flow.EFISFlow` of a checkpoint with its ``"best"`` (default) or
+    ``"last"`` (training state) weights, on ``map_location``."""
+    from efis_nb.flow import EFISFlow
+    if which not in ("best", "last"):
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    ckpt = load_checkpoint(path, map_location=map_location)
+    if ckpt["flow_config"] is None or not ckpt["model_class"].endswith("EFISFlow"):
+        raise ValueError(f"{path} holds a {ckpt['model_class']}, not an EFISFlow")
+    flow = EFISFlow.from_config(ckpt["flow_config"])
+    state = ckpt["best_state"] if which == "best" and ckpt["best_state"] is not None else ckpt["model_state"]
+    dtype = next(iter(state.values())).dtype
+    flow = flow.to(dtype=dtype)
+    flow.load_state_dict(state)
+    return flow.to(map_location) if isinstance(map_location, (str, torch.device)) else flow
+
+
+# ---------------------------------------------------------------------------------------------------- morph
+@dataclass
+class MorphResult:
+    """What :func:`morph` returns.
+
+    Attributes
+    ----------
+    flow : EFISFlow         the trained flow phi (best weights), S0 at t = 0 -> S1 at t = 1.
+    history : list of dict  per-step loss records (see :func:`history_arrays`).
+    config : TrainConfig    the resolved training configuration.
+    best_loss, best_step    best total loss and its step.
+    source, target : Shape  the two shapes (g0 = source.implicit, g1 = target.implicit).
+    weights : LossWeights   the loss weights used.
+    stop_reason, interrupted, elapsed_s, events, trainer  as in :class:`TrainResult`.
+    """
+
+    flow: nn.Module
+    history: list
+    config: TrainConfig
+    best_loss: float
+    best_step: int | None
+    source: Any
+    target: Any
+    weights: Any
+    stop_reason: str
+    interrupted: bool
+    elapsed_s: float
+    events: list
+    trainer: Trainer = field(repr=False)
+
+    def field(self, mode: str = "meanw"):
+        """The space-time implicit field of the morph (``"forw"``: f0, ``"backw"``: f1, ``"meanw"``: the
+        blend of Sec. 5.2), a :class:`efis_nb.fields.MorphField`."""
+        from efis_nb.fields import MorphField
+        return MorphField(self.flow, self.trainer.g0, self.trainer.g1, mode)
+
+
+def _implicit_on(g: nn.Module, device: torch.device) -> nn.Module:
+    """``g`` itself if all its tensors are on ``device``, else a copy moved there (built-in shapes
+    share their implicits, which must not be moved under other users' feet)."""
+    tensors = list(g.parameters()) + list(g.buffers())
+    if all(t.device == device for t in tensors):
+        return g
+    return copy.deepcopy(g).to(device)
+
+
+def shape_identity(spec) -> dict:
+    """A JSON-like identity of a shape for checkpoints and run folders.
+
+    ``{"name": ...}`` for a built-in shape, ``{"path": absolute, "sha256": hex}`` for a mesh file,
+    ``{"object": name}`` for a Shape object built in memory (which a checkpoint cannot rebuild).
+    """
+    from efis_nb import shapes
+    if isinstance(spec, (str, os.PathLike)):
+        text = os.fspath(spec)
+        if text in shapes.names():
+            return {"name": text}
+        path = Path(text).expanduser()
+        if path.is_file():
+            return {"path": str(path.resolve()), "sha256": file_sha256(path)}
+        if path.suffix or os.sep in text:
+            raise FileNotFoundError(f"mesh file not found: {path}")
+        raise ValueError(f"unknown shape {text!r}: not a built-in shape ({shapes.names()}) "
+                         "and not a mesh file path")
+    if not (hasattr(spec, "implicit") and hasattr(spec, "dim")):
+        raise TypeError(f"a shape must be a built-in name, a mesh file path or a Shape, got {type(spec).__name__}")
+    return {"object": str(getattr(spec, "name", type(spec).__name__))}
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+#: Options of :func:`efis_nb.implicit.fit_siren_sdf` that a run may set for mesh files.
+SDF_OPTIONS = ("hidden", "layers", "w0", "steps", "batch", "lr", "tol", "seed", "sign_supervision")
+
+
+def load_shape(spec, *, sdf: dict | None = None, sdf_cache=None):
+    """A :class:`efis_nb.shapes.Shape` from a built-in name, a mesh file path or a Shape (returned as is).
+
+    A mesh file (PLY, OBJ, OFF, STL; watertight) becomes the paper's g: a SIREN SDF fitted to it
+    (:func:`efis_nb.implicit.fit_siren_sdf`, options ``sdf``, a dict of :data:`SDF_OPTIONS`), which also
+    normalises it (bounding box centred, largest half side 0.9); the Shape's mesh is the normalised
+    mesh. With ``sdf_cache`` (a file path) the fitted SIREN is saved there and reused when present.
+    """
+    from efis_nb import implicit, shapes
+    ident = shape_identity(spec)
+    if "object" in ident:
+        return spec
+    if "name" in ident:
+        return shapes.get(ident["name"])
+    # sign supervision by the mesh's own signed distance by default: without it a quickly fitted SIREN
+    # can leave spurious zero sets away from the surface, which the sign loss (Eq. 13) would chase
+    options = {"sign_supervision": True, **(sdf or {})}
+    unknown = sorted(set(options) - set(SDF_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown SDF fitting option(s) {unknown}; valid options: {list(SDF_OPTIONS)}")
+    path = Path(ident["path"])
+    mesh = shapes.load_mesh(path)
+    report = shapes.check_mesh(mesh, name=str(path))
+    if sdf_cache is not None and Path(sdf_cache).is_file():
+        g = implicit.load_siren(sdf_cache)
+    else:
+        g, _ = implicit.fit_siren_sdf(mesh, normalise=True, extent=0.9, progress=not progress_disabled(),
+                                      **options)
+        if sdf_cache is not None:
+            implicit.save_siren(g.cpu(), sdf_cache)
+    g.requires_grad_(False)
+    centre = g.norm_centre.cpu().numpy()
+    scale = float(g.norm_scale)
+    normalised = mesh.copy()
+    normalised.vertices = (np.asarray(mesh.vertices) - centre) / scale
+    return shapes.Shape(name=path.stem, dim=3, implicit=g.eval(), mesh=normalised, genus=report.genus,
+                        description=f"mesh file {path} (SIREN SDF)")
+
+
+def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
+          landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None, resume: bool = False,
+          sdf: dict | None = None, **overrides) -> MorphResult:
+    """Train a flow that morphs ``source`` (S0, g0) into ``target`` (S1, g1): the losses of Sec. 5.
+
+    Parameters
+    ----------
+    source, target : str or Shape
+        Built-in shape names (:func:`efis_nb.shapes.names`), mesh file paths, or Shape objects.
+    preset : str
+        Training preset ``"paper"``, ``"laptop"`` (default) or ``"ci"`` (see :data:`TRAIN_PRESETS`).
+    flow : dict, optional
+        EFISFlow overrides (``n_layers``, ``width``...) on top of ``config.flow_preset``.
+    weights : LossWeights or dict, optional
+        Loss weights (default: the paper's, :class:`efis_nb.losses.LossWeights`).
+    landmarks : optional
+        Landmark pairs for Eq. (14), handed to :func:`efis_nb.losses.sample_morph_batch`.
+    callbacks : sequence of ``fn(step, trainer)``
+    checkpoint : path, optional
+        Checkpoint file written during and after training; with ``resume=True`` and an existing file the
+        run continues from it.
+    sdf : dict, optional
+        SIREN fitting options for mesh-file shapes (see :func:`load_shape`).
+    **overrides
+        Any :class:`TrainConfig` field (``steps=``, ``lr=``, ``batch_size=``, ``time_budget_s=``...).
+
+    Returns
+    -------
+    MorphResult
+
+    Examples
+    --------
+    >>> result = morph("sphere", "rounded_box", preset="laptop")      # doctest: +SKIP
+    >>> f = result.field("meanw")                                     # doctest: +SKIP
+    """
+    trainer, shape0, shape1, w = build_morph_trainer(source, target, preset, flow=flow, weights=weights,
+                                                     landmarks=landmarks, callbacks=callbacks,
+                                                     checkpoint=checkpoint, sdf=sdf, **overrides)
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        trainer.resume(checkpoint)
+    res = trainer.fit()
+    return MorphResult(flow=res.model, history=res.history, config=trainer.config, best_loss=res.best_loss,
+                       best_step=res.best_step, source=shape0, target=shape1, weights=w,
+                       stop_reason=res.stop_reason, interrupted=res.interrupted, elapsed_s=res.elapsed_s,
+                       events=res.events, trainer=trainer)
+
+
+def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
+                        landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None,
+                        config: TrainConfig | None = None, sdf: dict | None = None, sdf_cache=None,
+                        **overrides):
+    """The :class:`Trainer` that :func:`morph` runs, with its shapes and weights (for custom loops).
+
+    ``sdf`` / ``sdf_cache`` (a pair of paths): SIREN fitting of mesh-file shapes, see :func:`load_shape`.
+    Returns ``(trainer, source_shape, target_shape, weights)``; the trainer also carries ``source``,
+    ``target``, ``weights`` and the implicits ``g0``, ``g1`` on its device, for callbacks.
+    """
+    from efis_nb.flow import EFISFlow
+    from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
+
+    ident0, ident1 = shape_identity(source), shape_identity(target)
+    shape0 = load_shape(source, sdf=sdf, sdf_cache=None if sdf_cache is None else sdf_cache[0])
+    shape1 = load_shape(target, sdf=sdf, sdf_cache=None if sdf_cache is None else sdf_cache[1])
+    if shape0.dim != shape1.dim:
+        raise ValueError(f"source and target must have the same dimension, got {shape0.dim}D "
+                         f"({getattr(shape0, 'name', source)}) and {shape1.dim}D ({getattr(shape1, 'name', target)})")
+    cfg = train_config(preset, **overrides) if config is None else config.replace(**overrides)
+    if weights is None:
+        w = LossWeights()
+    elif isinstance(weights, dict):
+        w = LossWeights(**weights)
+    elif isinstance(weights, LossWeights):
+        w = weights
+    else:
+        raise TypeError(f"weights must be a LossWeights or a dict of its fields, got {type(weights).__name__}")
+    with torch.random.fork_rng(devices=[]):   # the SIREN initialisation, reproducible from the seed
+        torch.manual_seed(cfg.seed)
+        model = EFISFlow(dim=shape0.dim, preset=cfg.flow_preset, **(flow or {}))
+    trainer_device = torch.device(cfg.device) if cfg.device else default_device()
+    dtype = _DTYPES[cfg.dtype]
+    g0, g1 = _implicit_on(shape0.implicit, trainer_device), _implicit_on(shape1.implicit, trainer_device)
+
+    def loss_fn(model, step, generator):
+        # drawn on the CPU from the trainer's generator (so the same on every device), then moved
+        batch = sample_morph_batch(shape0, shape1, cfg.batch_size, generator=generator, landmarks=landmarks,
+                                   dtype=dtype, device=trainer_device)
+        return morph_losses(model, g0, g1, batch, w)
+
+    meta = {"task": "morph", "source": ident0, "target": ident1,
+            "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),
+            "landmarks": landmarks is not None}
+    trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, checkpoint_path=checkpoint, meta=meta)
+    # for callbacks (live plots of the morph): the shapes and weights of the task
+    trainer.source, trainer.target, trainer.weights = shape0, shape1, w
+    trainer.g0, trainer.g1 = g0, g1
+    return trainer, shape0, shape1, w

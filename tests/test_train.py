@@ -1,0 +1,364 @@
+"""Tests of efis_nb.train: convergence, best weights, guard, time budget, checkpoints, exact resume."""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from efis_nb.flow import EFISFlow
+from efis_nb.implicit import Circle
+from efis_nb.train import (
+    CHECKPOINT_FORMAT,
+    TRAIN_PRESETS,
+    Trainer,
+    TrainingDiverged,
+    TrainingWarning,
+    history_arrays,
+    load_checkpoint,
+    load_flow,
+    morph,
+    save_checkpoint,
+    train_config,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny networks: one thread avoids contention on a shared 2-core machine (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+G0, G1 = Circle(0.4), Circle(0.6, centre=[0.1, 0.0])
+C1 = torch.tensor([0.1, 0.0], dtype=torch.float64)
+
+
+def dirichlet_loss(model, step, generator, n=96):
+    """Dirichlet loss Eq. (11) between two circles, S0 -> S1 at t = 1 and back."""
+    dtype = next(model.parameters()).dtype
+    theta = torch.rand(n, generator=generator, dtype=torch.float64) * (2 * math.pi)
+    u = torch.stack([theta.cos(), theta.sin()], 1)
+    x0, x1 = (0.4 * u).to(dtype), (0.6 * u + C1).to(dtype)
+    d0 = G1(model(x0, 0.0, 1.0)).pow(2).mean()
+    d1 = G0(model(x1, 1.0, -1.0)).pow(2).mean()
+    return d0 + d1, {"D0": d0, "D1": d1}
+
+
+def tiny_flow(seed=0, **kw):
+    torch.manual_seed(seed)
+    return EFISFlow(dim=2, preset="ci", n_layers=4, width=16, **kw)
+
+
+def cfg(**kw):
+    base = dict(steps=30, lr=2e-3, dtype="float64", restart_at=None, device="cpu", callback_every=5)
+    return train_config("ci", **{**base, **kw})
+
+
+def eval_dirichlet(model, n=400):
+    gen = torch.Generator().manual_seed(123)
+    with torch.no_grad():
+        return float(dirichlet_loss(model, 0, gen, n=n)[0])
+
+
+# ------------------------------------------------------------------------------------------ config
+def test_presets_and_overrides():
+    paper = train_config("paper")
+    assert (paper.steps, paper.batch_size, paper.lr, paper.weight_decay, paper.grad_clip) == \
+        (45001, 20000, 5e-5, 1e-5, 1.0)
+    assert (paper.restart_at, paper.restart_lr_factor, paper.flow_preset) == (0.8, 0.1, "paper")
+    assert set(TRAIN_PRESETS) == {"paper", "laptop", "ci"}
+    assert train_config("laptop", steps=7).steps == 7
+    assert isinstance(train_config("ci", lr=1).lr, float)
+
+
+def test_unknown_and_wrong_fields_are_errors():
+    with pytest.raises(TypeError, match=r"unknown TrainConfig field\(s\) \['stepz'\].*valid fields.*'steps'"):
+        train_config("ci", stepz=3)
+    with pytest.raises(TypeError, match=r"TrainConfig.steps must be int, got '10'"):
+        train_config("ci", steps="10")
+    with pytest.raises(ValueError, match="unknown training preset 'fast'"):
+        train_config("fast")
+    with pytest.raises(ValueError, match="restart_at must be in"):
+        train_config("ci", restart_at=1.5)
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        train_config("ci", dtype="float16")
+
+
+# ------------------------------------------------------------------------------------------ training
+def test_training_reduces_dirichlet_and_restores_best():
+    model = tiny_flow()
+    before = eval_dirichlet(model)
+    seen = []
+    result = Trainer(model, dirichlet_loss, cfg(steps=40), callbacks=[lambda s, tr: seen.append(s)]).fit()
+    after = eval_dirichlet(model)
+    assert after < 0.1 * before, (before, after)
+    assert result.stop_reason == "completed" and result.steps == 40 and not result.interrupted
+    assert seen == [5, 10, 15, 20, 25, 30, 35, 40]
+    # the model holds the best weights, which are those of the best recorded step
+    h = history_arrays(result.history)
+    assert set(h) >= {"step", "total", "D0", "D1", "lr", "grad_norm", "time_s"} and len(h["total"]) == 40
+    assert result.best_loss == pytest.approx(h["total"].min(), rel=0, abs=0)
+    assert result.best_step == int(h["step"][h["total"].argmin()])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(result.best_step):   # replay the generator up to the best step's batch
+        dirichlet_loss(model, 0, gen)
+    with torch.no_grad():
+        assert float(dirichlet_loss(model, 0, gen)[0]) == pytest.approx(result.best_loss, rel=1e-12)
+
+
+def test_restart_reloads_best_and_lowers_lr():
+    model = tiny_flow()
+    trainer = Trainer(model, dirichlet_loss, cfg(steps=20, restart_at=0.5, lr=2e-3))
+    trainer.fit()
+    restarts = [e for e in trainer.events if e["event"] == "restart"]
+    assert len(restarts) == 1 and restarts[0]["step"] == 10
+    lrs = [r["lr"] for r in trainer.history]
+    assert lrs[:10] == [2e-3] * 10 and lrs[10:] == pytest.approx([2e-4] * 10)
+
+
+def test_nan_guard_rolls_back_and_lowers_lr():
+    def loss_fn(model, step, generator):
+        total, terms = dirichlet_loss(model, step, generator)
+        return (total * math.nan if step == 7 else total), terms
+
+    model = tiny_flow()
+    trainer = Trainer(model, loss_fn, cfg(steps=20, snapshot_every=5))
+    with pytest.warns(TrainingWarning, match=r"step 7: non-finite loss \(nan\); rolled back to the last good "
+                                             r"state \(parameters of step 5\) and lowered the learning rate "
+                                             r"0.002 -> 0.001"):
+        result = trainer.fit()
+    assert result.steps == 20 and result.stop_reason == "completed"
+    assert [r["step"] for r in result.history] == [s for s in range(20) if s != 7]
+    assert all(r["lr"] == 2e-3 for r in result.history[:7]) and all(r["lr"] == 1e-3 for r in result.history[7:])
+    assert all(math.isfinite(r["total"]) for r in result.history)
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_gradient_nan_and_explosion_are_caught():
+    def loss_fn(model, step, generator):
+        total, terms = dirichlet_loss(model, step, generator)
+        if step == 12:   # finite loss, infinite*0 gradient: sqrt'(0) = inf
+            total = total + torch.sqrt(0.0 * sum(p.sum() for p in model.parameters()))
+        if step == 15:
+            total = total * 1e6
+        return total, terms
+
+    trainer = Trainer(tiny_flow(), loss_fn, cfg(steps=18, guard_warmup=5, explosion_factor=100.0))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.fit()
+    msgs = [str(w.message) for w in caught if issubclass(w.category, TrainingWarning)]
+    assert len(msgs) == 2
+    assert msgs[0].startswith("step 12: non-finite gradient norm")
+    assert msgs[1].startswith("step 15: loss exploded") and "x the running median" in msgs[1]
+    assert trainer.lr == pytest.approx(2e-3 / 4) and trainer.rollbacks == 2
+
+
+def test_too_many_rollbacks_stop_with_clear_error():
+    def loss_fn(model, step, generator):
+        total, terms = dirichlet_loss(model, step, generator)
+        return (total if step < 4 else total * math.inf), terms
+
+    model = tiny_flow()
+    trainer = Trainer(model, loss_fn, cfg(steps=20, max_rollbacks=2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrainingWarning)
+        with pytest.raises(TrainingDiverged, match=r"non-finite loss \(inf\) at step 6, after 2 rollbacks.*"
+                                                   r"best weights \(step \d, total loss"):
+            trainer.fit()
+    assert all(torch.equal(p, trainer.best_state[k]) for k, p in model.state_dict().items())
+
+
+def test_time_budget_stops_cleanly():
+    import time
+
+    def slow_loss(model, step, generator):
+        time.sleep(0.03)
+        return dirichlet_loss(model, step, generator)
+
+    result = Trainer(tiny_flow(), slow_loss, cfg(steps=10_000, time_budget_s=0.1)).fit()
+    assert 1 <= result.steps < 10_000 and not result.interrupted
+    assert result.stop_reason.startswith("time budget of 0.1 s reached after")
+    assert "of 10000 steps" in result.stop_reason
+
+
+def test_keyboard_interrupt_keeps_state_and_checkpoints(tmp_path):
+    def stop(step, trainer):
+        if step == 10:
+            raise KeyboardInterrupt
+
+    path = tmp_path / "run.pt"
+    trainer = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=30), callbacks=[stop], checkpoint_path=path)
+    result = trainer.fit()
+    assert result.interrupted and result.steps == 10 and "interrupted" in result.stop_reason
+    ckpt = load_checkpoint(path)
+    assert ckpt["step"] == 10 and len(ckpt["history"]) == 10 and ckpt["stop_reason"] == result.stop_reason
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+def test_checkpoint_round_trip(tmp_path):
+    model = tiny_flow()
+    trainer = Trainer(model, dirichlet_loss, cfg(steps=12), meta={"task": "test"})
+    trainer.fit()
+    path = save_checkpoint(tmp_path / "sub" / "c.pt", trainer)
+    assert not [p for p in path.parent.iterdir() if p.name != "c.pt"], "temporary file left behind"
+    ckpt = load_checkpoint(path)
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["step"] == 12 and ckpt["seed"] == 0
+    assert ckpt["meta"] == {"task": "test"} and ckpt["train_config"] == trainer.config.to_dict()
+    assert ckpt["flow_config"]["width"] == 16 and ckpt["flow_config"]["dim"] == 2
+    for k, v in model.state_dict().items():   # the model shows the best weights
+        assert torch.equal(ckpt["best_state"][k], v)
+    assert all(v.device.type == "cpu" for v in ckpt["model_state"].values())
+    assert torch.equal(ckpt["generator_state"], trainer.generator.get_state())
+    assert ckpt["history"] == trainer.history
+    # rebuild the flow from the file alone
+    flow = load_flow(path)
+    x = torch.rand(50, 2, dtype=torch.float64) * 2 - 1
+    assert torch.equal(flow(x, 0.0, 1.0), model(x, 0.0, 1.0))
+    last = load_flow(path, which="last")
+    assert all(torch.equal(last.state_dict()[k], v) for k, v in ckpt["model_state"].items())
+
+
+def test_resume_equals_uninterrupted_run(tmp_path):
+    """Stop at step 11, resume in a fresh trainer: bit-identical parameters, history and best."""
+    def loss_fn(model, step, generator):   # a rollback and the 80 % restart happen after the stop
+        total, terms = dirichlet_loss(model, step, generator)
+        return (total * math.nan if step == 17 else total), terms
+
+    kw = dict(steps=24, restart_at=0.6, snapshot_every=3, checkpoint_every=11)
+    path = tmp_path / "ckpt.pt"
+    copies = []
+
+    def keep(step, trainer):   # keep the checkpoint written at step 11
+        if step == 11:
+            copies.append(load_checkpoint(path))
+
+    full = Trainer(tiny_flow(seed=0), loss_fn, cfg(**kw, callback_every=11), callbacks=[keep],
+                   checkpoint_path=path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrainingWarning)
+        full.fit()
+    assert copies and copies[0]["step"] == 11
+    torch.save(copies[0], tmp_path / "at11.pt")
+
+    resumed = Trainer(tiny_flow(seed=1), loss_fn, cfg(**kw)).resume(tmp_path / "at11.pt")
+    assert resumed.step == 11
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrainingWarning)
+        resumed.fit()
+    a, b = full.state_dict(), resumed.state_dict()
+    for key in ("model_state", "best_state"):
+        assert a[key].keys() == b[key].keys()
+        for k in a[key]:
+            assert torch.equal(a[key][k], b[key][k]), (key, k)
+    for pa, pb in zip(full.model.parameters(), resumed.model.parameters()):
+        assert torch.equal(pa, pb)
+    def drop_time(h):
+        return [{k: v for k, v in r.items() if k != "time_s"} for r in h]
+
+    assert drop_time(full.history) == drop_time(resumed.history)
+    assert (a["best_loss"], a["best_step"], a["guard"]["lr"]) == (b["best_loss"], b["best_step"], b["guard"]["lr"])
+    assert [e["event"] for e in full.events] == ["rollback", "restart"] or \
+        [e["event"] for e in full.events] == ["restart", "rollback"]
+    assert [e["message"] for e in full.events] == [e["message"] for e in resumed.events]
+
+
+def test_load_errors_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="checkpoint not found: .*nope.pt"):
+        load_checkpoint(tmp_path / "nope.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"this is not a torch file")
+    with pytest.raises(ValueError, match="is not an efis_nb checkpoint: torch.load could not read it"):
+        load_checkpoint(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, other)
+    with pytest.raises(ValueError, match=r"not an efis_nb checkpoint: expected a dict with format tag "
+                                         r"'efis_nb.checkpoint', got a dict with keys \['state_dict'\]"):
+        load_checkpoint(other)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"format": "someone.else"}, wrong)
+    with pytest.raises(ValueError, match="format tag 'someone.else'"):
+        load_checkpoint(wrong)
+
+
+def test_flow_config_mismatch_names_the_keys(tmp_path):
+    trainer = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=2))
+    trainer.fit()
+    path = save_checkpoint(tmp_path / "c.pt", trainer)
+    other = Trainer(EFISFlow(dim=2, preset="ci", n_layers=6, width=16), dirichlet_loss, cfg(steps=2))
+    with pytest.raises(ValueError, match=r"different configuration \(n_layers: checkpoint 4 vs model 6\)"):
+        other.resume(path)
+    changed = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=5, lr=1e-3))
+    with pytest.raises(ValueError, match=r"differs in lr: checkpoint 0.002 vs trainer 0.001"):
+        changed.resume(path)
+    extended = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=4)).resume(path)   # more steps is fine
+    assert extended.fit().steps == 4
+
+
+def test_bad_loss_fn_output_is_an_error():
+    with pytest.raises(TypeError, match=r"must return \(total, terms\)"):
+        Trainer(tiny_flow(), lambda m, s, g: 1.0, cfg(steps=2)).fit()
+
+
+# ------------------------------------------------------------------------------------------ morph
+def _contour_points(field, res=96):
+    from efis_nb.meshing import extract_contours
+    return np.concatenate(extract_contours(field, res=res))
+
+
+def test_morph_circle_to_disc_reduces_dirichlet_and_chamfer():
+    from efis_nb import metrics, shapes
+    source, target = shapes.get("circle"), shapes.get("disc")
+    ref = np.concatenate(target.polyline)
+    identity = metrics.chamfer_distance(np.concatenate(source.polyline), ref)
+    result = morph("circle", target, preset="ci", steps=30, batch_size=160, lr=2e-3, restart_at=None,
+                   device="cpu", flow={"n_layers": 4, "width": 16})
+    h = history_arrays(result.history)
+    assert h["dirichlet"][-5:].mean() < 0.05 * h["dirichlet"][:3].mean(), h["dirichlet"]
+    with torch.no_grad():
+        moved = _contour_points(result.field("forw").at(1.0))       # g0(phi((x, 1), -1)) = 0
+    chamfer = metrics.chamfer_distance(moved, ref)
+    assert chamfer < 0.01 * identity, (chamfer, identity)
+    assert result.config.steps == 30 and result.config.flow_preset == "ci" and result.flow.config.width == 16
+    assert result.source.name == "circle" and result.target is target
+    ckpt_meta = result.trainer.state_dict()["meta"]
+    assert ckpt_meta["source"] == {"name": "circle"} and ckpt_meta["target"] == {"object": "disc"}
+
+
+def test_morph_rejects_unknown_options():
+    with pytest.raises(TypeError, match=r"unknown TrainConfig field\(s\) \['step'\]"):
+        morph("circle", "disc", preset="ci", step=3)
+    with pytest.raises(ValueError, match="same dimension"):
+        morph("circle", "sphere", preset="ci", steps=1)
+    with pytest.raises(ValueError, match="unknown shape 'circel'"):
+        morph("circel", "disc", preset="ci", steps=1)
+
+
+def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path):
+    import trimesh
+
+    from efis_nb.implicit import SirenSDF
+    from efis_nb.train import load_shape, shape_identity
+    path = tmp_path / "box.ply"
+    trimesh.creation.box(extents=(2.0, 1.0, 1.0)).apply_translation((3.0, 0.0, 0.0)).export(path)
+    cache = tmp_path / "sdf.pt"
+    shape = load_shape(path, sdf={"steps": 5, "hidden": 16, "layers": 2, "batch": 256}, sdf_cache=cache)
+    assert shape.dim == 3 and shape.name == "box" and isinstance(shape.implicit, SirenSDF)
+    v = np.asarray(shape.mesh.vertices)
+    assert np.allclose(v.max(0), [0.9, 0.45, 0.45], atol=1e-6)
+    assert np.allclose(v.min(0), [-0.9, -0.45, -0.45], atol=1e-6)
+    assert not any(p.requires_grad for p in shape.implicit.parameters()) and cache.is_file()
+    again = load_shape(path, sdf_cache=cache)                     # reused, not refitted
+    x = torch.rand(20, 3) - 0.5
+    assert torch.equal(again.implicit(x), shape.implicit(x))
+    ident = shape_identity(path)
+    assert ident["path"] == str(path.resolve()) and len(ident["sha256"]) == 64
+    with pytest.raises(FileNotFoundError, match="mesh file not found: .*nope.ply"):
+        load_shape(tmp_path / "nope.ply")
+    with pytest.raises(TypeError, match=r"unknown SDF fitting option\(s\) \['epochs'\]"):
+        load_shape(path, sdf={"epochs": 3})
