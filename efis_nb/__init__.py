@@ -4,6 +4,8 @@ The public API is small; the modules are listed in README.md, one line each. The
 ones a notebook needs most; everything else is reached through its module (``efis_nb.shapes.get``,
 ``efis_nb.meshing.extract_mesh``, ...).
 """
+__version__ = "0.1.0"
+
 from . import (baselines, fields, figure, implicit, losses, meshing, metrics, sampling, shapes,
                train)
 from .device import default_device, env_preset
@@ -12,7 +14,6 @@ from .flow import EFISFlow, FlowConfig
 from .losses import LossWeights
 from .train import Trainer, load_checkpoint, load_flow, morph, train_config
 
-__version__ = "0.1.0"
 __all__ = [
     "EFISFlow", "FlowConfig", "LossWeights", "MorphField", "Trainer", "__version__", "advect",
     "baselines", "compose_pairwise", "default_device", "env_preset", "fields", "figure", "implicit",

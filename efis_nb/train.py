@@ -978,7 +978,10 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         # drawn on the CPU from the trainer's generator (so the same on every device), then moved
         batch = sample_morph_batch(shape0, shape1, cfg.batch_size, generator=generator, landmarks=landmarks,
                                    dtype=dtype, device=trainer_device)
-        return morph_losses(model, g0, g1, batch, w)
+        # sign term reported as a KL divergence: the same gradient as the paper's BCE (Eq. 13), but its
+        # floor is 0 instead of the batch's target entropy (~1 x weight 1e2), which would otherwise
+        # drown the other terms in the total that best-weights tracking and the guard compare
+        return morph_losses(model, g0, g1, batch, w, sign_kl=True)
 
     meta = {"task": "morph", "source": ident0, "target": ident1,
             "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),
