@@ -1,0 +1,171 @@
+"""Execute notebooks in place under a chosen preset and strip widget state, so they can be committed.
+
+Usage (from the repository root)::
+
+    python notebooks/run_notebooks.py --preset laptop notebooks/02_morphing_3d.ipynb
+    python notebooks/run_notebooks.py --preset ci notebooks/*.ipynb --check   # run, do not write
+
+What it does, per notebook:
+
+1. sets ``$EFIS_PRESET`` (read by ``efis_nb.env_preset()`` in the notebook's parameters cell) and, with
+   ``--no-progress``, ``$EFIS_PROGRESS=0``, for the kernel it starts;
+2. executes every cell with nbclient in a kernel of the current Python environment (``python3`` kernel
+   name, resolved to ``sys.executable``), the notebook's folder as working directory; a failing cell
+   (for instance an ``assert`` of a claim) stops the run with an error and leaves the file untouched;
+3. strips what makes committed notebooks heavy or noisy: ``metadata.widgets`` (saved widget state: with
+   k3d it does not bring the plot back and can weigh tens of MB), widget-view outputs (a widget's view
+   needs a live kernel; its short text repr, or a note, stays so a reader knows something was there;
+   a progress bar's stale "0%" text becomes a note), and per-cell
+   execution timestamps;
+4. writes the notebook back in place (or into ``--output-dir``) and prints the wall time and file size.
+
+The executor knows nothing about any particular notebook; every notebook of the project uses it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import nbformat
+from nbclient import NotebookClient
+
+PRESETS = ("ci", "laptop", "paper")
+WIDGET_VIEW_MIME = "application/vnd.jupyter.widget-view+json"
+WIDGET_STATE_MIME = "application/vnd.jupyter.widget-state+json"
+WIDGET_NOTE = "[interactive widget: run the notebook in Jupyter to use it]"
+PROGRESS_NOTE = "[progress bar: shown live while the notebook runs]"
+_MAX_WIDGET_TEXT = 300  # widget text reprs longer than this are replaced by WIDGET_NOTE
+_TQDM_TEXT = re.compile(r"^[^\n|]*?\d+%\|")  # tqdm's text repr at display time: "desc:   0%|..."
+
+
+def strip_widget_state(nb: nbformat.NotebookNode) -> dict:
+    """Remove saved widget state and widget-view outputs from ``nb`` in place.
+
+    Parameters
+    ----------
+    nb : nbformat.NotebookNode
+        An executed notebook.
+
+    Returns
+    -------
+    dict
+        Counts of what was removed: ``{"widget_outputs": int, "timings": int, "state": bool}``.
+    """
+    removed = {"widget_outputs": 0, "timings": 0, "state": False}
+    if "widgets" in nb.metadata:
+        del nb.metadata["widgets"]
+        removed["state"] = True
+    for cell in nb.cells:
+        if "execution" in cell.get("metadata", {}):
+            del cell.metadata["execution"]
+            removed["timings"] += 1
+        if cell.cell_type != "code":
+            continue
+        kept = []
+        for out in cell.get("outputs", []):
+            data = out.get("data")
+            if data is None or not (WIDGET_VIEW_MIME in data or WIDGET_STATE_MIME in data):
+                kept.append(out)
+                continue
+            removed["widget_outputs"] += 1
+            data.pop(WIDGET_VIEW_MIME, None)
+            data.pop(WIDGET_STATE_MIME, None)
+            text = data.get("text/plain", "")
+            text = "".join(text) if isinstance(text, list) else text
+            if _TQDM_TEXT.match(text):
+                data["text/plain"] = PROGRESS_NOTE
+            elif not text or len(text) > _MAX_WIDGET_TEXT:
+                data["text/plain"] = WIDGET_NOTE
+            # keep other rich representations (images, html) that some widgets also provide
+            kept.append(out)
+        cell.outputs = kept
+    return removed
+
+
+def run_notebook(path: Path, *, preset: str, timeout: int = 1200, output_dir: Path | None = None,
+                 write: bool = True, progress: bool = True) -> dict:
+    """Execute one notebook under ``preset`` and write it back stripped of widget state.
+
+    Parameters
+    ----------
+    path : Path
+        The ``.ipynb`` file.
+    preset : str
+        One of ``ci``, ``laptop``, ``paper``; exported as ``$EFIS_PRESET`` to the kernel.
+    timeout : int
+        Seconds allowed per cell.
+    output_dir : Path or None
+        Where to write the executed notebook; ``None`` writes it in place.
+    write : bool
+        ``False`` executes only (a check that every cell and every ``assert`` passes).
+    progress : bool
+        ``False`` sets ``$EFIS_PROGRESS=0`` so the package's progress bars stay hidden.
+
+    Returns
+    -------
+    dict
+        ``{"path", "seconds", "bytes", "removed"}``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"expected an existing .ipynb file, got {str(path)!r}")
+    if path.suffix != ".ipynb":
+        raise ValueError(f"expected a .ipynb file, got {str(path)!r}")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    nb = nbformat.read(path, as_version=4)
+    saved_env = {k: os.environ.get(k) for k in ("EFIS_PRESET", "EFIS_PROGRESS")}
+    os.environ["EFIS_PRESET"] = preset
+    if not progress:
+        os.environ["EFIS_PROGRESS"] = "0"
+    start = time.perf_counter()
+    try:
+        client = NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
+                                resources={"metadata": {"path": str(path.parent.resolve())}})
+        client.execute()
+    finally:
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    seconds = time.perf_counter() - start
+    removed = strip_widget_state(nb)
+    # the kernelspec of the machine that ran it says nothing useful to a reader
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3 (ipykernel)",
+                                 "language": "python"}
+    target = path if output_dir is None else Path(output_dir) / path.name
+    n_bytes = len(nbformat.writes(nb))
+    if write:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        nbformat.write(nb, target)
+    return {"path": str(target), "seconds": seconds, "bytes": n_bytes, "removed": removed}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("notebooks", nargs="+", type=Path, help=".ipynb files to execute")
+    parser.add_argument("--preset", default="laptop", choices=PRESETS,
+                        help="EFIS_PRESET for the kernel (default: laptop, what is committed)")
+    parser.add_argument("--timeout", type=int, default=1200, help="seconds allowed per cell")
+    parser.add_argument("--output-dir", type=Path, default=None, help="write here instead of in place")
+    parser.add_argument("--check", action="store_true", help="execute only, write nothing")
+    parser.add_argument("--no-progress", action="store_true", help="hide the package's progress bars")
+    args = parser.parse_args(argv)
+    for nb_path in args.notebooks:
+        print(f"[run_notebooks] {nb_path} (preset={args.preset}) ...", flush=True)
+        info = run_notebook(nb_path, preset=args.preset, timeout=args.timeout, output_dir=args.output_dir,
+                            write=not args.check, progress=not args.no_progress)
+        r = info["removed"]
+        action = "checked" if args.check else f"wrote {info['path']}"
+        print(f"[run_notebooks] {action}: {info['seconds']:.1f} s, {info['bytes'] / 1e6:.2f} MB; "
+              f"stripped {r['widget_outputs']} widget outputs, widget state: {r['state']}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
