@@ -14,13 +14,14 @@ TORCH_SPEC ?= torch==2.13.0
 TEST_PRESET ?= ci
 PYTEST_ARGS ?=
 
-.PHONY: lab test test-fast demo bench clean-venv help
+.PHONY: lab test test-fast demo bench notebooks clean-venv help
 
 help:
 	@echo "make lab    - set up .venv and open JupyterLab on notebooks/"
 	@echo "make test   - set up .venv and run every test, notebooks included"
 	@echo "make demo   - train the built-in sphere -> rounded box morph (laptop preset) into out/"
 	@echo "make bench  - run the side-by-side benchmarks (writes benchmarks/results/)"
+	@echo "make notebooks - re-run every notebook in place with the laptop preset (the committed outputs)"
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -46,6 +47,10 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_flow.py
 	$(BIN)/python benchmarks/bench_train_step.py
 	$(BIN)/python benchmarks/bench_morph_quality.py
+
+# Re-execute the notebooks in place with the laptop preset and strip widget state (what is committed).
+notebooks: $(STAMP)
+	$(BIN)/python notebooks/run_notebooks.py --preset laptop notebooks/[0-9]*.ipynb
 
 clean-venv:
 	rm -rf $(VENV)

@@ -130,8 +130,10 @@ class TimeCoupling(nn.Module):
         """
         w0 = self.w0
         w_in = self.w_in * w0
+        # Without autograd and tangents, sines are taken in place (no extra (2, N, W) buffers).
+        sin = torch.sin if (du is not None or torch.is_grad_enabled()) else torch.sin_
         z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), w_in)                  # (2, N, W)
-        h = torch.sin(z)
+        h = sin(z)
         if du is not None:
             # d h / d u_k = cos(z) * w0 W_in[k]: (2, K, N, W) with K = |I|+1 input directions.
             dh = torch.cos(z).unsqueeze(1) * w_in.unsqueeze(2)
@@ -139,7 +141,7 @@ class TimeCoupling(nn.Module):
         for w, b in zip(self.w_hid, self.b_hid):
             w = w * w0
             z = torch.baddbmm(b * w0, h, w)
-            h = torch.sin(z)
+            h = sin(z)
             if du is not None:
                 dh = torch.bmm(dh.reshape(2, K * N, -1), w).view(2, K, N, -1) * torch.cos(z).unsqueeze(1)
         out = torch.baddbmm(self.b_out, h, self.w_out)                                  # (2, N, |J|)
