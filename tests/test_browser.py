@@ -1,0 +1,392 @@
+"""Notebook 02 in a real browser: JupyterLab + headless Chromium (software WebGL), driven by Playwright.
+
+What only a browser can show: that the k3d views draw a shape, that the time slider (jslinked to
+``plot.time``, no kernel round trip) changes the picture, how long that takes, and that the live view's
+in-place updates (padded arrays, vertices sent before indices) draw the right mesh rather than new
+indices on old vertices. The test starts its own JupyterLab (loopback only, random port and token,
+config/data/runtime/settings in tmp_path) and its own Chromium, runs every cell of a copy of the notebook
+under ``EFIS_PRESET=ci``, checks screenshots with numpy, and stops both by their process ids.
+
+Skipped, with the reason, where /usr/bin/chromium, Playwright or JupyterLab is missing. Never run
+``playwright install``: Playwright drives Debian's chromium (``apt-get install chromium``).
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import secrets
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOK = REPO / "notebooks" / "02_morphing_3d.ipynb"
+# software WebGL2 (SwiftShader) and a quiet start, as measured in this kind of container
+CHROMIUM_FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run", "--use-angle=swiftshader",
+                  "--enable-unsafe-swiftshader", "--window-size=1280,1000", "--hide-scrollbars"]
+RUN_ALL_TIMEOUT_S = 420
+
+
+def _requirements():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"browser test skipped: {CHROMIUM} not found (Debian: apt-get install chromium)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        pytest.skip("browser test skipped: the Python package playwright is missing (pip install playwright; "
+                    "do not run `playwright install`, the test uses Debian's chromium)")
+    try:
+        import jupyterlab  # noqa: F401
+    except ImportError:
+        pytest.skip("browser test skipped: jupyterlab is not installed (pip install jupyterlab)")
+    if not NOTEBOOK.is_file():
+        pytest.fail(f"notebook missing: {NOTEBOOK}")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(proc: subprocess.Popen | None, name: str) -> None:
+    """Stop a process this test started (and the children in its own session) by its id."""
+    if proc is None or proc.poll() is not None:
+        return
+    for sig, wait in ((signal.SIGTERM, 10), (signal.SIGKILL, 5)):
+        try:
+            os.killpg(proc.pid, sig)          # the session leader's group: only what this test started
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+    raise RuntimeError(f"could not stop {name} (pid {proc.pid})")
+
+
+def _tail(path: Path, n: int = 3000) -> str:
+    return path.read_text(errors="replace")[-n:] if path.exists() else "(no log)"
+
+
+def _start_lab(tmp: Path, root: Path, port: int, token: str) -> subprocess.Popen:
+    settings = tmp / "lab-settings"
+    for rel, value in (("@jupyterlab/apputils-extension/notification.jupyterlab-settings",
+                        {"fetchNews": "false", "checkForUpdates": False}),
+                       # every cell stays in the DOM, so off-screen widgets render too
+                       ("@jupyterlab/notebook-extension/tracker.jupyterlab-settings", {"windowingMode": "none"})):
+        f = settings / rel
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps(value))
+    env = dict(os.environ, EFIS_PRESET="ci", JUPYTER_CONFIG_DIR=str(tmp / "jconfig"),
+               JUPYTER_DATA_DIR=str(tmp / "jdata"), JUPYTER_RUNTIME_DIR=str(tmp / "jruntime"),
+               JUPYTERLAB_SETTINGS_DIR=str(settings), JUPYTERLAB_WORKSPACES_DIR=str(tmp / "lab-workspaces"),
+               IPYTHONDIR=str(tmp / "ipython"))
+    cmd = [sys.executable, "-m", "jupyterlab", "--no-browser", "--ip=127.0.0.1", f"--port={port}",
+           "--port-retries=0", "--allow-root", f"--ServerApp.token={token}", "--ServerApp.password=",
+           f"--ServerApp.root_dir={root}", "--LabApp.expose_app_in_browser=True"]
+    with open(tmp / "lab.log", "w") as log:          # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=root,
+                                start_new_session=True)
+
+
+def _wait_lab(proc: subprocess.Popen, port: int, token: str, log: Path, timeout: float = 90.0) -> None:
+    deadline = time.monotonic() + timeout
+    url = f"http://127.0.0.1:{port}/api/status"
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"JupyterLab exited with code {proc.returncode}:\n{_tail(log)}")
+        try:
+            req = urllib.request.Request(url, headers={"Authorization": f"token {token}"})
+            with urllib.request.urlopen(req, timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.5)
+    pytest.fail(f"JupyterLab did not answer on port {port} within {timeout:.0f} s:\n{_tail(log)}")
+
+
+def _start_chromium(tmp: Path) -> tuple[subprocess.Popen, int]:
+    profile = tmp / "chromium-profile"
+    with open(tmp / "chromium.log", "w") as log:
+        proc = subprocess.Popen([CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                                 "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1", "about:blank"],
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    port_file = profile / "DevToolsActivePort"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"chromium exited with code {proc.returncode}:\n{_tail(tmp / 'chromium.log')}")
+        if port_file.is_file() and port_file.read_text().strip():
+            return proc, int(port_file.read_text().split()[0])
+        time.sleep(0.1)
+    _stop(proc, "chromium")
+    pytest.fail(f"chromium did not open its DevTools port:\n{_tail(tmp / 'chromium.log')}")
+
+
+def _png(data: bytes) -> np.ndarray:
+    from PIL import Image
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")).astype(np.int16)   # (H, W, 3)
+
+
+def _save(tmp: Path, images: dict) -> None:
+    """Keep the screenshots beside the logs (tmp_path/shots/*.png), for a look when a check fails."""
+    from PIL import Image
+    (tmp / "shots").mkdir(exist_ok=True)
+    for name, img in images.items():
+        Image.fromarray(img.astype(np.uint8)).save(tmp / "shots" / f"{name}.png")
+
+
+def _morph_pixels(img: np.ndarray) -> np.ndarray:
+    """Mask of the morph's blue (0x3b7dd8, shaded) pixels."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (b > r + 40) & (b > g + 10) & (b > 60)
+
+
+def _diff(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean absolute RGB difference of two screenshots, in 0..255."""
+    assert a.shape == b.shape, f"screenshots of different sizes: {a.shape} vs {b.shape}"
+    return float(np.abs(a - b).mean())
+
+
+def _foreground(img: np.ndarray) -> np.ndarray:
+    """Pixels of the drawn shapes: not the white background, not k3d's dark grey menu panel."""
+    total, spread = img.sum(-1), img.max(-1) - img.min(-1)
+    return (total < 735) & ~((spread < 16) & (total < 300))
+
+
+def _changed_share(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of the shapes' pixels (in either picture) whose colour changed visibly between a and b."""
+    assert a.shape == b.shape, f"screenshots of different sizes: {a.shape} vs {b.shape}"
+    fg = _foreground(a) | _foreground(b)
+    if not fg.any():
+        return 0.0
+    return float((np.abs(a - b).sum(-1) > 30)[fg].mean())
+
+
+# Notebook state, read from the JupyterLab application object.
+JS_STATE = """() => {
+  const app = window.jupyterapp;
+  const panel = app && app.shell.currentWidget;
+  if (!panel || !panel.content || !panel.content.model || !panel.sessionContext) return {ready: false};
+  const kernel = panel.sessionContext.session && panel.sessionContext.session.kernel;
+  const cells = panel.content.model.cells;
+  let n = 0, done = 0; const errors = [];
+  for (let i = 0; i < cells.length; i++) {
+    const c = cells.get(i);
+    if (c.type !== 'code') continue;
+    n++;
+    if (c.executionCount !== null) done++;
+    for (let j = 0; j < c.outputs.length; j++) {
+      const o = c.outputs.get(j).toJSON();
+      if (o.output_type === 'error') errors.push(`cell ${i}: ${o.ename}: ${o.evalue}`);
+    }
+  }
+  return {ready: !!kernel, status: kernel ? kernel.status : 'none', n, done, errors};
+}"""
+
+# Mark the biggest canvas inside a widget (the k3d WebGL canvas) so that Playwright can screenshot it.
+JS_MARK_CANVAS = """([sel, mark]) => {
+  const box = document.querySelector(sel);
+  if (!box) return 0;
+  let best = null, area = 0;
+  for (const c of box.querySelectorAll('canvas')) {
+    const r = c.getBoundingClientRect();
+    if (r.width * r.height > area) { area = r.width * r.height; best = c; }
+  }
+  if (best) best.setAttribute('data-efis-canvas', mark);
+  return area;
+}"""
+
+# Watch a canvas frame by frame from the next Enter key press until its pixels change. Times are
+# performance.now(): t0 of the keydown, tdraw of k3d's first WebGL draw call after it (the widget pipeline:
+# readout -> slider model -> jslink -> plot.time -> k3d), t1 of the first animation frame whose pixels differ
+# (tdraw plus the browser's compositing, which is slow with software WebGL).
+JS_WATCH = """(mark) => {
+  const canvas = document.querySelector(`[data-efis-canvas="${mark}"]`);
+  const gl = canvas.getContext('webgl2');
+  if (gl && !gl.__efisWrapped) {
+    gl.__efisWrapped = true;
+    for (const fn of ['drawElements', 'drawArrays', 'drawElementsInstanced', 'drawArraysInstanced']) {
+      const orig = gl[fn].bind(gl);
+      gl[fn] = (...args) => { const w = window.__efisWatch;
+        if (w && w.t0 !== null && w.tdraw === null) w.tdraw = performance.now(); return orig(...args); };
+    }
+  }
+  const off = document.createElement('canvas'); off.width = 128; off.height = 128;
+  const ctx = off.getContext('2d', {willReadFrequently: true});
+  const sig = () => { ctx.clearRect(0, 0, 128, 128); ctx.drawImage(canvas, 0, 0, 128, 128);
+                      return ctx.getImageData(0, 0, 128, 128).data; };
+  const base = sig();
+  const w = window.__efisWatch = {t0: null, tdraw: null, t1: null, frames: 0, changed: 0};
+  const onKey = (e) => { if (e.key === 'Enter' && w.t0 === null) w.t0 = performance.now(); };
+  document.addEventListener('keydown', onKey, true);
+  const loop = () => {
+    if (w.t0 !== null) {
+      w.frames++;
+      const s = sig(); let n = 0;
+      for (let i = 0; i < s.length; i += 4)
+        if (Math.abs(s[i] - base[i]) + Math.abs(s[i + 1] - base[i + 1]) + Math.abs(s[i + 2] - base[i + 2]) > 30) n++;
+      if (n > 30) {
+        w.t1 = performance.now(); w.changed = n; document.removeEventListener('keydown', onKey, true); return;
+      }
+      if (performance.now() - w.t0 > 30000) { document.removeEventListener('keydown', onKey, true); return; }
+    }
+    requestAnimationFrame(loop);
+  };
+  requestAnimationFrame(loop);
+  return true;
+}"""
+
+
+def _set_slider(page, box_selector: str, value: float) -> None:
+    """Type a value into an ipywidgets slider's readout and press Enter (what a user can do too)."""
+    readout = page.locator(f"{box_selector} .widget-readout").first
+    readout.click()
+    readout.fill(f"{value:.3f}")
+    readout.press("Enter")
+
+
+def _shot(page, mark: str) -> np.ndarray:
+    return _png(page.locator(f'[data-efis-canvas="{mark}"]').screenshot())
+
+
+def _settle(page, mark: str, timeout: float = 20.0) -> np.ndarray:
+    """A screenshot once two consecutive ones agree (the picture stopped changing)."""
+    prev = _shot(page, mark)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(300)
+        cur = _shot(page, mark)
+        if _diff(prev, cur) < 0.05:
+            return cur
+        prev = cur
+    return prev
+
+
+def _run_notebook(page, lab_log: Path) -> float:
+    page.wait_for_function(f"() => {{ const s = ({JS_STATE})(); return s.ready && s.status === 'idle'; }}",
+                           timeout=120_000)
+    start = time.monotonic()
+    page.evaluate("window.jupyterapp.commands.execute('notebook:run-all-cells')")
+    deadline = start + RUN_ALL_TIMEOUT_S
+    idle_done = 0
+    while time.monotonic() < deadline:
+        state = page.evaluate(JS_STATE)
+        if state["errors"]:
+            pytest.fail("the notebook raised in the browser:\n" + "\n".join(state["errors"]))
+        idle_done = idle_done + 1 if (state["done"] == state["n"] and state["status"] == "idle") else 0
+        if idle_done >= 2:
+            return time.monotonic() - start
+        page.wait_for_timeout(1000)
+    pytest.fail(f"Run All did not finish within {RUN_ALL_TIMEOUT_S} s: {page.evaluate(JS_STATE)}\n{_tail(lab_log)}")
+
+
+def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
+    _requirements()
+    import nbformat
+    from playwright.sync_api import sync_playwright
+
+    root = tmp_path / "root"
+    root.mkdir()
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    for cell in nb.cells:                          # a clean copy: the repository's file is never touched
+        if cell.cell_type == "code":
+            cell.outputs, cell.execution_count = [], None
+    nbformat.write(nb, root / NOTEBOOK.name)
+
+    port, token = _free_port(), secrets.token_hex(16)
+    lab = chromium = None
+    page_errors: list[str] = []
+    console_errors: list[str] = []
+    try:
+        lab = _start_lab(tmp_path, root, port, token)
+        _wait_lab(lab, port, token, tmp_path / "lab.log")
+        chromium, cdp_port = _start_chromium(tmp_path)
+        with sync_playwright() as pw:
+            browser = pw.chromium.connect_over_cdp(f"http://127.0.0.1:{cdp_port}")
+            try:
+                page = browser.contexts[0].new_page()
+                page.set_default_timeout(60_000)
+                page.on("pageerror", lambda e: page_errors.append(str(e)))
+                page.on("console", lambda m: console_errors.append(m.text) if m.type == "error" else None)
+                page.goto(f"http://127.0.0.1:{port}/lab/tree/{NOTEBOOK.name}?token={token}")
+                run_s = _run_notebook(page, tmp_path / "lab.log")
+
+                # --- the scrubber: a shape is drawn, and the slider changes it without the kernel
+                page.wait_for_selector(".efis-scrubber canvas", state="attached")
+                page.locator(".efis-scrubber").first.scroll_into_view_if_needed()
+                assert page.evaluate(JS_MARK_CANVAS, [".efis-scrubber", "scrub"]) > 10_000
+                s0 = _settle(page, "scrub")
+                blue0 = _morph_pixels(s0).mean()
+                assert s0.std() > 5 and blue0 > 0.01, \
+                    f"the k3d canvas looks blank at t = 0 (pixel std {s0.std():.1f}, morph pixels {blue0:.3%})"
+                latencies, draws = [], []
+                shots = {0.0: s0}
+                for t in (1.0, 0.0, 1.0, 0.5):
+                    page.evaluate(JS_WATCH, "scrub")
+                    _set_slider(page, ".efis-scrubber", t)
+                    page.wait_for_function("() => window.__efisWatch.t1 !== null", timeout=30_000)
+                    w = page.evaluate("window.__efisWatch")
+                    latencies.append(w["t1"] - w["t0"])
+                    if w["tdraw"] is not None:
+                        draws.append(w["tdraw"] - w["t0"])
+                    shots[t] = _settle(page, "scrub")
+                s1 = shots[1.0]
+                _save(tmp_path, {"scrub_t0": s0, "scrub_t1": s1, "scrub_t05": shots[0.5]})
+                assert _morph_pixels(s1).mean() > 0.01, "the k3d canvas looks blank at t = 1"
+                change = _changed_share(s0, s1)
+                assert change > 0.2, (f"moving the slider from 0 to 1 did not change the picture ({change:.1%} of "
+                                      "the shape's pixels changed)")
+
+                # --- the live view: kernel re-meshing with padded, in-place buffers draws the right mesh
+                page.locator(".efis-live").first.scroll_into_view_if_needed()
+                assert page.evaluate(JS_MARK_CANVAS, [".efis-live", "live"]) > 10_000
+                live = {}
+                for t in (1.0, 0.0, 1.0):
+                    before = _shot(page, "live")
+                    _set_slider(page, ".efis-live", t)
+                    deadline = time.monotonic() + 30
+                    while _diff(before, _shot(page, "live")) < 0.5 and time.monotonic() < deadline:
+                        page.wait_for_timeout(200)
+                    page.wait_for_function(f"() => ({JS_STATE})().status === 'idle'", timeout=60_000)
+                    live[t] = _settle(page, "live")
+                # same camera and size as the scrubber: the live picture at t must match the scrubber's at
+                # t far better than the scrubber's pictures at 0 and 1 match each other (a stale or
+                # streaky mesh, old vertices with new indices, would not)
+                _save(tmp_path, {"live_t0": live[0.0], "live_t1": live[1.0]})
+                err1, err0 = _changed_share(live[1.0], s1), _changed_share(live[0.0], s0)
+                assert max(err0, err1) < 0.5 * change, \
+                    (f"the live view does not show the mesh of its t: {err1:.1%} (t = 1) and {err0:.1%} (t = 0) of "
+                     f"the pixels differ from the scrubber's picture, against {change:.1%} between t = 0 and 1")
+            finally:
+                browser.close()
+        assert not page_errors, f"page errors: {page_errors}"
+        record_property("scrub_latency_ms", latencies)
+        record_property("scrub_draw_call_ms", draws)
+        with capsys.disabled():
+            print(f"\n[browser] Run All {run_s:.0f} s (EFIS_PRESET=ci); scrub latency, slider Enter -> new "
+                  f"picture: {', '.join(f'{x:.0f}' for x in latencies)} ms (median "
+                  f"{statistics.median(latencies):.0f} ms, target < 100 ms), of which Enter -> k3d's draw call: "
+                  f"{', '.join(f'{x:.0f}' for x in draws)} ms (the rest is software-WebGL compositing); "
+                  f"pixels changed 0 -> 1: "
+                  f"{change:.0%}; live vs scrubber: {err0:.0%} (t = 0), {err1:.0%} (t = 1); console errors: "
+                  f"{len(console_errors)}")
+    finally:
+        _stop(chromium, "chromium")
+        _stop(lab, "JupyterLab")

@@ -1,0 +1,262 @@
+"""The data behind the 3D views: keyframes, padding of the live mode, payload, figures, snapshots.
+
+What the browser shows is tested in tests/test_browser.py; here, that the arrays handed to k3d are the
+meshes of efis_nb.meshing / efis_nb.fields, keyed by the right times, and that the live mode sends
+arrays of constant size, vertices before indices, in one message.
+"""
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from efis_nb import EFISFlow, fields, meshing, viz3d
+from efis_nb.implicit import RoundedBox, Sphere
+
+RES = 20
+
+
+@pytest.fixture(scope="module")
+def flow():
+    torch.manual_seed(0)
+    f = EFISFlow(dim=3, preset="ci").double()
+    f.perturb_(0.1, torch.Generator().manual_seed(1))
+    return f.requires_grad_(False)
+
+
+@pytest.fixture(scope="module")
+def field(flow):
+    return fields.MorphField(flow, Sphere(0.5), RoundedBox((0.45, 0.35, 0.3), 0.1), mode="meanw")
+
+
+def _k3d_array(a):
+    return np.asarray(a)
+
+
+def test_time_key_parses_back_and_rejects_nan():
+    assert viz3d.time_key(0.05) == "0.0500"
+    assert float(viz3d.time_key(1 / 3)) == pytest.approx(1 / 3, abs=5e-5)
+    with pytest.raises(ValueError, match="finite"):
+        viz3d.time_key(float("nan"))
+
+
+def test_times_are_validated():
+    with pytest.raises(ValueError, match="increasing"):
+        viz3d.mesh_keyframes([], [0.5, 0.2])
+    with pytest.raises(ValueError, match="equal keyframe keys"):
+        viz3d.mesh_keyframes([], [0.0, 1e-6])
+    with pytest.raises(ValueError, match="one mesh per time"):
+        viz3d.mesh_keyframes([trimesh.creation.icosphere()], [0.0, 1.0])
+
+
+def test_scrubber_keyframes_are_the_meshing_output(field):
+    times = [0.0, 0.5, 1.0]
+    expected = fields.mesh_sequence(field, times, res=RES, progress=False)
+    sc = viz3d.scrub(field, times, res=RES, show_shapes=False, progress=False)
+    assert sc.plot.time_interpolation is False
+    assert list(sc.keyframes["morph"].vertices) == ["0.0000", "0.5000", "1.0000"]
+    mesh = sc.plot.objects[0]
+    assert sorted(mesh.vertices) == sorted(mesh.indices) == ["0.0000", "0.5000", "1.0000"]
+    for t, m in zip(times, expected):
+        key = viz3d.time_key(t)
+        V, I = _k3d_array(mesh.vertices[key]), _k3d_array(mesh.indices[key])
+        assert V.dtype == np.float32 and I.dtype == np.uint32
+        np.testing.assert_allclose(V, m.vertices, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(I, m.faces)
+    # the frames differ: a real morph, not one mesh repeated
+    assert len(expected[0].vertices) != len(expected[2].vertices)
+    # the blend is exactly g0 at t = 0 and g1 at t = 1 (Sec. 5.2)
+    m0 = meshing.extract_mesh(field.g0, res=RES, dtype=torch.float64)
+    m1 = meshing.extract_mesh(field.g1, res=RES, dtype=torch.float64)
+    np.testing.assert_array_equal(sc.meshes[0].faces, m0.faces)
+    np.testing.assert_allclose(sc.meshes[0].vertices, m0.vertices, atol=1e-12)
+    np.testing.assert_allclose(sc.meshes[2].vertices, m1.vertices, atol=1e-12)
+    # the slider is linked to plot.time in the browser, over the frames' time range
+    assert sc.link.source == (sc.slider, "value") and sc.link.target == (sc.plot, "time")
+    assert (sc.slider.min, sc.slider.max, sc.slider.step) == (0.0, 1.0, 0.5)
+
+
+def test_scrub_modes_follow_f0_and_f1(field):
+    times = [0.0, 1.0]
+    forw = viz3d.scrub(field, times, res=RES, mode="forw", show_shapes=False, progress=False)
+    backw = viz3d.scrub(field, times, res=RES, mode="backw", show_shapes=False, progress=False)
+    # f0(., 0) = g0 exactly, f1(., 1) = g1 exactly; f0(., 1) = g0 o phi((x, 1), -1) is not g1 for this flow
+    m0 = meshing.extract_mesh(field.g0, res=RES, dtype=torch.float64)
+    np.testing.assert_allclose(forw.meshes[0].vertices, m0.vertices, atol=1e-12)
+    m1 = meshing.extract_mesh(field.g1, res=RES, dtype=torch.float64)
+    np.testing.assert_allclose(backw.meshes[1].vertices, m1.vertices, atol=1e-12)
+    assert len(forw.meshes[1].vertices) != len(m1.vertices)
+
+
+def test_payload_is_the_sum_of_the_arrays_sent(field, flow):
+    times = np.linspace(0, 1, 3)
+    pts = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    sc = viz3d.scrub(field, times, res=RES, show_shapes=True, trajectories=pts, progress=False)
+    arrays = sum(v.nbytes + i.nbytes for v, i in zip(sc.keyframes["morph"].vertices.values(),
+                                                     sc.keyframes["morph"].indices.values()))
+    assert arrays == sum(len(m.vertices) * 12 + len(m.faces) * 12 for m in sc.meshes)
+    # faint source and target, the lines (N*T vertices, N*(T-1) segments) and moving points come on top
+    m0, m1 = (meshing.extract_mesh(g, res=RES) for g in (field.g0, field.g1))
+    ends = sum(len(m.vertices) * 12 + len(m.faces) * 12 for m in (m0, m1))
+    lines = 2 * 3 * 12 + 2 * 2 * 8
+    points = 3 * 2 * 12
+    assert sc.payload_bytes == arrays + ends + lines + points
+    assert f"{sc.payload_bytes / 1e6:.2f} MB" in sc.info.value
+
+
+@pytest.mark.parametrize("res", [32, 48])
+def test_payload_estimate_matches_a_sphere(res):
+    r = 0.6
+    m = meshing.extract_mesh(Sphere(r), res=res)
+    actual = viz3d.mesh_keyframes([m], [0.0]).nbytes
+    est = viz3d.estimate_payload(1, res, area=4 * math.pi * r ** 2)
+    assert 0.8 < est / actual < 1.25, (est, actual)
+    assert viz3d.estimate_payload(21, res, area=4 * math.pi * r ** 2) == pytest.approx(21 * est, abs=21)
+
+
+def test_trajectories_and_landmarks_follow_the_flow(field, flow):
+    times = np.linspace(0, 1, 4)
+    pts = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.5], [0.1, 0.2, -0.4]])
+    targets = pts + 0.1
+    sc = viz3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, trajectories=pts,
+                     landmarks=(pts, targets), progress=False)
+    moving = sc.keyframes["trajectory points"].vertices
+    np.testing.assert_array_equal(moving["0.0000"], pts.astype(np.float32))
+    with torch.no_grad():
+        end = flow(torch.as_tensor(pts), 0.0, 1.0).numpy()
+    np.testing.assert_allclose(moving["1.0000"], end, atol=1e-6)
+    np.testing.assert_allclose(sc.keyframes["landmarks"].vertices["1.0000"], end, atol=1e-6)
+    lines = next(o for o in sc.plot.objects if o.name == "trajectories")
+    assert _k3d_array(lines.vertices).shape == (3 * 4, 3)
+    seg = _k3d_array(lines.indices).reshape(-1, 2)
+    assert seg.shape == (3 * 3, 2) and (seg[:, 1] - seg[:, 0] == 1).all()
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        viz3d.scrub(field, times, res=RES, show_field=False, landmarks=np.zeros((3, 2)), progress=False)
+
+
+def test_advected_mesh_keeps_connectivity(field, flow):
+    src = meshing.extract_mesh(field.g0, res=RES)
+    times = [0.0, 0.5, 1.0]
+    kf = viz3d.advected_keyframes(src, flow, times)
+    assert isinstance(kf.indices, np.ndarray)
+    np.testing.assert_array_equal(kf.indices, src.faces)
+    np.testing.assert_array_equal(kf.vertices["0.0000"], src.vertices.astype(np.float32))
+    moved = fields.advect(src, flow, 1.0)
+    np.testing.assert_allclose(kf.vertices["1.0000"], moved.vertices, atol=1e-6)
+    assert np.abs(moved.vertices - src.vertices).max() > 1e-2      # the flow really moves it
+    sc = viz3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, advected_mesh=src, progress=False)
+    obj = next(o for o in sc.plot.objects if o.name == "advected mesh")
+    assert sorted(obj.vertices) == ["0.0000", "0.5000", "1.0000"]
+    np.testing.assert_array_equal(_k3d_array(obj.indices), src.faces)
+    assert sc.meshes is None
+
+
+def test_pad_mesh_keeps_capacity_and_valid_part():
+    m = trimesh.creation.icosphere(subdivisions=1)
+    V, I = viz3d.pad_mesh(m.vertices, m.faces, 100, 120)
+    assert V.shape == (100, 3) and I.shape == (120, 3) and V.dtype == np.float32 and I.dtype == np.uint32
+    np.testing.assert_array_equal(V[:len(m.vertices)], m.vertices.astype(np.float32))
+    np.testing.assert_array_equal(I[:len(m.faces)], m.faces)
+    assert (V[len(m.vertices):] == V[0]).all()            # bounding box unchanged
+    assert (I[len(m.faces):] == 0).all()                  # degenerate triangles
+    with pytest.raises(ValueError, match="exceeds the capacity"):
+        viz3d.pad_mesh(m.vertices, m.faces, 10, 120)
+    with pytest.raises(ValueError, match="face indices"):
+        viz3d.pad_mesh(m.vertices[:5], m.faces, 100, 120)
+
+
+def test_live_view_sends_constant_sizes_vertices_first(field):
+    lv = viz3d.live(field, t=0.2, res=RES, show_shapes=False)
+    sent = []
+    lv.mesh._send = lambda msg, buffers=None: sent.append(msg)
+    caps = (lv.vertex_capacity, lv.face_capacity)
+    for t in (0.7, 0.4):
+        rec = lv.update(t)
+        expected = meshing.extract_mesh(field.at(t), res=RES)
+        V, I = _k3d_array(lv.mesh.vertices), _k3d_array(lv.mesh.indices)
+        assert V.shape == (caps[0], 3) and I.shape == (caps[1], 3)
+        np.testing.assert_allclose(V[:len(expected.vertices)], expected.vertices, atol=1e-6)
+        np.testing.assert_array_equal(I[:len(expected.faces)], expected.faces)
+        assert (I[len(expected.faces):] == 0).all()
+        assert rec["faces"] == len(expected.faces) and rec["marching_cubes_ms"] >= 0
+    assert (lv.vertex_capacity, lv.face_capacity) == caps
+    assert len(sent) == 2 and all(list(m["state"]) == ["vertices", "indices"] for m in sent)
+    assert "marching cubes" in lv.info.value
+    # moving the slider re-meshes (the observer), switching the mode re-meshes f1 instead of the blend
+    lv.slider.value = 0.4
+    assert len(sent) == 3 and lv.timings[-1]["t"] == 0.4
+    lv.modes.value = "backw"
+    assert len(sent) == 4
+    backw = fields.MorphField(field.flow, field.g0, field.g1, "backw")
+    np.testing.assert_array_equal(lv.last_mesh.faces, meshing.extract_mesh(backw.at(0.4), res=RES).faces)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        lv.update(1.5)
+
+
+def test_filmstrip_and_show_meshes_return_figures(field):
+    from matplotlib.figure import Figure
+    fig = viz3d.filmstrip(field, [0.0, 0.5, 1.0], res=16)
+    assert isinstance(fig, Figure) and len(fig.axes) == 3
+    assert [ax.get_title() for ax in fig.axes] == ["t = 0.00", "t = 0.50", "t = 1.00"]
+    assert len(fig.axes[0].collections) == 1
+    with pytest.raises(ValueError, match="one mesh per time"):
+        viz3d.filmstrip(field, [0.0, 1.0], meshes=[trimesh.creation.icosphere()])
+    with pytest.raises(ValueError, match="one title"):
+        viz3d.show_meshes([trimesh.creation.icosphere()], ["a", "b"])
+    with pytest.raises(ValueError, match="dim 3"):
+        viz3d.filmstrip(lambda x, t: x[:, 0], [0.0, 1.0])
+    matplotlib.pyplot.close("all")
+
+
+def test_save_snapshot_writes_standalone_html(field, tmp_path):
+    sc = viz3d.scrub(field, [0.0, 1.0], res=12, show_shapes=False, progress=False)
+    path = viz3d.save_snapshot(sc, tmp_path / "morph.html")
+    text = Path(path).read_text(encoding="utf-8")
+    assert text.lstrip().lower().startswith("<!doctype html") and len(text) > 10_000
+    with pytest.raises(ValueError, match=".html"):
+        viz3d.save_snapshot(sc, tmp_path / "morph.png")
+    with pytest.raises(TypeError, match="k3d.Plot"):
+        viz3d.save_snapshot(object(), tmp_path / "x.html")
+
+
+@pytest.mark.parametrize("t", [0.0, 0.3, 0.8])
+def test_band_grid_gives_the_dense_mesh(field, t):
+    res = 33
+    at = field.at(t)
+    grid, fraction = viz3d.band_grid(at, res, step=8)
+    dense = meshing.evaluate_grid(at, res)
+    # signs agree everywhere, and every exactly-evaluated node equals the dense value
+    assert (np.sign(grid) == np.sign(dense)).all()
+    a, b = meshing.extract_mesh(grid), meshing.extract_mesh(dense)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-9)
+    assert fraction < 0.6                       # it did skip most of the grid
+    with pytest.raises(ValueError, match="power of two"):
+        viz3d.band_grid(at, res, step=3)
+
+
+def test_band_grid_is_exact_near_an_analytic_sphere():
+    r, res = 0.55, 40
+    grid, fraction = viz3d.band_grid(Sphere(r), res, bound=1.2, step=8)
+    x = meshing.grid_coordinates(res, 1.2)
+    X = np.stack(np.meshgrid(x, x, x, indexing="ij"), -1)
+    sdf = np.linalg.norm(X, axis=-1) - r
+    near = np.abs(sdf) < 2 * 2.4 / (res - 1)           # nodes within two cells of the surface
+    np.testing.assert_allclose(grid[near], sdf[near], atol=1e-6)
+    assert (np.sign(grid) == np.sign(sdf)).all()
+    assert fraction < 0.35
+
+
+def test_num_threads_is_restored(field):
+    before = torch.get_num_threads()
+    meshes = viz3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=1)
+    assert torch.get_num_threads() == before and len(meshes[0].faces) > 0
+    with pytest.raises(ValueError, match="num_threads"):
+        viz3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=0)
+    assert torch.get_num_threads() == before
