@@ -38,7 +38,7 @@ def build(kind, n, seed=0):
             total = naive_losses(model, g0, g1, batch, w)
         total.backward()
         opt.step()
-        return float(total)
+        return float(total.detach())
     return step
 
 
@@ -51,11 +51,11 @@ def main():
     rows = {}
     for n in args.batches:
         r = {}
+        for kind in ("efis", "naive"):   # peak memory first, in fresh children, before this process grows
+            r[kind] = {} if args.no_memory else dict(peak_mb=peak_memory_mb(build, kind, n))
         for kind in ("efis", "naive"):
             med, tmin = timeit(build(kind, n), repeats=args.repeats, warmup=1)
-            r[kind] = dict(median_s=med, min_s=tmin)
-            if not args.no_memory:
-                r[kind]["peak_mb"] = peak_memory_mb(build, kind, n)
+            r[kind].update(median_s=med, min_s=tmin)
         r["speedup"] = r["naive"]["median_s"] / r["efis"]["median_s"]
         if not args.no_memory:
             r["memory_ratio"] = r["efis"]["peak_mb"] / r["naive"]["peak_mb"]

@@ -123,10 +123,12 @@ class TimeCoupling(nn.Module):
 
         Returns s, v (N, |J|) and, with ``du``, their tangents ds, dv (D, N, |J|).
 
-        Tangents are not pushed through the MLPs direction by direction: the MLPs' own Jacobians
-        d(s, v)/du, (N, |J|, |I|+1), are propagated along the |I|+1 <= d input directions (one
-        ``bmm`` per hidden layer for all of them, the first layer's tangents being rows of W_in), then
-        contracted with ``du``. That costs |I|+1 instead of D tangent passes through the hidden layers.
+        Tangents are not pushed through the MLPs direction by direction. The MLPs' own Jacobians
+        m = d(s_raw, v)/du, (N, |J|, K) with K = |I|+1, are built with whichever costs fewer matrix
+        products per hidden layer: K input directions pushed forward (the first layer's tangents are rows
+        of W_in, no product needed) when K <= |J|, else |J| output rows pulled back (chain rule from the
+        output side). Then m is contracted with ``du``. In 3D this is 2 products per hidden layer for the
+        x; y; z layers and 1 for xy; yz; xz, instead of D = 4 for naive forward mode.
         """
         w0 = self.w0
         w_in = self.w_in * w0
@@ -134,23 +136,38 @@ class TimeCoupling(nn.Module):
         sin = torch.sin if (du is not None or torch.is_grad_enabled()) else torch.sin_
         z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), w_in)                  # (2, N, W)
         h = sin(z)
-        if du is not None:
-            # d h / d u_k = cos(z) * w0 W_in[k]: (2, K, N, W) with K = |I|+1 input directions.
+        K, P = w_in.shape[1], self.w_out.shape[2]
+        forward_mode = du is not None and K <= P
+        if forward_mode:
+            # d h / d u_k = cos(z) * w0 W_in[k]: (2, K, N, W)
             dh = torch.cos(z).unsqueeze(1) * w_in.unsqueeze(2)
-            K, N = dh.shape[1], dh.shape[2]
-        for w, b in zip(self.w_hid, self.b_hid):
-            w = w * w0
+            N = dh.shape[2]
+        elif du is not None:
+            cosines = [torch.cos(z)]
+        hidden = [w * w0 for w in self.w_hid]
+        for w, b in zip(hidden, self.b_hid):
             z = torch.baddbmm(b * w0, h, w)
             h = sin(z)
-            if du is not None:
+            if forward_mode:
                 dh = torch.bmm(dh.reshape(2, K * N, -1), w).view(2, K, N, -1) * torch.cos(z).unsqueeze(1)
+            elif du is not None:
+                cosines.append(torch.cos(z))
         out = torch.baddbmm(self.b_out, h, self.w_out)                                  # (2, N, |J|)
         th = torch.tanh(out[0] / self.s_max)
         s, v = self.s_max * th, out[1]
         if du is None:
             return s, v, None, None
-        m = torch.bmm(dh.reshape(2, K * N, -1), self.w_out).view(2, K, N, -1)           # d(s_raw, v)/du_k
-        dsv = torch.einsum("aknj,dnk->adnj", m, du)                                     # (2, D, N, |J|)
+        if forward_mode:
+            m = torch.bmm(dh.reshape(2, K * N, -1), self.w_out).view(2, K, N, P)       # [a, k, n, j]
+            dsv = torch.einsum("aknj,dnk->adnj", m, du)                                 # (2, D, N, |J|)
+        else:
+            N = h.shape[1]
+            # cotangents of the |J| outputs w.r.t. the last pre-activation: (2, P, N, W)
+            g = self.w_out.transpose(1, 2).unsqueeze(2) * cosines[-1].unsqueeze(1)
+            for w, c in zip(reversed(hidden), reversed(cosines[:-1])):
+                g = torch.bmm(g.reshape(2, P * N, -1), w.transpose(1, 2)).view(2, P, N, -1) * c.unsqueeze(1)
+            m = torch.bmm(g.reshape(2, P * N, -1), w_in.transpose(1, 2)).view(2, P, N, K)  # [a, j, n, k]
+            dsv = torch.einsum("ajnk,dnk->adnj", m, du)
         return s, v, dsv[0] * (1.0 - th * th), dsv[1]
 
     def forward(self, x, t, tangents=None, dt=None):
