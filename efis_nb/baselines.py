@@ -48,7 +48,7 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 from . import metrics
 from .coupling import TimeCoupling
-from .flow import EFISFlow, make_config
+from .flow import EFISFlow, FlowInputs, make_config
 
 __all__ = [
     "IResNetFlow",
@@ -61,47 +61,8 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------------------------------- common
-class _Backbone(nn.Module):
-    """Input checks and bookkeeping shared by the baselines (same conventions as EFISFlow)."""
-
-    dim: int
-
-    def num_parameters(self) -> int:
-        """Number of trainable parameters."""
-        return sum(p.numel() for p in self.parameters() if p.requires_grad)
-
-    def _ref(self) -> torch.Tensor:
-        return next(self.parameters())
-
-    def _check_x(self, x, name="x") -> torch.Tensor:
-        if not isinstance(x, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor of shape (N, {self.dim}), got {type(x).__name__}")
-        if x.dim() != 2 or x.shape[1] != self.dim:
-            raise ValueError(f"{name} must have shape (N, {self.dim}) for this {self.dim}D "
-                             f"{type(self).__name__}, got {tuple(x.shape)}")
-        ref = self._ref()
-        if x.dtype != ref.dtype or x.device != ref.device:
-            raise TypeError(f"{name} has dtype {x.dtype} on {x.device}, but the model's parameters are "
-                            f"{ref.dtype} on {ref.device}: use model.to(x) or x.to(...)")
-        if not torch.isfinite(x).all():
-            raise ValueError(f"{name} contains NaN or infinite values "
-                             f"({int((~torch.isfinite(x)).any(dim=1).sum())} of {x.shape[0]} points)")
-        return x
-
-    def _time(self, t, n: int, name="t") -> torch.Tensor:
-        """Times as an (N, 1) tensor: accepts floats, 0-d tensors, (N,) or (N, 1)."""
-        ref = self._ref()
-        t = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
-        if t.dim() == 0:
-            t = t.expand(n, 1)
-        elif t.dim() == 1 and t.shape[0] == n:
-            t = t[:, None]
-        elif not (t.dim() == 2 and t.shape == (n, 1)):
-            raise ValueError(f"{name} must be a scalar or have shape ({n},) or ({n}, 1) to match {n} points, "
-                             f"got shape {tuple(t.shape)}")
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name} contains NaN or infinite values")
-        return t
+class _Backbone(FlowInputs):
+    """Input checks and bookkeeping shared by the baselines: those of EFISFlow (efis_nb.flow.FlowInputs)."""
 
 
 @functools.cache

@@ -100,7 +100,50 @@ def make_config(dim: int = 3, preset: str = "paper", **overrides) -> FlowConfig:
     return cfg
 
 
-class EFISFlow(nn.Module):
+class FlowInputs(nn.Module):
+    """Argument checks shared by EFISFlow and the baselines: points (N, d) and times, same conventions."""
+
+    dim: int
+
+    def num_parameters(self) -> int:
+        """Number of trainable parameters."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def _ref(self) -> torch.Tensor:
+        return next(self.parameters())
+
+    def _check_x(self, x, name="x") -> torch.Tensor:
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor of shape (N, {self.dim}), got {type(x).__name__}")
+        if x.dim() != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"{name} must have shape (N, {self.dim}) for this {self.dim}D {type(self).__name__}, "
+                             f"got {tuple(x.shape)}")
+        ref = self._ref()
+        if x.dtype != ref.dtype or x.device != ref.device:
+            raise TypeError(f"{name} has dtype {x.dtype} on {x.device}, but the {type(self).__name__}'s "
+                            f"parameters are {ref.dtype} on {ref.device}: use model.to(x) or x.to(...)")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or infinite values "
+                             f"({int((~torch.isfinite(x)).any(dim=1).sum())} of {x.shape[0]} points)")
+        return x
+
+    def _time(self, t, n: int, name="t") -> torch.Tensor:
+        """Times as an (N, 1) tensor: accepts floats, 0-d tensors, (N,) or (N, 1)."""
+        ref = self._ref()
+        t = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
+        if t.dim() == 0:
+            t = t.expand(n, 1)
+        elif t.dim() == 1 and t.shape[0] == n:
+            t = t[:, None]
+        elif not (t.dim() == 2 and t.shape == (n, 1)):
+            raise ValueError(f"{name} must be a scalar or have shape ({n},) or ({n}, 1) to match {n} points, "
+                             f"got shape {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name} contains NaN or infinite values")
+        return t
+
+
+class EFISFlow(FlowInputs):
     """Explicit flow phi((x, t0), t) = (psi_{t0+t}(psi_{t0}^{-1}(x)), t0 + t), Eq. (4).
 
     See the module docstring for the contract (identity, group law, inverse, log-det conventions).
@@ -140,10 +183,6 @@ class EFISFlow(nn.Module):
     def dim(self) -> int:
         return self.config.dim
 
-    def num_parameters(self) -> int:
-        """Number of trainable parameters."""
-        return sum(p.numel() for p in self.parameters() if p.requires_grad)
-
     @torch.no_grad()
     def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None) -> "EFISFlow":
         """Randomise the zero-initialised last layers (std ``scale / sqrt(width)``), in place.
@@ -154,40 +193,6 @@ class EFISFlow(nn.Module):
         for layer in self.layers:
             layer.perturb_(scale, generator)
         return self
-
-    # ------------------------------------------------------------------ input checks
-    def _ref(self) -> torch.Tensor:
-        return self.layers[0].w_in
-
-    def _check_x(self, x, name="x") -> torch.Tensor:
-        if not isinstance(x, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor of shape (N, {self.dim}), got {type(x).__name__}")
-        if x.dim() != 2 or x.shape[1] != self.dim:
-            raise ValueError(f"{name} must have shape (N, {self.dim}) for this {self.dim}D flow, "
-                             f"got {tuple(x.shape)}")
-        ref = self._ref()
-        if x.dtype != ref.dtype or x.device != ref.device:
-            raise TypeError(f"{name} has dtype {x.dtype} on {x.device}, but the flow's parameters are "
-                            f"{ref.dtype} on {ref.device}: use flow.to(x) or x.to(...)")
-        if not torch.isfinite(x).all():
-            raise ValueError(f"{name} contains NaN or infinite values "
-                             f"({int((~torch.isfinite(x)).any(dim=1).sum())} of {x.shape[0]} points)")
-        return x
-
-    def _time(self, t, n: int, name="t") -> torch.Tensor:
-        """Times as an (N, 1) tensor: accepts floats, 0-d tensors, (N,) or (N, 1)."""
-        ref = self._ref()
-        t = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
-        if t.dim() == 0:
-            t = t.expand(n, 1)
-        elif t.dim() == 1 and t.shape[0] == n:
-            t = t[:, None]
-        elif not (t.dim() == 2 and t.shape == (n, 1)):
-            raise ValueError(f"{name} must be a scalar or have shape ({n},) or ({n}, 1) to match {n} points, "
-                             f"got shape {tuple(t.shape)}")
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name} contains NaN or infinite values")
-        return t
 
     # ------------------------------------------------------------------ psi_t and its inverse
     def psi(self, x: torch.Tensor, t) -> tuple[torch.Tensor, torch.Tensor]:
