@@ -29,8 +29,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -e ".[test,lab]"
 	touch $(STAMP)
 
+# (--allow-root only when run as root, e.g. in a container, where JupyterLab refuses to start without it)
 lab: $(STAMP)
-	$(BIN)/python -m jupyter lab notebooks/
+	$(BIN)/python -m jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
 
 test: $(STAMP)
 	EFIS_PRESET=$(TEST_PRESET) $(BIN)/python -m pytest -p no:cacheprovider tests notebooks \
