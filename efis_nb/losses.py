@@ -531,11 +531,28 @@ def _one_way(flow, g_dst, parts: dict[str, torch.Tensor], t_from: float, t_to: f
     z = _batched(lambda x: flow.psi_inv(x, t_from)[0], parts)                     # psi_{t_from}^{-1}(x)
     out.update({f"z_{k}": v for k, v in z.items()})
     z.pop("adv", None)
+    if neumann and hasattr(flow, "psi_derivatives"):
+        # Neumann by forward mode (no double backward through the flow): with z = psi_from^{-1}(x),
+        # grad_x g(phi(x)) = J_phi^T grad g(y), J_phi = J_psi_to(z) J_psi_from(z)^{-1}.
+        zs = z.pop("surf")
+        y_s, _, J_to, _ = flow.psi_derivatives(zs, t_to)
+        J_from = flow.psi_derivatives(zs, t_from)[2]
+        with torch.enable_grad():
+            yg = y_s if y_s.requires_grad else y_s.detach().requires_grad_(True)
+            g_s = g_dst(yg)
+            (dg,) = torch.autograd.grad(g_s.sum(), yg, create_graph=create_graph)
+        v = (J_to.transpose(1, 2) @ dg.unsqueeze(2))                                # J_to^T grad g
+        out["grad"] = torch.linalg.solve(J_from.transpose(1, 2), v).squeeze(2)       # J_from^{-T} v
+        out["z_surf"], out["y_surf"], surf_g = zs, y_s, g_s
+    else:
+        surf_g = None
     y = _batched(lambda x: flow.psi(x, t_to)[0], z)                                # psi_{t_to}(z)
     out.update({f"y_{k}": v for k, v in y.items()})
     gy = _batched(g_dst, {k: y[k] for k in ("surf", "unif") if k in y})
     out.update({f"g_{k}": v for k, v in gy.items()})
-    if neumann:
+    if surf_g is not None:
+        out["g_surf"] = surf_g
+    elif neumann:
         (out["grad"],) = torch.autograd.grad(gy["surf"].sum(), parts["surf"], create_graph=create_graph)
     return out
 

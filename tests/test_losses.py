@@ -193,8 +193,10 @@ def test_zero_weights_switch_terms_off_and_skip_work():
         setattr(flow, name, counting(name))
     regs_off = LossWeights(iso=0, vol=0, time=0)
     morph_losses(flow, g0, g1, b, regs_off)
-    assert calls["psi_derivatives"] == 0
-    assert calls["psi_inv"] == 2 and calls["psi"] == 2     # one batched pass per direction and step
+    # per direction: one batched psi_inv, one batched psi (uniform points), and for the surface points
+    # the two forward-mode passes (J_psi at t_to and t_from) that give the Neumann gradient
+    assert calls["psi_derivatives"] == 4
+    assert calls["psi_inv"] == 2 and calls["psi"] == 2
     for name in calls:
         calls[name] = 0
     only_regs = LossWeights(dirichlet=0, neumann=0, sign=0, landmarks=0)
