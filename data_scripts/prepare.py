@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from efis_nb import shapes
+from efis_nb._atomic import atomic_write
 from efis_nb.implicit import fit_siren_sdf, save_siren
 from efis_nb.meshing import export_ply
 
@@ -56,9 +56,8 @@ def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, steps=3000, tol=
     if transform is not None:
         info["normalisation"] = dict(scale=float(transform.scale),
                                      translation=np.asarray(transform.translation).tolist())
-    tmp = folder / "report.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2, default=_plain))
-    os.replace(tmp, folder / "report.json")
+    atomic_write(folder / "report.json", lambda f: f.write(json.dumps(info, indent=2, default=_plain)),
+                 binary=False)
     return folder
 
 

@@ -34,6 +34,7 @@ from typing import Any
 
 import yaml
 
+from efis_nb._atomic import atomic_write
 from efis_nb.train import SDF_OPTIONS, TRAIN_PRESETS, TrainConfig, _plain, file_sha256, train_config
 
 __all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES"]
@@ -297,10 +298,7 @@ def save_run_config(data: dict | RunConfig, path) -> Path:
         data = data.resolved()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml.safe_dump(_plain(data), sort_keys=False))
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda f: f.write(yaml.safe_dump(_plain(data), sort_keys=False)), binary=False)
 
 
 def read_yaml(path) -> Any:

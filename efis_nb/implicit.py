@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +34,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ._atomic import atomic_write
 from .device import default_device, progress_disabled
 
 __all__ = [
@@ -810,15 +809,7 @@ def save_siren(sdf: SirenSDF, path) -> Path:
     payload = {"format": _FORMAT, "dim": sdf.dim, "hidden": sdf.hidden, "layers": sdf.layers, "w0": sdf.w0,
                "centre": sdf.norm_centre.tolist(), "scale": float(sdf.norm_scale),
                "state_dict": {k: v.detach().cpu() for k, v in sdf.state_dict().items()}}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: torch.save(payload, f))
 
 
 def load_siren(path, map_location="cpu") -> SirenSDF:

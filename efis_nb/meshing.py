@@ -24,7 +24,6 @@ around solid regions, clockwise around holes).
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections.abc import Callable
 
@@ -34,6 +33,7 @@ import trimesh
 from skimage import measure
 from tqdm.auto import tqdm
 
+from efis_nb._atomic import atomic_write
 from efis_nb.device import default_device, progress_disabled
 
 __all__ = [
@@ -284,15 +284,7 @@ def export_ply(mesh: trimesh.Trimesh, path) -> str:
     if len(mesh.faces) == 0:
         warnings.warn(f"writing an empty mesh (0 faces) to {path!r}", stacklevel=2)
     data = trimesh.exchange.ply.export_ply(mesh, encoding="binary")
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".ply", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write(path, lambda f: f.write(data))
     return path
 
 

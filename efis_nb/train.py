@@ -35,7 +35,6 @@ import hashlib
 import math
 import os
 import statistics
-import tempfile
 import time
 import types
 import typing
@@ -52,6 +51,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from efis_nb import __version__
+from efis_nb._atomic import atomic_write
 from efis_nb.device import default_device, progress_disabled
 
 __all__ = [
@@ -705,18 +705,7 @@ def save_checkpoint(path, trainer: Trainer) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = trainer.state_dict()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: torch.save(state, f))
 
 
 _REQUIRED_KEYS = ("version", "model_class", "flow_config", "train_config", "meta", "step", "model_state",

@@ -37,7 +37,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,6 +47,7 @@ from tqdm.auto import tqdm
 
 from efis_nb import fields as _fields
 from efis_nb import meshing
+from efis_nb._atomic import atomic_write
 from efis_nb.device import default_device, progress_disabled
 
 __all__ = [
@@ -821,15 +821,7 @@ def save_snapshot(plot, path) -> str:
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"folder {folder!r} for {path!r} does not exist")
     html = plot.get_snapshot()
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".html", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(html)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write(path, lambda f: f.write(html), binary=False)
     return path
 
 
