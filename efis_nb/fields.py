@@ -32,6 +32,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from efis_nb.device import progress_disabled
+from efis_nb.flow import EFISFlow
 
 __all__ = [
     "FieldAtTime",
@@ -161,6 +162,15 @@ class MorphField(SpaceTimeField):
         t = _times(t, x)
         if isinstance(t, float) and t in (0.0, 1.0):        # one side only: exactly g0 / g1
             return self.f0(x, t) if t == 0.0 else self.f1(x, t)
+        if isinstance(self.flow, EFISFlow):
+            # f0 and f1 share z = psi_t^{-1}(x): phi((x, t), -t) = psi_0(z), phi((x, t), 1 - t) = psi_1(z),
+            # so the blend costs three psi passes instead of four (meshing and scrubbing use this mode)
+            z = self.flow.psi_inv(x, t)[0]
+            y0, y1 = self.flow.psi(z, 0.0)[0], self.flow.psi(z, 1.0)[0]
+            if isinstance(t, torch.Tensor):                  # exact ends per point, as _phi does
+                y0 = torch.where((t == 0).unsqueeze(-1), x, y0)
+                y1 = torch.where((t == 1).unsqueeze(-1), x, y1)
+            return blend(self.g0(y0), self.g1(y1), t)
         return blend(self.f0(x, t), self.f1(x, t), t)
 
     def extra_repr(self) -> str:

@@ -181,3 +181,17 @@ def test_field_argument_errors():
         MorphField(flow, Circle(0.5), G1)
     with pytest.raises(ValueError, match=r"\(50,\)"):
         MorphField(flow, G0, G1)(points(), torch.zeros(7, dtype=D))
+
+
+def test_blend_with_shared_inverse_equals_the_two_fields():
+    """meanw evaluates psi_t^{-1}(x) once for f0 and f1; it must equal (1 - t) f0 + t f1 exactly."""
+    from efis_nb.fields import MorphField
+    from efis_nb.implicit import Sphere
+
+    flow = EFISFlow(dim=3, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(3))
+    field = MorphField(flow, Sphere(0.5), Sphere(0.3))
+    x = torch.rand(50, 3, dtype=torch.float64) * 2 - 1
+    for t in (0.3, torch.linspace(0, 1, 50, dtype=torch.float64)):
+        ref = blend(field.f0(x, t), field.f1(x, t), t)
+        assert torch.allclose(field(x, t), ref, rtol=0, atol=1e-12)
+    assert (field.f0(x, 0.3) - field.f1(x, 0.3)).abs().max() > 1e-3   # the two fields differ: non-trivial
