@@ -15,8 +15,8 @@ from efis_nb.flow import PRESETS
 
 # (dim, preset overrides, perturbation scale): the paper network and a smaller one, in 2D and 3D.
 CASES = [
-    (2, dict(preset="paper"), 0.1),
-    (3, dict(preset="paper"), 0.1),
+    (2, dict(preset="paper"), 0.05),   # larger scales make Jacobians of ~1e3 at w0 = 60: ill-conditioned
+    (3, dict(preset="paper"), 0.05),
     (2, dict(preset="laptop"), 0.2),
     (3, dict(preset="ci", n_layers=7, width=24, depth=3), 0.15),
 ]
