@@ -54,6 +54,70 @@ def default_masks(dim: int, n_layers: int) -> tuple[tuple[int, ...], ...]:
     return tuple(cycle[i % len(cycle)] for i in range(n_layers))
 
 
+class _SinCos(torch.autograd.Function):
+    """(sin z, cos z) with a backward that reuses both: dL/dz = g_sin cos z - g_cos sin z.
+
+    The forward-mode path needs both functions of every pre-activation z. Taken separately, autograd
+    would save z and recompute cos z (for sin) and sin z (for cos) in the backward pass; here the two
+    outputs, which later products keep alive anyway, are all that is saved, and z itself can be freed.
+    The backward is written with differentiable operations on saved outputs, so double backward works.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(z):
+        return torch.sin(z), torch.cos(z)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(*output)
+
+    @staticmethod
+    def backward(ctx, g_sin, g_cos):
+        s, c = ctx.saved_tensors
+        if g_sin is None:
+            return -g_cos * s
+        if g_cos is None:
+            return g_sin * c
+        return g_sin * c - g_cos * s
+
+
+def _sincos(z):
+    """sin z and cos z of the same tensor; through :class:`_SinCos` when autograd records."""
+    if torch.is_grad_enabled() and z.requires_grad:
+        return _SinCos.apply(z)
+    return torch.sin(z), torch.cos(z)
+
+
+def _mlp_jacobian(w_in, hidden, w_out, cosines):
+    """Jacobians m = d out / d u of the two sine MLPs at every point: (2, N, P, K), P outputs, K inputs.
+
+    With z_1 = u W_in + b, h_l = sin(z_l), z_{l+1} = h_l W_l + b_l, out = h_L W_out + b_out (weights
+    already multiplied by w0), the chain rule reads m^T = W_in diag(c_1) W_1 diag(c_2) ... diag(c_L) W_out,
+    c_l = cos(z_l). The product is evaluated from the shorter end: from W_in (K rows, pushing input
+    directions forward) when K <= P, else from W_out^T (P rows, pulling output rows back). Its first
+    factor is folded into the next weight matrix, diag(c_1) applied to the R rows of W_in times W_1
+    being c_1 (W_in[r]^T * W_1) for each row r, so the first hidden step is one (N, W) x (W, R W)
+    product with no (R, N, W) tangent tensor built and multiplied first. The x; y; z layers in 3D then
+    cost 2 and the xy; yz; xz layers 1 matrix product of the hidden size per hidden layer.
+    """
+    K, P = w_in.shape[1], w_out.shape[2]
+    if K <= P:   # forward: rows k of W_in, then W_1, ..., W_out
+        first, mats, cs, back = w_in, list(hidden) + [w_out], cosines, False
+    else:        # backward: rows j of W_out^T, then W_{L-1}^T, ..., W_in^T
+        first = w_out.transpose(1, 2)
+        mats = [w.transpose(1, 2) for w in reversed(hidden)] + [w_in.transpose(1, 2)]
+        cs, back = cosines[::-1], True
+    R, W, N = first.shape[1], first.shape[2], cs[0].shape[1]
+    folded = (first.unsqueeze(-1) * mats[0].unsqueeze(1))                     # (2, R, W, C): row r folded in
+    C = folded.shape[-1]
+    g = torch.bmm(cs[0], folded.permute(0, 2, 1, 3).reshape(2, W, R * C)).view(2, N, R, C)
+    for c, m in zip(cs[1:], mats[1:]):
+        g = torch.bmm((g * c.unsqueeze(2)).reshape(2, N * R, -1), m).view(2, N, R, -1)
+    return g if back else g.transpose(2, 3)                                    # (2, N, P, K)
+
+
 class TimeCoupling(nn.Module):
     """One coupling layer psi~_t of Eq. (8), with its inverse Eq. (9).
 
@@ -124,50 +188,36 @@ class TimeCoupling(nn.Module):
         Returns s, v (N, |J|) and, with ``du``, their tangents ds, dv (D, N, |J|).
 
         Tangents are not pushed through the MLPs direction by direction. The MLPs' own Jacobians
-        m = d(s_raw, v)/du, (N, |J|, K) with K = |I|+1, are built with whichever costs fewer matrix
-        products per hidden layer: K input directions pushed forward (the first layer's tangents are rows
-        of W_in, no product needed) when K <= |J|, else |J| output rows pulled back (chain rule from the
-        output side). Then m is contracted with ``du``. In 3D this is 2 products per hidden layer for the
-        x; y; z layers and 1 for xy; yz; xz, instead of D = 4 for naive forward mode.
+        m = d(s_raw, v)/du, (N, |J|, K) with K = |I|+1, are built by :func:`_mlp_jacobian` from whichever
+        end of the chain rule has fewer rows (K input directions or |J| outputs), then contracted with
+        ``du``. In 3D this is 2 products of the hidden size per hidden layer for the x; y; z layers and 1
+        for xy; yz; xz, instead of D = 4 for naive forward mode. With autograd recording, (sin, cos) of
+        each pre-activation come from :class:`_SinCos`, whose backward reuses both.
         """
         w0 = self.w0
         w_in = self.w_in * w0
-        # Without autograd and tangents, sines are taken in place (no extra (2, N, W) buffers).
-        sin = torch.sin if (du is not None or torch.is_grad_enabled()) else torch.sin_
-        z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), w_in)                  # (2, N, W)
-        h = sin(z)
-        K, P = w_in.shape[1], self.w_out.shape[2]
-        forward_mode = du is not None and K <= P
-        if forward_mode:
-            # d h / d u_k = cos(z) * w0 W_in[k]: (2, K, N, W)
-            dh = torch.cos(z).unsqueeze(1) * w_in.unsqueeze(2)
-            N = dh.shape[2]
-        elif du is not None:
-            cosines = [torch.cos(z)]
         hidden = [w * w0 for w in self.w_hid]
-        for w, b in zip(hidden, self.b_hid):
-            z = torch.baddbmm(b * w0, h, w)
-            h = sin(z)
-            if forward_mode:
-                dh = torch.bmm(dh.reshape(2, K * N, -1), w).view(2, K, N, -1) * torch.cos(z).unsqueeze(1)
-            elif du is not None:
-                cosines.append(torch.cos(z))
+        # Without autograd and tangents, sines are taken in place (no extra (2, N, W) buffers).
+        sin = torch.sin if torch.is_grad_enabled() else torch.sin_
+        z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), w_in)                  # (2, N, W)
+        cosines = []
+        layers = list(zip(hidden, self.b_hid))
+        for i in range(len(layers) + 1):
+            if du is None:
+                h = sin(z)
+            else:
+                h, c = _sincos(z)
+                cosines.append(c)
+            if i < len(layers):
+                w, b = layers[i]
+                z = torch.baddbmm(b * w0, h, w)
         out = torch.baddbmm(self.b_out, h, self.w_out)                                  # (2, N, |J|)
         th = torch.tanh(out[0] / self.s_max)
         s, v = self.s_max * th, out[1]
         if du is None:
             return s, v, None, None
-        if forward_mode:
-            m = torch.bmm(dh.reshape(2, K * N, -1), self.w_out).view(2, K, N, P)       # [a, k, n, j]
-            dsv = torch.einsum("aknj,dnk->adnj", m, du)                                 # (2, D, N, |J|)
-        else:
-            N = h.shape[1]
-            # cotangents of the |J| outputs w.r.t. the last pre-activation: (2, P, N, W)
-            g = self.w_out.transpose(1, 2).unsqueeze(2) * cosines[-1].unsqueeze(1)
-            for w, c in zip(reversed(hidden), reversed(cosines[:-1])):
-                g = torch.bmm(g.reshape(2, P * N, -1), w.transpose(1, 2)).view(2, P, N, -1) * c.unsqueeze(1)
-            m = torch.bmm(g.reshape(2, P * N, -1), w_in.transpose(1, 2)).view(2, P, N, K)  # [a, j, n, k]
-            dsv = torch.einsum("ajnk,dnk->adnj", m, du)
+        m = _mlp_jacobian(w_in, hidden, self.w_out, cosines)                            # (2, N, P, K)
+        dsv = torch.einsum("anjk,dnk->adnj", m, du)                                     # (2, D, N, |J|)
         return s, v, dsv[0] * (1.0 - th * th), dsv[1]
 
     def forward(self, x, t, tangents=None, dt=None):
@@ -199,12 +249,22 @@ class TimeCoupling(nn.Module):
             dy = tangents.index_copy(2, J, es * (ds * xJ + dxJ) + dv)
         return y, s.sum(dim=1), dy
 
-    def inverse(self, y, t):
-        """Apply psi~_t^{-1}, Eq. (9). Returns x (N, d) and logdet (N,) = -sum_J s (inverse map)."""
+    def inverse(self, y, t, tangents=None, dt=None):
+        """Apply psi~_t^{-1}, Eq. (9).
+
+        Returns x (N, d), logdet (N,) = -sum_J s (of the inverse map) and, with ``tangents`` (D, N, d)
+        and ``dt`` (D, N, 1), the tangents of x: dx_J = (dy_J - dv) exp(-s) - x_J ds (else None).
+        """
         I, J = self._I, self._J
-        s, v, _, _ = self._nets(torch.cat([y[:, I], t], dim=1))
-        x = y.index_copy(1, J, (y[:, J] - v) * torch.exp(-s))
-        return x, -s.sum(dim=1)
+        du = None if tangents is None else torch.cat([tangents[:, :, I], dt], dim=2)
+        s, v, ds, dv = self._nets(torch.cat([y[:, I], t], dim=1), du)
+        es = torch.exp(-s)
+        xJ = (y[:, J] - v) * es
+        x = y.index_copy(1, J, xJ)
+        dx = None
+        if tangents is not None:
+            dx = tangents.index_copy(2, J, (tangents[:, :, J] - dv) * es - xJ * ds)
+        return x, -s.sum(dim=1), dx
 
     def extra_repr(self) -> str:
         return (f"dim={self.dim}, kept={self.kept}, width={self.width}, depth={self.depth}, "

@@ -215,7 +215,7 @@ class EFISFlow(FlowInputs):
     def _psi_inv(self, y, t):
         logdet = y.new_zeros(y.shape[0])
         for layer in reversed(self.layers):
-            y, ld = layer.inverse(y, t)
+            y, ld, _ = layer.inverse(y, t)
             logdet = logdet + ld
         return y, logdet
 
@@ -267,6 +267,31 @@ class EFISFlow(FlowInputs):
             logdet = logdet + ld
         J = tangents[:d].permute(1, 2, 0)          # (N, d_out, d_in)
         return y, logdet, J, tangents[d]
+
+    def psi_inv_derivatives(self, y: torch.Tensor, t):
+        """psi_t^{-1}(y) with its log-det and spatial Jacobian, in one forward-mode pass.
+
+        The same tangent propagation as :meth:`psi_derivatives`, through the inverse layers (Eq. 9).
+        J_inv = d psi_t^{-1}/dy at y is the inverse of J_psi_t at x = psi_t^{-1}(y), obtained without a
+        solve; the Neumann term uses it for J_phi = J_psi_{t0+t}(x) J_inv.
+
+        Returns
+        -------
+        x : (N, d)          psi_t^{-1}(y)
+        logdet : (N,)       log|det d psi_t^{-1}/dy|
+        J_inv : (N, d, d)   J_inv[n, i, j] = d psi_t^{-1}(y_n)_i / d y_j
+        """
+        y = self._check_x(y, "y")
+        n, d = y.shape
+        t = self._time(t, n)
+        tangents = torch.eye(d, dtype=y.dtype, device=y.device)[:, None, :].expand(d, n, d)
+        dt = y.new_zeros(1, 1, 1).expand(d, n, 1)
+        logdet = y.new_zeros(n)
+        x = y
+        for layer in reversed(self.layers):
+            x, ld, tangents = layer.inverse(x, t, tangents, dt)
+            logdet = logdet + ld
+        return x, logdet, tangents.permute(1, 2, 0)
 
     def jacobian(self, x: torch.Tensor, t) -> torch.Tensor:
         """Spatial Jacobian of psi_t at x, (N, d, d), J[n, i, j] = d psi_t(x_n)_i / d x_j."""

@@ -464,6 +464,27 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
     outer_grad = torch.is_grad_enabled()
     terms: dict[str, torch.Tensor] = {}
 
+    if hasattr(flow, "psi_inv_derivatives"):
+        terms.update(_fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, sharpness,
+                                  sign_kl, outer_grad))
+    else:
+        terms.update(_per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points,
+                                    sharpness, sign_kl, outer_grad))
+
+    wd = w.as_dict()
+    terms = {k: terms[k] for k in wd if k in terms}                                   # canonical order
+    total = sum(wd[k] * v for k, v in terms.items())
+    if not outer_grad:
+        total = total.detach()
+        terms = {k: v.detach() for k, v in terms.items()}
+    return total, terms
+
+
+def _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, sharpness, sign_kl,
+                   outer_grad) -> dict[str, torch.Tensor]:
+    """The terms for any flow with the psi interface (e.g. a Neural Flow): two batched passes per way
+    (:func:`_one_way`), then one forward-mode call for the regularisers."""
+    terms: dict[str, torch.Tensor] = {}
     surf = on["dirichlet"] or on["neumann"]
     regs = on["iso"] or on["vol"] or on["time"]
     # the Neumann gradients need autograd even when the caller evaluates under no_grad
@@ -508,13 +529,122 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
         if on["time"]:
             terms["time"] = _time(dy_dt)
 
-    wd = w.as_dict()
-    terms = {k: terms[k] for k in wd if k in terms}                                   # canonical order
-    total = sum(wd[k] * v for k, v in terms.items())
-    if not outer_grad:
-        total = total.detach()
-        terms = {k: v.detach() for k, v in terms.items()}
-    return total, terms
+    return terms
+
+
+def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, sharpness, sign_kl,
+                 outer_grad) -> dict[str, torch.Tensor]:
+    """The terms for an :class:`~efis_nb.flow.EFISFlow`, both ways in the same batched calls.
+
+    Every call takes per-point times, so the two ways (from S0 at t = 0 to 1 and back from S1) and the
+    regularisers share calls, at most four in all:
+
+    1. ``psi_inv_derivatives`` on [x0 @ 0; x1 @ 1] (Neumann only): z = psi_from^{-1}(x) and
+       J_inv = d psi_from^{-1}/dx at once;
+    2. ``psi_inv`` on the other points: [xs @ 0; xu @ 0; xu @ 1; landmarks] (and the surface points
+       when there is no Neumann term);
+    3. ``psi_derivatives`` on [z0 @ 1; z1 @ 0; xu @ tu; zs @ ts]: the surface images y with
+       J_psi_to, and J, log-det, d psi/dt for Eq. (15)-(17);
+    4. ``psi`` on the rest at t_to (uniform points, landmarks).
+
+    Neumann by forward mode, no double backward through the flow: grad_x g(phi(x)) = J_phi^T grad g(y)
+    with J_phi = J_psi_to(z) J_inv, so the gradient is J_inv^T (J_psi_to^T grad g(y)).
+    """
+    terms: dict[str, torch.Tensor] = {}
+    surf, neu = on["dirichlet"] or on["neumann"], on["neumann"]
+    regs = on["iso"] or on["vol"] or on["time"]
+    lm = batch.landmarks if on["landmarks"] else None
+    x0, x1, xu = batch.x0, batch.x1, batch.xu
+    z: dict[str, torch.Tensor] = {}
+    J_inv = None
+    if neu:
+        z_s, _, J_inv = flow.psi_inv_derivatives(*_stack([(x0, 0.0), (x1, 1.0)]))
+        z["s0"], z["s1"] = torch.split(z_s, [x0.shape[0], x1.shape[0]])
+    inv = {}                                                   # key: (points, t_from)
+    if surf and not neu:
+        inv.update(s0=(x0, 0.0), s1=(x1, 1.0))
+    if regs and batch.xs is not None:
+        inv["adv"] = (batch.xs, 0.0)
+    if on["sign"]:
+        inv.update(u0=(xu, 0.0), u1=(xu, 1.0))
+    if lm is not None:
+        inv.update(lm0=(lm[0], 0.0), lm1=(lm[1], 1.0))
+    z.update(_call(lambda x, t: flow.psi_inv(x, t)[0], inv))
+
+    to = {"s0": 1.0, "s1": 0.0, "u0": 1.0, "u1": 0.0, "lm0": 1.0, "lm1": 0.0}   # t_to of each part
+    der = {k: (z[k], to[k]) for k in ("s0", "s1")} if neu else {}
+    if regs:
+        der["ru"] = (xu, batch.tu)
+        if "adv" in z:
+            pts = z["adv"] if surface_points == "trajectory" else flow.psi(z["adv"], batch.ts)[0]
+            der["rs"] = (pts, batch.ts)
+    y: dict[str, torch.Tensor] = {}
+    if der:
+        keys, sizes = list(der), [v[0].shape[0] for v in der.values()]
+        outs = [torch.split(o, sizes) for o in flow.psi_derivatives(*_stack(der.values()))]
+        d = {k: tuple(o[i] for o in outs) for i, k in enumerate(keys)}      # key: (y, logdet, J, dy_dt)
+        if neu:
+            y["s0"], y["s1"] = d["s0"][0], d["s1"][0]
+        if regs:
+            cat = lambda i: torch.cat([d[k][i] for k in ("ru", "rs") if k in d])  # noqa: E731
+            if on["iso"]:
+                terms["iso"] = _isometry(cat(2))
+            if on["vol"]:
+                terms["vol"] = _volume(cat(1))
+            if on["time"]:
+                terms["time"] = _time(cat(3))
+    fwd = {k: (z[k], to[k]) for k in ("s0", "s1", "u0", "u1", "lm0", "lm1") if k in z and k not in y}
+    y.update(_call(lambda x, t: flow.psi(x, t)[0], fwd))
+
+    g: dict[str, torch.Tensor] = {}
+    grads = {}
+    for side, g_dst in (("0", g1), ("1", g0)):
+        parts = {k: y[k + side] for k in ("s", "u") if k + side in y}
+        if neu:
+            with torch.enable_grad():
+                ys = y["s" + side]
+                ys = ys if ys.requires_grad else ys.detach().requires_grad_(True)
+                parts["s"] = ys
+                g.update({k + side: v for k, v in _batched(g_dst, parts).items()})
+                (dg,) = torch.autograd.grad(g["s" + side].sum(), ys, create_graph=outer_grad)
+            grads[side] = dg
+        else:
+            g.update({k + side: v for k, v in _batched(g_dst, parts).items()})
+    if on["dirichlet"]:
+        terms["dirichlet"] = _dirichlet(g["s0"], g["s1"])
+    if neu:
+        J_to = torch.cat([d["s0"][2], d["s1"][2]])
+        v = J_to.transpose(1, 2) @ torch.cat([grads["0"], grads["1"]]).unsqueeze(2)     # J_psi_to^T grad g
+        grad = (J_inv.transpose(1, 2) @ v).squeeze(2)                                   # J_inv^T (...)
+        gr0, gr1 = torch.split(grad, [x0.shape[0], x1.shape[0]])
+        terms["neumann"] = (_neumann(gr0, batch.n0, orientation_agnostic)
+                            + _neumann(gr1, batch.n1, orientation_agnostic))
+    if on["sign"]:
+        with torch.no_grad():                     # the targets are data, not trained
+            s0, s1 = g0(xu), g1(xu)
+        terms["sign"] = _sign(g["u0"], s0, sharpness, sign_kl) + _sign(g["u1"], s1, sharpness, sign_kl)
+    if lm is not None:
+        terms["landmarks"] = _landmarks(y["lm0"], y["lm1"], *lm)
+    return terms
+
+
+def _stack(parts) -> tuple[torch.Tensor, torch.Tensor]:
+    """Concatenate (points (n, d), time: float or (n,) tensor) pairs into points (N, d), times (N,)."""
+    parts = list(parts)
+    xs = [p for p, _ in parts]
+    ts = [t if isinstance(t, torch.Tensor) else xs[i].new_full((xs[i].shape[0],), t)
+          for i, (_, t) in enumerate(parts)]
+    if len(parts) == 1:
+        return xs[0], ts[0]
+    return torch.cat(xs), torch.cat(ts)
+
+
+def _call(fn, parts: dict[str, tuple[torch.Tensor, object]]) -> dict[str, torch.Tensor]:
+    """``fn(points, times)`` once on the concatenation of ``parts`` (key: (points, time)), split back."""
+    if not parts:
+        return {}
+    sizes = [p.shape[0] for p, _ in parts.values()]
+    return dict(zip(parts, torch.split(fn(*_stack(parts.values())), sizes)))
 
 
 def _one_way(flow, g_dst, parts: dict[str, torch.Tensor], t_from: float, t_to: float, neumann: bool,

@@ -25,6 +25,7 @@ N = 40
 
 
 def make_flow(dim, overrides, scale, seed=0):
+    torch.manual_seed(seed)                  # the SIREN initialisation draws from the global generator
     flow = EFISFlow(dim=dim, **overrides).double()
     flow.perturb_(scale, torch.Generator().manual_seed(seed))
     return flow
@@ -145,6 +146,58 @@ def test_dpsi_dt_matches_forward_mode(case):
     assert d_ref.abs().max() > 1e-2
 
 
+def test_inverse_jacobian_matches_torch_func(case):
+    flow, x = case
+    t = times(x.shape[0], 0, 1, 11)
+    J_ref = block_diagonal_jacobian(lambda Y: flow.psi_inv(Y, t)[0], x)
+    z, logdet, J_inv = flow.psi_inv_derivatives(x, t)
+    assert J_inv.shape == (x.shape[0], flow.dim, flow.dim)
+    assert (J_inv - J_ref).abs().max() < 1e-9 * max(1.0, J_ref.abs().max().item())
+    z_ref, ld_ref = flow.psi_inv(x, t)
+    assert (z - z_ref).abs().max() < 1e-12 and (logdet - ld_ref).abs().max() < 1e-12
+    # it is the inverse of the forward Jacobian at z
+    J = flow.jacobian(z, t)
+    eye = torch.eye(flow.dim, dtype=J.dtype)
+    assert (J @ J_inv - eye).abs().max() < 1e-9 * max(1.0, J.abs().max().item() * J_inv.abs().max().item())
+    assert (J_ref - eye).abs().max() > 1e-2
+
+
+def test_inverse_derivatives_train_through_parameters():
+    flow = make_flow(3, dict(preset="ci"), 0.3)
+    y = points(3, n=16)
+    t = times(16, 0, 1, 12)
+    params = list(flow.parameters())
+    J_ref = block_diagonal_jacobian(lambda Y: flow.psi_inv(Y, t)[0], y)
+    g_ref = torch.autograd.grad(J_ref.square().sum(), params)
+    g = torch.autograd.grad(flow.psi_inv_derivatives(y, t)[2].square().sum(), params)
+    for a, b in zip(g, g_ref):
+        assert torch.allclose(a, b, rtol=1e-8, atol=1e-10)
+    assert sum(b.abs().sum() for b in g_ref) > 0
+
+
+def test_sincos_backward_and_double_backward():
+    """The fused (sin, cos) of the forward-mode path differentiates like torch.sin / torch.cos, twice."""
+    from efis_nb.coupling import _SinCos
+
+    z = torch.randn(7, 5, dtype=torch.float64, requires_grad=True)
+
+    def f(z):
+        s, c = _SinCos.apply(z)
+        return (s * z).sum() + (c.square() * z).sum()
+
+    def f_ref(z):
+        return (torch.sin(z) * z).sum() + (torch.cos(z).square() * z).sum()
+
+    assert torch.autograd.gradcheck(lambda z: _SinCos.apply(z), (z,))
+    assert torch.autograd.gradgradcheck(lambda z: _SinCos.apply(z), (z,))
+    (g,) = torch.autograd.grad(f(z), z, create_graph=True)
+    (g_ref,) = torch.autograd.grad(f_ref(z), z, create_graph=True)
+    assert torch.allclose(g, g_ref, rtol=1e-12, atol=1e-12)
+    (h,) = torch.autograd.grad(g.sum(), z)
+    (h_ref,) = torch.autograd.grad(g_ref.sum(), z)
+    assert torch.allclose(h, h_ref, rtol=1e-12, atol=1e-12)
+
+
 def test_derivatives_train_through_parameters():
     """Gradients w.r.t. parameters of losses on J and d/dt equal those of an autograd reference."""
     flow = make_flow(3, dict(preset="ci"), 0.3)
@@ -173,7 +226,9 @@ def test_per_point_times_equal_scalar_times():
     y = flow(x, t0, t)
     for i in (0, 17, N - 1):
         yi = flow(x[i:i + 1], float(t0[i]), float(t[i]))
-        assert torch.allclose(y[i:i + 1], yi, rtol=0, atol=1e-11)   # batched vs single-row BLAS order
+        # batched vs single-row BLAS summation order, amplified by the flow's Jacobians (up to ~1e2 here):
+        # round-off reaches ~5e-11 for some weights; a wrong per-point time would differ by ~1e-1
+        assert torch.allclose(y[i:i + 1], yi, rtol=0, atol=1e-9)
     assert torch.equal(flow(x, t0[:, None], t[:, None]), y)
 
 

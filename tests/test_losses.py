@@ -124,6 +124,42 @@ def test_shared_passes_equal_per_term_evaluation(surface_points):
         assert torch.allclose(terms[k], ref[k], rtol=1e-10, atol=1e-300), (k, float(terms[k]), float(ref[k]))
 
 
+class _PsiOnly(torch.nn.Module):
+    """An EFISFlow seen through the plain psi interface only (no psi_inv_derivatives), as a Neural Flow."""
+
+    def __init__(self, flow):
+        super().__init__()
+        self.flow, self.dim = flow, flow.dim
+
+    def forward(self, x, t0, t):
+        return self.flow(x, t0, t)
+
+    def psi(self, x, t):
+        return self.flow.psi(x, t)
+
+    def psi_inv(self, y, t):
+        return self.flow.psi_inv(y, t)
+
+    def psi_derivatives(self, x, t):
+        return self.flow.psi_derivatives(x, t)
+
+
+@pytest.mark.parametrize("surface_points", ["trajectory", "advected"])
+def test_fused_and_per_way_paths_agree(surface_points):
+    """EFISFlow takes the fused calls; other flows the per-way ones: same terms, same gradients."""
+    flow = perturbed_flow()
+    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    b = make_batch(centre1=SHIFT)
+    total, terms = morph_losses(flow, g0, g1, b, surface_points=surface_points)
+    total_ref, ref = morph_losses(_PsiOnly(flow), g0, g1, b, surface_points=surface_points)
+    assert list(terms) == list(ref) == list(ALL)
+    for k in ALL:
+        assert torch.allclose(terms[k], ref[k], rtol=1e-10, atol=1e-300), k
+    params = list(flow.parameters())
+    for a, c in zip(torch.autograd.grad(total, params), torch.autograd.grad(total_ref, params)):
+        assert torch.allclose(a, c, rtol=1e-8, atol=1e-12)
+
+
 def test_gradients_of_shared_total_equal_per_term_gradients():
     flow = perturbed_flow()
     g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
@@ -179,7 +215,7 @@ def test_zero_weights_switch_terms_off_and_skip_work():
         expect = sum(w_all.as_dict()[j] * full[j] for j in terms)
         assert torch.allclose(total, expect, rtol=1e-10)
 
-    calls = {"psi_derivatives": 0, "psi_inv": 0, "psi": 0}
+    calls = {"psi_inv_derivatives": 0, "psi_derivatives": 0, "psi_inv": 0, "psi": 0}
 
     def counting(name):
         fn = getattr(flow, name)
@@ -193,15 +229,19 @@ def test_zero_weights_switch_terms_off_and_skip_work():
         setattr(flow, name, counting(name))
     regs_off = LossWeights(iso=0, vol=0, time=0)
     morph_losses(flow, g0, g1, b, regs_off)
-    # per direction: one batched psi_inv, one batched psi (uniform points), and for the surface points
-    # the two forward-mode passes (J_psi at t_to and t_from) that give the Neumann gradient
-    assert calls["psi_derivatives"] == 4
-    assert calls["psi_inv"] == 2 and calls["psi"] == 2
+    # both ways share each call (per-point times): the surface points through psi_inv with their
+    # Jacobian, the rest through psi_inv, the surface points forward with J_psi_to, the rest forward
+    assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 1, "psi_inv": 1, "psi": 1}
+    for name in calls:
+        calls[name] = 0
+    morph_losses(flow, g0, g1, b)                          # everything: the regularisers join call 3
+    assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 1, "psi_inv": 1, "psi": 1}
     for name in calls:
         calls[name] = 0
     only_regs = LossWeights(dirichlet=0, neumann=0, sign=0, landmarks=0)
     morph_losses(flow, g0, g1, b, only_regs)
-    assert calls == {"psi_derivatives": 1, "psi_inv": 1, "psi": 0}   # psi_0^{-1}(xs), then one forward-mode pass
+    # psi_0^{-1}(xs), then one forward-mode pass
+    assert calls == {"psi_inv_derivatives": 0, "psi_derivatives": 1, "psi_inv": 1, "psi": 0}
     with pytest.raises(ValueError, match="zero"):
         morph_losses(flow, g0, g1, MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu),
                      LossWeights(0, 0, 0, 0, 0, 0, 1.0))
