@@ -199,7 +199,9 @@ class TimeCoupling(nn.Module):
         hidden = [w * w0 for w in self.w_hid]
         # Without autograd and tangents, sines are taken in place (no extra (2, N, W) buffers).
         sin = torch.sin if torch.is_grad_enabled() else torch.sin_
-        z = torch.baddbmm(self.b_in * w0, u.expand(2, *u.shape), w_in)                  # (2, N, W)
+        # The input layer's bias rides on a column of ones: (N, K+1) x (K+1, W), no broadcast copy of it.
+        u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], dim=1)
+        z = torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, self.b_in * w0], dim=1))   # (2, N, W)
         cosines = []
         layers = list(zip(hidden, self.b_hid))
         for i in range(len(layers) + 1):
