@@ -27,6 +27,24 @@ def timeit(fn, repeats=7, warmup=2):
     return statistics.median(ts), min(ts)
 
 
+def timeit_interleaved(fns: dict, repeats=7, warmup=2):
+    """Median and min wall time (s) of each function of ``fns``, timed in turns: a, b, a, b, ...
+
+    This shared virtual machine's speed drifts by up to 2x within minutes; timing the implementations
+    in alternation makes each ratio compare calls made under the same conditions.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    ts = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    return {k: (statistics.median(v), min(v)) for k, v in ts.items()}
+
+
 def _peak_child(q, builder, args):
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", torch.get_num_threads())))
     fn = builder(*args)
@@ -73,6 +91,19 @@ def machine_floor(width=128, n=5000, repeats=7):
     _, smin = timeit(lambda: torch.sin(a, out=s), repeats=repeats * 3)
     ns_per_sin = smin / a.numel() * 1e9
     return gflops, ns_per_sin
+
+
+def bmm_flops(width, n):
+    """FLOPs of one (2, n, w) x (2, w, w) batched matmul, the hidden layers' shape."""
+    return 2 * 2 * n * width * width
+
+
+def floor_kernels(width=128, n=5000):
+    """The floor's two kernels as zero-argument functions, to time in turns with the flow:
+    ``bmm`` a (2, n, w) x (2, w, w) product, ``sin`` the sines of a (2, n, w) tensor (preallocated out)."""
+    a, b = torch.randn(2, n, width), torch.randn(2, width, width)
+    out, s = torch.empty(2, n, width), torch.empty(2, n, width)
+    return {"bmm": lambda: torch.bmm(a, b, out=out), "sin": lambda: torch.sin(a, out=s)}
 
 
 def flow_cost(config, n):

@@ -11,7 +11,7 @@ import argparse
 
 import torch
 
-from _common import flow_cost, machine_floor, machine_info, peak_memory_mb, save, timeit
+from _common import bmm_flops, floor_kernels, flow_cost, machine_floor, machine_info, peak_memory_mb, save, timeit_interleaved
 from naive_flow import NaiveFlow
 
 from efis_nb import EFISFlow
@@ -59,14 +59,26 @@ def main():
     rows = {}
     for task in ("phi", "phi_fwd_bwd", "jac_dt"):
         r = {}
+        fns = {kind: build(kind, task, n, dim) for kind in ("efis", "naive")}
+        if task == "phi":      # the floor's two kernels, timed in the same turns
+            fns.update(floor_kernels(flow.config.width, n))
+        timed = timeit_interleaved(fns, repeats=args.repeats)
         for kind in ("efis", "naive"):
-            med, tmin = timeit(build(kind, task, n, dim), repeats=args.repeats)
+            med, tmin = timed[kind]
             r[kind] = dict(median_ms=med * 1e3, min_ms=tmin * 1e3)
             if not args.no_memory:
                 r[kind]["peak_mb"] = peak_memory_mb(build, kind, task, n, dim)
         r["speedup_vs_naive"] = r["naive"]["median_ms"] / r["efis"]["median_ms"]
         if task == "phi":
-            r["floor_ms"] = floor_phi * 1e3
+            # the same-run floor: phi's FLOPs at the bmm kernel's median speed, its sines at sin's
+            (t_bmm, _), (t_sin, _) = timed["bmm"], timed["sin"]
+            r["floor_ms"] = 2 * (flops / bmm_flops(flow.config.width, n) * t_bmm
+                                 + sines / (2 * n * flow.config.width) * t_sin) * 1e3
+            r["floor_min_ms"] = 2 * (flops / bmm_flops(flow.config.width, n) * timed["bmm"][1]
+                                     + sines / (2 * n * flow.config.width) * timed["sin"][1]) * 1e3
+            r["efis_min_over_floor_min"] = r["efis"]["min_ms"] / r["floor_min_ms"]
+            r["naive_min_over_floor_min"] = r["naive"]["min_ms"] / r["floor_min_ms"]
+            r["floor_ms_separate_best"] = floor_phi * 1e3
             r["efis_over_floor"] = r["efis"]["median_ms"] / r["floor_ms"]
             r["naive_over_floor"] = r["naive"]["median_ms"] / r["floor_ms"]
         if not args.no_memory:
@@ -77,8 +89,9 @@ def main():
                                                                 flops_psi=flops, sines_psi=sines),
                    results=rows)
     path = save(f"flow_{dim}d_n{n}", payload)
-    print(f"machine floor: {gflops:.1f} GFLOP/s (bmm), {ns_sin:.2f} ns/sine; "
-          f"phi = {2 * flops / 1e9:.2f} GFLOP + {2 * sines / 1e6:.1f} M sines -> floor {floor_phi * 1e3:.1f} ms")
+    print(f"machine floor: {gflops:.1f} GFLOP/s (bmm), {ns_sin:.2f} ns/sine (best of separate runs); "
+          f"phi = {2 * flops / 1e9:.2f} GFLOP + {2 * sines / 1e6:.1f} M sines -> floor {floor_phi * 1e3:.1f} ms "
+          f"(best), {rows['phi']['floor_ms']:.1f} ms (medians, timed in turns with phi: the ratio's floor)")
     print("| task | EFIS (ms) | naive (ms) | naive / EFIS | EFIS / floor | peak MB EFIS / naive |")
     print("|---|---|---|---|---|---|")
     for task, r in rows.items():

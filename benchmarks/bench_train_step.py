@@ -3,7 +3,8 @@
 Paper network (EFISFlow preset "paper"), sphere -> rounded box, batch 5000 and 20000, float32:
 efis_nb.losses.morph_losses (shared passes, forward-mode Jacobians) against the naive step of
 naive_step.py (naive flow, autograd Jacobians, Dirichlet through a mid time, no shared work). A step is
-loss + backward + Adam update. Peak memory in fresh child processes. Writes
+loss + backward + Adam update, the two implementations timed in turns (same machine conditions for
+both). Peak memory in fresh child processes. Writes
 benchmarks/results/train_step.json and prints a markdown table.
 """
 from __future__ import annotations
@@ -12,7 +13,7 @@ import argparse
 
 import torch
 
-from _common import machine_info, peak_memory_mb, save, timeit
+from _common import machine_info, peak_memory_mb, save, timeit_interleaved
 from naive_flow import NaiveFlow
 from naive_step import naive_losses
 
@@ -45,7 +46,7 @@ def build(kind, n, seed=0):
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batches", type=int, nargs="+", default=[5000, 20000])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-memory", action="store_true")
     args = ap.parse_args()
     rows = {}
@@ -53,8 +54,9 @@ def main():
         r = {}
         for kind in ("efis", "naive"):   # peak memory first, in fresh children, before this process grows
             r[kind] = {} if args.no_memory else dict(peak_mb=peak_memory_mb(build, kind, n))
-        for kind in ("efis", "naive"):
-            med, tmin = timeit(build(kind, n), repeats=args.repeats, warmup=1)
+        timed = timeit_interleaved({kind: build(kind, n) for kind in ("efis", "naive")},
+                                   repeats=args.repeats, warmup=1)
+        for kind, (med, tmin) in timed.items():
             r[kind].update(median_s=med, min_s=tmin)
         r["speedup"] = r["naive"]["median_s"] / r["efis"]["median_s"]
         if not args.no_memory:

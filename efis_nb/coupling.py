@@ -80,7 +80,7 @@ class _SinCos(torch.autograd.Function):
             return -g_cos * s
         if g_cos is None:
             return g_sin * c
-        return g_sin * c - g_cos * s
+        return torch.addcmul(g_sin * c, g_cos, s, value=-1.0)
 
 
 def _sincos(z):
