@@ -60,20 +60,23 @@ def _rss_kb():
     return pages * os.sysconf("SC_PAGE_SIZE") / 1024
 
 
-def peak_memory_mb(builder, *args):
+def peak_memory_mb(builder, *args, repeats=3):
     """Peak resident-memory increase (MB) of one call of the function ``builder(*args)`` returns.
 
-    Measured in a fresh spawned process (CPU: ru_maxrss high-water mark minus the resident size just
-    before the call), so earlier allocations of this process cannot hide or inflate it. On CUDA use
+    Measured in fresh spawned processes (CPU: ru_maxrss high-water mark minus the resident size just
+    before the call), so earlier allocations of this process cannot hide or inflate it; the median of
+    ``repeats`` children, since a single child's figure moved by up to 3x here. On CUDA use
     torch.cuda.max_memory_allocated instead (see the scripts).
     """
     ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=_peak_child, args=(q, builder, args))
-    p.start()
-    out = q.get()
-    p.join()
-    return out
+    peaks = []
+    for _ in range(repeats):
+        q = ctx.Queue()
+        p = ctx.Process(target=_peak_child, args=(q, builder, args))
+        p.start()
+        peaks.append(q.get())
+        p.join()
+    return statistics.median(peaks)
 
 
 def machine_floor(width=128, n=5000, repeats=7):

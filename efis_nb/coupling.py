@@ -118,6 +118,14 @@ def _mlp_jacobian(w_in, hidden, w_out, cosines):
     return g if back else g.transpose(2, 3)                                    # (2, N, P, K)
 
 
+def _input_tangents(tangents, dt, I):
+    """Tangents of the MLP input u = (x_I, t): (D, N, |I|+1), or (D, N, |I|) when ``dt`` is None."""
+    if tangents is None:
+        return None
+    dI = tangents[:, :, I]
+    return dI if dt is None else torch.cat([dI, dt], dim=2)
+
+
 class TimeCoupling(nn.Module):
     """One coupling layer psi~_t of Eq. (8), with its inverse Eq. (9).
 
@@ -218,7 +226,9 @@ class TimeCoupling(nn.Module):
         s, v = self.s_max * th, out[1]
         if du is None:
             return s, v, None, None
-        m = _mlp_jacobian(w_in, hidden, self.w_out, cosines)                            # (2, N, P, K)
+        # du without its time column (t held fixed): the Jacobian only needs the x_I rows of W_in
+        rows = w_in if du.shape[2] == w_in.shape[1] else w_in[:, :-1]
+        m = _mlp_jacobian(rows, hidden, self.w_out, cosines)                            # (2, N, P, K)
         dsv = torch.einsum("anjk,dnk->adnj", m, du)                                     # (2, D, N, |J|)
         return s, v, dsv[0] * (1.0 - th * th), dsv[1]
 
@@ -232,7 +242,8 @@ class TimeCoupling(nn.Module):
         tangents : (D, N, d) tensor, optional
             Forward-mode tangents dx of x along D directions.
         dt : (D, N, 1) tensor, optional
-            Tangent of t along the same directions (required with ``tangents``).
+            Tangent of t along the same directions. None with ``tangents``: t is held fixed (spatial
+            directions only), which lets the MLP Jacobians skip their time column (fewer products).
 
         Returns
         -------
@@ -241,8 +252,7 @@ class TimeCoupling(nn.Module):
         I, J = self._I, self._J
         xI, xJ = x[:, I], x[:, J]
         u = torch.cat([xI, t], dim=1)
-        du = None if tangents is None else torch.cat([tangents[:, :, I], dt], dim=2)
-        s, v, ds, dv = self._nets(u, du)
+        s, v, ds, dv = self._nets(u, _input_tangents(tangents, dt, I))
         es = torch.exp(s)
         y = x.index_copy(1, J, es * xJ + v)
         dy = None
@@ -255,11 +265,11 @@ class TimeCoupling(nn.Module):
         """Apply psi~_t^{-1}, Eq. (9).
 
         Returns x (N, d), logdet (N,) = -sum_J s (of the inverse map) and, with ``tangents`` (D, N, d)
-        and ``dt`` (D, N, 1), the tangents of x: dx_J = (dy_J - dv) exp(-s) - x_J ds (else None).
+        (and ``dt`` (D, N, 1) or None, as in :meth:`forward`), the tangents of x:
+        dx_J = (dy_J - dv) exp(-s) - x_J ds (else None).
         """
         I, J = self._I, self._J
-        du = None if tangents is None else torch.cat([tangents[:, :, I], dt], dim=2)
-        s, v, ds, dv = self._nets(torch.cat([y[:, I], t], dim=1), du)
+        s, v, ds, dv = self._nets(torch.cat([y[:, I], t], dim=1), _input_tangents(tangents, dt, I))
         es = torch.exp(-s)
         xJ = (y[:, J] - v) * es
         x = y.index_copy(1, J, xJ)

@@ -237,43 +237,48 @@ class EFISFlow(FlowInputs):
         return self.phi(x, t0, t)
 
     # ------------------------------------------------------------------ derivatives of psi_t
-    def psi_derivatives(self, x: torch.Tensor, t):
+    def psi_derivatives(self, x: torch.Tensor, t, with_dt: bool = True):
         """psi_t(x) with its log-det, spatial Jacobian and time derivative, in one forward-mode pass.
 
         Tangents along the d spatial directions and the time direction are pushed through every
-        coupling layer with the chain rule (see efis_nb.coupling), so this costs about (d + 2) times
-        one evaluation of psi_t, with no finite differences and no reverse passes. The result stays
-        differentiable w.r.t. the parameters (the losses Eq. 15-17 train through it).
+        coupling layer with the chain rule (see efis_nb.coupling): per hidden layer this costs one or two
+        extra matrix products of the hidden size, with no finite differences and no reverse passes. The
+        result stays differentiable w.r.t. the parameters (the losses Eq. 15-17 train through it).
+        ``with_dt=False`` leaves the time direction out (``dy_dt`` is then None), which makes the
+        x; y; z layers' Jacobians one product instead of two (the Neumann term needs only J).
 
         Returns
         -------
         y : (N, d)          psi_t(x)
         logdet : (N,)       log|det d psi_t/dx|
         J : (N, d, d)       J[n, i, j] = d psi_t(x_n)_i / d x_j
-        dy_dt : (N, d)      d psi_t(x) / dt
+        dy_dt : (N, d)      d psi_t(x) / dt (None with ``with_dt=False``)
         """
         x = self._check_x(x)
         n, d = x.shape
         t = self._time(t, n)
-        D = d + 1
+        D = d + 1 if with_dt else d
         tangents = torch.eye(D, d, dtype=x.dtype, device=x.device)[:, None, :].expand(D, n, d)
-        dt = torch.zeros(D, 1, 1, dtype=x.dtype, device=x.device)
-        dt[d] = 1.0
-        dt = dt.expand(D, n, 1)
+        dt = None
+        if with_dt:
+            dt = torch.zeros(D, 1, 1, dtype=x.dtype, device=x.device)
+            dt[d] = 1.0
+            dt = dt.expand(D, n, 1)
         logdet = x.new_zeros(n)
         y = x
         for layer in self.layers:
             y, ld, tangents = layer(y, t, tangents, dt)
             logdet = logdet + ld
         J = tangents[:d].permute(1, 2, 0)          # (N, d_out, d_in)
-        return y, logdet, J, tangents[d]
+        return y, logdet, J, (tangents[d] if with_dt else None)
 
     def psi_inv_derivatives(self, y: torch.Tensor, t):
         """psi_t^{-1}(y) with its log-det and spatial Jacobian, in one forward-mode pass.
 
         The same tangent propagation as :meth:`psi_derivatives`, through the inverse layers (Eq. 9).
         J_inv = d psi_t^{-1}/dy at y is the inverse of J_psi_t at x = psi_t^{-1}(y), obtained without a
-        solve; the Neumann term uses it for J_phi = J_psi_{t0+t}(x) J_inv.
+        solve. With t = t0 it gives the Jacobian of the flow, d phi((y, t0), s)/dy = J_psi_{t0+s}(x) J_inv,
+        which is how the Neumann term (Eq. 12) gets its gradients without a double backward.
 
         Returns
         -------
@@ -285,17 +290,16 @@ class EFISFlow(FlowInputs):
         n, d = y.shape
         t = self._time(t, n)
         tangents = torch.eye(d, dtype=y.dtype, device=y.device)[:, None, :].expand(d, n, d)
-        dt = y.new_zeros(1, 1, 1).expand(d, n, 1)
         logdet = y.new_zeros(n)
         x = y
         for layer in reversed(self.layers):
-            x, ld, tangents = layer.inverse(x, t, tangents, dt)
+            x, ld, tangents = layer.inverse(x, t, tangents)           # t fixed: spatial directions only
             logdet = logdet + ld
         return x, logdet, tangents.permute(1, 2, 0)
 
     def jacobian(self, x: torch.Tensor, t) -> torch.Tensor:
         """Spatial Jacobian of psi_t at x, (N, d, d), J[n, i, j] = d psi_t(x_n)_i / d x_j."""
-        return self.psi_derivatives(x, t)[2]
+        return self.psi_derivatives(x, t, with_dt=False)[2]
 
     def dpsi_dt(self, x: torch.Tensor, t) -> torch.Tensor:
         """d psi_t(x) / dt at fixed x, (N, d) (forward mode in t alone)."""

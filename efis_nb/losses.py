@@ -27,10 +27,10 @@ samples carried along their trajectories to random times (Sec. 5.1, 6.1); see :f
 
 The public per-term functions (:func:`dirichlet_loss` ...) take the flow and evaluate it the plain
 way, one term at a time: they are the reference. :func:`morph_losses` computes the same numbers while
-sharing the network passes between terms: every point given at t0 = 0 goes through psi_0^{-1} once
-(one batched call for the S0 samples, the uniform points and the landmarks), then through psi_1 once;
-the same at t0 = 1; the three regularisers come out of one forward-mode call of
-``flow.psi_derivatives``. tests/test_losses.py checks that both give the same values.
+sharing the network passes between terms: every point goes through psi_{t0}^{-1} once and through
+psi_{t0+t} once, the points of both directions and of every term in the same batched calls (times are
+per point), and the three regularisers come out of the same forward-mode call that gives the surface
+points' Jacobians. tests/test_losses.py checks that both give the same values and gradients.
 """
 from __future__ import annotations
 
@@ -404,15 +404,13 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
                  ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The morphing loss sum_k lambda_k L_k (Sec. 5, 5.1) with the network passes shared.
 
-    Passes (N0, N1, Nu, Ns, K the sizes of the batch parts, only the parts active terms need):
-
-    1. ``psi_inv(., 0)`` on [x0; xs; xu; x0_lm] (one call), then ``psi(., 1)`` on [z0; zu; z_lm]:
-       phi((x, 0), 1) for Dirichlet, Neumann, sign and landmarks from S0.
-    2. ``psi_inv(., 1)`` on [x1; xu; x1_lm], then ``psi(., 0)``: phi((y, 1), -1) for the way back.
-    3. ``psi_derivatives`` on [xu; zs] at times [tu; ts]: J, log-det and d psi/dt at once for
-       Eq. (15)-(17). With ``surface_points="advected"`` the second block is x_t instead (see below),
-       which costs one more psi call on Ns points.
-    4. One reverse pass per side for the Neumann gradients (grad_x of g(phi(x))).
+    Passes. For an :class:`~efis_nb.flow.EFISFlow` both ways (S0 at t = 0 to t = 1, and S1 back) and
+    the regularisers share at most five batched calls with per-point times (see :func:`_fused_terms`):
+    ``psi_inv_derivatives`` on the surface points, ``psi_inv`` on the rest, ``psi_derivatives`` on the
+    surface points' latents at t_to and on the regulariser points, and ``psi`` on the rest. The
+    Neumann gradient comes from the forward-mode Jacobians (no double backward through the flow). Other
+    flows with the psi interface (a Neural Flow) take two batched calls per way and an autograd Neumann
+    gradient (:func:`_per_way_terms`); tests/test_losses.py checks that both paths agree.
 
     Near-surface regularisers. The S0 samples ``xs`` sit on S_t = phi((S0, 0), t) at x_t = psi_t(zs),
     zs = psi_0^{-1}(xs). Two readings of "apply Eq. (15)-(17) to the advected points":
@@ -537,14 +535,15 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
     """The terms for an :class:`~efis_nb.flow.EFISFlow`, both ways in the same batched calls.
 
     Every call takes per-point times, so the two ways (from S0 at t = 0 to 1 and back from S1) and the
-    regularisers share calls, at most four in all:
+    regularisers share calls, at most five in all:
 
     1. ``psi_inv_derivatives`` on [x0 @ 0; x1 @ 1] (Neumann only): z = psi_from^{-1}(x) and
        J_inv = d psi_from^{-1}/dx at once;
     2. ``psi_inv`` on the other points: [xs @ 0; xu @ 0; xu @ 1; landmarks] (and the surface points
        when there is no Neumann term);
-    3. ``psi_derivatives`` on [z0 @ 1; z1 @ 0; xu @ tu; zs @ ts]: the surface images y with
-       J_psi_to, and J, log-det, d psi/dt for Eq. (15)-(17);
+    3. ``psi_derivatives(..., with_dt=False)`` on [z0 @ 1; z1 @ 0]: the surface images y with J_psi_to
+       (no time direction, which halves the tangent products of the x; y; z layers), and
+       ``psi_derivatives`` on [xu @ tu; zs @ ts]: J, log-det and d psi/dt for Eq. (15)-(17);
     4. ``psi`` on the rest at t_to (uniform points, landmarks).
 
     Neumann by forward mode, no double backward through the flow: grad_x g(phi(x)) = J_phi^T grad g(y)
@@ -572,27 +571,22 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
     z.update(_call(lambda x, t: flow.psi_inv(x, t)[0], inv))
 
     to = {"s0": 1.0, "s1": 0.0, "u0": 1.0, "u1": 0.0, "lm0": 1.0, "lm1": 0.0}   # t_to of each part
-    der = {k: (z[k], to[k]) for k in ("s0", "s1")} if neu else {}
-    if regs:
-        der["ru"] = (xu, batch.tu)
+    y: dict[str, torch.Tensor] = {}
+    if neu:     # images of the surface points with J_psi_to (spatial directions only: t_to is fixed)
+        y_s, _, J_to, _ = flow.psi_derivatives(*_stack([(z["s0"], 1.0), (z["s1"], 0.0)]), with_dt=False)
+        y["s0"], y["s1"] = torch.split(y_s, [x0.shape[0], x1.shape[0]])
+    if regs:    # J, log-det and d psi/dt at the regulariser points, one forward-mode call
+        der = {"ru": (xu, batch.tu)}
         if "adv" in z:
             pts = z["adv"] if surface_points == "trajectory" else flow.psi(z["adv"], batch.ts)[0]
             der["rs"] = (pts, batch.ts)
-    y: dict[str, torch.Tensor] = {}
-    if der:
-        keys, sizes = list(der), [v[0].shape[0] for v in der.values()]
-        outs = [torch.split(o, sizes) for o in flow.psi_derivatives(*_stack(der.values()))]
-        d = {k: tuple(o[i] for o in outs) for i, k in enumerate(keys)}      # key: (y, logdet, J, dy_dt)
-        if neu:
-            y["s0"], y["s1"] = d["s0"][0], d["s1"][0]
-        if regs:
-            cat = lambda i: torch.cat([d[k][i] for k in ("ru", "rs") if k in d])  # noqa: E731
-            if on["iso"]:
-                terms["iso"] = _isometry(cat(2))
-            if on["vol"]:
-                terms["vol"] = _volume(cat(1))
-            if on["time"]:
-                terms["time"] = _time(cat(3))
+        _, logdet, J, dy_dt = flow.psi_derivatives(*_stack(der.values()))
+        if on["iso"]:
+            terms["iso"] = _isometry(J)
+        if on["vol"]:
+            terms["vol"] = _volume(logdet)
+        if on["time"]:
+            terms["time"] = _time(dy_dt)
     fwd = {k: (z[k], to[k]) for k in ("s0", "s1", "u0", "u1", "lm0", "lm1") if k in z and k not in y}
     y.update(_call(lambda x, t: flow.psi(x, t)[0], fwd))
 
@@ -613,7 +607,6 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
     if on["dirichlet"]:
         terms["dirichlet"] = _dirichlet(g["s0"], g["s1"])
     if neu:
-        J_to = torch.cat([d["s0"][2], d["s1"][2]])
         v = J_to.transpose(1, 2) @ torch.cat([grads["0"], grads["1"]]).unsqueeze(2)     # J_psi_to^T grad g
         grad = (J_inv.transpose(1, 2) @ v).squeeze(2)                                   # J_inv^T (...)
         gr0, gr1 = torch.split(grad, [x0.shape[0], x1.shape[0]])

@@ -144,6 +144,11 @@ def test_dpsi_dt_matches_forward_mode(case):
     y_ref, ld_ref = flow.psi(x, t)
     assert torch.allclose(y, y_ref, rtol=0, atol=1e-12) and torch.allclose(logdet, ld_ref, rtol=0, atol=1e-12)
     assert d_ref.abs().max() > 1e-2
+    # without the time direction: same y, log-det and J (the x; y; z layers skip their time column)
+    y2, ld2, J2, none = flow.psi_derivatives(x, t, with_dt=False)
+    assert none is None
+    assert (J2 - J).abs().max() < 1e-12 * max(1.0, J.abs().max().item())
+    assert torch.equal(y2, y) and torch.equal(ld2, logdet)
 
 
 def test_inverse_jacobian_matches_torch_func(case):

@@ -234,8 +234,8 @@ def test_zero_weights_switch_terms_off_and_skip_work():
     assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 1, "psi_inv": 1, "psi": 1}
     for name in calls:
         calls[name] = 0
-    morph_losses(flow, g0, g1, b)                          # everything: the regularisers join call 3
-    assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 1, "psi_inv": 1, "psi": 1}
+    morph_losses(flow, g0, g1, b)                   # everything: one more forward-mode call (with d/dt)
+    assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 2, "psi_inv": 1, "psi": 1}
     for name in calls:
         calls[name] = 0
     only_regs = LossWeights(dirichlet=0, neumann=0, sign=0, landmarks=0)
