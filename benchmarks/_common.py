@@ -12,7 +12,8 @@ from pathlib import Path
 
 import torch
 
-RESULTS = Path(__file__).resolve().parent / "results"
+#: Where the scripts write their JSON (EFIS_BENCH_RESULTS overrides it, e.g. for the smoke test).
+RESULTS = Path(os.environ.get("EFIS_BENCH_RESULTS") or Path(__file__).resolve().parent / "results")
 
 
 def timeit(fn, repeats=7, warmup=2):
@@ -128,7 +129,7 @@ def machine_info():
 
 
 def save(name, payload):
-    RESULTS.mkdir(exist_ok=True)
+    RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(payload, indent=2))

@@ -1,29 +1,49 @@
 """Flow speed side by side (issue: foundation). Run: ``make bench`` or ``python benchmarks/bench_flow.py``.
 
-In one process: efis_nb.EFISFlow, the naive implementation of the same maths (benchmarks/naive_flow.py)
-and the machine's floor (best measured matmul GFLOP/s and sine throughput, turned into the minimum time
-for the flow's FLOPs and sines). Peak memory is measured in fresh child processes. Paper preset,
-5000 points, float32 by default. Writes benchmarks/results/flow.json and prints a markdown table.
+In one process, timed in turns (a, b, c, a, b, c, ...: this virtual machine's speed drifts within
+minutes, so each ratio compares calls made under the same conditions): efis_nb.EFISFlow, the naive
+implementation of the same maths (benchmarks/naive_flow.py) and the machine's floor. The floor is the
+flow's FLOPs at the speed of one large (2, N, W) x (2, W, W) matmul and its sines at the speed of one
+large ``sin``, both kernels timed in the same turns as phi; the best of separate back-to-back runs
+(``machine_floor``, hot caches) is recorded too. For phi without gradients, ``torch.compile`` of the
+same module (opt-in for users: ``flow.compile()``) is timed as well. Peak memory is measured in fresh
+child processes. Paper preset, 5000 points, float32. Writes benchmarks/results/flow_3d_n5000.json and
+prints a markdown table.
 """
 from __future__ import annotations
 
 import argparse
+import time
 
 import torch
 
-from _common import bmm_flops, floor_kernels, flow_cost, machine_floor, machine_info, peak_memory_mb, save, timeit_interleaved
+from _common import (bmm_flops, floor_kernels, flow_cost, machine_floor, machine_info, peak_memory_mb, save,
+                     timeit_interleaved)
 from naive_flow import NaiveFlow
 
 from efis_nb import EFISFlow
 
 
 def build(kind, task, n, dim, seed=0):
-    """A zero-argument function doing ``task`` with the ``kind`` implementation (for timing and memory)."""
+    """A zero-argument function doing ``task`` with the ``kind`` implementation (for timing and memory).
+
+    kind: ``"efis"``, ``"naive"`` or ``"efis_compiled"`` (torch.compile of the EFISFlow, phi only).
+    """
     torch.manual_seed(seed)
     flow = EFISFlow(dim=dim, preset="paper").perturb_(0.1, torch.Generator().manual_seed(seed))
-    model = flow if kind == "efis" else NaiveFlow.like(flow)
+    model = NaiveFlow.like(flow) if kind == "naive" else flow
     x = torch.rand(n, dim) * 2 - 1
     t0, t = torch.full((n, 1), 0.2), torch.full((n, 1), 0.5)
+    if kind == "efis_compiled":
+        if task != "phi":
+            raise ValueError("the compiled flow is benchmarked for phi only")
+        compiled = torch.compile(flow, dynamic=False)
+        with torch.no_grad():
+            ref, out = flow(x, t0, t), compiled(x, t0, t)          # compiles here
+        # same function: float32 round-off, amplified by Jacobians of up to ~1e3 at w0 = 60 (the eager
+        # float32 phi itself differs from float64 by ~7e-2 on this perturbed flow)
+        assert (out - ref).abs().max() < 0.5, "compiled phi differs from eager phi"
+        model = compiled
 
     if task == "phi":
         def fn():
@@ -48,39 +68,53 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=5000)
     ap.add_argument("--dim", type=int, default=3)
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile row (about 20 s)")
     args = ap.parse_args()
     n, dim = args.n, args.dim
     flow = EFISFlow(dim=dim, preset="paper")
-    gflops, ns_sin = machine_floor(flow.config.width, n)
+    W = flow.config.width
+    gflops, ns_sin = machine_floor(W, n)
     flops, sines = flow_cost(flow.config, n)
-    floor_phi = 2 * (flops / (gflops * 1e9) + sines * ns_sin * 1e-9)   # phi = psi_inv + psi
-    rows = {}
-    for task in ("phi", "phi_fwd_bwd", "jac_dt"):
-        r = {}
-        fns = {kind: build(kind, task, n, dim) for kind in ("efis", "naive")}
+    floor_best = 2 * (flops / (gflops * 1e9) + sines * ns_sin * 1e-9)   # phi = psi_inv + psi
+    rows, compile_s = {}, None
+    tasks = ("phi", "phi_fwd_bwd", "jac_dt")
+    # peak memory first, in fresh children, before this process compiles or grows (measured after the
+    # timings, the children's figures came out inflated and equal for both implementations)
+    peaks = {} if args.no_memory else {(kind, task): peak_memory_mb(build, kind, task, n, dim)
+                                       for task in tasks for kind in ("efis", "naive")}
+    for task in tasks:
+        kinds = ["efis", "naive"]
+        fns = {}
+        if task == "phi" and not args.no_compile:
+            t_start = time.perf_counter()
+            fns["efis_compiled"] = build("efis_compiled", task, n, dim)
+            compile_s = time.perf_counter() - t_start
+            kinds.append("efis_compiled")
+        fns.update({kind: build(kind, task, n, dim) for kind in ("efis", "naive")})
         if task == "phi":      # the floor's two kernels, timed in the same turns
-            fns.update(floor_kernels(flow.config.width, n))
+            fns.update(floor_kernels(W, n))
         timed = timeit_interleaved(fns, repeats=args.repeats)
-        for kind in ("efis", "naive"):
+        r = {}
+        for kind in kinds:
             med, tmin = timed[kind]
             r[kind] = dict(median_ms=med * 1e3, min_ms=tmin * 1e3)
-            if not args.no_memory:
-                r[kind]["peak_mb"] = peak_memory_mb(build, kind, task, n, dim)
+            if (kind, task) in peaks:
+                r[kind]["peak_mb"] = peaks[kind, task]
         r["speedup_vs_naive"] = r["naive"]["median_ms"] / r["efis"]["median_ms"]
         if task == "phi":
-            # the same-run floor: phi's FLOPs at the bmm kernel's median speed, its sines at sin's
-            (t_bmm, _), (t_sin, _) = timed["bmm"], timed["sin"]
-            r["floor_ms"] = 2 * (flops / bmm_flops(flow.config.width, n) * t_bmm
-                                 + sines / (2 * n * flow.config.width) * t_sin) * 1e3
-            r["floor_min_ms"] = 2 * (flops / bmm_flops(flow.config.width, n) * timed["bmm"][1]
-                                     + sines / (2 * n * flow.config.width) * timed["sin"][1]) * 1e3
-            r["efis_min_over_floor_min"] = r["efis"]["min_ms"] / r["floor_min_ms"]
-            r["naive_min_over_floor_min"] = r["naive"]["min_ms"] / r["floor_min_ms"]
-            r["floor_ms_separate_best"] = floor_phi * 1e3
-            r["efis_over_floor"] = r["efis"]["median_ms"] / r["floor_ms"]
-            r["naive_over_floor"] = r["naive"]["median_ms"] / r["floor_ms"]
+            # the same-run floor: phi's FLOPs at the bmm kernel's speed, its sines at sin's (median, min)
+            for agg, i in (("median", 0), ("min", 1)):
+                r[f"floor_{agg}_ms"] = 2 * (flops / bmm_flops(W, n) * timed["bmm"][i]
+                                            + sines / (2 * n * W) * timed["sin"][i]) * 1e3
+                for kind in kinds:
+                    r[f"{kind}_over_floor_{agg}"] = r[kind][f"{agg}_ms"] / r[f"floor_{agg}_ms"]
+            r["floor_best_separate_ms"] = floor_best * 1e3
+            for kind in kinds:
+                r[f"{kind}_over_floor_best_separate"] = r[kind]["median_ms"] / r["floor_best_separate_ms"]
+            if compile_s is not None:
+                r["compile_s"] = compile_s
         if not args.no_memory:
             r["memory_ratio_efis_over_naive"] = r["efis"]["peak_mb"] / max(r["naive"]["peak_mb"], 1e-9)
         rows[task] = r
@@ -89,16 +123,29 @@ def main():
                                                                 flops_psi=flops, sines_psi=sines),
                    results=rows)
     path = save(f"flow_{dim}d_n{n}", payload)
-    print(f"machine floor: {gflops:.1f} GFLOP/s (bmm), {ns_sin:.2f} ns/sine (best of separate runs); "
-          f"phi = {2 * flops / 1e9:.2f} GFLOP + {2 * sines / 1e6:.1f} M sines -> floor {floor_phi * 1e3:.1f} ms "
-          f"(best), {rows['phi']['floor_ms']:.1f} ms (medians, timed in turns with phi: the ratio's floor)")
-    print("| task | EFIS (ms) | naive (ms) | naive / EFIS | EFIS / floor | peak MB EFIS / naive |")
+    p = rows["phi"]
+    print(f"phi = {2 * flops / 1e9:.2f} GFLOP + {2 * sines / 1e6:.1f} M sines. Floor: {p['floor_median_ms']:.1f} ms "
+          f"(kernels timed in turns with phi, medians), {p['floor_min_ms']:.1f} ms (their minima), "
+          f"{p['floor_best_separate_ms']:.1f} ms (best of separate runs: {gflops:.0f} GFLOP/s, {ns_sin:.2f} ns/sine)")
+    print("| task | EFIS (ms) | naive (ms) | naive / EFIS | EFIS / floor (median, min, best separate) "
+          "| peak MB EFIS / naive |")
     print("|---|---|---|---|---|---|")
     for task, r in rows.items():
-        fl = f"{r['efis_over_floor']:.2f}" if "efis_over_floor" in r else "-"
         mem = (f"{r['efis']['peak_mb']:.0f} / {r['naive']['peak_mb']:.0f}" if "peak_mb" in r["efis"] else "-")
+        fl = "-"
+        if task == "phi":
+            fl = (f"{r['efis_over_floor_median']:.2f} / {r['efis_over_floor_min']:.2f} / "
+                  f"{r['efis_over_floor_best_separate']:.2f}")
         print(f"| {task} | {r['efis']['median_ms']:.1f} | {r['naive']['median_ms']:.1f} | "
               f"{r['speedup_vs_naive']:.2f}x | {fl} | {mem} |")
+        if "efis_compiled" in r:
+            c = r
+            print(f"| {task}, torch.compile (opt-in; compile {c['compile_s']:.0f} s) | "
+                  f"{c['efis_compiled']['median_ms']:.1f} | | {c['naive']['median_ms'] / c['efis_compiled']['median_ms']:.2f}x | "
+                  f"{c['efis_compiled_over_floor_median']:.2f} / {c['efis_compiled_over_floor_min']:.2f} / "
+                  f"{c['efis_compiled_over_floor_best_separate']:.2f} | - |")
+    print(f"naive phi / floor: {p['naive_over_floor_median']:.2f} / {p['naive_over_floor_min']:.2f} / "
+          f"{p['naive_over_floor_best_separate']:.2f}")
     print(f"written to {path}")
 
 
