@@ -61,6 +61,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     source, target = rc.shape_args()
     trainer, _, _, _ = build_morph_trainer(
         source, target, rc.preset, flow=rc.flow, weights=rc.weights, config=rc.train,
+        landmarks=rc.landmark_pairs("train"),
         checkpoint=ckpt_path, sdf=rc.sdf, sdf_cache=(run_dir / "sdf_source.pt", run_dir / "sdf_target.pt"))
     if state == "resume":
         trainer.resume(ckpt_path)
@@ -279,6 +280,27 @@ def _topology(frame, dim) -> dict:
     return {"solids": solids, "holes": holes}
 
 
+def _landmark_metrics(rc, flow) -> dict | None:
+    """Mean squared landmark error (Table 3) both ways, on the trained and the held-out pairs."""
+    import torch
+
+    from efis_nb import metrics
+    if rc.landmarks is None:
+        return None
+    ref = next(flow.parameters())
+    out = {"definition": "metrics.landmark_error: mean_k |phi((a_k, 0), 1) - b_k|^2, and back from b"}
+    for which in ("train", "held_out"):
+        pairs = rc.landmark_pairs(which)
+        if pairs is None:
+            continue
+        a, b = (torch.as_tensor(p, dtype=ref.dtype, device=ref.device) for p in pairs)
+        with torch.no_grad():
+            fwd, bwd = flow(a, 0.0, 1.0), flow(b, 1.0, -1.0)
+        out[which] = {"pairs": len(a), "forward": metrics.landmark_error(fwd, b),
+                      "backward": metrics.landmark_error(bwd, a)}
+    return out
+
+
 def _metrics(rc, rec, flow, s0, s1, frames, ckpt) -> dict:
     from efis_nb import metrics
     history = ckpt["history"]
@@ -295,6 +317,7 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt) -> dict:
         "forw_t1_vs_target": _distances(frames["forw"][1.0], s1, rc.dim),
         "backw_t0_vs_source": _distances(frames["backw"][0.0], s0, rc.dim),
         "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times},
+        "landmarks": _landmark_metrics(rc, flow),
         "topology": {mode: [{"t": t, **_topology(fr, rc.dim)} for t, fr in sorted(frames[mode].items())]
                      for mode in rec.modes},
     }

@@ -11,6 +11,11 @@ A run config names the two shapes, the presets and any overrides, and how to rec
     flow: {n_layers: 6}                 # any EFISFlow option (FlowConfig field but dim)
     weights: {dirichlet: 1.0e+4}        # any LossWeights field (default: the paper's weights)
     sdf: {steps: 2000}                  # mesh files only: SIREN fitting options (efis_nb.train.SDF_OPTIONS)
+    landmarks:                          # optional corresponding points for Eq. (14), K pairs
+      source: [[0.0, 0.0, 0.5], ...]    #   K points near S0
+      target: [[0.1, 0.0, 0.6], ...]    #   their correspondences near S1
+      held_out: 1                       #   the last pairs are not trained on: metrics.json reports
+                                        #   their error (Table 3) besides the trained pairs' (default 0)
     reconstruction:                     # what the CLI meshes after training
       times: [0, 0.25, 0.5, 0.75, 1]
       res: 64
@@ -26,12 +31,14 @@ a run folder holds the same run.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from efis_nb._atomic import atomic_write
@@ -40,7 +47,8 @@ from efis_nb.train import SDF_OPTIONS, TRAIN_PRESETS, TrainConfig, _plain, file_
 __all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES"]
 
 #: Top-level keys of a run config.
-RUN_KEYS = ("name", "source", "target", "dim", "preset", "train", "flow", "weights", "sdf", "reconstruction")
+RUN_KEYS = ("name", "source", "target", "dim", "preset", "train", "flow", "weights", "sdf", "landmarks",
+            "reconstruction")
 #: Reconstruction modes (Sec. 5.2): f0 (forw), f1 (backw), their blend (meanw).
 MODES = ("forw", "backw", "meanw")
 
@@ -109,6 +117,7 @@ class RunConfig:
     weights : dict             LossWeights overrides.
     sdf : dict                 SIREN fitting options for mesh-file shapes.
     reconstruction : ReconstructionConfig
+    landmarks : dict | None    ``{"source": K x d list, "target": K x d list, "held_out": int}``.
     path : Path | None         the YAML file it was read from.
     """
 
@@ -123,6 +132,7 @@ class RunConfig:
     weights: dict
     sdf: dict
     reconstruction: ReconstructionConfig
+    landmarks: dict | None = None
     path: Path | None = None
 
     @classmethod
@@ -191,12 +201,13 @@ class RunConfig:
             reconstruction = ReconstructionConfig(**recon)
         except (TypeError, ValueError) as e:
             raise type(e)(f"{where}: {e}") from e
+        landmarks = _landmarks(data.get("landmarks"), dim, f"{where}: landmarks")
         run_name = data.get("name", name or "run")
         if not isinstance(run_name, str) or not run_name:
             raise TypeError(f"{where}: name must be a non-empty string, got {run_name!r}")
         return cls(name=run_name, source=source, target=target, dim=dim, preset=preset, train=train,
                    train_overrides=train_over, flow=flow, weights=dict(weights), sdf=sdf,
-                   reconstruction=reconstruction)
+                   reconstruction=reconstruction, landmarks=landmarks)
 
     def with_preset(self, preset: str) -> RunConfig:
         """The same run with another training preset (the file's overrides still apply)."""
@@ -208,10 +219,13 @@ class RunConfig:
 
     def to_input_dict(self) -> dict:
         """The config as given (overrides only), with shapes resolved."""
-        return {"name": self.name, "source": dict(self.source), "target": dict(self.target), "dim": self.dim,
-                "preset": self.preset, "train": dict(self.train_overrides), "flow": dict(self.flow),
-                "weights": dict(self.weights), "sdf": dict(self.sdf),
-                "reconstruction": dataclasses.asdict(self.reconstruction)}
+        out = {"name": self.name, "source": dict(self.source), "target": dict(self.target), "dim": self.dim,
+               "preset": self.preset, "train": dict(self.train_overrides), "flow": dict(self.flow),
+               "weights": dict(self.weights), "sdf": dict(self.sdf),
+               "reconstruction": dataclasses.asdict(self.reconstruction)}
+        if self.landmarks is not None:
+            out["landmarks"] = {k: (list(map(list, v)) if k != "held_out" else v) for k, v in self.landmarks.items()}
+        return out
 
     def resolved(self) -> dict:
         """Fully resolved plain dict: every TrainConfig field, shapes with path + sha256. Valid input."""
@@ -219,9 +233,52 @@ class RunConfig:
         out["train"] = self.train.to_dict()
         return _plain(out)
 
+    def landmark_pairs(self, which: str = "train"):
+        """``(x0_lm, x1_lm)`` as (K, d) float arrays: the trained pairs (``"train"``), the held-out ones
+        (``"held_out"``), or None when the config has none of that kind."""
+        if which not in ("train", "held_out"):
+            raise ValueError(f"which must be 'train' or 'held_out', got {which!r}")
+        if self.landmarks is None:
+            return None
+        a, b = np.asarray(self.landmarks["source"], float), np.asarray(self.landmarks["target"], float)
+        k = len(a) - self.landmarks["held_out"]
+        sl = slice(0, k) if which == "train" else slice(k, None)
+        return (a[sl], b[sl]) if len(a[sl]) else None
+
     def shape_args(self) -> tuple[str, str]:
         """``(source, target)`` as accepted by :func:`efis_nb.train.morph` (names or mesh paths)."""
         return _spec_arg(self.source), _spec_arg(self.target)
+
+
+def _landmarks(value, dim: int, where: str) -> dict | None:
+    """Validate ``{source: K x d, target: K x d, held_out: h}`` (0 <= h < K) into plain lists."""
+    if value is None:
+        return None
+    value = _mapping(value, where)
+    unknown = [k for k in value if k not in ("source", "target", "held_out")]
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: ['source', 'target', 'held_out']")
+    pts = {}
+    for key in ("source", "target"):
+        if key not in value:
+            raise ValueError(f"{where}: missing {key!r} (a list of {dim}D points)")
+        rows = value[key]
+        ok = (isinstance(rows, list) and rows and all(
+            isinstance(r, list) and len(r) == dim
+            and all(not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c) for c in r)
+            for r in rows))
+        if not ok:
+            raise ValueError(f"{where}: {key} must be a non-empty list of {dim}D points with finite "
+                             f"coordinates, e.g. [[{', '.join(['0.0'] * dim)}]], got {rows!r}")
+        pts[key] = [[float(c) for c in r] for r in rows]
+    if len(pts["source"]) != len(pts["target"]):
+        raise ValueError(f"{where}: source and target must list the same number of points (pairs), got "
+                         f"{len(pts['source'])} and {len(pts['target'])}")
+    held = value.get("held_out", 0)
+    if isinstance(held, bool) or not isinstance(held, int) or not 0 <= held < len(pts["source"]):
+        raise ValueError(f"{where}: held_out must be an int in [0, {len(pts['source']) - 1}] (at least one "
+                         f"pair is trained on), got {held!r}")
+    return {"source": pts["source"], "target": pts["target"], "held_out": held}
 
 
 def _spec_arg(spec: dict) -> str:

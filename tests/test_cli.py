@@ -93,6 +93,19 @@ def test_config_values_and_float_parsing(tmp_path):
     ({"source": "circle"}, ValueError, r"missing required key 'target'"),
     ({"source": "circle", "target": "disc", "train": [1, 2]}, TypeError, r"train: expected a mapping, got list"),
     ({"source": "circle", "target": "disc", "preset": "fast"}, ValueError, r"preset must be one of"),
+    ({"source": "circle", "target": "disc", "landmarks": {"source": [[0.1, 0.2]]}}, ValueError,
+     r"landmarks: missing 'target'"),
+    ({"source": "circle", "target": "disc", "landmarks": {"source": [[0.1, 0.2, 0.3]], "target": [[0, 0]]}},
+     ValueError, r"landmarks: source must be a non-empty list of 2D points"),
+    ({"source": "circle", "target": "disc", "landmarks": {"source": [[0.1, 0.2]], "target": [[0, 0], [1, 1]]}},
+     ValueError, r"same number of points \(pairs\), got 1 and 2"),
+    ({"source": "circle", "target": "disc",
+      "landmarks": {"source": [[0.1, 0.2]], "target": [[0, 0]], "held_out": 1}},
+     ValueError, r"held_out must be an int in \[0, 0\]"),
+    ({"source": "circle", "target": "disc", "landmarks": {"source": [[0, float("nan")]], "target": [[0, 0]]}},
+     ValueError, r"finite coordinates"),
+    ({"source": "circle", "target": "disc", "landmarks": {"points": []}}, ValueError,
+     r"landmarks: unknown key\(s\) \['points'\]"),
 ])
 def test_invalid_configs_are_clear_errors(tmp_path, data, exc, pattern):
     path = write(tmp_path / "bad.yaml", data)
@@ -170,6 +183,26 @@ def test_cli_morph_writes_run_and_guards_the_folder(tmp_path, capsys):
     # reconstruct at other times / modes / resolution
     assert main(["reconstruct", str(out), "--modes", "backw", "--times", "0.25", "--res", "32"]) == 0
     assert (out / "meshes" / "backw_t0.25.ply").is_file()
+
+
+def test_cli_morph_with_landmarks(tmp_path):
+    """Landmark pairs from the YAML train Eq. (14); held-out pairs are reported, not trained on."""
+    lm = {"source": [[0.5, 0.0], [0.0, 0.5], [-0.5, 0.0]], "target": [[0.3, 0.1], [0.0, 0.3], [-0.3, 0.0]],
+          "held_out": 1}
+    data = {**TINY, "landmarks": lm, "reconstruction": {"times": [0, 1], "res": 32, "modes": ["forw"]}}
+    rc = load_run_config(write(tmp_path / "lm.yaml", data))
+    a, b = rc.landmark_pairs("train")
+    assert a.shape == (2, 2) and b.shape == (2, 2) and rc.landmark_pairs("held_out")[0].tolist() == [[-0.5, 0.0]]
+    assert RunConfig.from_dict(rc.resolved()).landmarks == rc.landmarks          # round trip
+    out = tmp_path / "run"
+    assert main(["morph", str(tmp_path / "lm.yaml"), "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    m = metrics["landmarks"]
+    assert m["train"]["pairs"] == 2 and m["held_out"]["pairs"] == 1
+    before = float(np.mean(np.sum((a - b) ** 2, axis=1)))                      # identity flow's error
+    assert m["train"]["forward"] < before, (m, before)                          # trained pairs moved
+    assert "landmarks" in metrics["final_losses"]
+    assert yaml.safe_load((out / "config.yaml").read_text())["landmarks"]["held_out"] == 1
 
 
 def test_cli_resumes_an_unfinished_run(tmp_path, capsys):
