@@ -514,19 +514,7 @@ def _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points
         a, b = batch.landmarks
         terms["landmarks"] = _landmarks(ways[0]["y_lm"], ways[1]["y_lm"], a, b)
     if regs:
-        xr, tr = batch.xu, batch.tu
-        zs = ways[0].get("z_adv")
-        if zs is not None:
-            pts = zs if surface_points == "trajectory" else flow.psi(zs, batch.ts)[0]
-            xr, tr = torch.cat([xr, pts]), torch.cat([tr, batch.ts])
-        _, logdet, J, dy_dt = flow.psi_derivatives(xr, tr)
-        if on["iso"]:
-            terms["iso"] = _isometry(J)
-        if on["vol"]:
-            terms["vol"] = _volume(logdet)
-        if on["time"]:
-            terms["time"] = _time(dy_dt)
-
+        terms.update(_regularisers(flow, batch, ways[0].get("z_adv"), on, surface_points))
     return terms
 
 
@@ -575,18 +563,8 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
     if neu:     # images of the surface points with J_psi_to (spatial directions only: t_to is fixed)
         y_s, _, J_to, _ = flow.psi_derivatives(*_stack([(z["s0"], 1.0), (z["s1"], 0.0)]), with_dt=False)
         y["s0"], y["s1"] = torch.split(y_s, [x0.shape[0], x1.shape[0]])
-    if regs:    # J, log-det and d psi/dt at the regulariser points, one forward-mode call
-        der = {"ru": (xu, batch.tu)}
-        if "adv" in z:
-            pts = z["adv"] if surface_points == "trajectory" else flow.psi(z["adv"], batch.ts)[0]
-            der["rs"] = (pts, batch.ts)
-        _, logdet, J, dy_dt = flow.psi_derivatives(*_stack(der.values()))
-        if on["iso"]:
-            terms["iso"] = _isometry(J)
-        if on["vol"]:
-            terms["vol"] = _volume(logdet)
-        if on["time"]:
-            terms["time"] = _time(dy_dt)
+    if regs:
+        terms.update(_regularisers(flow, batch, z.get("adv"), on, surface_points))
     fwd = {k: (z[k], to[k]) for k in ("s0", "s1", "u0", "u1", "lm0", "lm1") if k in z and k not in y}
     y.update(_call(lambda x, t: flow.psi(x, t)[0], fwd))
 
@@ -618,6 +596,23 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
         terms["sign"] = _sign(g["u0"], s0, sharpness, sign_kl) + _sign(g["u1"], s1, sharpness, sign_kl)
     if lm is not None:
         terms["landmarks"] = _landmarks(y["lm0"], y["lm1"], *lm)
+    return terms
+
+
+def _regularisers(flow, batch, zs, on, surface_points) -> dict[str, torch.Tensor]:
+    """Eq. (15)-(17) from one forward-mode call at [xu @ tu; zs-or-x_t @ ts] (zs = psi_0^{-1}(xs) or None)."""
+    xr, tr = batch.xu, batch.tu
+    if zs is not None:
+        pts = zs if surface_points == "trajectory" else flow.psi(zs, batch.ts)[0]
+        xr, tr = torch.cat([xr, pts]), torch.cat([tr, batch.ts])
+    _, logdet, J, dy_dt = flow.psi_derivatives(xr, tr)
+    terms = {}
+    if on["iso"]:
+        terms["iso"] = _isometry(J)
+    if on["vol"]:
+        terms["vol"] = _volume(logdet)
+    if on["time"]:
+        terms["time"] = _time(dy_dt)
     return terms
 
 
