@@ -118,6 +118,16 @@ def _mlp_jacobian(w_in, hidden, w_out, cosines):
     return g if back else g.transpose(2, 3)                                    # (2, N, P, K)
 
 
+def workspace(layers, x: torch.Tensor):
+    """Two (2, N, width) buffers for evaluating ``layers`` on x without autograd, or None when autograd
+    records (then every activation must be its own tensor) or the layers' widths differ."""
+    widths = {layer.width for layer in layers}
+    if torch.is_grad_enabled() or len(widths) != 1:
+        return None
+    w = widths.pop()
+    return x.new_empty(2, x.shape[0], w), x.new_empty(2, x.shape[0], w)
+
+
 def _input_tangents(tangents, dt, I):
     """Tangents of the MLP input u = (x_I, t): (D, N, |I|+1), or (D, N, |I|) when ``dt`` is None."""
     if tangents is None:
@@ -190,7 +200,7 @@ class TimeCoupling(nn.Module):
             p.copy_(noise.to(p.device))
         return self
 
-    def _nets(self, u, du=None):
+    def _nets(self, u, du=None, ws=None):
         """Evaluate s and v on u = (x_I, t), shape (N, |I|+1); tangents du (D, N, |I|+1) optional.
 
         Returns s, v (N, |J|) and, with ``du``, their tangents ds, dv (D, N, |J|).
@@ -209,9 +219,19 @@ class TimeCoupling(nn.Module):
         sin = torch.sin if torch.is_grad_enabled() else torch.sin_
         # The input layer's bias rides on a column of ones: (N, K+1) x (K+1, W), no broadcast copy of it.
         u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], dim=1)
-        z = torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, self.b_in * w0], dim=1))   # (2, N, W)
         cosines = []
         layers = list(zip(hidden, self.b_hid))
+        if ws is not None and du is None and not torch.is_grad_enabled():
+            # no autograd: every (2, N, W) activation lives in the two buffers of ``ws`` (see forward)
+            a, b_ = ws
+            torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, self.b_in * w0], dim=1), out=a).sin_()
+            for w, b in layers:
+                torch.baddbmm(b * w0, a, w, out=b_).sin_()
+                a, b_ = b_, a
+            out = torch.baddbmm(self.b_out, a, self.w_out)
+            th = torch.tanh(out[0] / self.s_max)
+            return self.s_max * th, out[1], None, None
+        z = torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, self.b_in * w0], dim=1))   # (2, N, W)
         for i in range(len(layers) + 1):
             if du is None:
                 h = sin(z)
@@ -232,7 +252,7 @@ class TimeCoupling(nn.Module):
         dsv = torch.einsum("anjk,dnk->adnj", m, du)                                     # (2, D, N, |J|)
         return s, v, dsv[0] * (1.0 - th * th), dsv[1]
 
-    def forward(self, x, t, tangents=None, dt=None):
+    def forward(self, x, t, tangents=None, dt=None, ws=None):
         """Apply psi~_t, Eq. (8).
 
         Parameters
@@ -244,6 +264,11 @@ class TimeCoupling(nn.Module):
         dt : (D, N, 1) tensor, optional
             Tangent of t along the same directions. None with ``tangents``: t is held fixed (spatial
             directions only), which lets the MLP Jacobians skip their time column (fewer products).
+        ws : pair of (2, N, width) tensors, optional
+            Workspace for evaluations without autograd (:func:`workspace`): the MLP activations are
+            written into it instead of fresh tensors. The flow passes one pair to all its layers, so a
+            whole psi_t allocates two activation buffers instead of a few per layer; on this CPU that
+            was worth 1.2-1.8x for phi, most of it page faults of freshly mapped memory.
 
         Returns
         -------
@@ -252,7 +277,7 @@ class TimeCoupling(nn.Module):
         I, J = self._I, self._J
         xI, xJ = x[:, I], x[:, J]
         u = torch.cat([xI, t], dim=1)
-        s, v, ds, dv = self._nets(u, _input_tangents(tangents, dt, I))
+        s, v, ds, dv = self._nets(u, _input_tangents(tangents, dt, I), ws)
         es = torch.exp(s)
         y = x.index_copy(1, J, es * xJ + v)
         dy = None
@@ -261,15 +286,15 @@ class TimeCoupling(nn.Module):
             dy = tangents.index_copy(2, J, es * (ds * xJ + dxJ) + dv)
         return y, s.sum(dim=1), dy
 
-    def inverse(self, y, t, tangents=None, dt=None):
+    def inverse(self, y, t, tangents=None, dt=None, ws=None):
         """Apply psi~_t^{-1}, Eq. (9).
 
         Returns x (N, d), logdet (N,) = -sum_J s (of the inverse map) and, with ``tangents`` (D, N, d)
-        (and ``dt`` (D, N, 1) or None, as in :meth:`forward`), the tangents of x:
+        (and ``dt`` (D, N, 1) or None, and ``ws``, as in :meth:`forward`), the tangents of x:
         dx_J = (dy_J - dv) exp(-s) - x_J ds (else None).
         """
         I, J = self._I, self._J
-        s, v, ds, dv = self._nets(torch.cat([y[:, I], t], dim=1), _input_tangents(tangents, dt, I))
+        s, v, ds, dv = self._nets(torch.cat([y[:, I], t], dim=1), _input_tangents(tangents, dt, I), ws)
         es = torch.exp(-s)
         xJ = (y[:, J] - v) * es
         x = y.index_copy(1, J, xJ)

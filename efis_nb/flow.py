@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .coupling import TimeCoupling, default_masks
+from .coupling import TimeCoupling, default_masks, workspace
 
 
 @dataclass(frozen=True)
@@ -207,15 +207,17 @@ class EFISFlow(FlowInputs):
 
     def _psi(self, x, t):
         logdet = x.new_zeros(x.shape[0])
+        ws = workspace(self.layers, x)          # without autograd: two activation buffers for all layers
         for layer in self.layers:
-            x, ld, _ = layer(x, t)
+            x, ld, _ = layer(x, t, ws=ws)
             logdet = logdet + ld
         return x, logdet
 
     def _psi_inv(self, y, t):
         logdet = y.new_zeros(y.shape[0])
+        ws = workspace(self.layers, y)
         for layer in reversed(self.layers):
-            y, ld, _ = layer.inverse(y, t)
+            y, ld, _ = layer.inverse(y, t, ws=ws)
             logdet = logdet + ld
         return y, logdet
 

@@ -151,6 +151,19 @@ def test_dpsi_dt_matches_forward_mode(case):
     assert torch.equal(y2, y) and torch.equal(ld2, logdet)
 
 
+def test_no_grad_evaluation_equals_the_recorded_one(case):
+    """Without autograd the layers write into a shared workspace: same numbers as the recorded path."""
+    flow, x = case
+    t = times(x.shape[0], 0, 1, 13)
+    with torch.no_grad():
+        fast = (flow(x, 0.2, t), *flow.psi(x, t), *flow.psi_inv(x, t))
+    ref = (flow(x, 0.2, t), *flow.psi(x, t), *flow.psi_inv(x, t))
+    assert all(r.requires_grad for r in ref)
+    for a, b in zip(fast, ref):
+        assert torch.allclose(a, b.detach(), rtol=0, atol=1e-12)
+    assert (fast[0] - x).abs().max() > 1e-2
+
+
 def test_inverse_jacobian_matches_torch_func(case):
     flow, x = case
     t = times(x.shape[0], 0, 1, 11)
