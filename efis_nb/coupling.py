@@ -75,11 +75,7 @@ class _SinCos(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_sin, g_cos):
-        s, c = ctx.saved_tensors
-        if g_sin is None:
-            return -g_cos * s
-        if g_cos is None:
-            return g_sin * c
+        s, c = ctx.saved_tensors                 # (an unused output's gradient arrives as zeros)
         return torch.addcmul(g_sin * c, g_cos, s, value=-1.0)
 
 
@@ -201,8 +197,9 @@ class TimeCoupling(nn.Module):
         return self
 
     def _nets(self, u, du=None, ws=None):
-        """Evaluate s and v on u = (x_I, t), shape (N, |I|+1); tangents du (D, N, |I|+1) optional.
+        """Evaluate s and v on u = (x_I, t), shape (N, |I|+1); tangents du optional.
 
+        du is (D, N, |I|+1), or (D, N, |I|) when t is held fixed. ``ws``: see :meth:`forward`.
         Returns s, v (N, |J|) and, with ``du``, their tangents ds, dv (D, N, |J|).
 
         Tangents are not pushed through the MLPs direction by direction. The MLPs' own Jacobians
@@ -268,7 +265,7 @@ class TimeCoupling(nn.Module):
             Workspace for evaluations without autograd (:func:`workspace`): the MLP activations are
             written into it instead of fresh tensors. The flow passes one pair to all its layers, so a
             whole psi_t allocates two activation buffers instead of a few per layer; on this CPU that
-            was worth 1.2-1.8x for phi, most of it page faults of freshly mapped memory.
+            made phi 1.4x faster (BENCHMARKS.md), most of it page faults of freshly mapped memory.
 
         Returns
         -------
