@@ -29,8 +29,8 @@ The public per-term functions (:func:`dirichlet_loss` ...) take the flow and eva
 way, one term at a time: they are the reference. :func:`morph_losses` computes the same numbers while
 sharing the network passes between terms: every point goes through psi_{t0}^{-1} once and through
 psi_{t0+t} once, the points of both directions and of every term in the same batched calls (times are
-per point), and the three regularisers come out of the same forward-mode call that gives the surface
-points' Jacobians. tests/test_losses.py checks that both give the same values and gradients.
+per point), the Neumann gradients come from forward-mode Jacobians, and the three regularisers from
+one forward-mode call. tests/test_losses.py checks that both give the same values and gradients.
 """
 from __future__ import annotations
 
