@@ -5,9 +5,9 @@
     ``out/<name>``): ``config.yaml`` (the resolved config), ``checkpoint.pt``, ``meshes/<mode>_t<t>.ply``
     (3D: triangle meshes; 2D: the contours as PLY vertices + edges) and ``metrics.json`` (Chamfer and
     Hausdorff at t = 1 of the forward field against the target and at t = 0 of the backward field
-    against the source, topology over t, E_inv / E_group, training time, final losses).
+    against the source, topology over t, E_inv / E_group, landmark errors, training time, final losses).
     A RUN_DIR that holds a different run is an error (``--force`` overwrites it); the same run is
-    resumed from its checkpoint, or reported as done.
+    resumed from its checkpoint, or reported as done (``--force`` trains it again from scratch).
 
 ``python -m efis_nb reconstruct RUN_DIR [--modes forw backw meanw] [--times 0 0.5 1] [--res 64]``
     Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section).
@@ -78,7 +78,8 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
 
 
 def _prepare_run_dir(run_dir: Path, resolved: dict, force: bool) -> str:
-    """``"new"``, ``"resume"`` or ``"done"``; clears our outputs of a different run under ``force``."""
+    """``"new"``, ``"resume"`` or ``"done"``; under ``force`` clears our outputs and starts anew (also for the
+    same run: ``--force`` retrains a complete or unfinished run instead of skipping or resuming it)."""
     from efis_nb.config import read_yaml
     from efis_nb.train import load_checkpoint
 
@@ -90,14 +91,14 @@ def _prepare_run_dir(run_dir: Path, resolved: dict, force: bool) -> str:
     cfg_file = run_dir / "config.yaml"
     if cfg_file.is_file():
         existing = read_yaml(cfg_file)
-        if existing == resolved:
+        if existing == resolved and not force:
             ckpt_path = run_dir / "checkpoint.pt"
             if not ckpt_path.is_file():
                 return "new"
             ckpt = load_checkpoint(ckpt_path)
             complete = ckpt["step"] >= resolved["train"]["steps"]
             return "done" if complete and (run_dir / "metrics.json").is_file() else "resume"
-        if not force:
+        if existing != resolved and not force:
             diff = _differences(existing, resolved)
             raise RunFolderError(
                 f"{run_dir} holds a different run (config.yaml differs in {'; '.join(diff[:6])}"
@@ -333,7 +334,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("config", help="YAML run config (see configs/ and efis_nb.config)")
     m.add_argument("--out", help="run folder (default: out/<config name>)")
     m.add_argument("--preset", choices=("ci", "laptop", "paper"), help="override the config's training preset")
-    m.add_argument("--force", action="store_true", help="overwrite a run folder that holds a different run")
+    m.add_argument("--force", action="store_true", help="overwrite a run folder that holds a different run, or train the same run again from scratch")
     r = sub.add_parser("reconstruct", help="mesh a trained run folder into RUN/meshes")
     r.add_argument("run", help="run folder written by 'morph'")
     r.add_argument("--modes", nargs="+", choices=("forw", "backw", "meanw"))

@@ -161,6 +161,12 @@ def test_cli_morph_writes_run_and_guards_the_folder(tmp_path, capsys):
     assert main(["morph", str(cfg), "--out", str(out)]) == 0
     assert "this run is complete" in capsys.readouterr().out
     assert (out / "checkpoint.pt").stat().st_mtime_ns == stamp
+    # ... unless forced: the same run trained again from scratch
+    assert main(["morph", str(cfg), "--out", str(out), "--force"]) == 0
+    assert "this run is complete" not in capsys.readouterr().out
+    assert (out / "checkpoint.pt").stat().st_mtime_ns != stamp
+    assert load_checkpoint(out / "checkpoint.pt")["step"] == 30
+    stamp = (out / "checkpoint.pt").stat().st_mtime_ns
 
     # a different config into the same folder: refused, naming the difference
     other = write(tmp_path / "other.yaml", {**TINY, "train": {**TINY["train"], "steps": 31}})
