@@ -24,16 +24,6 @@ from efis_nb.train import (
     train_config,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny networks: one thread avoids contention on a shared 2-core machine (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 G0, G1 = Circle(0.4), Circle(0.6, centre=[0.1, 0.0])
 C1 = torch.tensor([0.1, 0.0], dtype=torch.float64)
 
