@@ -28,11 +28,14 @@ def timeit(fn, repeats=7, warmup=2):
     return statistics.median(ts), min(ts)
 
 
-def timeit_interleaved(fns: dict, repeats=7, warmup=2):
-    """Median and min wall time (s) of each function of ``fns``, timed in turns: a, b, a, b, ...
+def timeit_interleaved(fns: dict, repeats=7, warmup=2, self_timed=()) -> dict[str, list[float]]:
+    """Wall times (s) of each function of ``fns``, timed in turns: a, b, a, b, ...; one list per key,
+    entry i from turn i. For the keys in ``self_timed`` the time recorded is what the function
+    returns (it times itself, as the hot floor kernels of :func:`floor_kernels` do).
 
     This shared virtual machine's speed drifts by up to 2x within minutes; timing the implementations
-    in alternation makes each ratio compare calls made under the same conditions.
+    in alternation makes each ratio compare calls made under the same conditions. Summarise with
+    :func:`summary` and :func:`turn_ratio`.
     """
     for _ in range(warmup):
         for fn in fns.values():
@@ -41,9 +44,23 @@ def timeit_interleaved(fns: dict, repeats=7, warmup=2):
     for _ in range(repeats):
         for k, fn in fns.items():
             t = time.perf_counter()
-            fn()
-            ts[k].append(time.perf_counter() - t)
-    return {k: (statistics.median(v), min(v)) for k, v in ts.items()}
+            own = fn()
+            ts[k].append(own if k in self_timed else time.perf_counter() - t)
+    return ts
+
+
+def summary(times: list[float]) -> tuple[float, float]:
+    """(median, min) of a list of times."""
+    return statistics.median(times), min(times)
+
+
+def turn_ratio(num: list[float], den: list[float]) -> float:
+    """Median over turns of num[i] / den[i]: the ratio of two implementations timed in the same turns.
+
+    Less sensitive to the machine's drift than the ratio of the two medians (each turn's pair of calls
+    ran under the same conditions); the scripts report both.
+    """
+    return statistics.median(a / b for a, b in zip(num, den))
 
 
 def _peak_child(q, builder, args):
@@ -102,12 +119,28 @@ def bmm_flops(width, n):
     return 2 * 2 * n * width * width
 
 
-def floor_kernels(width=128, n=5000):
-    """The floor's two kernels as zero-argument functions, to time in turns with the flow:
-    ``bmm`` a (2, n, w) x (2, w, w) product, ``sin`` the sines of a (2, n, w) tensor (preallocated out)."""
+def floor_kernels(width=128, n=5000, hot=5):
+    """The floor's two kernels as zero-argument functions, to time in turns with the flow.
+
+    ``bmm``: a (2, n, w) x (2, w, w) product; ``sin``: the sines of a (2, n, w) tensor (preallocated
+    outputs). ``bmm_hot`` / ``sin_hot`` run the same kernel ``hot`` times back to back and return the
+    fastest of those runs' times, so their operands are in cache: the strict floor, timed in the same
+    turns (use the value each call returns, not its own wall time).
+    """
     a, b = torch.randn(2, n, width), torch.randn(2, width, width)
     out, s = torch.empty(2, n, width), torch.empty(2, n, width)
-    return {"bmm": lambda: torch.bmm(a, b, out=out), "sin": lambda: torch.sin(a, out=s)}
+    kernels = {"bmm": lambda: torch.bmm(a, b, out=out), "sin": lambda: torch.sin(a, out=s)}
+
+    def hot_of(fn):
+        def run():
+            best = float("inf")
+            for _ in range(hot):
+                t = time.perf_counter()
+                fn()
+                best = min(best, time.perf_counter() - t)
+            return best
+        return run
+    return {**kernels, **{f"{k}_hot": hot_of(fn) for k, fn in kernels.items()}}
 
 
 def flow_cost(config, n):

@@ -18,7 +18,7 @@ import time
 import torch
 
 from _common import (bmm_flops, floor_kernels, flow_cost, machine_floor, machine_info, peak_memory_mb, save,
-                     timeit_interleaved)
+                     summary, timeit_interleaved, turn_ratio)
 from naive_flow import NaiveFlow
 
 from efis_nb import EFISFlow
@@ -93,23 +93,29 @@ def main():
             compile_s = time.perf_counter() - t_start
             kinds.append("efis_compiled")
         fns.update({kind: build(kind, task, n, dim) for kind in ("efis", "naive")})
-        if task == "phi":      # the floor's two kernels, timed in the same turns
+        if task == "phi":      # the floor's two kernels, timed in the same turns (once each, and hot)
             fns.update(floor_kernels(W, n))
-        timed = timeit_interleaved(fns, repeats=args.repeats)
+        timed = timeit_interleaved(fns, repeats=args.repeats, self_timed=("bmm_hot", "sin_hot"))
         r = {}
         for kind in kinds:
-            med, tmin = timed[kind]
+            med, tmin = summary(timed[kind])
             r[kind] = dict(median_ms=med * 1e3, min_ms=tmin * 1e3)
             if (kind, task) in peaks:
                 r[kind]["peak_mb"] = peaks[kind, task]
         r["speedup_vs_naive"] = r["naive"]["median_ms"] / r["efis"]["median_ms"]
+        r["speedup_vs_naive_per_turn"] = turn_ratio(timed["naive"], timed["efis"])
         if task == "phi":
-            # the same-run floor: phi's FLOPs at the bmm kernel's speed, its sines at sin's (median, min)
-            for agg, i in (("median", 0), ("min", 1)):
-                r[f"floor_{agg}_ms"] = 2 * (flops / bmm_flops(W, n) * timed["bmm"][i]
-                                            + sines / (2 * n * W) * timed["sin"][i]) * 1e3
+            # phi's FLOPs at the bmm kernel's speed and its sines at sin's, turn by turn: "cold" with the
+            # kernels run once per turn (operands not in cache, as the flows' own kernels find theirs),
+            # "hot" with each kernel's fastest of five back-to-back runs (operands in cache: the strict one)
+            for floor, (kb, ks) in (("floor", ("bmm", "sin")), ("floor_hot", ("bmm_hot", "sin_hot"))):
+                per_turn = [2 * (flops / bmm_flops(W, n) * tb + sines / (2 * n * W) * tsn)
+                            for tb, tsn in zip(timed[kb], timed[ks])]
+                med, tmin = summary(per_turn)
+                r[f"{floor}_median_ms"], r[f"{floor}_min_ms"] = med * 1e3, tmin * 1e3
                 for kind in kinds:
-                    r[f"{kind}_over_floor_{agg}"] = r[kind][f"{agg}_ms"] / r[f"floor_{agg}_ms"]
+                    r[f"{kind}_over_{floor}_per_turn"] = turn_ratio(timed[kind], per_turn)
+                    r[f"{kind}_over_{floor}_min"] = r[kind]["min_ms"] / r[f"{floor}_min_ms"]
             r["floor_best_separate_ms"] = floor_best * 1e3
             for kind in kinds:
                 r[f"{kind}_over_floor_best_separate"] = r[kind]["median_ms"] / r["floor_best_separate_ms"]
@@ -124,28 +130,25 @@ def main():
                    results=rows)
     path = save(f"flow_{dim}d_n{n}", payload)
     p = rows["phi"]
-    print(f"phi = {2 * flops / 1e9:.2f} GFLOP + {2 * sines / 1e6:.1f} M sines. Floor: {p['floor_median_ms']:.1f} ms "
-          f"(kernels timed in turns with phi, medians), {p['floor_min_ms']:.1f} ms (their minima), "
-          f"{p['floor_best_separate_ms']:.1f} ms (best of separate runs: {gflops:.0f} GFLOP/s, {ns_sin:.2f} ns/sine)")
-    print("| task | EFIS (ms) | naive (ms) | naive / EFIS | EFIS / floor (median, min, best separate) "
-          "| peak MB EFIS / naive |")
+    print(f"phi = {2 * flops / 1e9:.2f} GFLOP + {2 * sines / 1e6:.1f} M sines. Floor, timed in turns with phi "
+          f"(medians): {p['floor_median_ms']:.1f} ms with the kernels run once per turn, "
+          f"{p['floor_hot_median_ms']:.1f} ms hot (operands in cache); best of separate runs "
+          f"{p['floor_best_separate_ms']:.1f} ms ({gflops:.0f} GFLOP/s, {ns_sin:.2f} ns/sine)")
+    print("| task | EFIS (ms) | naive (ms) | naive / EFIS (medians, per turn) | EFIS / floor (per turn: once, hot; "
+          "best separate) | peak MB EFIS / naive |")
     print("|---|---|---|---|---|---|")
     for task, r in rows.items():
         mem = (f"{r['efis']['peak_mb']:.0f} / {r['naive']['peak_mb']:.0f}" if "peak_mb" in r["efis"] else "-")
         fl = "-"
         if task == "phi":
-            fl = (f"{r['efis_over_floor_median']:.2f} / {r['efis_over_floor_min']:.2f} / "
+            fl = (f"{r['efis_over_floor_per_turn']:.2f} / {r['efis_over_floor_hot_per_turn']:.2f} / "
                   f"{r['efis_over_floor_best_separate']:.2f}")
         print(f"| {task} | {r['efis']['median_ms']:.1f} | {r['naive']['median_ms']:.1f} | "
-              f"{r['speedup_vs_naive']:.2f}x | {fl} | {mem} |")
-        if "efis_compiled" in r:
-            c = r
-            print(f"| {task}, torch.compile (opt-in; compile {c['compile_s']:.0f} s) | "
-                  f"{c['efis_compiled']['median_ms']:.1f} | | {c['naive']['median_ms'] / c['efis_compiled']['median_ms']:.2f}x | "
-                  f"{c['efis_compiled_over_floor_median']:.2f} / {c['efis_compiled_over_floor_min']:.2f} / "
-                  f"{c['efis_compiled_over_floor_best_separate']:.2f} | - |")
-    print(f"naive phi / floor: {p['naive_over_floor_median']:.2f} / {p['naive_over_floor_min']:.2f} / "
-          f"{p['naive_over_floor_best_separate']:.2f}")
+              f"{r['speedup_vs_naive']:.2f}x, {r['speedup_vs_naive_per_turn']:.2f}x | {fl} | {mem} |")
+    if "efis_compiled" in p:
+        print(f"phi, flow.compile(): {p['efis_compiled']['median_ms']:.1f} ms, "
+              f"{p['efis_compiled_over_floor_per_turn']:.2f} / {p['efis_compiled_over_floor_hot_per_turn']:.2f} "
+              f"of the floors (compile {p.get('compile_s', float('nan')):.0f} s)")
     print(f"written to {path}")
 
 

@@ -13,7 +13,7 @@ import argparse
 
 import torch
 
-from _common import machine_info, peak_memory_mb, save, timeit_interleaved
+from _common import machine_info, peak_memory_mb, save, summary, timeit_interleaved, turn_ratio
 from naive_flow import NaiveFlow
 from naive_step import naive_losses
 
@@ -56,19 +56,21 @@ def main():
             r[kind] = {} if args.no_memory else dict(peak_mb=peak_memory_mb(build, kind, n))
         timed = timeit_interleaved({kind: build(kind, n) for kind in ("efis", "naive")},
                                    repeats=args.repeats, warmup=1)
-        for kind, (med, tmin) in timed.items():
+        for kind, ts in timed.items():
+            med, tmin = summary(ts)
             r[kind].update(median_s=med, min_s=tmin)
         r["speedup"] = r["naive"]["median_s"] / r["efis"]["median_s"]
+        r["speedup_per_turn"] = turn_ratio(timed["naive"], timed["efis"])
         if not args.no_memory:
             r["memory_ratio"] = r["efis"]["peak_mb"] / r["naive"]["peak_mb"]
         rows[str(n)] = r
     path = save("train_step", dict(machine=machine_info(), preset="paper", dtype="float32", results=rows))
-    print("| batch | EFIS step (s) | naive step (s) | naive / EFIS | peak MB EFIS / naive (ratio) |")
+    print("| batch | EFIS step (s) | naive step (s) | naive / EFIS (medians, per turn) | peak MB EFIS / naive (ratio) |")
     print("|---|---|---|---|---|")
     for n, r in rows.items():
         mem = (f"{r['efis']['peak_mb']:.0f} / {r['naive']['peak_mb']:.0f} ({r['memory_ratio']:.2f})"
                if "memory_ratio" in r else "-")
-        print(f"| {n} | {r['efis']['median_s']:.3f} | {r['naive']['median_s']:.3f} | {r['speedup']:.2f}x | {mem} |")
+        print(f"| {n} | {r['efis']['median_s']:.3f} | {r['naive']['median_s']:.3f} | {r['speedup']:.2f}x, {r['speedup_per_turn']:.2f}x | {mem} |")
     print(f"written to {path}")
 
 

@@ -79,6 +79,54 @@ class _SinCos(torch.autograd.Function):
         return torch.addcmul(g_sin * c, g_cos, s, value=-1.0)
 
 
+class _NarrowProduct(torch.autograd.Function):
+    """bias + a @ w for a narrow w (2, W, P), P small: the output layers and the last Jacobian factor.
+
+    Autograd's weight gradient a^T g, (W, N) x (N, P), runs at a third of the speed of the same product
+    taken as (g^T a)^T, (P, N) x (N, W), on this CPU's MKL (BENCHMARKS.md); the backward here takes the
+    fast form. It is written with differentiable operations, so double backward works.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(bias, a, w):
+        return torch.bmm(a, w) if bias is None else torch.baddbmm(bias, a, w)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        bias, a, w = inputs
+        ctx.has_bias = bias is not None
+        ctx.save_for_backward(a, w)
+        ctx.save_for_forward(a, w)
+
+    @staticmethod
+    def backward(ctx, g):
+        a, w = ctx.saved_tensors
+        ga = torch.bmm(g, w.transpose(1, 2)) if ctx.needs_input_grad[1] else None
+        gw = torch.bmm(g.transpose(1, 2), a).transpose(1, 2) if ctx.needs_input_grad[2] else None
+        gb = g.sum(dim=1, keepdim=True) if ctx.has_bias and ctx.needs_input_grad[0] else None
+        return gb, ga, gw
+
+    @staticmethod
+    def jvp(ctx, db, da, dw):          # forward mode (torch.func.jvp): d(b + a w) = db + da w + a dw
+        a, w = ctx.saved_tensors
+        out = None
+        for term in (db, None if da is None else torch.bmm(da, w), None if dw is None else torch.bmm(a, dw)):
+            if term is not None:
+                out = term if out is None else out + term
+        return out if out is not None else torch.zeros(a.shape[0], a.shape[1], w.shape[2],
+                                                       dtype=a.dtype, device=a.device)
+
+
+def _narrow(bias, a, w):
+    """bias + a @ w (bias None: a @ w), batched over the leading axis; :class:`_NarrowProduct` when
+    autograd records."""
+    if torch.is_grad_enabled() and (a.requires_grad or w.requires_grad):
+        return _NarrowProduct.apply(bias, a, w)
+    return torch.bmm(a, w) if bias is None else torch.baddbmm(bias, a, w)
+
+
 def _sincos(z):
     """sin z and cos z of the same tensor; through :class:`_SinCos` when autograd records."""
     if torch.is_grad_enabled() and z.requires_grad:
@@ -110,7 +158,8 @@ def _mlp_jacobian(w_in, hidden, w_out, cosines):
     C = folded.shape[-1]
     g = torch.bmm(cs[0], folded.permute(0, 2, 1, 3).reshape(2, W, R * C)).view(2, N, R, C)
     for c, m in zip(cs[1:], mats[1:]):
-        g = torch.bmm((g * c.unsqueeze(2)).reshape(2, N * R, -1), m).view(2, N, R, -1)
+        gc = (g * c.unsqueeze(2)).reshape(2, N * R, -1)
+        g = (_narrow(None, gc, m) if m.shape[2] < W else torch.bmm(gc, m)).view(2, N, R, -1)
     return g if back else g.transpose(2, 3)                                    # (2, N, P, K)
 
 
@@ -238,7 +287,7 @@ class TimeCoupling(nn.Module):
             if i < len(layers):
                 w, b = layers[i]
                 z = torch.baddbmm(b * w0, h, w)
-        out = torch.baddbmm(self.b_out, h, self.w_out)                                  # (2, N, |J|)
+        out = _narrow(self.b_out, h, self.w_out)                                        # (2, N, |J|)
         th = torch.tanh(out[0] / self.s_max)
         s, v = self.s_max * th, out[1]
         if du is None:

@@ -61,6 +61,8 @@ def test_benchmark_scripts_run_end_to_end(tmp_path):
                        capture_output=True, timeout=600)
     flow = json.loads((tmp_path / "flow_3d_n64.json").read_text())
     assert set(flow["results"]) == {"phi", "phi_fwd_bwd", "jac_dt"}
-    assert flow["results"]["phi"]["floor_median_ms"] > 0
+    phi = flow["results"]["phi"]
+    assert phi["floor_median_ms"] > 0 and 0 < phi["floor_hot_median_ms"]
+    assert phi["efis_over_floor_hot_per_turn"] > 0 and flow["results"]["jac_dt"]["speedup_vs_naive_per_turn"] > 0
     step = json.loads((tmp_path / "train_step.json").read_text())
-    assert step["results"]["64"]["speedup"] > 0
+    assert step["results"]["64"]["speedup"] > 0 and step["results"]["64"]["speedup_per_turn"] > 0

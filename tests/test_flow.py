@@ -193,6 +193,28 @@ def test_inverse_derivatives_train_through_parameters():
     assert sum(b.abs().sum() for b in g_ref) > 0
 
 
+@pytest.mark.parametrize("with_bias", [True, False])
+def test_narrow_product_backward_and_double_backward(with_bias):
+    """The narrow output product's hand-written backward ((g^T a)^T for the weight) matches autograd's,
+    to first and second order."""
+    from efis_nb.coupling import _NarrowProduct
+
+    gen = torch.Generator().manual_seed(3)
+    a = torch.randn(2, 6, 5, dtype=torch.float64, generator=gen, requires_grad=True)
+    w = torch.randn(2, 5, 2, dtype=torch.float64, generator=gen, requires_grad=True)
+    b = torch.randn(2, 1, 2, dtype=torch.float64, generator=gen, requires_grad=True) if with_bias else None
+    inputs = (b, a, w) if with_bias else (a, w)
+
+    def f(*args):
+        return _NarrowProduct.apply(*(args if with_bias else (None, *args)))
+
+    assert torch.autograd.gradcheck(f, inputs)
+    assert torch.autograd.gradgradcheck(f, inputs)
+    assert torch.autograd.gradcheck(f, inputs, check_forward_ad=True, check_backward_ad=False)
+    ref = torch.bmm(a, w) + (b if with_bias else 0.0)
+    assert torch.allclose(f(*inputs), ref, rtol=1e-14, atol=0)
+
+
 def test_sincos_backward_and_double_backward():
     """The fused (sin, cos) of the forward-mode path differentiates like torch.sin / torch.cos, twice."""
     from efis_nb.coupling import _SinCos
