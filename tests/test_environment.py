@@ -41,3 +41,14 @@ def test_torch_requirement_is_a_plain_lower_bound():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     torch_req = [r for r in project["dependencies"] if r.startswith("torch")][0]
     assert re.fullmatch(r"torch>=[0-9.]+", torch_req.replace(" ", "")), torch_req
+
+
+def test_readme_maps_every_module_and_notebook():
+    """README.md's maps name every public module of efis_nb/ and every notebook (newcomers find their way
+    by them)."""
+    readme = (ROOT / "README.md").read_text()
+    modules = [p.name for p in (ROOT / "efis_nb").glob("*.py") if not p.name.startswith("_") or p.name == "__main__.py"]
+    notebooks = [p.name for p in (ROOT / "notebooks").glob("*.ipynb")]
+    missing = [m for m in modules if f"`{m}`" not in readme]
+    missing += [nb for nb in notebooks if nb not in readme]
+    assert modules and notebooks and not missing, f"README.md does not mention {missing}"
