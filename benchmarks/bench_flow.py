@@ -5,9 +5,8 @@ minutes, so each ratio compares calls made under the same conditions): efis_nb.E
 implementation of the same maths (benchmarks/naive_flow.py) and the machine's floor. The floor is the
 flow's FLOPs at the speed of one large (2, N, W) x (2, W, W) matmul and its sines at the speed of one
 large ``sin``, both kernels timed in the same turns as phi; the best of separate back-to-back runs
-(``machine_floor``, hot caches) is recorded too. Compiled variants are timed as well: for phi without
-gradients ``torch.compile`` of the whole module, for the other tasks ``flow.compile()`` (the layers'
-MLPs; opt-in for users), each compiled before its timings. Peak memory is measured in fresh
+(``machine_floor``, hot caches) is recorded too. For phi without gradients, ``torch.compile`` of the
+same module (opt-in for users: ``flow.compile()``) is timed as well. Peak memory is measured in fresh
 child processes. Paper preset, 5000 points, float32. Writes benchmarks/results/flow_3d_n5000.json and
 prints a markdown table.
 """
@@ -28,18 +27,16 @@ from efis_nb import EFISFlow
 def build(kind, task, n, dim, seed=0):
     """A zero-argument function doing ``task`` with the ``kind`` implementation (for timing and memory).
 
-    kind: ``"efis"``, ``"naive"`` or ``"efis_compiled"``: for phi (no autograd) ``torch.compile`` of the
-    whole EFISFlow module, for the other tasks ``flow.compile()`` (the layers' MLPs compiled; compiled
-    here by one call before timing).
+    kind: ``"efis"``, ``"naive"`` or ``"efis_compiled"`` (torch.compile of the EFISFlow, phi only).
     """
     torch.manual_seed(seed)
     flow = EFISFlow(dim=dim, preset="paper").perturb_(0.1, torch.Generator().manual_seed(seed))
     model = NaiveFlow.like(flow) if kind == "naive" else flow
     x = torch.rand(n, dim) * 2 - 1
     t0, t = torch.full((n, 1), 0.2), torch.full((n, 1), 0.5)
-    if kind == "efis_compiled" and task != "phi":
-        flow.compile()
-    elif kind == "efis_compiled":
+    if kind == "efis_compiled":
+        if task != "phi":
+            raise ValueError("the compiled flow is benchmarked for phi only")
         compiled = torch.compile(flow, dynamic=False)
         with torch.no_grad():
             ref, out = flow(x, t0, t), compiled(x, t0, t)          # compiles here
@@ -64,8 +61,6 @@ def build(kind, task, n, dim, seed=0):
             (J.square().sum() + dt.square().sum()).backward()
     else:
         raise ValueError(task)
-    if kind == "efis_compiled" and task != "phi":
-        fn()                                                            # compiles here
     return fn
 
 
@@ -75,7 +70,7 @@ def main():
     ap.add_argument("--dim", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--no-memory", action="store_true")
-    ap.add_argument("--no-compile", action="store_true", help="skip the compiled rows (a minute or two)")
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile row (about 20 s)")
     args = ap.parse_args()
     n, dim = args.n, args.dim
     flow = EFISFlow(dim=dim, preset="paper")
@@ -83,7 +78,7 @@ def main():
     gflops, ns_sin = machine_floor(W, n)
     flops, sines = flow_cost(flow.config, n)
     floor_best = 2 * (flops / (gflops * 1e9) + sines * ns_sin * 1e-9)   # phi = psi_inv + psi
-    rows = {}
+    rows, compile_s = {}, None
     tasks = ("phi", "phi_fwd_bwd", "jac_dt")
     # peak memory first, in fresh children, before this process compiles or grows (measured after the
     # timings, the children's figures came out inflated and equal for both implementations)
@@ -91,8 +86,8 @@ def main():
                                        for task in tasks for kind in ("efis", "naive")}
     for task in tasks:
         kinds = ["efis", "naive"]
-        fns, compile_s = {}, None
-        if not args.no_compile:
+        fns = {}
+        if task == "phi" and not args.no_compile:
             t_start = time.perf_counter()
             fns["efis_compiled"] = build("efis_compiled", task, n, dim)
             compile_s = time.perf_counter() - t_start
@@ -109,10 +104,6 @@ def main():
                 r[kind]["peak_mb"] = peaks[kind, task]
         r["speedup_vs_naive"] = r["naive"]["median_ms"] / r["efis"]["median_ms"]
         r["speedup_vs_naive_per_turn"] = turn_ratio(timed["naive"], timed["efis"])
-        if "efis_compiled" in timed:
-            r["compiled_speedup_vs_naive"] = r["naive"]["median_ms"] / r["efis_compiled"]["median_ms"]
-            r["compiled_speedup_vs_naive_per_turn"] = turn_ratio(timed["naive"], timed["efis_compiled"])
-            r["compile_s"] = compile_s
         if task == "phi":
             # phi's FLOPs at the bmm kernel's speed and its sines at sin's, turn by turn: "cold" with the
             # kernels run once per turn (operands not in cache, as the flows' own kernels find theirs),
@@ -128,6 +119,8 @@ def main():
             r["floor_best_separate_ms"] = floor_best * 1e3
             for kind in kinds:
                 r[f"{kind}_over_floor_best_separate"] = r[kind]["median_ms"] / r["floor_best_separate_ms"]
+            if compile_s is not None:
+                r["compile_s"] = compile_s
         if not args.no_memory:
             r["memory_ratio_efis_over_naive"] = r["efis"]["peak_mb"] / max(r["naive"]["peak_mb"], 1e-9)
         rows[task] = r
@@ -152,14 +145,10 @@ def main():
                   f"{r['efis_over_floor_best_separate']:.2f}")
         print(f"| {task} | {r['efis']['median_ms']:.1f} | {r['naive']['median_ms']:.1f} | "
               f"{r['speedup_vs_naive']:.2f}x, {r['speedup_vs_naive_per_turn']:.2f}x | {fl} | {mem} |")
-    for task, r in rows.items():
-        if "efis_compiled" in r:
-            what = "torch.compile(flow)" if task == "phi" else "flow.compile()"
-            extra = (f", {r['efis_compiled_over_floor_per_turn']:.2f} / {r['efis_compiled_over_floor_hot_per_turn']:.2f}"
-                     f" of the floors" if task == "phi" else "")
-            print(f"{task}, {what}: {r['efis_compiled']['median_ms']:.1f} ms, "
-                  f"{r['compiled_speedup_vs_naive']:.2f}x / {r['compiled_speedup_vs_naive_per_turn']:.2f}x "
-                  f"faster than naive{extra} (compile {r['compile_s']:.0f} s)")
+    if "efis_compiled" in p:
+        print(f"phi, flow.compile(): {p['efis_compiled']['median_ms']:.1f} ms, "
+              f"{p['efis_compiled_over_floor_per_turn']:.2f} / {p['efis_compiled_over_floor_hot_per_turn']:.2f} "
+              f"of the floors (compile {p.get('compile_s', float('nan')):.0f} s)")
     print(f"written to {path}")
 
 

@@ -181,57 +181,6 @@ def _input_tangents(tangents, dt, I):
     return dI if dt is None else torch.cat([dI, dt], dim=2)
 
 
-def sine_mlps(w_in, b_in, w_hid, b_hid, w_out, b_out, w0: float, s_max: float, u, du=None):
-    """The two sine MLPs s and v of a coupling layer on u = (x_I, t), with autograd recording.
-
-    A function of tensors only (the layer's parameters are passed in), so that one ``torch.compile`` of
-    it serves every layer of the same shapes (:func:`compiled_sine_mlps`). See
-    :meth:`TimeCoupling._nets` for the arguments and the returned s, v, ds, dv.
-    """
-    w_in = w_in * w0
-    hidden = [w * w0 for w in w_hid]
-    # Without autograd and tangents, sines are taken in place (no extra (2, N, W) buffers).
-    sin = torch.sin if torch.is_grad_enabled() else torch.sin_
-    # The input layer's bias rides on a column of ones: (N, K+1) x (K+1, W), no broadcast copy of it.
-    u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], dim=1)
-    cosines = []
-    layers = list(zip(hidden, b_hid))
-    z = torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, b_in * w0], dim=1))        # (2, N, W)
-    for i in range(len(layers) + 1):
-        if du is None:
-            h = sin(z)
-        else:
-            h, c = _sincos(z)
-            cosines.append(c)
-        if i < len(layers):
-            w, b = layers[i]
-            z = torch.baddbmm(b * w0, h, w)
-    out = _narrow(b_out, h, w_out)                                                     # (2, N, |J|)
-    th = torch.tanh(out[0] / s_max)
-    s, v = s_max * th, out[1]
-    if du is None:
-        return s, v, None, None
-    # du without its time column (t held fixed): the Jacobian only needs the x_I rows of W_in
-    rows = w_in if du.shape[2] == w_in.shape[1] else w_in[:, :-1]
-    m = _mlp_jacobian(rows, hidden, w_out, cosines)                                    # (2, N, P, K)
-    dsv = torch.einsum("anjk,dnk->adnj", m, du)                                        # (2, D, N, |J|)
-    return s, v, dsv[0] * (1.0 - th * th), dsv[1]
-
-
-_COMPILED: dict = {}
-
-
-def compiled_sine_mlps():
-    """:func:`sine_mlps` through ``torch.compile`` (dynamic shapes), built once per process.
-
-    Used by the layers after :meth:`efis_nb.flow.EFISFlow.compile`. Evaluations without autograd and
-    without tangents keep the eager workspace path, which compiling does not make faster.
-    """
-    if "fn" not in _COMPILED:
-        _COMPILED["fn"] = torch.compile(sine_mlps, dynamic=True)
-    return _COMPILED["fn"]
-
-
 class TimeCoupling(nn.Module):
     """One coupling layer psi~_t of Eq. (8), with its inverse Eq. (9).
 
@@ -259,7 +208,6 @@ class TimeCoupling(nn.Module):
             raise ValueError(f"depth and width must be >= 1, got depth={depth}, width={width}")
         self.dim, self.width, self.depth, self.w0, self.s_max = dim, width, depth, float(w0), float(s_max)
         self.kept = kept
-        self.compiled = False        # True: the MLPs run through compiled_sine_mlps (EFISFlow.compile)
         self.changed = tuple(i for i in range(dim) if i not in kept)
         self.register_buffer("_I", torch.tensor(self.kept), persistent=False)
         self.register_buffer("_J", torch.tensor(self.changed), persistent=False)
@@ -310,21 +258,45 @@ class TimeCoupling(nn.Module):
         for xy; yz; xz, instead of D = 4 for naive forward mode. With autograd recording, (sin, cos) of
         each pre-activation come from :class:`_SinCos`, whose backward reuses both.
         """
+        w0 = self.w0
+        w_in = self.w_in * w0
+        hidden = [w * w0 for w in self.w_hid]
+        # Without autograd and tangents, sines are taken in place (no extra (2, N, W) buffers).
+        sin = torch.sin if torch.is_grad_enabled() else torch.sin_
+        # The input layer's bias rides on a column of ones: (N, K+1) x (K+1, W), no broadcast copy of it.
+        u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], dim=1)
+        cosines = []
+        layers = list(zip(hidden, self.b_hid))
         if ws is not None and du is None and not torch.is_grad_enabled():
             # no autograd: every (2, N, W) activation lives in the two buffers of ``ws`` (see forward)
-            w0 = self.w0
-            u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], dim=1)
             a, b_ = ws
-            torch.bmm(u1.expand(2, *u1.shape), torch.cat([self.w_in * w0, self.b_in * w0], dim=1), out=a).sin_()
-            for w, b in zip(self.w_hid, self.b_hid):
-                torch.baddbmm(b * w0, a, w * w0, out=b_).sin_()
+            torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, self.b_in * w0], dim=1), out=a).sin_()
+            for w, b in layers:
+                torch.baddbmm(b * w0, a, w, out=b_).sin_()
                 a, b_ = b_, a
             out = torch.baddbmm(self.b_out, a, self.w_out)
             th = torch.tanh(out[0] / self.s_max)
             return self.s_max * th, out[1], None, None
-        fn = compiled_sine_mlps() if self.compiled else sine_mlps
-        return fn(self.w_in, self.b_in, list(self.w_hid), list(self.b_hid), self.w_out, self.b_out,
-                  self.w0, self.s_max, u, du)
+        z = torch.bmm(u1.expand(2, *u1.shape), torch.cat([w_in, self.b_in * w0], dim=1))   # (2, N, W)
+        for i in range(len(layers) + 1):
+            if du is None:
+                h = sin(z)
+            else:
+                h, c = _sincos(z)
+                cosines.append(c)
+            if i < len(layers):
+                w, b = layers[i]
+                z = torch.baddbmm(b * w0, h, w)
+        out = _narrow(self.b_out, h, self.w_out)                                        # (2, N, |J|)
+        th = torch.tanh(out[0] / self.s_max)
+        s, v = self.s_max * th, out[1]
+        if du is None:
+            return s, v, None, None
+        # du without its time column (t held fixed): the Jacobian only needs the x_I rows of W_in
+        rows = w_in if du.shape[2] == w_in.shape[1] else w_in[:, :-1]
+        m = _mlp_jacobian(rows, hidden, self.w_out, cosines)                            # (2, N, P, K)
+        dsv = torch.einsum("anjk,dnk->adnj", m, du)                                     # (2, D, N, |J|)
+        return s, v, dsv[0] * (1.0 - th * th), dsv[1]
 
     def forward(self, x, t, tangents=None, dt=None, ws=None):
         """Apply psi~_t, Eq. (8).

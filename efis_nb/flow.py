@@ -183,30 +183,6 @@ class EFISFlow(FlowInputs):
     def dim(self) -> int:
         return self.config.dim
 
-    def compile(self, enable: bool = True) -> "EFISFlow":
-        """Run the coupling layers' MLPs through ``torch.compile`` (opt-in; ``enable=False`` undoes it).
-
-        What is compiled is the MLP evaluation of every layer with autograd recording or with tangents
-        (training, :meth:`psi_derivatives`, :meth:`psi_inv_derivatives`, :meth:`jacobian`), as one
-        function of the layer's tensors with dynamic shapes, so all layers of the same shapes share one
-        compiled graph; evaluations without autograd (grids, frames) keep the eager path, which
-        compiling does not make faster. The results are the same to round-off (tested in float64).
-        On the 2-core CPU of BENCHMARKS.md it makes a training step about 1.2x and Jacobian + d/dt
-        about 1.3x faster, after a compile of 20-60 s in each new process (with a C++ compiler), so
-        it pays off for runs of many minutes; on a GPU (Triton kernels) it has not been measured.
-        This overrides ``nn.Module.compile`` (which would compile ``forward`` only, i.e. phi); it raises
-        ``torch._dynamo``'s recompile limit to 64 so that every layer shape and mode gets its graph.
-        """
-        if enable:
-            import torch._dynamo
-
-            cfg = torch._dynamo.config
-            name = "recompile_limit" if hasattr(cfg, "recompile_limit") else "cache_size_limit"
-            setattr(cfg, name, max(getattr(cfg, name), 64))
-        for layer in self.layers:
-            layer.compiled = bool(enable)
-        return self
-
     @torch.no_grad()
     def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None) -> "EFISFlow":
         """Randomise the zero-initialised last layers (std ``scale / sqrt(width)``), in place.

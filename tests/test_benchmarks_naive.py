@@ -56,7 +56,7 @@ def test_benchmark_scripts_run_end_to_end(tmp_path):
     bench = Path(__file__).resolve().parents[1] / "benchmarks"
     env = {**os.environ, "EFIS_BENCH_RESULTS": str(tmp_path)}
     for args in (["bench_flow.py", "--n", "64", "--repeats", "1", "--no-memory", "--no-compile"],
-                 ["bench_train_step.py", "--batches", "64", "--repeats", "1", "--no-memory", "--no-compile"]):
+                 ["bench_train_step.py", "--batches", "64", "--repeats", "1", "--no-memory"]):
         subprocess.run([sys.executable, str(bench / args[0]), *args[1:]], cwd=bench, env=env, check=True,
                        capture_output=True, timeout=600)
     flow = json.loads((tmp_path / "flow_3d_n64.json").read_text())

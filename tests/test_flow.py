@@ -348,31 +348,3 @@ def test_bad_times_and_options_raise_clear_errors():
         EFISFlow(dim=2, n_layers=3, masks=[(0,), (1,)])
     assert set(PRESETS) == {"paper", "laptop", "ci"}
     assert math.isfinite(flow.num_parameters())
-
-
-def test_compile_gives_the_same_derivatives_and_gradients():
-    """flow.compile() (the layers' MLPs through torch.compile) changes speed, not results: Jacobian,
-    d/dt and the parameter gradients through them equal the eager ones in float64; compile(False)
-    switches back; evaluations without autograd stay on the eager path."""
-    gen = torch.Generator().manual_seed(5)
-    eager = EFISFlow(dim=2, n_layers=2, width=8, depth=2).to(torch.float64).perturb_(0.3, gen)
-    compiled = EFISFlow.from_config(eager.config).to(torch.float64)
-    compiled.load_state_dict(eager.state_dict())
-    assert compiled.compile() is compiled and all(layer.compiled for layer in compiled.layers)
-    x = torch.rand(40, 2, dtype=torch.float64, generator=gen) * 2 - 1
-    t = torch.rand(40, dtype=torch.float64, generator=gen)
-
-    def run(flow):
-        flow.zero_grad(set_to_none=True)
-        _, logdet, J, dy_dt = flow.psi_derivatives(x, t)
-        (J.square().sum() + dy_dt.square().sum() + logdet.sum()).backward()
-        return [J, dy_dt, logdet] + [p.grad for p in flow.parameters()]
-
-    ref, out = run(eager), run(compiled)
-    assert ref[0].sub(torch.eye(2, dtype=torch.float64)).abs().max() > 1e-2     # the flow deforms
-    for a, b in zip(ref, out):      # same maths, kernels fused differently: round-off apart
-        assert (a - b).norm() <= 1e-10 * a.norm() and a.norm() > 0
-    with torch.no_grad():
-        assert torch.equal(compiled(x, 0.1, 0.5), eager(x, 0.1, 0.5))
-    compiled.compile(False)
-    assert not any(layer.compiled for layer in compiled.layers)
