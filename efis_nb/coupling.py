@@ -82,9 +82,10 @@ class _SinCos(torch.autograd.Function):
 class _NarrowProduct(torch.autograd.Function):
     """bias + a @ w for a narrow w (2, W, P), P small: the output layers and the last Jacobian factor.
 
-    Autograd's weight gradient a^T g, (W, N) x (N, P), runs at a third of the speed of the same product
+    Autograd's weight gradient a^T g, (W, N) x (N, P), takes 2.2-2.8 times as long as the same product
     taken as (g^T a)^T, (P, N) x (N, W), on this CPU's MKL (BENCHMARKS.md); the backward here takes the
-    fast form. It is written with differentiable operations, so double backward works.
+    fast form. It is written with differentiable operations, so double backward works, and has a jvp
+    for forward mode (torch.func.jvp).
     """
 
     generate_vmap_rule = True
