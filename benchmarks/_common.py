@@ -16,18 +16,6 @@ import torch
 RESULTS = Path(os.environ.get("EFIS_BENCH_RESULTS") or Path(__file__).resolve().parent / "results")
 
 
-def timeit(fn, repeats=7, warmup=2):
-    """Median and min wall time of fn() in seconds."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts), min(ts)
-
-
 def timeit_interleaved(fns: dict, repeats=7, warmup=2, self_timed=()) -> dict[str, list[float]]:
     """Wall times (s) of each function of ``fns``, timed in turns: a, b, a, b, ...; one list per key,
     entry i from turn i. For the keys in ``self_timed`` the time recorded is what the function
@@ -101,16 +89,13 @@ def machine_floor(width=128, n=5000, repeats=7):
     """Measured throughput of this machine for the flow's two kinds of work.
 
     Returns GFLOP/s of a float32 (2, n, w) x (2, w, w) batched matmul (the hidden layers' shape) and
-    ns per float32 sine on a (2, n, w) tensor, each the best of ``repeats``.
+    ns per float32 sine on a (2, n, w) tensor, each the best of ``3 * repeats`` back-to-back runs (the
+    hot kernels of :func:`floor_kernels`, called once here).
     """
-    a = torch.randn(2, n, width)
-    b = torch.randn(2, width, width)
-    out = torch.empty(2, n, width)
-    _, tmin = timeit(lambda: torch.bmm(a, b, out=out), repeats=repeats * 3)
-    gflops = 2 * 2 * n * width * width / tmin / 1e9
-    s = torch.empty_like(a)
-    _, smin = timeit(lambda: torch.sin(a, out=s), repeats=repeats * 3)
-    ns_per_sin = smin / a.numel() * 1e9
+    kernels = floor_kernels(width, n, hot=3 * repeats)
+    kernels["bmm"](), kernels["sin"]()                                    # warm-up
+    gflops = bmm_flops(width, n) / kernels["bmm_hot"]() / 1e9
+    ns_per_sin = kernels["sin_hot"]() / (2 * n * width) * 1e9
     return gflops, ns_per_sin
 
 

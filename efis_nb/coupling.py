@@ -92,7 +92,7 @@ class _NarrowProduct(torch.autograd.Function):
 
     @staticmethod
     def forward(bias, a, w):
-        return torch.bmm(a, w) if bias is None else torch.baddbmm(bias, a, w)
+        return _product(bias, a, w)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
@@ -120,12 +120,16 @@ class _NarrowProduct(torch.autograd.Function):
                                                        dtype=a.dtype, device=a.device)
 
 
+def _product(bias, a, w):
+    """bias + a @ w (bias None: a @ w), batched over the leading axis."""
+    return torch.bmm(a, w) if bias is None else torch.baddbmm(bias, a, w)
+
+
 def _narrow(bias, a, w):
-    """bias + a @ w (bias None: a @ w), batched over the leading axis; :class:`_NarrowProduct` when
-    autograd records."""
+    """:func:`_product` for a narrow w, through :class:`_NarrowProduct` when autograd records."""
     if torch.is_grad_enabled() and (a.requires_grad or w.requires_grad):
         return _NarrowProduct.apply(bias, a, w)
-    return torch.bmm(a, w) if bias is None else torch.baddbmm(bias, a, w)
+    return _product(bias, a, w)
 
 
 def _sincos(z):

@@ -56,6 +56,11 @@ def perturbed_flow(seed=1, scale=0.05):
     return identity_flow().perturb_(scale, torch.Generator().manual_seed(seed))
 
 
+def shifted_case():
+    """A perturbed flow, a sphere g0 and its shifted copy g1, and a batch drawn from the two."""
+    return perturbed_flow(), Sphere(R), Sphere(R, centre=SHIFT), make_batch(centre1=SHIFT)
+
+
 def entropy(p):
     return -(p * torch.log(p) + (1 - p) * torch.log1p(-p))
 
@@ -92,9 +97,7 @@ def test_every_term_positive_when_flow_or_target_differs():
 
 
 def test_dirichlet_matches_brute_force():
-    flow = perturbed_flow()
-    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
-    b = make_batch(centre1=SHIFT)
+    flow, g0, g1, b = shifted_case()
     x0, x1 = b.x0[:7], b.x1[:5]
     c = torch.tensor(SHIFT, dtype=D)
     s0 = sum((torch.linalg.norm(flow(x0[i:i + 1], 0.0, 1.0)[0] - c) - R) ** 2 for i in range(7)) / 7
@@ -104,9 +107,7 @@ def test_dirichlet_matches_brute_force():
 
 @pytest.mark.parametrize("surface_points", ["trajectory", "advected"])
 def test_shared_passes_equal_per_term_evaluation(surface_points):
-    flow = perturbed_flow()
-    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
-    b = make_batch(centre1=SHIFT)
+    flow, g0, g1, b = shifted_case()
     _, terms = morph_losses(flow, g0, g1, b, surface_points=surface_points)
     zs = flow.psi_inv(b.xs, 0.0)[0]
     ps = zs if surface_points == "trajectory" else flow.psi(zs, b.ts)[0]
@@ -147,9 +148,7 @@ class _PsiOnly(torch.nn.Module):
 @pytest.mark.parametrize("surface_points", ["trajectory", "advected"])
 def test_fused_and_per_way_paths_agree(surface_points):
     """EFISFlow takes the fused calls; other flows the per-way ones: same terms, same gradients."""
-    flow = perturbed_flow()
-    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
-    b = make_batch(centre1=SHIFT)
+    flow, g0, g1, b = shifted_case()
     total, terms = morph_losses(flow, g0, g1, b, surface_points=surface_points)
     total_ref, ref = morph_losses(_PsiOnly(flow), g0, g1, b, surface_points=surface_points)
     assert list(terms) == list(ref) == list(ALL)
@@ -181,19 +180,16 @@ def test_gradients_of_shared_total_equal_per_term_gradients():
 
 def test_neumann_gradient_is_trained_through():
     """The Neumann term alone must give non-zero parameter gradients (create_graph on grad_x)."""
-    flow = perturbed_flow()
-    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
+    flow, g0, g1, b = shifted_case()
     w = LossWeights(dirichlet=0, neumann=1, sign=0, iso=0, vol=0, time=0, landmarks=0)
-    total, terms = morph_losses(flow, g0, g1, make_batch(centre1=SHIFT), w)
+    total, terms = morph_losses(flow, g0, g1, b, w)
     assert list(terms) == ["neumann"]
     grads = torch.autograd.grad(total, list(flow.parameters()), allow_unused=True)
     assert sum(float(gr.abs().sum()) for gr in grads if gr is not None) > 1e-6
 
 
 def test_no_grad_evaluation_gives_same_values():
-    flow = perturbed_flow()
-    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
-    b = make_batch(centre1=SHIFT)
+    flow, g0, g1, b = shifted_case()
     total, terms = morph_losses(flow, g0, g1, b)
     with torch.no_grad():
         total_ng, terms_ng = morph_losses(flow, g0, g1, b)
@@ -203,9 +199,7 @@ def test_no_grad_evaluation_gives_same_values():
 
 
 def test_zero_weights_switch_terms_off_and_skip_work():
-    flow = perturbed_flow()
-    g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
-    b = make_batch(centre1=SHIFT)
+    flow, g0, g1, b = shifted_case()
     w_all = LossWeights()
     _, full = morph_losses(flow, g0, g1, b, w_all)
     for k in ALL:
