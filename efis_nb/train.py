@@ -35,7 +35,9 @@ import dataclasses
 import hashlib
 import math
 import os
+import signal
 import statistics
+import threading
 import time
 import types
 import typing
@@ -124,7 +126,10 @@ class TrainConfig:
                                 when the cores are shared with other processes.
     time_budget_s : float | None  stop cleanly after this many seconds of training in one ``fit``.
     checkpoint_every : int | None  write the checkpoint every this many steps (when a path is given);
-                                the checkpoint is always written at the end of ``fit``.
+                                the checkpoint is always written at the end of ``fit`` (also when
+                                interrupted, stopped by SIGTERM or diverged).
+    checkpoint_every_s : float | None  also write it when this many seconds of training passed since the
+                                last one (default 60, every preset: a killed run loses at most a minute).
     callback_every : int        call the callbacks every this many steps (and after the last one).
     explosion_factor : float | None  reject a step whose loss exceeds this times the running median.
     guard_window : int          number of recent accepted losses in the running median.
@@ -148,6 +153,7 @@ class TrainConfig:
     num_threads: int | None = None
     time_budget_s: float | None = None
     checkpoint_every: int | None = None
+    checkpoint_every_s: float | None = 60.0
     callback_every: int = 50
     explosion_factor: float | None = 100.0
     guard_window: int = 50
@@ -165,7 +171,7 @@ class TrainConfig:
         for name in ("lr", "restart_lr_factor", "rollback_lr_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("grad_clip", "time_budget_s", "explosion_factor"):
+        for name in ("grad_clip", "time_budget_s", "explosion_factor", "checkpoint_every_s"):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0 or None, got {v}")
@@ -201,7 +207,8 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: Training presets (overrides of the :class:`TrainConfig` defaults).
 #:
 #: ``paper``: the authors' setting (paper network, batch 20000, 45001 steps, Adam 5e-5, weight decay 1e-5,
-#: clip 1.0, best-reload + lr/10 restart at 80 %); days on a CPU, hours on a GPU.
+#: clip 1.0, best-reload + lr/10 restart at 80 %); days on a CPU, hours on a GPU. Its checkpoint is also
+#: written every 1000 steps. Every preset writes it every minute of training (``checkpoint_every_s``).
 #: ``laptop``: flow preset "laptop" (6 layers, 2 x 64), batch 1000, 200 steps, Adam 1e-3, one thread.
 #: Measured on a shared 2-core CPU: about 0.12 s of CPU per step (25 s in all); sphere -> rounded box
 #: reaches Chamfer 1.7e-4 after 25 steps (4 s of CPU) and 1e-4 at the end (30000-sample Chamfer of
@@ -211,7 +218,8 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: ``EFIS_PRESET=ci`` notebooks.
 TRAIN_PRESETS: dict[str, dict] = {
     "paper": dict(steps=45001, batch_size=20000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
-                  restart_at=0.8, restart_lr_factor=0.1, flow_preset="paper", callback_every=500),
+                  restart_at=0.8, restart_lr_factor=0.1, flow_preset="paper", callback_every=500,
+                  checkpoint_every=1000),
     "laptop": dict(num_threads=1),
     "ci": dict(steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25, num_threads=1),
 }
@@ -326,7 +334,8 @@ class Trainer:
         ``fn(step, trainer)`` called every ``config.callback_every`` steps and after the last step
         (e.g. a live plot of ``trainer.history``).
     checkpoint_path : path, optional
-        Where :func:`save_checkpoint` writes (every ``config.checkpoint_every`` steps and at the end).
+        Where :func:`save_checkpoint` writes (every ``config.checkpoint_every`` steps, every
+        ``config.checkpoint_every_s`` seconds, and at the end).
     meta : dict, optional
         JSON-like description of the task stored in checkpoints (shapes' identity, loss weights...).
 
@@ -378,6 +387,7 @@ class Trainer:
         self.elapsed_s = 0.0
         self.stop_reason: str | None = None
         self.interrupted = False
+        self.terminated_by: int | None = None   # the signal (SIGTERM) that stopped the last fit
         self._recent: deque = deque(maxlen=config.guard_window)
         self._snapshot = self._take_snapshot()
         self._live_state: dict | None = None   # training state kept aside while the best is shown
@@ -387,9 +397,12 @@ class Trainer:
     def fit(self) -> TrainResult:
         """Run (or continue) training up to ``config.steps`` steps; restore the best weights at the end.
 
-        Stops early, cleanly, on the time budget or on KeyboardInterrupt (``interrupted=True``); the
-        checkpoint (when a path is set) is written in every case. Raises :class:`TrainingDiverged`
-        after too many rollbacks. Calling ``fit`` again continues from the training state, not from the
+        Stops early, cleanly, on the time budget, on KeyboardInterrupt or on SIGTERM (what batch
+        schedulers and ``docker stop`` send; handled between two steps when ``fit`` runs in the main
+        thread; ``interrupted=True`` and ``terminated_by`` is the signal); the checkpoint (when a path
+        is set) is written in every case. Raises :class:`TrainingDiverged` after too many rollbacks,
+        after writing the checkpoint, whose ``stop_reason`` then starts with ``"diverged"`` and whose
+        best weights are kept. Calling ``fit`` again continues from the training state, not from the
         restored best weights. Resuming is bit-exact from checkpoints written between steps (periodic,
         time budget, end of run, an interrupt raised by a callback); a Ctrl-C that lands inside a step
         may leave that step's update half applied.
@@ -398,7 +411,8 @@ class Trainer:
         if self._live_state is not None:
             self.model.load_state_dict(self._live_state)
             self._live_state = None
-        self.stop_reason, self.interrupted = None, False
+        self.stop_reason, self.interrupted, self.terminated_by = None, False, None
+        diverged = None
         restart_step = None if cfg.restart_at is None else round(cfg.restart_at * cfg.steps)
         start = time.perf_counter()
         elapsed0 = self.elapsed_s
@@ -408,8 +422,19 @@ class Trainer:
         threads = torch.get_num_threads()
         if cfg.num_threads is not None:
             torch.set_num_threads(cfg.num_threads)
+        signals: list[int] = []
+        on_term = threading.current_thread() is threading.main_thread()
+        if on_term:   # SIGTERM stops between two steps, like the time budget, so resuming stays exact
+            previous_handler = signal.signal(signal.SIGTERM, lambda signum, frame: signals.append(signum))
+        last_save = time.perf_counter()
         try:
             while self.step < cfg.steps:
+                if signals:
+                    self.terminated_by, self.interrupted = signals[0], True
+                    self.stop_reason = (f"stopped by {signal.Signals(signals[0]).name} after {self.step} of "
+                                        f"{cfg.steps} steps")
+                    self._event("stop", self.stop_reason)
+                    break
                 if cfg.time_budget_s is not None and time.perf_counter() - start >= cfg.time_budget_s:
                     self.stop_reason = (f"time budget of {cfg.time_budget_s:g} s reached after "
                                         f"{self.step} of {cfg.steps} steps")
@@ -423,10 +448,13 @@ class Trainer:
                 bar.update(1)
                 if self.history and (self.step % postfix_every == 0 or self.step == cfg.steps):
                     bar.set_postfix(_postfix(self.history[-1]), refresh=False)
-                if (self.checkpoint_path is not None and cfg.checkpoint_every is not None
-                        and self.step % cfg.checkpoint_every == 0 and self.step < cfg.steps):
+                if self.checkpoint_path is not None and self.step < cfg.steps and (
+                        (cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0)
+                        or (cfg.checkpoint_every_s is not None
+                            and time.perf_counter() - last_save >= cfg.checkpoint_every_s)):
                     self.elapsed_s = elapsed0 + time.perf_counter() - start
                     save_checkpoint(self.checkpoint_path, self)
+                    last_save = time.perf_counter()
                 if self.callbacks and (self.step % cfg.callback_every == 0 or self.step == cfg.steps):
                     for cb in self.callbacks:
                         cb(self.step, self)
@@ -434,14 +462,22 @@ class Trainer:
             self.interrupted = True
             self.stop_reason = f"interrupted by the user after {self.step} of {cfg.steps} steps"
             self._event("stop", self.stop_reason)
+        except TrainingDiverged as e:   # saved below (marked diverged, best weights kept), then re-raised
+            diverged = e
+            self.stop_reason = f"diverged at step {self.step} of {cfg.steps} steps: {e}"
         finally:
             bar.close()
             torch.set_num_threads(threads)
+            if on_term:
+                signal.signal(signal.SIGTERM, previous_handler)
             self.elapsed_s = elapsed0 + time.perf_counter() - start
         if self.stop_reason is None:
             self.stop_reason = "completed"
         if self.checkpoint_path is not None:
             save_checkpoint(self.checkpoint_path, self)
+        if diverged is not None:
+            self.summary = self.stop_reason
+            raise diverged
         message = f"{self.step} of {cfg.steps} steps in {self.elapsed_s:.1f} s ({self.stop_reason})"
         if self._restore_best():
             message += f"; restored the best weights (step {self.best_step}, total loss {self.best_loss:.4g})"
@@ -629,8 +665,8 @@ class Trainer:
         return True
 
 
-_RUNTIME_KEYS = frozenset({"steps", "time_budget_s", "checkpoint_every", "callback_every", "device",
-                           "num_threads"})
+_RUNTIME_KEYS = frozenset({"steps", "time_budget_s", "checkpoint_every", "checkpoint_every_s",
+                           "callback_every", "device", "num_threads"})
 
 
 def _postfix(record: dict) -> dict:

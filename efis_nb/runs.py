@@ -1,0 +1,702 @@
+"""Run folders: where a headless run writes, how it resumes, what it may delete, and its reports.
+
+The CLI (``python -m efis_nb morph / reconstruct``) and the notebooks share this module.
+
+A run folder ``RUN`` (``--out``, default ``out/<config name>``) holds
+
+* ``manifest.json``   the files this package wrote there (relative paths). Only those are ever deleted
+  (``--force``, a run replaced after it diverged, a run that failed before training), never a file
+  that merely shares a name with ours, and never through a symbolic link;
+* ``config.yaml``     the resolved run config (:meth:`efis_nb.config.RunConfig.resolved`);
+* ``checkpoint.pt``   the training state, written every ``train.checkpoint_every_s`` seconds (and every
+  ``train.checkpoint_every`` steps when set), at the end, on Ctrl-C, on SIGTERM and on divergence;
+* ``sdf_source.pt`` / ``sdf_target.pt``  fitted SIREN SDFs of mesh-file shapes (reused on resume);
+* ``meshes/<mode>_t<t>.ply`` and ``metrics.json`` after training (see :func:`reconstruct_run`);
+* ``.efis_nb.lock``   while a process works in the folder: an exclusive lock (``fcntl.flock``) and that
+  process's pid. A second process gets :class:`RunLocked` ("locked by pid N"); the lock of a process
+  that died is taken over, with a message.
+
+What happens to an existing folder (:meth:`RunFolder.prepare`): the same config resumes from its
+checkpoint, or is reported as complete (re-meshed when meshes or metrics are missing); a different
+config is refused (``--force`` replaces it), except that a run that diverged is replaced by a changed
+config; the same config of a diverged run is refused rather than diverging again. A folder that is not
+a run folder is refused unless ``force``, and then our outputs must not collide with its files.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from efis_nb._atomic import atomic_write
+
+__all__ = ["run_morph", "reconstruct_run", "RunFolder", "RunError", "RunFolderError", "RunLocked",
+           "RunInterrupted", "safe_name", "grid_memory_bytes", "available_memory_bytes", "MANIFEST", "LOCK"]
+
+MANIFEST = "manifest.json"
+LOCK = ".efis_nb.lock"
+_MANIFEST_FORMAT = "efis_nb.run"
+#: The files a morph run writes besides meshes/ (claimed in the manifest before they are written).
+_OUTPUTS = ("config.yaml", "checkpoint.pt", "sdf_source.pt", "sdf_target.pt", "metrics.json")
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
+
+
+class RunError(RuntimeError):
+    """An expected error of a run (bad folder, locked, diverged...): the CLI prints it as one line."""
+
+
+class RunFolderError(RunError):
+    """The output folder holds something else than this run, or something we must not touch."""
+
+
+class RunLocked(RunFolderError):
+    """Another live process holds the run folder's lock."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """Training stopped by Ctrl-C (exit status 130) or SIGTERM (143) after saving the checkpoint."""
+
+    def __init__(self, message: str, exit_code: int = 130):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def safe_name(name, what: str = "name") -> str:
+    """``name`` if it is one safe path component (letters, digits, ``_ . + -``; not starting with ``.``
+    or ``-``), else ValueError: a run or shape name never points outside its parent folder."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or name in (".", ".."):
+        raise ValueError(f"{what} must be a single file name of letters, digits, '_', '.', '+' or '-' "
+                         f"(not starting with '.' or '-', no '/' and no '..'), got {name!r}")
+    return name
+
+
+# ---------------------------------------------------------------------------------------------------- memory
+def grid_memory_bytes(res: int, dim: int) -> int:
+    """Estimated peak memory of meshing one frame on a ``res``^dim grid: the float64 values (8 B per
+    node) and marching cubes' work arrays (about as much again)."""
+    return 16 * int(res) ** int(dim)
+
+
+def available_memory_bytes() -> int | None:
+    """Memory available to a new allocation (``MemAvailable`` of /proc/meminfo, else the free physical
+    pages), or None when unknown."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    with contextlib.suppress(AttributeError, OSError, ValueError):
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    return None
+
+
+def check_grid(res: int, dim: int, allow_large: bool = False, where: str = "reconstruction.res") -> None:
+    """Refuse a meshing grid whose estimated memory exceeds what the machine has (unless ``allow_large``)."""
+    need, have = grid_memory_bytes(res, dim), available_memory_bytes()
+    if allow_large or have is None or need <= have:
+        return
+    lower = int((have / 16) ** (1 / dim))
+    raise RunError(f"{where} = {res} needs about {need / 2**30:.1f} GiB to mesh one {dim}D frame "
+                   f"({res}^{dim} grid nodes), but only {have / 2**30:.1f} GiB is available: use a res of "
+                   f"at most {lower}, or pass --allow-large-grid to try anyway")
+
+
+# ---------------------------------------------------------------------------------------------------- folder
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class RunFolder:
+    """A run folder: create it, lock it, and write, resume and delete only what it lists as ours.
+
+    Use as a context manager (``with RunFolder(path) as run:``), which takes the lock, or call
+    :meth:`open` / :meth:`release`.
+    """
+
+    def __init__(self, path, *, create: bool = True):
+        self.path = Path(path)
+        self.create = create
+        self.created = False          # this process made the folder (so may remove it when unused)
+        self._lock_fd: int | None = None
+        self.files: list[str] = []
+
+    # ------------------------------------------------------------------ lock
+    def open(self) -> RunFolder:
+        if self.path.exists() and not self.path.is_dir():
+            raise RunFolderError(f"{self.path} exists and is not a folder")
+        if not self.path.exists():
+            if not self.create:
+                raise FileNotFoundError(f"run folder not found: {self.path}")
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self.path.mkdir()
+                self.created = True
+            except FileExistsError:
+                pass
+        self._lock()
+        try:
+            self.files = self._read_manifest() or []
+        except BaseException:
+            self.release()
+            raise
+        return self
+
+    def __enter__(self) -> RunFolder:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def _lock(self) -> None:
+        import fcntl
+        path = self.path / LOCK
+        if path.is_symlink():
+            raise RunFolderError(f"{path} is a symbolic link; remove it (efis_nb never writes through links)")
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise RunLocked(f"{self.path} is locked by pid {holder}, another efis_nb process working "
+                                "in this run folder; wait for it to finish (or stop it), or choose another "
+                                "--out") from None
+            try:   # the file we locked must still be the one at the path (a releaser may have removed it)
+                same = os.path.samestat(os.fstat(fd), os.stat(path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        old = os.read(fd, 64).decode(errors="replace").strip()
+        if old.isdigit() and int(old) != os.getpid():
+            alive = _pid_alive(int(old))
+            print(f"{self.path}: took over the lock of pid {old}, "
+                  f"{'which no longer holds it' if alive else 'which is no longer running'}", file=sys.stderr)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock_fd = fd
+
+    def release(self) -> None:
+        """Remove the lock file and unlock (idempotent)."""
+        if self._lock_fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path / LOCK)
+        os.close(self._lock_fd)
+        self._lock_fd = None
+
+    # ------------------------------------------------------------------ manifest
+    def _read_manifest(self) -> list[str] | None:
+        p = self.path / MANIFEST
+        if not p.exists() and not p.is_symlink():
+            return None
+        if p.is_symlink() or not p.is_file():
+            raise RunFolderError(f"{p} is not a regular file; this is not a run folder efis_nb can use")
+        try:
+            data = json.loads(p.read_text())
+            files = data["files"]
+            if data.get("format") != _MANIFEST_FORMAT or not all(isinstance(f, str) for f in files):
+                raise ValueError("unexpected content")
+        except (ValueError, KeyError, TypeError) as e:
+            raise RunFolderError(f"{p} is damaged ({e}); move the folder away or choose another --out") from e
+        return [f for f in files if self._inside(f)]
+
+    def _inside(self, rel: str) -> bool:
+        parts = Path(rel).parts
+        return bool(parts) and not Path(rel).is_absolute() and ".." not in parts
+
+    def is_run(self) -> bool:
+        return (self.path / MANIFEST).is_file()
+
+    def _write_manifest(self) -> None:
+        data = {"format": _MANIFEST_FORMAT, "version": 1, "files": self.files}
+        atomic_write(self.path / MANIFEST, lambda f: f.write(json.dumps(data, indent=1) + "\n"), binary=False)
+
+    def _no_links(self, rel: str) -> Path:
+        """``RUN/rel``, checking that no component inside the run folder is a symbolic link."""
+        p = self.path
+        for part in Path(rel).parts:
+            p = p / part
+            if p.is_symlink():
+                raise RunFolderError(f"{p} is a symbolic link; efis_nb writes only inside the run folder and "
+                                     "never through links: remove the link or choose another --out")
+        return p
+
+    def claim(self, rel: str, *, folder: bool = False) -> Path:
+        """Record ``rel`` (a file, or with ``folder`` a directory, created here) as ours, before writing it.
+
+        Refuses a path through a symbolic link, and an existing file that is not ours."""
+        if not self._inside(rel):
+            raise ValueError(f"run outputs are relative paths inside the run folder, got {rel!r}")
+        p = self._no_links(rel)
+        entry = rel.rstrip("/") + ("/" if folder else "")
+        if folder:
+            if p.exists() and not p.is_dir():
+                raise RunFolderError(f"{p} exists and is not a folder; move it away or choose another --out")
+            if not p.exists():
+                if entry not in self.files:
+                    self.files.append(entry)
+                    self._write_manifest()
+                p.mkdir(parents=True, exist_ok=True)
+            return p
+        if entry not in self.files:
+            if p.exists():
+                raise RunFolderError(f"{p} exists and was not written by this run (it is not in "
+                                     f"{MANIFEST}); efis_nb will not overwrite it: move it away or choose "
+                                     "another --out")
+            self.files.append(entry)
+            self._write_manifest()
+        return p
+
+    def owns(self, rel: str) -> bool:
+        return rel in self.files
+
+    def clean_tmp(self) -> list[Path]:
+        """Remove orphan temporary files of our killed atomic writes (``.NAME.*.tmp`` next to our files)."""
+        removed = []
+        for rel in [*self.files, MANIFEST]:
+            if rel.endswith("/"):
+                continue
+            p = self.path / rel
+            try:
+                parent = self._no_links(str(Path(rel).parent)) if Path(rel).parent != Path(".") else self.path
+            except RunFolderError:
+                continue
+            if not parent.is_dir():
+                continue
+            for tmp in parent.glob(f".{glob_escape(p.name)}.*.tmp"):
+                if tmp.is_file() and not tmp.is_symlink():
+                    tmp.unlink()
+                    removed.append(tmp)
+        return removed
+
+    def clear(self) -> None:
+        """Delete the files and (empty) folders this run wrote, nothing else, never through links."""
+        self.clean_tmp()
+        for rel in sorted(self.files, key=lambda r: (r.endswith("/"), -len(Path(r).parts))):
+            try:
+                p = self._no_links(rel.rstrip("/"))
+            except RunFolderError:
+                continue
+            if rel.endswith("/"):
+                with contextlib.suppress(OSError):
+                    if p.is_dir():
+                        p.rmdir()            # only if empty: a user's file in it keeps it
+            elif p.is_file():
+                p.unlink()
+        self.files = []
+        self._write_manifest()
+
+    def discard(self) -> None:
+        """Undo a run that failed before training: our files, the manifest, and the folder if we made it."""
+        self.clear()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path / MANIFEST)
+        self.release()
+        if self.created:
+            with contextlib.suppress(OSError):
+                self.path.rmdir()
+
+    # ------------------------------------------------------------------ state
+    def prepare(self, resolved: dict, force: bool = False) -> str:
+        """Decide what a morph run does here: ``"new"``, ``"resume"``, ``"remesh"`` or ``"done"``.
+
+        ``"new"`` clears what an earlier run of ours left (under ``force``, after a divergence replaced by
+        a changed config). Raises :class:`RunFolderError` for a folder that holds a different run or
+        foreign files in our way, and for the unchanged config of a run that diverged.
+        """
+        from efis_nb.checkpoint import load_checkpoint
+        from efis_nb.config import read_yaml
+
+        others = [p.name for p in self.path.iterdir() if p.name != LOCK]
+        if not self.is_run():
+            if others and not force:
+                raise RunFolderError(f"{self.path} exists, is not empty and is not an efis_nb run folder (no "
+                                     f"{MANIFEST}). Choose another --out, or pass --force to write into it "
+                                     "(files that are not ours are never touched)")
+            self._check_no_collisions(resolved)
+            self._write_manifest()
+            return "new"
+        self.clean_tmp()
+        cfg_file, ckpt_path = self.path / "config.yaml", self.path / "checkpoint.pt"
+        existing = None
+        if self.owns("config.yaml") and cfg_file.is_file():
+            try:
+                existing = read_yaml(cfg_file)
+            except Exception as e:   # yaml errors, unsafe tags, unreadable file
+                if not force:
+                    raise RunFolderError(f"{cfg_file} is not a valid run config ({type(e).__name__}: "
+                                         f"{str(e).splitlines()[0][:200]}); pass --force to start this run "
+                                         "again from scratch") from e
+        ckpt = None
+        if existing is not None and self.owns("checkpoint.pt") and ckpt_path.is_file():
+            try:
+                ckpt = load_checkpoint(ckpt_path)
+            except ValueError as e:
+                if not force:
+                    raise RunFolderError(f"{e}; pass --force to train this run again from scratch") from e
+        diverged = ckpt is not None and str(ckpt["stop_reason"] or "").startswith("diverged")
+        if existing is None or force:
+            return self._fresh(resolved)
+        if existing != resolved:
+            if diverged:
+                print(f"{self.path}: replacing a run that diverged (at step {ckpt['step']}) with the changed "
+                      "config", file=sys.stderr)
+                return self._fresh(resolved)
+            diff = _differences(existing, resolved)
+            raise RunFolderError(
+                f"{self.path} holds a different run (config.yaml differs in {'; '.join(diff[:6])}"
+                f"{'; ...' if len(diff) > 6 else ''}). Choose another --out, or pass --force to overwrite it")
+        if ckpt is None:
+            return "new"
+        if diverged:
+            raise RunFolderError(f"{self.path}: this run diverged ({ckpt['stop_reason']}); the same config "
+                                 "would diverge again. Change the config (e.g. a lower train.lr) and rerun, "
+                                 "or pass --force to train it again from scratch")
+        if ckpt["step"] < resolved["train"]["steps"]:
+            return "resume"
+        rec = resolved["reconstruction"]
+        meshes = [f"meshes/{m}_t{t:.2f}.ply" for m in rec["modes"] for t in rec["times"]]
+        if all((self.path / m).is_file() for m in [*meshes, "metrics.json"]):
+            return "done"
+        return "remesh"
+
+    def _fresh(self, resolved) -> str:
+        self.clear()
+        self._check_no_collisions(resolved)
+        return "new"
+
+    def _check_no_collisions(self, resolved) -> None:
+        """Before training: none of our outputs may land on a file that is not ours, or go through a link."""
+        rec = resolved["reconstruction"]
+        names = [*_OUTPUTS, *(f"meshes/{m}_t{t:.2f}.ply" for m in rec["modes"] for t in rec["times"])]
+        for rel in names:
+            p = self._no_links(rel)
+            if rel not in self.files and (p.exists() or p.is_symlink()):
+                raise RunFolderError(f"{p} exists and was not written by an efis_nb run (it is not in "
+                                     f"{MANIFEST}); efis_nb will not overwrite it: move it away or choose "
+                                     "another --out")
+
+
+def glob_escape(name: str) -> str:
+    return re.sub(r"([*?\[])", r"[\1]", name)
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        if not d and prefix:
+            out[prefix[:-1]] = {}
+    else:
+        out[prefix[:-1]] = d
+    return out
+
+
+def _differences(old, new) -> list[str]:
+    a, b = _flatten(old), _flatten(new)
+    return [f"{k}: {a.get(k, '(absent)')!r} there, {b.get(k, '(absent)')!r} now"
+            for k in sorted(set(a) | set(b)) if a.get(k, "(absent)") != b.get(k, "(absent)")]
+
+
+# ---------------------------------------------------------------------------------------------------- morph
+def _precheck_shapes(rc) -> None:
+    """Read and check mesh-file shapes before any folder is made (unreadable, NaN, not watertight)."""
+    from efis_nb import shapes
+    for which, spec in (("source", rc.source), ("target", rc.target)):
+        if "path" in spec:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")   # warnings are repeated when the shape is loaded
+                shapes.check_mesh(shapes.load_mesh(spec["path"]), name=f"{which} mesh {spec['path']}")
+
+
+def run_morph(config, out=None, *, preset: str | None = None, force: bool = False,
+              allow_large_grid: bool = False) -> Path:
+    """Train (or resume) the run of ``config`` (a YAML path or a RunConfig) into ``out``.
+
+    ``out`` defaults to ``out/<name>`` (``name`` must be one safe file name, :func:`safe_name`). Returns
+    the run folder. Raises :class:`RunFolderError` when ``out`` holds a different run (unless ``force``),
+    :class:`RunLocked` when another process works there, :class:`RunError` when training diverged (the
+    checkpoint, marked diverged, keeps the best weights) or a grid is too large, and
+    :class:`RunInterrupted` after saving the checkpoint on Ctrl-C or SIGTERM. A run that fails before
+    training leaves nothing behind (no half-made folder).
+    """
+    from efis_nb.config import RunConfig, load_run_config, save_run_config
+    from efis_nb.device import progress_disabled
+    from efis_nb.train import TrainingDiverged, build_morph_trainer
+
+    rc = config if isinstance(config, RunConfig) else load_run_config(config)
+    if preset is not None:
+        rc = rc.with_preset(preset)
+    run_dir = Path(out) if out is not None else Path("out") / safe_name(rc.name, "run name")
+    resolved = rc.resolved()
+    check_grid(rc.reconstruction.res, rc.dim, allow_large_grid)
+    _precheck_shapes(rc)
+    with RunFolder(run_dir) as run:
+        try:
+            state = run.prepare(resolved, force)
+        except BaseException:
+            if run.created:
+                run.discard()
+            raise
+        if state == "done":
+            print(f"{run_dir}: this run is complete; nothing to do (--force trains it again)")
+            return run_dir
+        if state == "remesh":
+            print(f"{run_dir}: this run is complete but its meshes or metrics are missing; meshing it again")
+            paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
+            print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'} and metrics.json")
+            return run_dir
+        ckpt_path = run.path / "checkpoint.pt"
+        try:
+            save_run_config(resolved, run.claim("config.yaml"))
+            for name in ("checkpoint.pt", "sdf_source.pt", "sdf_target.pt"):
+                run.claim(name)
+            source, target = rc.shape_args()
+            trainer, _, _, _ = build_morph_trainer(
+                source, target, rc.preset, flow=rc.flow, weights=rc.weights, config=rc.train,
+                landmarks=rc.landmark_pairs("train"), checkpoint=ckpt_path, sdf=rc.sdf,
+                sdf_cache=(run.path / "sdf_source.pt", run.path / "sdf_target.pt"))
+            if state == "resume":
+                trainer.resume(ckpt_path)
+        except BaseException:
+            if state == "new":
+                run.discard()
+            raise
+        if state == "resume":
+            print(f"{run_dir}: resuming from step {trainer.step} of {rc.train.steps}")
+        try:
+            result = trainer.fit()
+        except TrainingDiverged as e:
+            raise RunError(f"{run_dir}: {e} The checkpoint ({ckpt_path}, marked diverged) keeps the best "
+                           f"weights. Change the config (e.g. train.lr, now {rc.train.lr:g}) and rerun, or "
+                           "pass --force to start again") from e
+        if progress_disabled():   # otherwise the trainer has printed it under its progress bar
+            print(f"{run_dir}: {trainer.summary}")
+        if result.interrupted:
+            by_term = trainer.terminated_by is not None
+            how = "stopped by SIGTERM" if by_term else "interrupted"
+            print(f"{run_dir}: {how} at step {trainer.step} of {rc.train.steps}; the checkpoint is saved, "
+                  "run the same command to resume")
+            raise RunInterrupted(f"{run_dir}: {how}", 143 if by_term else 130)
+        paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
+        print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'} and metrics.json")
+    return run_dir
+
+
+# ---------------------------------------------------------------------------------------------------- reconstruct
+def reconstruct_run(run_dir, *, modes=None, times=None, res: int | None = None, bound: float | None = None,
+                    write_metrics: bool = False, allow_large_grid: bool = False, _run=None) -> list[Path]:
+    """Mesh a trained run folder: ``meshes/<mode>_t<t:.2f>.ply`` for every mode and time.
+
+    Defaults come from the run's ``config.yaml`` reconstruction section. With ``write_metrics`` also
+    writes ``metrics.json``. Takes the run folder's lock; refuses a grid larger than the memory
+    available (unless ``allow_large_grid``). Returns the paths written.
+    """
+    from efis_nb.config import ReconstructionConfig, RunConfig, read_yaml
+
+    run_dir = Path(run_dir)
+    cfg_file, ckpt_path = run_dir / "config.yaml", run_dir / "checkpoint.pt"
+    for p in (cfg_file, ckpt_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"{run_dir} is not a trained run folder: {p.name} is missing")
+    if not (run_dir / MANIFEST).is_file():
+        raise RunFolderError(f"{run_dir} is not an efis_nb run folder: {MANIFEST} is missing")
+    try:
+        data = read_yaml(cfg_file)
+    except Exception as e:
+        raise RunFolderError(f"{cfg_file} is not a valid run config ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0][:200]})") from e
+    rc = RunConfig.from_dict(data, base_dir=run_dir, where=str(cfg_file))
+    rec = rc.reconstruction
+    rec = ReconstructionConfig(times=list(times) if times is not None else rec.times,
+                               res=res if res is not None else rec.res,
+                               modes=list(modes) if modes is not None else rec.modes,
+                               bound=bound if bound is not None else rec.bound)
+    check_grid(rec.res, rc.dim, allow_large_grid, where="res")
+    if _run is not None:
+        return _reconstruct(_run, rc, rec, write_metrics)
+    with RunFolder(run_dir, create=False) as run:
+        return _reconstruct(run, rc, rec, write_metrics)
+
+
+def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
+    import torch
+
+    from efis_nb import fields
+    from efis_nb.checkpoint import load_checkpoint, load_flow
+    from efis_nb.config import MODES
+    from efis_nb.device import default_device
+    from efis_nb.train import load_shape
+
+    run_dir, ckpt_path = run.path, run.path / "checkpoint.pt"
+    device = torch.device(rc.train.device) if rc.train.device else default_device()
+    flow = load_flow(ckpt_path, map_location=device).eval()
+    source, target = rc.shape_args()
+    s0 = load_shape(source, sdf=rc.sdf, sdf_cache=run_dir / "sdf_source.pt")
+    s1 = load_shape(target, sdf=rc.sdf, sdf_cache=run_dir / "sdf_target.pt")
+    g0, g1 = s0.implicit.to(device), s1.implicit.to(device)
+    run.claim("meshes", folder=True)
+    written, frames = [], {}
+    metric_times = sorted(set(rec.times) | {0.0, 1.0}) if write_metrics else rec.times
+    for mode in MODES:
+        wanted = mode in rec.modes
+        if not wanted and not (write_metrics and mode in ("forw", "backw")):
+            continue
+        field = fields.MorphField(flow, g0, g1, mode)
+        ts = metric_times if wanted else [1.0 if mode == "forw" else 0.0]
+        with torch.no_grad():
+            seq = fields.mesh_sequence(field, ts, res=rec.res, bound=rec.bound, allow_empty=True)
+        frames[mode] = dict(zip(ts, seq))
+        if not wanted:
+            continue
+        for t in rec.times:
+            path = run.claim(f"meshes/{mode}_t{t:.2f}.ply")
+            _write_frame(frames[mode][t], path, rc.dim)
+            written.append(path)
+    if write_metrics:
+        ckpt = load_checkpoint(ckpt_path)
+        metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt)
+        _write_json(metrics, run.claim("metrics.json"))
+    return written
+
+
+def _write_frame(frame, path: Path, dim: int) -> None:
+    from efis_nb import meshing
+    if dim == 3:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # an empty frame is reported in metrics.json
+            meshing.export_ply(frame, path)
+    else:
+        _export_curves_ply(frame, path)
+
+
+def _export_curves_ply(curves, path: Path) -> None:
+    """2D contours as an ASCII PLY of vertices (z = 0) and edges, written atomically."""
+    verts, edges, base = [], [], 0
+    for c in curves:
+        c = np.asarray(c, dtype=float)
+        closed = len(c) > 2 and np.allclose(c[0], c[-1])
+        pts = c[:-1] if closed else c
+        m = len(pts)
+        verts.append(pts)
+        idx = np.arange(m) + base
+        nxt = np.roll(idx, -1) if closed else idx[1:]
+        edges.append(np.stack([idx[:len(nxt)], nxt], 1))
+        base += m
+    V = np.concatenate(verts) if verts else np.zeros((0, 2))
+    E = np.concatenate(edges) if edges else np.zeros((0, 2), dtype=int)
+    lines = ["ply", "format ascii 1.0", "comment efis_nb 2D contours (z = 0)", f"element vertex {len(V)}",
+             "property float x", "property float y", "property float z", f"element edge {len(E)}",
+             "property int vertex1", "property int vertex2", "end_header"]
+    lines += [f"{x:.7g} {y:.7g} 0" for x, y in V] + [f"{a} {b}" for a, b in E]
+    _atomic_write(path, "\n".join(lines) + "\n")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text), binary=False)
+
+
+def _write_json(data: dict, path: Path) -> None:
+    _atomic_write(path, json.dumps(data, indent=2, allow_nan=True) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------------- reports
+def _surface_points(shape) -> np.ndarray:
+    """Points of a shape's explicit surface (3D: the mesh, sampled by the metrics; 2D: the contours)."""
+    if shape.dim == 3:
+        return shape.mesh
+    return np.concatenate([np.asarray(c) for c in shape.polyline])
+
+
+def _frame_points(frame, dim):
+    if dim == 3:
+        return frame if len(frame.faces) else None
+    return np.concatenate([np.asarray(c) for c in frame]) if frame else None
+
+
+def _distances(frame, shape, dim) -> dict:
+    from efis_nb import metrics
+    pred = _frame_points(frame, dim)
+    if pred is None:
+        return {"chamfer": math.nan, "hausdorff": math.nan, "note": "empty reconstruction"}
+    ref = _surface_points(shape)
+    return {"chamfer": metrics.chamfer_distance(pred, ref, n_samples=30000),
+            "hausdorff": metrics.hausdorff_distance(pred, ref, n_samples=30000)}
+
+
+def _topology(frame, dim) -> dict:
+    """3D: (components, genus); 2D: (solid regions, holes) from the orientation of closed contours."""
+    from efis_nb import metrics
+    if dim == 3:
+        try:
+            comps, genus = metrics.topology_over_time([frame])[0]
+        except ValueError as e:   # open surface (cut by the box): reported, not fatal
+            return {"error": str(e)}
+        return {"components": comps, "genus": genus}
+    solids = holes = 0
+    for c in frame:
+        c = np.asarray(c)
+        if len(c) > 2 and np.allclose(c[0], c[-1]):
+            area = 0.5 * np.sum(c[:-1, 0] * c[1:, 1] - c[1:, 0] * c[:-1, 1])
+            solids, holes = (solids + 1, holes) if area > 0 else (solids, holes + 1)
+    return {"solids": solids, "holes": holes}
+
+
+def _landmark_metrics(rc, flow) -> dict | None:
+    """Mean squared landmark error (Table 3) both ways, on the trained and the held-out pairs."""
+    import torch
+
+    from efis_nb import metrics
+    if rc.landmarks is None:
+        return None
+    ref = next(flow.parameters())
+    out = {"definition": "metrics.landmark_error: mean_k |phi((a_k, 0), 1) - b_k|^2, and back from b"}
+    for which in ("train", "held_out"):
+        pairs = rc.landmark_pairs(which)
+        if pairs is None:
+            continue
+        a, b = (torch.as_tensor(p, dtype=ref.dtype, device=ref.device) for p in pairs)
+        with torch.no_grad():
+            fwd, bwd = flow(a, 0.0, 1.0), flow(b, 1.0, -1.0)
+        out[which] = {"pairs": len(a), "forward": metrics.landmark_error(fwd, b),
+                      "backward": metrics.landmark_error(bwd, a)}
+    return out
+
+
+def _metrics(rc, rec, flow, s0, s1, frames, ckpt) -> dict:
+    from efis_nb import metrics
+    history = ckpt["history"]
+    last = history[-1] if history else {}
+    return {
+        "name": rc.name, "dim": rc.dim, "source": rc.source, "target": rc.target, "preset": rc.preset,
+        "steps": ckpt["step"], "steps_planned": rc.train.steps, "stop_reason": ckpt["stop_reason"],
+        "training_time_s": ckpt["elapsed_s"], "best_loss": ckpt["best_loss"], "best_step": ckpt["best_step"],
+        "final_losses": {k: v for k, v in last.items() if k not in ("step", "time_s")},
+        "events": ckpt["events"],
+        "flow_parameters": flow.num_parameters(),
+        "E_inv": metrics.inversion_error(flow, n=5000), "E_group": metrics.group_error(flow, n=5000),
+        "chamfer_definition": "metrics.chamfer_distance: mean squared nearest distance, both ways summed",
+        "forw_t1_vs_target": _distances(frames["forw"][1.0], s1, rc.dim),
+        "backw_t0_vs_source": _distances(frames["backw"][0.0], s0, rc.dim),
+        "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times},
+        "landmarks": _landmark_metrics(rc, flow),
+        "topology": {mode: [{"t": t, **_topology(fr, rc.dim)} for t, fr in sorted(frames[mode].items())]
+                     for mode in rec.modes},
+    }
