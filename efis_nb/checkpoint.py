@@ -77,12 +77,13 @@ def save_checkpoint(path, trainer) -> Path:
     description (``meta``: shapes' identity, loss weights...), seed, step, model, optimizer and best
     states, history, events, generator state, guard state and elapsed time. Returns the path.
     """
-    from efis_nb.train import Trainer
-    if not isinstance(trainer, Trainer):
-        raise TypeError(f"save_checkpoint expects a Trainer, got {type(trainer).__name__}")
+    # duck-typed (no import of efis_nb.train, which builds on this module): a Trainer's state carries
+    # the format tag, a plain module's state_dict does not
+    state = trainer.state_dict() if callable(getattr(trainer, "state_dict", None)) else None
+    if not (isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT):
+        raise TypeError(f"save_checkpoint expects an efis_nb.train.Trainer, got {type(trainer).__name__}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = trainer.state_dict()
     return atomic_write(path, lambda f: torch.save(state, f))
 
 
@@ -130,8 +131,23 @@ def load_flow(path, which: str = "best", map_location="cpu"):
     ckpt = load_checkpoint(path, map_location=map_location)
     if ckpt["flow_config"] is None or not ckpt["model_class"].endswith("EFISFlow"):
         raise ValueError(f"{path} holds a {ckpt['model_class']}, not an EFISFlow")
-    flow = EFISFlow.from_config(ckpt["flow_config"])
     state = ckpt["best_state"] if which == "best" and ckpt["best_state"] is not None else ckpt["model_state"]
+    # sizes checked against the weights on the meta device first: crafted metadata (a width of 1e9)
+    # must not allocate anything
+    try:
+        with torch.device("meta"):
+            probe = EFISFlow.from_config(ckpt["flow_config"])
+    except (TypeError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: invalid flow_config {ckpt['flow_config']!r:.300}: {e}") from e
+    expected = {k: tuple(v.shape) for k, v in probe.state_dict().items()}
+    given = ({k: tuple(v.shape) for k, v in state.items() if isinstance(v, torch.Tensor)}
+             if isinstance(state, dict) else {})
+    if not given or given != expected:
+        bad = sorted(k for k in set(expected) | set(given) if expected.get(k) != given.get(k))
+        raise ValueError(f"{path}: its {'best' if state is ckpt['best_state'] else 'last'} weights do not "
+                         f"match its flow_config ({len(bad)} of {len(expected)} tensors differ or are "
+                         f"missing, e.g. {', '.join(f'{k}: {given.get(k)} vs {expected.get(k)}' for k in bad[:3])})")
+    flow = EFISFlow.from_config(ckpt["flow_config"])
     dtype = next(iter(state.values())).dtype
     flow = flow.to(dtype=dtype)
     flow.load_state_dict(state)

@@ -211,6 +211,8 @@ class TimeCoupling(nn.Module):
             raise ValueError(f"kept block must be a non-empty proper subset of range({dim}), got {kept}")
         if depth < 1 or width < 1:
             raise ValueError(f"depth and width must be >= 1, got depth={depth}, width={width}")
+        if not (math.isfinite(float(w0)) and float(w0) > 0 and math.isfinite(float(s_max)) and float(s_max) > 0):
+            raise ValueError(f"w0 and s_max must be finite numbers > 0, got w0={w0}, s_max={s_max}")
         self.dim, self.width, self.depth, self.w0, self.s_max = dim, width, depth, float(w0), float(s_max)
         self.kept = kept
         self.changed = tuple(i for i in range(dim) if i not in kept)

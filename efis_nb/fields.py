@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import numbers
+import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -143,6 +144,9 @@ class MorphField(SpaceTimeField):
                 raise TypeError(f"{name} must be a callable implicit x (N, d) -> (N,), got {type(g).__name__}")
             if getattr(g, "dim", flow.dim) != flow.dim:
                 raise ValueError(f"{name} is {g.dim}D but the flow is {flow.dim}D")
+        # a plain function is wrapped so that its values' shape is checked (the Implicit classes check theirs)
+        g0, g1 = (g if isinstance(g, nn.Module) else _CheckedImplicit(g, name, flow.dim)
+                  for name, g in (("g0", g0), ("g1", g1)))
         self.flow, self.g0, self.g1, self.mode, self.dim = flow, g0, g1, mode, flow.dim
 
     def f0(self, x: torch.Tensor, t) -> torch.Tensor:
@@ -154,7 +158,10 @@ class MorphField(SpaceTimeField):
         return f1(self.flow, self.g1, x, t)
 
     def forward(self, x: torch.Tensor, t) -> torch.Tensor:
-        """f(x, t) of the chosen mode: x (N, d), t scalar or (N,) -> (N,)."""
+        """f(x, t) of the chosen mode: x (N, d), t scalar or (N,) -> (N,).
+
+        The morph is defined for t in [0, 1]; other times extrapolate the flow (a warning says so)."""
+        _warn_outside(t)
         if self.mode == "forw":
             return self.f0(x, t)
         if self.mode == "backw":
@@ -177,6 +184,34 @@ class MorphField(SpaceTimeField):
         return f"mode={self.mode!r}"
 
 
+class _CheckedImplicit(nn.Module):
+    """A plain function g: (N, d) -> (N,) whose output shape is checked at every call."""
+
+    def __init__(self, fn, name: str, dim: int):
+        super().__init__()
+        self.fn, self.name, self.dim = fn, name, dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        v = self.fn(x)
+        if not isinstance(v, torch.Tensor) or tuple(v.shape) != (x.shape[0],):
+            got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+            raise ValueError(f"{self.name} must map points (N, {self.dim}) to values (N,), but for "
+                             f"{tuple(x.shape)} points it returned {got}")
+        return v
+
+
+def _warn_outside(t) -> None:
+    if isinstance(t, torch.Tensor):
+        if t.numel() == 0:
+            return
+        lo, hi = float(t.min()), float(t.max())
+    else:
+        lo = hi = float(t)
+    if lo < 0.0 or hi > 1.0:
+        warnings.warn(f"MorphField evaluated at t in [{lo:g}, {hi:g}], outside [0, 1] where the morph is "
+                      "trained: the flow is extrapolated", stacklevel=3)
+
+
 # ---------------------------------------------------------------------------------------- advection
 def advect(points_or_mesh, flow, t, t0: float = 0.0, *, chunk: int = 65536):
     """Carry points (or a mesh's vertices) from time t0 to time t: x -> phi((x, t0), t - t0) (Sec. 6.2).
@@ -197,6 +232,8 @@ def advect(points_or_mesh, flow, t, t0: float = 0.0, *, chunk: int = 65536):
     dtype, or a new Trimesh with the same faces (and visuals) and moved vertices. Points are returned
     unchanged where t == t0.
     """
+    if isinstance(chunk, bool) or not isinstance(chunk, numbers.Integral) or chunk < 1:
+        raise ValueError(f"advect: chunk must be a positive int (points per flow call), got {chunk!r}")
     if isinstance(points_or_mesh, trimesh.Trimesh):
         out = points_or_mesh.copy()
         out.vertices = advect(np.asarray(points_or_mesh.vertices), flow, t, t0, chunk=chunk)

@@ -29,8 +29,10 @@ must match them) and are differentiable w.r.t. the inputs and the parameters.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -93,9 +95,23 @@ def make_config(dim: int = 3, preset: str = "paper", **overrides) -> FlowConfig:
     if overrides.get("masks") is not None:
         overrides["masks"] = tuple(tuple(int(i) for i in m) for m in overrides["masks"])
         overrides.setdefault("n_layers", len(overrides["masks"]))
-    cfg = FlowConfig(dim=int(dim), **{**PRESETS[preset], **overrides})
+    cfg = FlowConfig(dim=dim, **{**PRESETS[preset], **overrides})
+    for name in ("dim", "n_layers", "width", "depth"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"EFISFlow option {name} must be an int, got {v!r} ({type(v).__name__})")
     if cfg.dim < 2:
         raise ValueError(f"EFISFlow needs dim >= 2, got dim={cfg.dim}")
+    for name in ("n_layers", "width", "depth"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"EFISFlow option {name} must be >= 1, got {getattr(cfg, name)}")
+    for name in ("w0", "s_max"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) \
+                or not v > 0:
+            raise ValueError(f"EFISFlow option {name} must be a finite number > 0, got {v!r}")
+    cfg = dataclasses.replace(cfg, dim=int(cfg.dim), n_layers=int(cfg.n_layers), width=int(cfg.width),
+                              depth=int(cfg.depth), w0=float(cfg.w0), s_max=float(cfg.s_max))
     cfg.resolved_masks()  # validate now
     return cfg
 
@@ -259,6 +275,8 @@ class EFISFlow(FlowInputs):
         x = self._check_x(x)
         n, d = x.shape
         t = self._time(t, n)
+        if n == 0:   # an empty batch: empty results of the documented shapes (as flow(x) gives)
+            return x.clone(), x.new_zeros(0), x.new_zeros(0, d, d), (x.new_zeros(0, d) if with_dt else None)
         D = d + 1 if with_dt else d
         tangents = torch.eye(D, d, dtype=x.dtype, device=x.device)[:, None, :].expand(D, n, d)
         dt = None
@@ -291,6 +309,8 @@ class EFISFlow(FlowInputs):
         y = self._check_x(y, "y")
         n, d = y.shape
         t = self._time(t, n)
+        if n == 0:
+            return y.clone(), y.new_zeros(0), y.new_zeros(0, d, d)
         tangents = torch.eye(d, dtype=y.dtype, device=y.device)[:, None, :].expand(d, n, d)
         logdet = y.new_zeros(n)
         x = y
@@ -308,6 +328,8 @@ class EFISFlow(FlowInputs):
         x = self._check_x(x)
         n, d = x.shape
         t = self._time(t, n)
+        if n == 0:
+            return x.new_zeros(0, d)
         tangents = x.new_zeros(1, n, d)
         dt = x.new_ones(1, n, 1)
         y = x

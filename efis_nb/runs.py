@@ -45,7 +45,7 @@ LOCK = ".efis_nb.lock"
 _MANIFEST_FORMAT = "efis_nb.run"
 #: The files a morph run writes besides meshes/ (claimed in the manifest before they are written).
 _OUTPUTS = ("config.yaml", "checkpoint.pt", "sdf_source.pt", "sdf_target.pt", "metrics.json")
-_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
+_NAME = re.compile(r"\w[\w .+-]*")
 
 
 class RunError(RuntimeError):
@@ -69,11 +69,13 @@ class RunInterrupted(KeyboardInterrupt):
 
 
 def safe_name(name, what: str = "name") -> str:
-    """``name`` if it is one safe path component (letters, digits, ``_ . + -``; not starting with ``.``
-    or ``-``), else ValueError: a run or shape name never points outside its parent folder."""
-    if not isinstance(name, str) or not _NAME.fullmatch(name) or name in (".", ".."):
-        raise ValueError(f"{what} must be a single file name of letters, digits, '_', '.', '+' or '-' "
-                         f"(not starting with '.' or '-', no '/' and no '..'), got {name!r}")
+    """``name`` if it is one safe path component (letters, digits, spaces, ``_ . + -``; starting with a
+    letter, digit or ``_``), else ValueError: a run or shape name never points outside its parent folder
+    (no ``/``, no ``..``, not absolute, not empty, not hidden)."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or name != name.strip():
+        raise ValueError(f"{what} must be a single file name of letters, digits, spaces, '_', '.', '+' or "
+                         f"'-' starting with a letter, digit or '_' (no '/', no '..', not absolute, not "
+                         f"empty), got {name!r}")
     return name
 
 
@@ -377,8 +379,8 @@ class RunFolder:
         return "remesh"
 
     def _fresh(self, resolved) -> str:
+        self._check_no_collisions(resolved)    # before deleting anything: a refusal leaves all as it was
         self.clear()
-        self._check_no_collisions(resolved)
         return "new"
 
     def _check_no_collisions(self, resolved) -> None:
@@ -444,7 +446,8 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     rc = config if isinstance(config, RunConfig) else load_run_config(config)
     if preset is not None:
         rc = rc.with_preset(preset)
-    run_dir = Path(out) if out is not None else Path("out") / safe_name(rc.name, "run name")
+    name = safe_name(rc.name, f"{rc.path or 'run config'}: name (the run folder's name under out/)")
+    run_dir = Path(out) if out is not None else Path("out") / name
     resolved = rc.resolved()
     check_grid(rc.reconstruction.res, rc.dim, allow_large_grid)
     _precheck_shapes(rc)

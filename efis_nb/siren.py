@@ -225,9 +225,32 @@ def load_siren(path, map_location="cpu") -> SirenSDF:
         tag = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"load_siren: {path} is not a SirenSDF checkpoint: expected format {_FORMAT!r}, "
                          f"given {tag!r}")
-    state = payload["state_dict"]
+    state = _checked_state(payload, path)
     sdf = SirenSDF(payload["dim"], payload["hidden"], payload["layers"], payload["w0"],
                    centre=payload["centre"], scale=payload["scale"])
     sdf = sdf.to(dtype=state["linears.0.weight"].dtype)
     sdf.load_state_dict(state)
     return sdf.to(map_location)
+
+
+def _checked_state(payload: dict, path) -> dict:
+    """The payload's weights, after checking its sizes against them (before allocating anything)."""
+    missing = [k for k in ("dim", "hidden", "layers", "w0", "centre", "scale", "state_dict") if k not in payload]
+    if missing:
+        raise ValueError(f"load_siren: {path} is an incomplete SirenSDF checkpoint: missing {missing}")
+    sizes = {k: payload[k] for k in ("dim", "hidden", "layers")}
+    if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes.values()):
+        raise ValueError(f"load_siren: {path}: dim, hidden and layers must be positive ints, given {sizes}")
+    state = payload["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"load_siren: {path}: state_dict must be a dict of tensors")
+    widths = [sizes["dim"]] + [sizes["hidden"]] * sizes["layers"] + [1]
+    expected = {"norm_centre": (sizes["dim"],), "norm_scale": ()}
+    for i, (m, n) in enumerate(itertools.pairwise(widths)):
+        expected[f"linears.{i}.weight"], expected[f"linears.{i}.bias"] = (n, m), (n,)
+    given = {k: tuple(v.shape) for k, v in state.items()}
+    if given != expected:
+        bad = sorted(k for k in set(expected) | set(given) if expected.get(k) != given.get(k))
+        raise ValueError(f"load_siren: {path}: the weights do not match its sizes {sizes} ("
+                         + ", ".join(f"{k}: {given.get(k)} vs {expected.get(k)}" for k in bad[:3]) + ")")
+    return state
