@@ -34,6 +34,7 @@ from efis_nb import shapes
 from efis_nb._atomic import atomic_write
 from efis_nb.implicit import fit_siren_sdf, save_siren
 from efis_nb.meshing import export_ply
+from efis_nb.runs import safe_name
 
 DEFAULT_OUT = Path("data/prepared")
 
@@ -45,6 +46,7 @@ def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, steps=3000, tol=
     The fit is sign-supervised by the mesh's own signed distance (efis_nb.implicit.MeshSDF), so the
     SDF is negative inside away from the surface too, which the interior/exterior loss (Eq. 13) needs.
     """
+    safe_name(name, "--name (the prepared folder's name under --out)")
     report = shapes.check_mesh(mesh, name=name)
     sdf, fit = fit_siren_sdf(mesh, steps=steps, tol=tol, seed=seed, hidden=hidden, layers=layers, w0=w0,
                              progress=progress, normalise=False, sign_supervision=True)
@@ -70,6 +72,9 @@ def _plain(v):
 
 
 def cmd_mesh(args):
+    for n in (args.name, getattr(args, "pair_name", None)):
+        if n is not None:
+            safe_name(n, "--name / --pair-name (the prepared folder's name under --out)")
     a = shapes.load_mesh(args.input)
     if args.pair:
         b = shapes.load_mesh(args.pair)
@@ -106,8 +111,13 @@ def cmd_faust(args):
 def cmd_fetch(args):
     import pooch  # a well-kept downloader with hashing and caching
 
+    safe_name(args.name, "--name (the prepared folder's name under --out)")
     path = pooch.retrieve(args.url, known_hash=(f"sha256:{args.sha256}" if args.sha256 else None),
                           path=args.cache, progressbar=True)
+    if not args.sha256:
+        digest = pooch.file_hash(path, alg="sha256")
+        print(f"downloaded without a checked hash: {path} has sha256 {digest}; to pin it (and refuse a "
+              f"changed file), run again with --sha256 {digest}", file=sys.stderr)
     args.input, args.pair = path, None
     cmd_mesh(args)
 

@@ -244,6 +244,9 @@ def _checked_state(payload: dict, path) -> dict:
     state = payload["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"load_siren: {path}: state_dict must be a dict of tensors")
+    if len(state) != 2 * (sizes["layers"] + 1) + 2:   # a crafted layer count: refused before listing them
+        raise ValueError(f"load_siren: {path}: the weights do not match its sizes {sizes} ({len(state)} "
+                         f"tensors for {sizes['layers']} layers)")
     widths = [sizes["dim"]] + [sizes["hidden"]] * sizes["layers"] + [1]
     expected = {"norm_centre": (sizes["dim"],), "norm_scale": ()}
     for i, (m, n) in enumerate(itertools.pairwise(widths)):

@@ -1,0 +1,433 @@
+"""Run folders that survive kills, divergence, hostile files and careless paths (efis_nb.runs, the CLI).
+
+The kill tests run the real command line in a child process and signal it by its own pid once its first
+automatic checkpoint is on disk (polled, never a fixed sleep), then rerun the same command and compare
+the result with an uninterrupted run bit for bit.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+import yaml
+
+from efis_nb import runs
+from efis_nb.__main__ import main
+from efis_nb.checkpoint import load_checkpoint, load_flow
+from efis_nb.config import load_run_config, read_yaml, save_run_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "name": "tiny",
+    "source": "circle",
+    "target": "disc",
+    "preset": "ci",
+    "train": {"steps": 12, "batch_size": 160, "lr": 2e-3, "restart_at": None},
+    "flow": {"n_layers": 4, "width": 16},
+    "reconstruction": {"times": [0, 1], "res": 16, "modes": ["forw"]},
+}
+#: long enough that a signal sent right after the first checkpoint (step 25) lands mid-training;
+#: the restart at 80 % is on, so the resumed run also crosses the schedule's restart
+KILLED = {**TINY, "name": "killed", "train": {"steps": 160, "batch_size": 160, "lr": 2e-3, "checkpoint_every": 25}}
+
+
+def write(path: Path, data) -> Path:
+    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return path
+
+
+def _env():
+    env = dict(os.environ, EFIS_PROGRESS="0")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    return env
+
+
+def _start(args, cwd) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "efis_nb", *args], cwd=cwd, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(cond, proc: subprocess.Popen, what: str):
+    """Poll ``cond()`` until true; fail (with the child's output) if the child ends first."""
+    while not cond():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the run ended (rc {proc.returncode}) before {what}:\n{out}\n{err}")
+        time.sleep(0.005)
+
+
+def _same_state(a: dict, b: dict) -> None:
+    assert a["step"] == b["step"]
+    for key in ("model_state", "best_state"):
+        assert a[key].keys() == b[key].keys()
+        for k in a[key]:
+            assert torch.equal(a[key][k], b[key][k]), (key, k)
+    assert a["best_loss"] == b["best_loss"] and a["best_step"] == b["best_step"]
+    sa, sb = a["optimizer_state"]["state"], b["optimizer_state"]["state"]
+    for i in sa:
+        for k in sa[i]:
+            assert torch.equal(torch.as_tensor(sa[i][k]), torch.as_tensor(sb[i][k])), (i, k)
+    assert [h["total"] for h in a["history"]] == [h["total"] for h in b["history"]]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run of KILLED (in this process), for the bit-for-bit comparisons."""
+    d = tmp_path_factory.mktemp("reference")
+    cfg = write(d / "killed.yaml", KILLED)
+    assert main(["morph", str(cfg), "--out", str(d / "run")]) == 0
+    return load_checkpoint(d / "run" / "checkpoint.pt")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killed_run_resumes_bit_identically(tmp_path, reference, sig):
+    cfg = write(tmp_path / "killed.yaml", KILLED)
+    out = tmp_path / "run"
+    ckpt = out / "checkpoint.pt"
+    proc = _start(["morph", str(cfg), "--out", str(out)], tmp_path)
+    _wait_for(ckpt.exists, proc, "its first automatic checkpoint")
+    os.kill(proc.pid, sig)
+    stdout, stderr = proc.communicate(timeout=300)
+    saved = load_checkpoint(ckpt)
+    assert 25 <= saved["step"] < 160, saved["step"]
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+        assert saved["step"] % 25 == 0 and saved["stop_reason"] is None   # the last automatic checkpoint
+        assert (out / runs.LOCK).read_text().strip() == str(proc.pid)     # the dead run's lock is left
+    else:   # handled like Ctrl-C: saved between two steps, a message, a non-zero status
+        assert proc.returncode == 143, (stdout, stderr)
+        assert saved["stop_reason"].startswith("stopped by SIGTERM")
+        assert f"stopped by SIGTERM at step {saved['step']} of 160" in stdout and "to resume" in stdout
+        assert not (out / runs.LOCK).exists()
+    assert not (out / "metrics.json").exists()
+    rerun = subprocess.run([sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(out)], cwd=tmp_path,
+                           env=_env(), capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"resuming from step {saved['step']} of 160" in rerun.stdout
+    if sig == signal.SIGKILL:
+        assert f"took over the lock of pid {proc.pid}, which is no longer running" in rerun.stderr
+    _same_state(load_checkpoint(ckpt), reference)
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 160
+
+
+def test_two_runs_on_one_folder_one_is_locked_out(tmp_path):
+    cfg = write(tmp_path / "killed.yaml", KILLED)
+    out = tmp_path / "run"
+    first = _start(["morph", str(cfg), "--out", str(out)], tmp_path)
+    _wait_for((out / "checkpoint.pt").exists, first, "it trains")
+    second = subprocess.run([sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(out)],
+                            cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
+    assert second.returncode == 2
+    assert second.stderr.strip().splitlines() == [second.stderr.strip()]          # one line
+    assert f"efis-nb: error: {out} is locked by pid {first.pid}" in second.stderr
+    assert first.poll() is None                                                  # the first one still trains
+    os.kill(first.pid, signal.SIGTERM)
+    first.communicate(timeout=300)
+    assert first.returncode == 143 and load_checkpoint(out / "checkpoint.pt")["step"] >= 25
+    with runs.RunFolder(out) as run:   # the lock is free again
+        assert (out / runs.LOCK).read_text().strip() == str(os.getpid()) and run.owns("checkpoint.pt")
+    assert not (out / runs.LOCK).exists()
+
+
+# ---------------------------------------------------------------------------------------- divergence
+def test_divergence_saves_best_weights_and_a_rerun_does_not_repeat_it(tmp_path, capsys):
+    bad = {**TINY, "train": {**TINY["train"], "lr": 0.5, "explosion_factor": 1.0001, "guard_warmup": 1,
+                             "max_rollbacks": 0}}
+    cfg = write(tmp_path / "tiny.yaml", bad)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("efis-nb: error: ") and "\n" not in err and "Traceback" not in err
+    assert "diverged" in err and "train.lr" in err and "--force" in err
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt["stop_reason"].startswith("diverged") and ckpt["best_state"] is not None
+    best = load_flow(out / "checkpoint.pt")
+    for k, v in best.state_dict().items():
+        assert torch.equal(v, ckpt["best_state"][k])
+    # the same config again: refused, not silently diverging again
+    stamp = (out / "checkpoint.pt").stat().st_mtime_ns
+    assert main(["morph", str(cfg), "--out", str(out)]) == 2
+    assert "this run diverged" in capsys.readouterr().err
+    assert (out / "checkpoint.pt").stat().st_mtime_ns == stamp
+    # a changed config starts cleanly in the same folder, without --force
+    good = write(tmp_path / "tiny.yaml", TINY)
+    assert main(["morph", str(good), "--out", str(out)]) == 0
+    assert "replacing a run that diverged" in capsys.readouterr().err
+    assert load_checkpoint(out / "checkpoint.pt")["stop_reason"] == "completed"
+
+
+# ---------------------------------------------------------------------------------------- hostile files
+class _Payload:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _evil_files(tmp_path: Path, marker: Path) -> dict[str, Path]:
+    files = {}
+    files["pickle"] = tmp_path / "evil_pickle.pt"
+    with open(files["pickle"], "wb") as f:
+        pickle.dump({"format": "efis_nb.checkpoint", "x": _Payload(marker)}, f)
+    files["torch"] = tmp_path / "evil_torch.pt"
+    torch.save({"format": "efis_nb.SirenSDF/v1", "x": _Payload(marker)}, files["torch"])
+    files["yaml"] = tmp_path / "evil.yaml"
+    files["yaml"].write_text(f"source: !!python/object/apply:os.system ['touch {marker}']\ntarget: disc\n")
+    return files
+
+
+def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
+    from efis_nb import implicit, shapes, siren
+    from efis_nb.train import Trainer, load_shape, train_config
+
+    marker = tmp_path / "PWNED"
+    evil = _evil_files(tmp_path, marker)
+    pickle.loads(pickle.dumps(_Payload(marker)))   # unpickled unsafely, the payload does run
+    assert marker.exists()
+    marker.unlink()
+    for kind in ("pickle", "torch"):
+        p = evil[kind]
+        for load in (load_checkpoint, load_flow, implicit.load_siren, siren.load_siren):
+            with pytest.raises(ValueError):
+                load(p)
+        model = torch.nn.Linear(2, 1)
+        with pytest.raises(ValueError):
+            Trainer(model, lambda m, s, g: (m(torch.zeros(1, 2)).sum(), {}), train_config("ci")).resume(p)
+        prepared = tmp_path / f"prepared_{kind}"
+        prepared.mkdir()
+        trimesh.creation.icosphere(subdivisions=1).export(prepared / "mesh.ply")
+        (prepared / "sdf.pt").write_bytes(p.read_bytes())
+        with pytest.raises(ValueError):
+            shapes.load_prepared(prepared)
+        mesh = tmp_path / "ball.ply"
+        trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(mesh)
+        with pytest.raises(ValueError):
+            load_shape(str(mesh), sdf_cache=p)
+    for load in (load_run_config, read_yaml):
+        with pytest.raises((ValueError, yaml.YAMLError)):
+            load(evil["yaml"])
+    # through the command line: a config, a run folder's config.yaml, its checkpoint, reconstruct
+    assert main(["morph", str(evil["yaml"]), "--out", str(tmp_path / "o1")]) == 2
+    run_dir = tmp_path / "run"
+    rc = load_run_config(write(tmp_path / "tiny.yaml", TINY))
+    with runs.RunFolder(run_dir) as run:
+        save_run_config(rc.resolved(), run.claim("config.yaml"))
+        (run.claim("checkpoint.pt")).write_bytes(evil["torch"].read_bytes())
+    assert main(["morph", str(tmp_path / "tiny.yaml"), "--out", str(run_dir)]) == 2
+    assert "not an efis_nb checkpoint" in capsys.readouterr().err
+    assert main(["reconstruct", str(run_dir)]) == 2
+    (run_dir / "config.yaml").write_text(evil["yaml"].read_text())
+    assert main(["morph", str(tmp_path / "tiny.yaml"), "--out", str(run_dir)]) == 2
+    assert "is not a valid run config" in capsys.readouterr().err
+    assert main(["reconstruct", str(run_dir)]) == 2
+    assert not marker.exists()
+
+
+# ---------------------------------------------------------------------------------------- paths
+@pytest.mark.parametrize("name", ["../../escaped", "/tmp/absolute_run", "a/b", "..", ".hidden", " ", "x\0y"])
+def test_unsafe_run_names_are_refused(tmp_path, monkeypatch, capsys, name):
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    cfg = write(work / "c.yaml", {**TINY, "name": name})
+    before = sorted(p for p in tmp_path.rglob("*"))
+    assert main(["morph", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "efis-nb: error:" in err and "must be a single file name" in err
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+    assert not Path("/tmp/absolute_run").exists()
+
+
+def test_prepare_refuses_unsafe_names(tmp_path):
+    sys.path.insert(0, str(ROOT / "data_scripts"))
+    import prepare
+    src = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=1).export(src)
+    out = tmp_path / "deep" / "out"
+    for name in ("../../x", "", "/abs", "a/b"):
+        with pytest.raises(ValueError, match="must be a single file name"):
+            prepare.main(["mesh", str(src), "--name", name, "--out", str(out)])
+        with pytest.raises(ValueError, match="must be a single file name"):
+            prepare.main(["mesh", str(src), "--name", "ok", "--pair", str(src), "--pair-name", name,
+                          "--out", str(out)])
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["ball.ply"]
+
+
+def test_force_deletes_only_our_files_never_through_links(tmp_path, capsys):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    manifest = json.loads((out / runs.MANIFEST).read_text())["files"]
+    assert {"config.yaml", "checkpoint.pt", "metrics.json", "meshes/", "meshes/forw_t0.00.ply"} <= set(manifest)
+    # a user's files beside ours and inside our meshes/: kept by --force
+    (out / "notes.txt").write_text("mine")
+    (out / "meshes" / "mine.ply").write_text("mine too")
+    assert main(["morph", str(cfg), "--out", str(out), "--force"]) == 0
+    assert (out / "notes.txt").read_text() == "mine" and (out / "meshes" / "mine.ply").read_text() == "mine too"
+    assert (out / "meshes" / "forw_t1.00.ply").is_file()
+    # meshes/ replaced by a link to a folder elsewhere that holds files named like ours: never followed
+    elsewhere = tmp_path / "elsewhere"
+    (out / "meshes").rename(elsewhere)
+    (out / "meshes").symlink_to(elsewhere, target_is_directory=True)
+    listing = {p.name: p.read_bytes() for p in elsewhere.iterdir()}
+    capsys.readouterr()
+    assert main(["morph", str(cfg), "--out", str(out), "--force"]) == 2
+    assert "is a symbolic link" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in elsewhere.iterdir()} == listing
+    assert (out / "meshes").is_symlink() and (out / "notes.txt").read_text() == "mine"
+    assert (out / "checkpoint.pt").is_file()          # refused before deleting anything
+    # a folder that is not a run: --force writes beside a user's files, but never over one of them
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "metrics.json").write_text("{\"mine\": 1}")
+    (busy / "notes.txt").write_text("mine")
+    assert main(["morph", str(cfg), "--out", str(busy)]) == 2
+    assert "not an efis_nb run folder" in capsys.readouterr().err
+    assert main(["morph", str(cfg), "--out", str(busy), "--force"]) == 2
+    assert "metrics.json exists and was not written by an efis_nb run" in capsys.readouterr().err
+    assert sorted(p.name for p in busy.iterdir()) == ["metrics.json", "notes.txt"]
+    (busy / "metrics.json").unlink()
+    assert main(["morph", str(cfg), "--out", str(busy), "--force"]) == 0
+    assert (busy / "notes.txt").read_text() == "mine" and (busy / "checkpoint.pt").is_file()
+
+
+def test_orphan_tmp_files_are_cleaned_and_a_deleted_meshes_folder_is_remade(tmp_path, capsys):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    orphans = [out / ".checkpoint.pt.k1ll3d.tmp", out / f".{runs.MANIFEST}.x.tmp"]
+    for p in orphans:
+        p.write_bytes(b"half")
+    (out / ".my_editor.tmp").write_text("mine")
+    import shutil
+    shutil.rmtree(out / "meshes")
+    capsys.readouterr()
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    assert "meshing it again" in capsys.readouterr().out
+    assert sorted(p.name for p in (out / "meshes").iterdir()) == ["forw_t0.00.ply", "forw_t1.00.ply"]
+    assert not any(p.exists() for p in orphans) and (out / ".my_editor.tmp").read_text() == "mine"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    assert "this run is complete; nothing to do" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------- expected errors
+def _open_box(path: Path) -> Path:
+    m = trimesh.creation.box()
+    trimesh.Trimesh(m.vertices, m.faces[:-2]).export(path)
+    return path
+
+
+def _nan_box(path: Path) -> Path:
+    m = trimesh.creation.box()
+    v = np.asarray(m.vertices).copy()
+    v[0, 0] = np.nan
+    path.write_text("OFF\n" + f"{len(v)} {len(m.faces)} 0\n" + "".join(f"{a} {b} {c}\n" for a, b, c in v)
+                    + "".join(f"3 {a} {b} {c}\n" for a, b, c in m.faces))
+    return path
+
+
+@pytest.mark.parametrize("mesh, pattern", [
+    (_open_box, "is not watertight"),
+    (_nan_box, "NaN"),
+    (lambda p: (p.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\nend_header\n\x00\x01"), p)[1],
+     "could not read|holds no triangles"),
+])
+def test_refused_meshes_are_one_line_and_leave_no_folder(tmp_path, capsys, mesh, pattern):
+    ext = ".off" if mesh is _nan_box else ".ply"
+    path = mesh(tmp_path / f"m{ext}")
+    cfg = write(tmp_path / "m.yaml", {**TINY, "source": "sphere", "target": path.name,
+                                      "reconstruction": {"res": 16}})
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("efis-nb: error: ") and "\n" not in err
+    import re
+    assert re.search(pattern, err), err
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(ValueError):
+        main(["morph", str(cfg), "--out", str(tmp_path / "run"), "--debug"])   # the traceback on demand
+
+
+def test_a_run_failing_before_training_leaves_nothing(tmp_path, monkeypatch, capsys):
+    import efis_nb.train
+
+    def broken(*args, **kwargs):
+        raise ValueError("the SIREN fit could not start (a stand-in for any failure before training)")
+    monkeypatch.setattr(efis_nb.train, "build_morph_trainer", broken)
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "new" / "run")]) == 2
+    assert "could not start" in capsys.readouterr().err
+    assert not (tmp_path / "new" / "run").exists()
+    kept = tmp_path / "kept"              # a folder the user made stays, empty as it was
+    kept.mkdir()
+    assert main(["morph", str(cfg), "--out", str(kept)]) == 2
+    assert kept.is_dir() and list(kept.iterdir()) == []
+    monkeypatch.undo()
+    assert main(["morph", str(cfg), "--out", str(kept)]) == 0   # the fixed rerun needs no --force
+
+
+def test_damaged_run_files_and_bad_arguments_are_one_line_errors(tmp_path, capsys):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    capsys.readouterr()
+    for args, pattern in [(["--res", "0"], "res must be an int >= 8, got 0"),
+                          (["--times", "2"], r"reconstruction.times must hold numbers in \[0, 1\], got 2"),
+                          (["--bound", "inf"], "bound must be a positive"),
+                          (["--res", "100000"], "GiB .* --allow-large-grid")]:
+        assert main(["reconstruct", str(out), *args]) == 2
+        err = capsys.readouterr().err.strip()
+        import re
+        assert err.startswith("efis-nb: error: ") and "\n" not in err and re.search(pattern, err), err
+    data = (out / "checkpoint.pt").read_bytes()
+    (out / "checkpoint.pt").write_bytes(data[: len(data) // 2])            # truncated
+    (out / "metrics.json").unlink()
+    assert main(["morph", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "not an efis_nb checkpoint" in err and "--force" in err and "\n" not in err.strip()
+    (out / "config.yaml").write_text("train: {steps: [unclosed\n")                # invalid YAML
+    assert main(["morph", str(cfg), "--out", str(out)]) == 2
+    assert "is not a valid run config" in capsys.readouterr().err
+    assert main(["morph", str(cfg), "--out", str(out), "--force"]) == 0
+
+
+def test_a_large_grid_is_refused_before_training(tmp_path, capsys):
+    cfg = write(tmp_path / "big.yaml", {**TINY, "source": "sphere", "target": "torus",
+                                        "reconstruction": {"res": 20000}})
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "needs about" in err and "GiB" in err and "--allow-large-grid" in err
+    assert not (tmp_path / "run").exists()
+    assert runs.grid_memory_bytes(1200, 3) == 16 * 1200 ** 3
+
+
+def test_written_files_follow_the_umask(tmp_path):
+    from efis_nb._atomic import atomic_write
+    old = os.umask(0o022)
+    try:
+        p = atomic_write(tmp_path / "a.txt", lambda f: f.write("x"), binary=False)
+        assert p.stat().st_mode & 0o777 == 0o644
+        os.umask(0o027)
+        p = atomic_write(tmp_path / "b.bin", lambda f: f.write(b"x"))
+        assert p.stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(old)
+
+
+def test_safe_name():
+    for ok in ("sphere_to_box", "run 2", "a.b-c+d", "é"):
+        assert runs.safe_name(ok) == ok
+    for bad in ("", ".", "..", "../x", "/x", "a/b", "a\\b", ".x", "-x", " x", "x ", None, 3):
+        with pytest.raises(ValueError, match="must be a single file name"):
+            runs.safe_name(bad)

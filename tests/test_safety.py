@@ -1,0 +1,120 @@
+"""Argument checks and resource limits: crafted files, impossible options, empty batches (issue 12)."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from efis_nb import fields, siren
+from efis_nb.checkpoint import load_checkpoint, load_flow
+from efis_nb.flow import EFISFlow
+from efis_nb.implicit import Circle
+from efis_nb.train import Trainer, save_checkpoint, train_config
+
+
+def _flow_checkpoint(tmp_path, **flow_kw):
+    flow = EFISFlow(dim=2, preset="ci", **flow_kw).double()
+
+    def loss_fn(model, step, generator):
+        x = torch.rand(8, 2, generator=generator, dtype=torch.float64)
+        v = model(x, 0.0, 0.5).pow(2).mean()
+        return v, {}
+    trainer = Trainer(flow, loss_fn, train_config("ci", steps=2, dtype="float64"))
+    trainer.fit()
+    return save_checkpoint(tmp_path / "c.pt", trainer)
+
+
+@pytest.mark.parametrize("kw, exc, pattern", [
+    (dict(dim=2.7), TypeError, "dim must be an int, got 2.7"),
+    (dict(dim=True), TypeError, "dim must be an int, got True"),
+    (dict(dim=2, n_layers=0), ValueError, "n_layers must be >= 1, got 0"),
+    (dict(dim=2, width=0), ValueError, "width must be >= 1"),
+    (dict(dim=2, w0=0.0), ValueError, "w0 must be a finite number > 0"),
+    (dict(dim=2, w0=-3.0), ValueError, "w0 must be a finite number > 0"),
+    (dict(dim=2, w0=float("nan")), ValueError, "w0 must be a finite number > 0"),
+    (dict(dim=2, s_max=float("inf")), ValueError, "s_max must be a finite number > 0"),
+])
+def test_impossible_flow_options_are_refused(kw, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        EFISFlow(preset="ci", **kw)
+    assert EFISFlow(dim=np.int64(2), preset="ci").dim == 2
+
+
+def test_derivatives_of_an_empty_batch_are_empty():
+    flow = EFISFlow(dim=3, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(0))
+    x = torch.zeros(0, 3, dtype=torch.float64)
+    y, ld, J, dy = flow.psi_derivatives(x, 0.3)
+    assert y.shape == (0, 3) and ld.shape == (0,) and J.shape == (0, 3, 3) and dy.shape == (0, 3)
+    assert flow.psi_derivatives(x, 0.3, with_dt=False)[3] is None
+    assert flow.jacobian(x, 0.3).shape == (0, 3, 3) and flow.dpsi_dt(x, 0.3).shape == (0, 3)
+    xi, ldi, Ji = flow.psi_inv_derivatives(x, 0.3)
+    assert xi.shape == (0, 3) and ldi.shape == (0,) and Ji.shape == (0, 3, 3)
+    # and a non-empty batch still gives the Jacobian of psi_t (against autograd, float64)
+    p = torch.rand(5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    ref = torch.autograd.functional.jacobian(lambda q: flow.psi(q[None], 0.3)[0][0], p[2])
+    assert torch.allclose(flow.jacobian(p, 0.3)[2], ref, atol=1e-10)
+
+
+def test_advect_chunk_and_morph_field_checks():
+    flow = EFISFlow(dim=2, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(0))
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (7, 2))
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="chunk must be a positive int"):
+            fields.advect(pts, flow, 0.5, chunk=bad)
+    assert np.allclose(fields.advect(pts, flow, 0.5, chunk=3), fields.advect(pts, flow, 0.5))
+    g = Circle(0.5).double()
+    field = fields.MorphField(flow, lambda x: torch.stack([g(x), g(x)], 1), g, "forw")
+    x = torch.zeros(4, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"g0 must map points \(N, 2\) to values \(N,\), but for \(4, 2\) "
+                                         r"points it returned \(4, 2\)"):
+        field(x, 0.5)
+    plain = fields.MorphField(flow, lambda x: g(x), g, "meanw")
+    assert torch.allclose(plain(x, 0.3), fields.MorphField(flow, g, g, "meanw")(x, 0.3), atol=0)
+    with pytest.warns(UserWarning, match=r"outside \[0, 1\]"):
+        plain(x, 1.5)
+    with pytest.warns(UserWarning, match=r"outside \[0, 1\]"):
+        plain(x, torch.tensor([0.0, 0.5, -0.2, 1.0], dtype=torch.float64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plain(x, 1.0)
+        plain(x, 0.0)
+
+
+def test_crafted_flow_checkpoint_sizes_are_refused_before_allocating(tmp_path):
+    path = _flow_checkpoint(tmp_path)
+    ckpt = load_checkpoint(path)
+    for key, value in (("width", 10**6), ("n_layers", 300), ("dim", 3)):
+        crafted = dict(ckpt, flow_config={**ckpt["flow_config"], key: value})
+        torch.save(crafted, tmp_path / "crafted.pt")
+        with pytest.raises(ValueError, match="weights do not match its flow_config"):
+            load_flow(tmp_path / "crafted.pt")
+    torch.save(dict(ckpt, best_state={}), tmp_path / "empty.pt")
+    with pytest.raises(ValueError, match="best weights do not match"):
+        load_flow(tmp_path / "empty.pt")
+    torch.save(dict(ckpt, flow_config={**ckpt["flow_config"], "w0": float("nan")}), tmp_path / "nan.pt")
+    with pytest.raises(ValueError, match="invalid flow_config"):
+        load_flow(tmp_path / "nan.pt")
+    flow = load_flow(path)   # the genuine file still loads, with its weights
+    for k, v in flow.state_dict().items():
+        assert torch.equal(v, ckpt["best_state"][k])
+
+
+def test_crafted_siren_files_are_refused_before_allocating(tmp_path):
+    g = siren.SirenSDF(3, hidden=8, layers=2, w0=30.0)
+    path = siren.save_siren(g, tmp_path / "g.pt")
+    payload = torch.load(path, weights_only=True)
+    for change, pattern in [({"hidden": 10**6}, "do not match its sizes"),
+                            ({"layers": 10**6}, "do not match its sizes"),
+                            ({"hidden": 2.5}, "must be positive ints"),
+                            ({"state_dict": []}, "must be a dict of tensors")]:
+        torch.save({**payload, **change}, tmp_path / "crafted.pt")
+        with pytest.raises(ValueError, match=pattern):
+            siren.load_siren(tmp_path / "crafted.pt")
+    torch.save({k: v for k, v in payload.items() if k != "dim"}, tmp_path / "nodim.pt")
+    with pytest.raises(ValueError, match=r"incomplete SirenSDF checkpoint: missing \['dim'\]"):
+        siren.load_siren(tmp_path / "nodim.pt")
+    back = siren.load_siren(path)
+    x = torch.rand(6, 3)
+    assert torch.equal(back(x), g(x))
