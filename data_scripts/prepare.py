@@ -32,7 +32,7 @@ import numpy as np
 
 from efis_nb import shapes
 from efis_nb._atomic import atomic_write
-from efis_nb.implicit import fit_siren_sdf, save_siren
+from efis_nb.siren import fit_siren_sdf, save_siren
 from efis_nb.meshing import export_ply
 from efis_nb.runs import safe_name
 

@@ -18,6 +18,7 @@ import torch
 import trimesh
 
 from efis_nb import implicit as imp
+from efis_nb import shapes as _shapes
 from efis_nb.sampling import project_to_surface
 from efis_nb.shapes import Shape, _mesh_of, _rotation
 
@@ -346,3 +347,12 @@ def figure_sequence(a, b, times, res: int | None = None) -> list[Shape]:
     """Posed figures at interpolated angles for each t in ``times``: a ground-truth morph over time."""
     return [figure_pose(interpolate_pose(a, b, t), res=res) for t in times]
 
+
+def _named_pose(pose: str, res: int | None) -> Shape:
+    """``efis_nb.shapes.get("figure_<pose>")``: a pose of :data:`POSES`."""
+    if pose not in POSES:
+        raise KeyError(f"unknown figure pose {pose!r} in 'figure_{pose}'; poses: {sorted(POSES)}")
+    return figure_pose(pose, res=res)
+
+
+_shapes._FAMILIES["figure_"] = _named_pose   # shapes.get("figure_walk"), without shapes importing us

@@ -680,5 +680,13 @@ class MeshSDF(Implicit):
         return f"vertices={len(self.mesh.vertices)}, faces={len(self.mesh.faces)}, sign={self.sign!r}"
 
 
-# SIREN neural SDFs live in their own module; imported last, since they build on the classes above.
-from .siren import SirenSDF, fit_siren_sdf, load_siren, save_siren  # noqa: E402
+_SIREN_NAMES = ("SirenSDF", "fit_siren_sdf", "load_siren", "save_siren")
+
+
+def __getattr__(name):
+    """SIREN neural SDFs live in :mod:`efis_nb.siren`, which builds on this module: they are re-exported
+    lazily (on first use), so that importing this module does not import that one (no import circle)."""
+    if name in _SIREN_NAMES:
+        from efis_nb import siren
+        return getattr(siren, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

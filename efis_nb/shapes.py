@@ -239,17 +239,17 @@ def get(name: str, res: int | None = None) -> Shape:
     )
 
 
+#: Shape families defined by modules that build on this one, ``prefix -> make(rest_of_name, res)``:
+#: :mod:`efis_nb.figure` registers ``"figure_"`` when imported (``import efis_nb`` imports it), so this
+#: module never imports that one and imports run one way.
+_FAMILIES: dict[str, Callable] = {}
+
+
 @functools.cache
 def _build(name: str, res: int | None) -> Shape:
-    if name.startswith("figure_"):
-        pose = name[len("figure_"):]
-        from efis_nb import (
-            figure,  # the figure module builds on this one: import it when needed
-        )
-
-        if pose not in figure.POSES:
-            raise KeyError(f"unknown figure pose {pose!r} in {name!r}; poses: {sorted(figure.POSES)}")
-        return figure.figure_pose(pose, res=res)
+    for prefix, make in _FAMILIES.items():
+        if name.startswith(prefix):
+            return make(name[len(prefix):], res)
     if name.startswith("letter_"):
         text = name[len("letter_"):]
         if len(text) != 1:

@@ -780,7 +780,7 @@ def load_shape(spec, *, sdf: dict | None = None, sdf_cache=None):
     normalises it (bounding box centred, largest half side 0.9); the Shape's mesh is the normalised
     mesh. With ``sdf_cache`` (a file path) the fitted SIREN is saved there and reused when present.
     """
-    from efis_nb import implicit, shapes
+    from efis_nb import shapes, siren
     ident = shape_identity(spec)
     if "object" in ident:
         return spec
@@ -796,12 +796,12 @@ def load_shape(spec, *, sdf: dict | None = None, sdf_cache=None):
     mesh = shapes.load_mesh(path)
     report = shapes.check_mesh(mesh, name=str(path))
     if sdf_cache is not None and Path(sdf_cache).is_file():
-        g = implicit.load_siren(sdf_cache)
+        g = siren.load_siren(sdf_cache)
     else:
-        g, _ = implicit.fit_siren_sdf(mesh, normalise=True, extent=0.9, progress=not progress_disabled(),
+        g, _ = siren.fit_siren_sdf(mesh, normalise=True, extent=0.9, progress=not progress_disabled(),
                                       **options)
         if sdf_cache is not None:
-            implicit.save_siren(g.cpu(), sdf_cache)
+            siren.save_siren(g.cpu(), sdf_cache)
     g.requires_grad_(False)
     centre = g.norm_centre.cpu().numpy()
     scale = float(g.norm_scale)

@@ -236,18 +236,18 @@ def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------- paths
-@pytest.mark.parametrize("name", ["../../escaped", "/tmp/absolute_run", "a/b", "..", ".hidden", " ", "x\0y"])
+@pytest.mark.parametrize("name", ["../../escaped", "ABSOLUTE", "a/b", "..", ".hidden", " ", "x\0y"])
 def test_unsafe_run_names_are_refused(tmp_path, monkeypatch, capsys, name):
     work = tmp_path / "a" / "b"
     work.mkdir(parents=True)
     monkeypatch.chdir(work)
+    name = str(tmp_path / "absolute_run") if name == "ABSOLUTE" else name
     cfg = write(work / "c.yaml", {**TINY, "name": name})
     before = sorted(p for p in tmp_path.rglob("*"))
     assert main(["morph", str(cfg)]) == 2
     err = capsys.readouterr().err
     assert "efis-nb: error:" in err and "must be a single file name" in err
     assert sorted(p for p in tmp_path.rglob("*")) == before
-    assert not Path("/tmp/absolute_run").exists()
 
 
 def test_prepare_refuses_unsafe_names(tmp_path):

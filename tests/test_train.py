@@ -191,6 +191,72 @@ def test_keyboard_interrupt_keeps_state_and_checkpoints(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ checkpoints
+def test_every_preset_checkpoints_by_wall_time(tmp_path):
+    """A killed run loses at most checkpoint_every_s seconds: every preset sets it, and it writes
+    between steps (here: a tiny interval, so after every step)."""
+    for preset in TRAIN_PRESETS:
+        c = train_config(preset)
+        assert c.checkpoint_every_s is not None and 0 < c.checkpoint_every_s <= 120, preset
+    assert train_config("paper").checkpoint_every == 1000
+    path = tmp_path / "auto.pt"
+    seen = []
+
+    def look(step, trainer):
+        seen.append(load_checkpoint(path)["step"])
+
+    trainer = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=6, callback_every=1, checkpoint_every_s=1e-9),
+                      callbacks=[look], checkpoint_path=path)
+    trainer.fit()
+    assert seen == [1, 2, 3, 4, 5, 5]      # written after steps 1-5 by time; the last one at the end of fit
+    assert load_checkpoint(path)["step"] == 6
+    with pytest.raises(ValueError, match="checkpoint_every_s must be > 0 or None"):
+        train_config("ci", checkpoint_every_s=0.0)
+
+
+def test_sigterm_stops_between_steps_and_resumes_exactly(tmp_path):
+    import os
+    import signal
+
+    def term(step, trainer):
+        if step == 7:
+            os.kill(os.getpid(), signal.SIGTERM)   # delivered to the handler fit installed
+
+    before = signal.getsignal(signal.SIGTERM)
+    path = tmp_path / "t.pt"
+    trainer = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15, callback_every=1), callbacks=[term],
+                      checkpoint_path=path)
+    result = trainer.fit()
+    assert signal.getsignal(signal.SIGTERM) is before                       # handler restored
+    assert result.interrupted and result.steps == 7 and trainer.terminated_by == signal.SIGTERM
+    ckpt = load_checkpoint(path)
+    assert ckpt["step"] == 7 and ckpt["stop_reason"] == "stopped by SIGTERM after 7 of 15 steps"
+    resumed = Trainer(tiny_flow(seed=3), dirichlet_loss, cfg(steps=15)).resume(path)
+    resumed.fit()
+    full = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15))
+    full.fit()
+    for k, v in full.state_dict()["model_state"].items():
+        assert torch.equal(v, resumed.state_dict()["model_state"][k]), k
+
+
+def test_divergence_writes_the_checkpoint_with_the_best_weights(tmp_path):
+    def loss_fn(model, step, generator):
+        total, terms = dirichlet_loss(model, step, generator)
+        return (total if step < 5 else total * math.inf), terms
+
+    path = tmp_path / "d.pt"
+    trainer = Trainer(tiny_flow(), loss_fn, cfg(steps=20, max_rollbacks=1), checkpoint_path=path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrainingWarning)
+        with pytest.raises(TrainingDiverged):
+            trainer.fit()
+    ckpt = load_checkpoint(path)
+    assert ckpt["stop_reason"].startswith("diverged at step 6 of 20 steps: training diverged")
+    assert ckpt["step"] == 6 and ckpt["best_step"] is not None and ckpt["best_step"] < 5
+    best = load_flow(path)
+    for k, v in trainer.best_state.items():
+        assert torch.equal(best.state_dict()[k], v)
+
+
 def test_checkpoint_round_trip(tmp_path):
     model = tiny_flow()
     trainer = Trainer(model, dirichlet_loss, cfg(steps=12), meta={"task": "test"})
