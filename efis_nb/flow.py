@@ -180,6 +180,11 @@ class EFISFlow(FlowInputs):
     >>> y = flow(x, 0.0, 1.0)                     # phi((x, 0), 1), shape (5, 3)
     """
 
+    #: Points per pass when evaluating without autograd (``torch.no_grad()``): any number of points then
+    #: runs in bounded memory, with the same results (None: one pass). With autograd on, the graph of all
+    #: points is kept for the backward pass: split large inputs yourself (an out-of-memory error says so).
+    eval_chunk: int | None = 1 << 17
+
     def __init__(self, dim: int = 3, preset: str = "paper", **overrides):
         super().__init__()
         self.config = make_config(dim, preset, **overrides)
@@ -214,12 +219,33 @@ class EFISFlow(FlowInputs):
     def psi(self, x: torch.Tensor, t) -> tuple[torch.Tensor, torch.Tensor]:
         """psi_t(x) and log|det d psi_t/dx|: x (N, d), t scalar/(N,)/(N, 1) -> ((N, d), (N,))."""
         x = self._check_x(x)
-        return self._psi(x, self._time(t, x.shape[0]))
+        return self._pass(self._psi, x, self._time(t, x.shape[0]))
 
     def psi_inv(self, y: torch.Tensor, t) -> tuple[torch.Tensor, torch.Tensor]:
         """psi_t^{-1}(y) (Eq. 9 per layer) and log|det d psi_t^{-1}/dy|: ((N, d), (N,))."""
         y = self._check_x(y, "y")
-        return self._psi_inv(y, self._time(t, y.shape[0]))
+        return self._pass(self._psi_inv, y, self._time(t, y.shape[0]))
+
+    def _phi(self, x, t0, t):
+        z, ld_inv = self._psi_inv(x, t0)
+        y, ld = self._psi(z, t0 + t)
+        return y, ld_inv + ld
+
+    def _pass(self, fn, x, *times):
+        """``fn(x, *times)`` in chunks of :attr:`eval_chunk` points without autograd; with autograd, an
+        out-of-memory error that says how to avoid it."""
+        n, c = x.shape[0], self.eval_chunk
+        if not torch.is_grad_enabled() and c is not None and n > c:
+            parts = [fn(x[s:s + c], *(t[s:s + c] for t in times)) for s in range(0, n, c)]
+            return tuple(torch.cat(p) for p in zip(*parts))
+        try:
+            return fn(x, *times)
+        except RuntimeError as e:   # torch.OutOfMemoryError (GPU) is a RuntimeError too
+            if not torch.is_grad_enabled() or "memory" not in str(e).lower():
+                raise
+            raise MemoryError(f"EFISFlow on {n} points with autograd on ran out of memory ({str(e)[:160]}): "
+                              f"evaluate under torch.no_grad() (then in chunks of eval_chunk = {c} points "
+                              "automatically), or split the points into chunks yourself") from e
 
     def _psi(self, x, t):
         logdet = x.new_zeros(x.shape[0])
@@ -246,9 +272,8 @@ class EFISFlow(FlowInputs):
         x = self._check_x(x)
         n = x.shape[0]
         t0, t = self._time(t0, n, "t0"), self._time(t, n, "t")
-        z, ld_inv = self._psi_inv(x, t0)
-        y, ld = self._psi(z, t0 + t)
-        return (y, ld_inv + ld) if with_logdet else y
+        y, logdet = self._pass(self._phi, x, t0, t)
+        return (y, logdet) if with_logdet else y
 
     def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
         """``flow(x, t0, t)``: the spatial part of phi((x, t0), t), shape (N, d). See :meth:`phi`."""

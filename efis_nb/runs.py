@@ -30,6 +30,7 @@ import math
 import os
 import re
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -171,8 +172,14 @@ class RunFolder:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+                holder = ""
+                for _ in range(100):   # the holder writes its pid right after locking
+                    holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+                    if holder:
+                        break
+                    time.sleep(0.01)
                 os.close(fd)
+                holder = holder or "?"
                 raise RunLocked(f"{self.path} is locked by pid {holder}, another efis_nb process working "
                                 "in this run folder; wait for it to finish (or stop it), or choose another "
                                 "--out") from None

@@ -122,19 +122,23 @@ def test_killed_run_resumes_bit_identically(tmp_path, reference, sig):
 
 
 def test_two_runs_on_one_folder_one_is_locked_out(tmp_path):
+    """Started together on a folder that does not exist yet: one trains, the other is refused."""
     cfg = write(tmp_path / "killed.yaml", KILLED)
     out = tmp_path / "run"
-    first = _start(["morph", str(cfg), "--out", str(out)], tmp_path)
-    _wait_for((out / "checkpoint.pt").exists, first, "it trains")
-    second = subprocess.run([sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(out)],
-                            cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
-    assert second.returncode == 2
-    assert second.stderr.strip().splitlines() == [second.stderr.strip()]          # one line
-    assert f"efis-nb: error: {out} is locked by pid {first.pid}" in second.stderr
-    assert first.poll() is None                                                  # the first one still trains
-    os.kill(first.pid, signal.SIGTERM)
-    first.communicate(timeout=300)
-    assert first.returncode == 143 and load_checkpoint(out / "checkpoint.pt")["step"] >= 25
+    procs = [_start(["morph", str(cfg), "--out", str(out)], tmp_path) for _ in range(2)]
+    while all(p.poll() is None for p in procs):
+        time.sleep(0.01)
+    loser = next(p for p in procs if p.poll() is not None)
+    winner = next(p for p in procs if p is not loser)
+    _, err = loser.communicate()
+    assert loser.returncode == 2, err
+    assert err.strip().splitlines() == [err.strip()]                             # one line
+    assert f"efis-nb: error: {out} is locked by pid {winner.pid}" in err
+    assert winner.poll() is None                                                 # the other one trains on
+    _wait_for((out / "checkpoint.pt").exists, winner, "it trains")
+    os.kill(winner.pid, signal.SIGTERM)
+    winner.communicate(timeout=300)
+    assert winner.returncode == 143 and load_checkpoint(out / "checkpoint.pt")["step"] >= 25
     with runs.RunFolder(out) as run:   # the lock is free again
         assert (out / runs.LOCK).read_text().strip() == str(os.getpid()) and run.owns("checkpoint.pt")
     assert not (out / runs.LOCK).exists()

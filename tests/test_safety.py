@@ -118,3 +118,36 @@ def test_crafted_siren_files_are_refused_before_allocating(tmp_path):
     back = siren.load_siren(path)
     x = torch.rand(6, 3)
     assert torch.equal(back(x), g(x))
+
+
+def test_no_grad_evaluation_runs_in_chunks_with_the_same_results():
+    flow = EFISFlow(dim=3, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(2))
+    x = torch.rand(50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    t = torch.linspace(0, 1, 50, dtype=torch.float64)
+    with torch.no_grad():
+        whole = (flow(x, 0.2, t), flow.phi(x, t, 0.4, with_logdet=True)[1], *flow.psi(x, t), *flow.psi_inv(x, 0.7))
+    calls = []
+    flow.layers[0].register_forward_pre_hook(lambda mod, args: calls.append(args[0].shape[0]))
+    flow.eval_chunk = 7
+    with torch.no_grad():
+        parts = (flow(x, 0.2, t), flow.phi(x, t, 0.4, with_logdet=True)[1], *flow.psi(x, t), *flow.psi_inv(x, 0.7))
+    assert max(calls) == 7 and len(calls) == 3 * 8     # 8 chunks: phi twice, psi once (psi_inv: .inverse)
+    for a, b in zip(whole, parts):
+        assert a.shape == b.shape and torch.allclose(a, b, rtol=0, atol=1e-11)   # BLAS blocking only
+    calls.clear()
+    y = flow(x.requires_grad_(True), 0.2, t)                 # with autograd: one pass, differentiable
+    assert calls == [50] and y.requires_grad
+
+
+def test_out_of_memory_with_autograd_says_how_to_avoid_it():
+    flow = EFISFlow(dim=2, preset="ci")
+
+    def exhausted(*args, **kwargs):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:121] DefaultCPUAllocator: not enough memory: "
+                           "you tried to allocate 8589934592 bytes.")
+    flow.layers[2].forward = exhausted
+    with pytest.raises(MemoryError, match=r"autograd on ran out of memory .* torch.no_grad\(\)"):
+        flow(torch.zeros(10, 2), 0.0, 1.0)
+    flow.layers[2].forward = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("shape mismatch"))
+    with pytest.raises(RuntimeError, match="shape mismatch"):   # other errors pass through unchanged
+        flow(torch.zeros(10, 2), 0.0, 1.0)
