@@ -96,8 +96,9 @@ class ReconstructionConfig:
         if bad:
             raise ValueError(f"unknown reconstruction mode(s) {bad}; valid modes: {list(MODES)}")
         self.modes = list(self.modes)
-        if isinstance(self.bound, bool) or not isinstance(self.bound, (int, float)) or not self.bound > 0:
-            raise TypeError(f"reconstruction.bound must be a positive number, got {self.bound!r}")
+        if (isinstance(self.bound, bool) or not isinstance(self.bound, (int, float)) or not self.bound > 0
+                or not math.isfinite(self.bound)):
+            raise TypeError(f"reconstruction.bound must be a positive finite number, got {self.bound!r}")
         self.bound = float(self.bound)
 
 

@@ -386,14 +386,16 @@ def test_damaged_run_files_and_bad_arguments_are_one_line_errors(tmp_path, capsy
     out = tmp_path / "run"
     assert main(["morph", str(cfg), "--out", str(out)]) == 0
     capsys.readouterr()
+    listing = sorted(p.name for p in out.rglob("*"))
     for args, pattern in [(["--res", "0"], "res must be an int >= 8, got 0"),
                           (["--times", "2"], r"reconstruction.times must hold numbers in \[0, 1\], got 2"),
-                          (["--bound", "inf"], "bound must be a positive"),
+                          (["--bound", "inf"], "reconstruction.bound must be a positive finite number, got inf"),
                           (["--res", "100000"], "GiB .* --allow-large-grid")]:
         assert main(["reconstruct", str(out), *args]) == 2
         err = capsys.readouterr().err.strip()
         import re
         assert err.startswith("efis-nb: error: ") and "\n" not in err and re.search(pattern, err), err
+    assert sorted(p.name for p in out.rglob("*")) == listing      # refused before writing anything
     data = (out / "checkpoint.pt").read_bytes()
     (out / "checkpoint.pt").write_bytes(data[: len(data) // 2])            # truncated
     (out / "metrics.json").unlink()
@@ -435,3 +437,31 @@ def test_safe_name():
     for bad in ("", ".", "..", "../x", "/x", "a/b", "a\\b", ".x", "-x", " x", "x ", None, 3):
         with pytest.raises(ValueError, match="must be a single file name"):
             runs.safe_name(bad)
+
+
+def test_prepare_fetch_without_sha256_prints_the_hash_to_pin(tmp_path, monkeypatch, capsys):
+    import hashlib
+    import shutil
+
+    import pooch
+    sys.path.insert(0, str(ROOT / "data_scripts"))
+    import prepare
+    src = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=1).export(src)
+    got = {}
+
+    def retrieve(url, known_hash, path, progressbar):   # pooch's download, from a local file (no internet)
+        got["known_hash"] = known_hash
+        Path(path).mkdir(parents=True, exist_ok=True)
+        return shutil.copy(src, Path(path) / "ball.ply")
+    monkeypatch.setattr(pooch, "retrieve", retrieve)
+    monkeypatch.setattr(prepare, "cmd_mesh", lambda args: got.setdefault("input", args.input))
+    prepare.main(["fetch", "https://example.invalid/ball.ply", "--name", "ball", "--cache", str(tmp_path / "dl")])
+    digest = hashlib.sha256(src.read_bytes()).hexdigest()
+    err = capsys.readouterr().err
+    assert got["known_hash"] is None and f"sha256 {digest}" in err and f"--sha256 {digest}" in err
+    prepare.main(["fetch", "https://example.invalid/ball.ply", "--name", "ball", "--cache", str(tmp_path / "dl"),
+                  "--sha256", digest])
+    assert got["known_hash"] == f"sha256:{digest}" and "--sha256" not in capsys.readouterr().err
+    with pytest.raises(ValueError, match="must be a single file name"):
+        prepare.main(["fetch", "https://example.invalid/ball.ply", "--name", "../x"])
