@@ -30,12 +30,14 @@ __all__ = ["main", "run_morph", "reconstruct_run", "RunFolderError"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    common = argparse.ArgumentParser(add_help=False)   # SUPPRESS: also accepted before the command
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an error")
     common.add_argument("--allow-large-grid", action="store_true",
                         help="mesh even when the grid's estimated memory exceeds the memory available")
     p = argparse.ArgumentParser(prog="python -m efis_nb",
                                 description="EFIS (explicit flows for implicit surfaces): headless runs.")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
     m = sub.add_parser("morph", parents=[common], help="train the morph of a YAML run config into a run folder")
     m.add_argument("config", help="YAML run config (see configs/ and efis_nb.config)")

@@ -239,3 +239,22 @@ def test_module_entry_point():
     assert proc.returncode == 0 and "morph" in proc.stdout and "reconstruct" in proc.stdout
     proc = subprocess.run([sys.executable, "-m", "efis_nb", "morph"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "config" in proc.stderr
+
+
+def test_expected_errors_are_one_line_bugs_keep_their_traceback(tmp_path, capsys, monkeypatch):
+    import efis_nb.__main__ as cli
+    bad = write(tmp_path / "bad.yaml", "source: circle\ntarget: [unclosed\n")
+    for argv in (["morph", str(bad)], ["--debug", "morph", str(bad)], ["morph", str(bad), "--debug"]):
+        if "--debug" in argv:
+            with pytest.raises(ValueError, match="not valid YAML"):
+                main(argv)
+        else:
+            assert main(argv) == 2
+            err = capsys.readouterr().err.strip()
+            assert err.startswith("efis-nb: error: ") and "not valid YAML" in err and "\n" not in err
+
+    def bug(*args, **kwargs):
+        raise RuntimeError("a bug in efis_nb")
+    monkeypatch.setattr(cli, "run_morph", bug)
+    with pytest.raises(RuntimeError, match="a bug in efis_nb"):   # not disguised as a user error
+        main(["morph", str(bad)])
