@@ -499,7 +499,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
                            "pass --force to start again") from e
         if progress_disabled():   # otherwise the trainer has printed it under its progress bar
             print(f"{run_dir}: {trainer.summary}")
-        if result.interrupted:
+        if result.interrupted or trainer.terminated_by is not None:
             by_term = trainer.terminated_by is not None
             how = "stopped by SIGTERM" if by_term else "interrupted"
             print(f"{run_dir}: {how} at step {trainer.step} of {rc.train.steps}; the checkpoint is saved, "

@@ -26,7 +26,10 @@ with :class:`TrainingDiverged` (the best weights are put back into the model fir
 
 Checkpoints (:mod:`efis_nb.checkpoint`: :func:`save_checkpoint`, :func:`load_checkpoint`, re-exported
 here) hold everything needed to rebuild the flow and continue the run bit for bit; they are written
-atomically and always loadable on a CPU.
+atomically and always loadable on a CPU. With a checkpoint path, :meth:`Trainer.fit` writes one every
+``checkpoint_every_s`` seconds of training (60 in every preset, about 25 ms for the laptop flow and 50 ms
+for the paper flow measured here), every ``checkpoint_every`` steps when set, and when it stops for any
+reason: end, time budget, Ctrl-C, SIGTERM (handled between two steps) or divergence.
 """
 from __future__ import annotations
 
@@ -387,7 +390,7 @@ class Trainer:
         self.elapsed_s = 0.0
         self.stop_reason: str | None = None
         self.interrupted = False
-        self.terminated_by: int | None = None   # the signal (SIGTERM) that stopped the last fit
+        self.terminated_by: int | None = None   # the signal (SIGTERM) received during the last fit
         self._recent: deque = deque(maxlen=config.guard_window)
         self._snapshot = self._take_snapshot()
         self._live_state: dict | None = None   # training state kept aside while the best is shown
@@ -470,6 +473,8 @@ class Trainer:
             torch.set_num_threads(threads)
             if on_term:
                 signal.signal(signal.SIGTERM, previous_handler)
+            if signals and self.terminated_by is None:   # after the last step: training is complete,
+                self.terminated_by = signals[0]          # but the caller is still told to stop
             self.elapsed_s = elapsed0 + time.perf_counter() - start
         if self.stop_reason is None:
             self.stop_reason = "completed"
