@@ -31,21 +31,22 @@ def naive_losses(flow, g0, g1, batch, w):
     _, gr1 = _grad(lambda x: g0(half(x, 1.0)), batch.x1)
     neu = ((1 - F.cosine_similarity(gr0, batch.n0, dim=1).abs()).mean()
            + (1 - F.cosine_similarity(gr1, batch.n1, dim=1).abs()).mean())
-    # interior / exterior (Eq. 13)
+    # interior / exterior (Eq. 13): one BCE mean over both directions
     with torch.no_grad():
-        s0, s1 = torch.sigmoid(SHARP * g0(batch.xu)), torch.sigmoid(SHARP * g1(batch.xu))
-    p1 = torch.sigmoid(SHARP * g1(flow(batch.xu, 0.0, 1.0)))
-    p0 = torch.sigmoid(SHARP * g0(flow(batch.xu, 1.0, -1.0)))
-    sign = F.binary_cross_entropy(p1, s0) + F.binary_cross_entropy(p0, s1)
-    # regularisers (Eq. 15-17) at uniform points and at S0 points at random times, autograd Jacobians
-    tu = batch.tu[:, None]
-    ts = batch.ts[:, None]
-    zs = flow.psi_inv(batch.xs, torch.zeros_like(ts))[0]
-    xr = torch.cat([batch.xu, zs.detach()])
-    tr = torch.cat([tu, ts])
-    _, ld, J, dt = flow.psi_derivatives(xr, tr)
+        s0, s1 = torch.sigmoid(SHARP * g0(batch.xu0)), torch.sigmoid(SHARP * g1(batch.xu1))
+    p1 = torch.sigmoid(SHARP * g1(flow(batch.xu0, 0.0, 1.0)))
+    p0 = torch.sigmoid(SHARP * g0(flow(batch.xu1, 1.0, -1.0)))
+    sign = F.binary_cross_entropy(torch.cat([p1, p0]), torch.cat([s0, s1]))
+    # regularisers (Eq. 15-17) at the random-time points, isometry also at the surface samples carried
+    # to their times (detached), autograd Jacobians; means over the d x d entries
+    tr = batch.tr[:, None]
+    with torch.no_grad():
+        adv = torch.cat([flow(batch.x0, 0.0, batch.ts0[:, None]), flow(batch.x1, 1.0, batch.ts1[:, None] - 1)])
+    ts = torch.cat([batch.ts0, batch.ts1])[:, None]
+    _, ld, J, dt = flow.psi_derivatives(batch.xr, tr)
+    J_adv = flow.psi_derivatives(adv, ts)[2]
     eye = torch.eye(J.shape[-1], dtype=J.dtype)
-    iso = (J.transpose(1, 2) @ J - eye).square().sum((1, 2)).mean()
+    iso = (J.transpose(1, 2) @ J - eye).square().mean() + (J_adv.transpose(1, 2) @ J_adv - eye).square().mean()
     vol = ld.square().mean()
     tim = dt.square().sum(1).mean()
     del n

@@ -84,24 +84,39 @@ def _closest_width(count, target: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- Neural Flow
+#: Time embeddings u(t) of a Neural Flow layer (both vanish at t = 0, so F(x, 0) = x).
+NF_TIME_EMBEDDINGS = ("linear", "tanh")
+#: How a Neural Flow is evaluated as phi((x, t0), t) (see :class:`NeuralFlow`).
+NF_EVALUATIONS = ("flow", "trajectory")
+
+
 class _NeuralFlowCoupling(TimeCoupling):
-    """One layer of Eq. (A10): y_I = x_I, y_J = exp(u_s(t) s(x_I, t)) x_J + u_v(t) v(x_I, t).
+    """One layer of Eq. (A10): y_I = x_I, y_J = exp(u(t) s(x_I, t)) x_J + u(t) v(x_I, t).
 
     The networks s, v (two SIRENs evaluated together) and their initialisation are those of
-    :class:`efis_nb.coupling.TimeCoupling`. The time embedding is the Neural Flows ``TimeTanh``:
-    u(t) = tanh(alpha * t), one learnable rate alpha per changed coordinate and per network, so that
-    u(0) = 0 and the layer is the identity at t = 0 whatever the weights.
+    :class:`efis_nb.coupling.TimeCoupling`. The time embedding, u(0) = 0 in both cases:
+
+    * ``"linear"`` (default; the paper's Eq. A10 and the authors' ``Affine_Coupling_Sir_NF``):
+      u(t) = t, no extra parameter;
+    * ``"tanh"``: the Neural Flows ``TimeTanh`` of Bilos et al., u(t) = tanh(alpha t), one learnable
+      rate alpha per changed coordinate and per network, started at 1.
     """
 
-    def __init__(self, dim, kept, width, depth, w0, s_max):
+    def __init__(self, dim, kept, width, depth, w0, s_max, time_embedding="linear"):
         super().__init__(dim, kept, width, depth, w0, s_max)
-        # alpha[0]: rates of u_s (log-scale), alpha[1]: rates of u_v (translation). Bilos et al. draw them
-        # at random (Xavier); we start them at 1 (u(t) = tanh(t)), which keeps the model deterministic
-        # under the seeded perturbations of the tests.
-        self.alpha = nn.Parameter(torch.ones(2, 1, len(self.changed)))
+        if time_embedding not in NF_TIME_EMBEDDINGS:
+            raise ValueError(f"time_embedding must be one of {NF_TIME_EMBEDDINGS}, got {time_embedding!r}")
+        self.time_embedding_kind = time_embedding
+        if time_embedding == "tanh":
+            # alpha[0]: rates of u_s (log-scale), alpha[1]: rates of u_v (translation). Bilos et al. draw
+            # them at random (Xavier); we start them at 1 (u(t) = tanh(t)), which keeps the model
+            # deterministic under the seeded perturbations of the tests.
+            self.alpha = nn.Parameter(torch.ones(2, 1, len(self.changed)))
 
     def time_embedding(self, t: torch.Tensor) -> torch.Tensor:
-        """u(t) = tanh(alpha t): t (N, 1) -> (2, N, |J|) (index 0 multiplies s, index 1 multiplies v)."""
+        """u(t): t (N, 1) -> (2, N, |J|) or broadcastable (index 0 multiplies s, index 1 multiplies v)."""
+        if self.time_embedding_kind == "linear":
+            return t.expand(2, *t.shape)
         return torch.tanh(self.alpha * t)
 
     def forward(self, x, t):
@@ -127,20 +142,20 @@ class NeuralFlow(_Backbone):
     """Neural Flow of Bilos et al. (2021) with coupling layers (paper App. E, Eq. A10).
 
     F(x, t) is a stack of coupling layers whose log-scale s and translation v are multiplied by a time
-    embedding u(t) = tanh(alpha t) (the authors' ``TimeTanh``; alpha learnable, one rate per changed
-    coordinate), so F(x, 0) = x exactly and F(., t) is invertible in closed form. The s and v networks are
-    EFIS's (SIREN, fed with (x_I, t)), with the same masks, width and depth as ``EFISFlow(dim, preset)``:
-    the parameter counts agree up to the 2 |J| rates per layer.
+    embedding u(t) with u(0) = 0 (default u(t) = t, the paper's and the authors'), so F(x, 0) = x exactly
+    and F(., t) is invertible in closed form. The s and v networks are EFIS's (SIREN, fed with (x_I, t)),
+    with the same masks, width and depth as ``EFISFlow(dim, preset)``, hence the same parameter count
+    (Table 2: 421,302 for both).
 
-    Evaluation, as in the paper's Table 2: ``model(x, t0, t)`` is phi_NF((x, t0), t) := F(x, t), the
-    trajectory of x followed for a time t (t0 is checked and ignored: a Neural Flow has no start time),
-    and ``model.inverse(y, t0, t)`` is F^{-1}(y, t). So
+    Evaluation (``evaluation``):
 
-        E_inv   = ||F^{-1}(F(x, t), t) - x||^2       round-off (closed-form inverse)
-        E_group = ||F(F(x, t), s) - F(x, t + s)||^2  not small: F is not a flow (no group law, Sec. 2).
-
-    (Composing F(., t0 + t) o F(., t0)^{-1} would give a flow, but that is EFIS's construction, not Neural
-    Flows'; the u(0) = 0 condition is what the paper holds responsible for their initial inertia, Sec. 9.)
+    * ``"flow"`` (default; the paper's Table 2 and the authors' ``NeuralFlow.forward``): like EFIS,
+      phi((x, t0), t) = F(F^{-1}(x, t0), t0 + t), Eq. (4) with psi_t := F(., t). A flow by construction,
+      so E_inv and E_group are round-off (Table 2: 4.3e-8 and 2.7e-6 in float32);
+    * ``"trajectory"``: phi((x, t0), t) := F(x, t), the map a Neural Flow is defined as (one trajectory
+      map from t = 0; t0 is checked and ignored), with inverse F^{-1}(y, t). E_inv is round-off but
+      E_group = |F(F(x, t), s) - F(x, t + s)|^2 is of the order of the deformation: F is not a flow
+      (no group law, Bizzi et al. 2024, paper Sec. 2).
 
     Parameters
     ----------
@@ -148,16 +163,24 @@ class NeuralFlow(_Backbone):
         Dimension d (>= 2).
     preset : str
         Flow preset of :data:`efis_nb.flow.PRESETS` (``paper``, ``laptop``, ``ci``).
+    time_embedding : {"linear", "tanh"}
+        u(t) = t (default) or tanh(alpha t) (Bilos et al.'s TimeTanh, 2 |J| more parameters per layer).
+    evaluation : {"flow", "trajectory"}
+        See above.
     **overrides
         ``n_layers``, ``width``, ``depth``, ``w0``, ``s_max``, ``masks`` as for EFISFlow.
     """
 
-    def __init__(self, dim: int = 3, preset: str = "paper", **overrides):
+    def __init__(self, dim: int = 3, preset: str = "paper", *, time_embedding: str = "linear",
+                 evaluation: str = "flow", **overrides):
         super().__init__()
+        if evaluation not in NF_EVALUATIONS:
+            raise ValueError(f"evaluation must be one of {NF_EVALUATIONS}, got {evaluation!r}")
         self.config = make_config(dim, preset, **overrides)
-        self.preset = preset
+        self.preset, self.evaluation, self.time_embedding = preset, evaluation, time_embedding
         c = self.config
-        self.layers = nn.ModuleList(_NeuralFlowCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max)
+        self.layers = nn.ModuleList(_NeuralFlowCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max,
+                                                        time_embedding)
                                     for kept in c.resolved_masks())
 
     @property
@@ -201,11 +224,10 @@ class NeuralFlow(_Backbone):
     psi = F
     psi_inv = F_inv
 
-    def psi_derivatives(self, x: torch.Tensor, t):
-        """F(x, t), log-det, spatial Jacobian (N, d, d) and dF/dt (N, d), by autograd (graph kept).
-
-        d reverse passes, one per output coordinate (the plain way: this backbone is for comparison).
-        """
+    def psi_derivatives(self, x: torch.Tensor, t, with_dt: bool = True):
+        """F(x, t), log-det, spatial Jacobian (N, d, d) and dF/dt (N, d) (None without ``with_dt``), by
+        autograd (graph kept): d reverse passes, one per output coordinate (the plain way: this
+        backbone is for comparison)."""
         x = self._check_x(x)
         n, d = x.shape
         t = self._time(t, n).clone()
@@ -218,24 +240,31 @@ class NeuralFlow(_Backbone):
                 gx, gt = torch.autograd.grad(y[:, i].sum(), (xg, t), create_graph=True)
                 rows.append(gx)
                 dts.append(gt[:, 0])
-        return y, logdet, torch.stack(rows, dim=1), torch.stack(dts, dim=1)
+        return y, logdet, torch.stack(rows, dim=1), (torch.stack(dts, dim=1) if with_dt else None)
 
     def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
-        """phi_NF((x, t0), t) := F(x, t), shape (N, d); t0 is validated and ignored (see class docstring)."""
+        """phi((x, t0), t): F(F^{-1}(x, t0), t0 + t) (``"flow"``) or F(x, t) (``"trajectory"``), (N, d)."""
         x = self._check_x(x)
-        self._time(t0, x.shape[0], "t0")
-        return self._F(x, self._time(t, x.shape[0]))[0]
+        n = x.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n)
+        if self.evaluation == "trajectory":
+            return self._F(x, t)[0]
+        return self._F(self._F_inv(x, t0)[0], t0 + t)[0]
 
     def inverse(self, y: torch.Tensor, t0, t) -> torch.Tensor:
-        """Inverse of ``model(., t0, t)``: F^{-1}(y, t), shape (N, d); t0 validated and ignored."""
+        """Inverse of ``model(., t0, t)``: phi((y, t0 + t), -t), or F^{-1}(y, t) (``"trajectory"``)."""
         y = self._check_x(y, "y")
-        self._time(t0, y.shape[0], "t0")
-        return self._F_inv(y, self._time(t, y.shape[0]))[0]
+        n = y.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n)
+        if self.evaluation == "trajectory":
+            return self._F_inv(y, t)[0]
+        return self.forward(y, t0 + t, -t)
 
     def extra_repr(self) -> str:
         c = self.config
+        u = "t" if self.time_embedding == "linear" else "tanh(alpha t)"
         return (f"dim={c.dim}, preset={self.preset!r}, n_layers={c.n_layers}, width={c.width}, "
-                f"depth={c.depth}, w0={c.w0}, time_embedding='tanh(alpha t)', "
+                f"depth={c.depth}, w0={c.w0}, time_embedding='{u}', evaluation={self.evaluation!r}, "
                 f"parameters={self.num_parameters():,}")
 
 

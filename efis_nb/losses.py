@@ -5,32 +5,63 @@ Notation
 g0, g1 : implicits of S0 and S1 (negative inside, zero on the surface), ``g(x)``: (N, d) -> (N,).
 phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x))  (Eq. 4), ``flow(x, t0, t)``.
 psi_t : the time-parameterised diffeomorphism, ``flow.psi(x, t)`` / ``flow.psi_inv(y, t)``.
-Every term is a Monte Carlo estimate of an integral of the paper: the mean over the samples given
-(the paper's sums over landmarks, Eq. 14, are means here too, so the weights do not scale with K).
+Every term is a Monte Carlo estimate of an integral of the paper, reduced the way the authors' code
+(``src/losses/loss_morphing.py``) reduces it, so that the paper's weights have the paper's effect.
 
 Terms (keys of the ``terms`` dict of :func:`morph_losses`, and fields of :class:`LossWeights`):
 
-==============  =========  ===============================================================  ==========
-key             Eq.        integrand                                                        samples
-==============  =========  ===============================================================  ==========
-``dirichlet``   (11)       g1(phi((x,0),1))^2  +  g0(phi((y,1),-1))^2                       x0 / x1
-``neumann``     (12)       1 - cos(n_x, grad_x g1(phi((x,0),1)))  (+ the same from S1)      x0 / x1
-``sign``        (13)       BCE(sigma(g1(phi((x,0),1))), sigma(g0(x))) (+ the same back)     xu
-``landmarks``   (14)       |phi((a,0),1) - b|^2 + |phi((b,1),-1) - a|^2                      pairs
-``iso``         (15)       |J_psi_t(x)^T J_psi_t(x) - I|_F^2                                (xu, tu)+
-``vol``         (16)       (log det J_psi_t(x))^2                                           (xu, tu)+
-``time``        (17)       |d psi_t(x) / dt|^2                                              (xu, tu)+
-==============  =========  ===============================================================  ==========
+==============  =====  ==========================================================  ===========  ===========
+key             Eq.    integrand                                                   reduction    samples
+==============  =====  ==========================================================  ===========  ===========
+``dirichlet``   (11)   g1(phi((x,0),1))^2  ;  g0(phi((y,1),-1))^2                   mean + mean  x0 ; x1
+``neumann``     (12)   1 - |cos(n_x, grad_x g1(phi((x,0),1)))|  ; the same from S1   mean + mean  x0 ; x1
+``sign``        (13)   BCE(sigma(g1(phi((x,0),1))), sigma(g0(x))) ; the same back    one mean     xu0 ; xu1
+``landmarks``   (14)   (phi((a,0),1) - b)_k^2  ;  (phi((b,1),-1) - a)_k^2            mean + mean  pairs
+``iso``         (15)   ((J_psi_t J_psi_t^T - I)_ij)^2                                mean + mean  (xr,tr) ; adv
+``vol``         (16)   (log det J_psi_t(x))^2                                        mean         (xr,tr)
+``time``        (17)   |d psi_t(x) / dt|^2                                           mean         (xr,tr)
+==============  =====  ==========================================================  ===========  ===========
 
-sigma(g) = sigmoid(5 g) (Sec. 5). "+" : the regularisers are also evaluated near the surfaces, on S0
-samples carried along their trajectories to random times (Sec. 5.1, 6.1); see :func:`morph_losses`.
+sigma(g) = sigmoid(5 g) (Sec. 5). "mean + mean": a mean over each of the two sample sets, summed. "one
+mean": a single mean over both halves together (half the strength of mean + mean at equal sizes).
+Landmarks: a mean over the K x d coordinates (not over pairs of squared norms, d times stronger).
+Isometry: a mean over the d x d entries (not their Frobenius sum, d^2 times stronger), at the random-time
+points (xr, tr) plus, as a second mean, at "adv": the surface samples of both shapes carried along the
+flow to a random time, phi((x0, 0), ts0) at ts0 and phi((x1, 1), ts1 - 1) at ts1 (the authors take
+ts1 = 1 - ts0), *detached* so that the regulariser's gradient does not move its samples. Volume and time
+are evaluated at (xr, tr) only: uniform points of the box [-B, B]^d (authors' configs: B = 3 mostly, 1
+for some; the paper writes [-1, 1]^d) with uniform times. The interior/exterior points xu0, xu1 are
+uniform in [-1, 1]^d, a separate draw for each direction, as in the authors' data set.
+
+Where the authors' code decides and we follow it (the paper is silent or differs)
+--------------------------------------------------------------------------------
+* the reductions above; the near-surface isometry samples (both shapes, detached, evaluated at the
+  advected point itself, psi_t at x_t); time and volume at the box points only (their ``"V"`` and
+  ``"T"`` branch); Neumann up to the normal's sign (``orientation_agnostic``, see :func:`neumann_loss`);
+* the landmark term: their morphing landmark loss crashes (it names undefined variables), so we take
+  the reduction it was written with, a mean over coordinates of both directions, weighted by lambda_lm
+  (theirs reuses lambda_D = 1e4, the same value).
+
+Deliberate deviations, each with its reason
+-------------------------------------------
+* Shared passes. :func:`morph_losses` evaluates the same numbers in a few batched calls with per-point
+  times (:func:`_fused_terms`), Neumann gradients by forward-mode Jacobians instead of a double backward,
+  Dirichlet directly at phi((x, 0), 1) instead of through a middle time (equal by the group law): 2-3x
+  faster here (BENCHMARKS.md). tests/test_reference_losses.py checks it against a plain transcription of
+  the authors' formulas (tests/reference_losses.py) to 1e-6 in float64, values and gradients.
+* Sign term reported as a KL divergence (``sign_kl=True`` in :func:`efis_nb.train.morph`): the BCE minus
+  the targets' entropy, the same gradient, but its floor is 0 instead of the batch's entropy (~0.3 nats
+  here, 30 in the weighted total), which would otherwise dominate the total that best-weight tracking
+  and the schedule compare. The default of :func:`morph_losses` is the authors' BCE.
+* Surface samples are uniform by area (:func:`efis_nb.sampling.sample_surface`); the authors' mesh
+  sampler draws faces by area but barycentric weights w / sum(w), w ~ U(0, 1)^3, which concentrates
+  points towards face centroids (their own comment: "not an uniform mesh sampler"). They also jitter the
+  surface points (and their times) by N(0, (0.002 / (step + 1))^2), below 2e-5 after 100 steps; we do not.
+* No 500-step identity warm-up: the flow starts at the identity exactly (zero last layers, see
+  :mod:`efis_nb.flow`).
 
 The public per-term functions (:func:`dirichlet_loss` ...) take the flow and evaluate it the plain
-way, one term at a time: they are the reference. :func:`morph_losses` computes the same numbers while
-sharing the network passes between terms: every point goes through psi_{t0}^{-1} once and through
-psi_{t0+t} once, the points of both directions and of every term in the same batched calls (times are
-per point), the Neumann gradients come from forward-mode Jacobians, and the three regularisers from
-one forward-mode call. tests/test_losses.py checks that both give the same values and gradients.
+way, one term at a time.
 """
 from __future__ import annotations
 
@@ -47,6 +78,7 @@ __all__ = [
     "SIGN_SHARPNESS",
     "LossWeights",
     "MorphBatch",
+    "advected_surface_points",
     "dirichlet_loss",
     "isometry_loss",
     "landmark_loss",
@@ -70,6 +102,7 @@ class LossWeights:
     """Weights lambda_k of the morphing loss sum_k lambda_k L_k (paper values, Sec. 6.1 and 6.2).
 
     A weight of 0 switches its term off: it is neither computed nor reported (ablations, Fig. 24).
+    With the reductions of this module (the authors'), these values weigh the terms as in the paper.
 
     Attributes
     ----------
@@ -111,14 +144,15 @@ class MorphBatch:
     ----------
     x0, n0 : (N0, d)   points on S0 and their unit normals (Dirichlet, Neumann from S0).
     x1, n1 : (N1, d)   points on S1 and their unit normals (Dirichlet, Neumann from S1).
-    xu : (Nu, d)       points uniform in the box [-bound, bound]^d (interior/exterior loss, both
-                       directions, and regularisers).
-    tu : (Nu,)         times uniform in [0, 1], paired with ``xu`` for the regularisers.
-    xs : (Ns, d) or None
-                       further points on S0, carried to the random times ``ts`` for the near-surface
-                       regularisers (Sec. 5.1: "applying the flow to points sampled on the initial
-                       surface"): x_t = phi((xs, 0), ts).
-    ts : (Ns,) or None times in [0, 1] for ``xs`` (given together with ``xs``).
+    xu0 : (M0, d)      points of the box [-1, 1]^d for the interior/exterior loss from S0's side,
+                       BCE(sigma(g1(phi((x, 0), 1))), sigma(g0(x))).
+    xu1 : (M1, d)      the same from S1's side, BCE(sigma(g0(phi((x, 1), -1))), sigma(g1(x))).
+    xr : (R, d)        random-time points, uniform in [-B, B]^d, for the regularisers (Eq. 15-17).
+    tr : (R,)          their times, uniform in [0, 1].
+    ts0 : (N0,) or None  times to which the S0 samples are carried for the near-surface isometry:
+                       the points phi((x0, 0), ts0) at time ts0 (Sec. 5.1: "applying the flow to points
+                       sampled on the initial surface").
+    ts1 : (N1,) or None  the same for the S1 samples: phi((x1, 1), ts1 - 1) at time ts1.
     landmarks : (x0_lm, x1_lm) or None
                        K corresponding pairs, each (K, d): x0_lm on S0, x1_lm on S1 (Eq. 14).
 
@@ -129,10 +163,12 @@ class MorphBatch:
     n0: torch.Tensor
     x1: torch.Tensor
     n1: torch.Tensor
-    xu: torch.Tensor
-    tu: torch.Tensor
-    xs: torch.Tensor | None = None
-    ts: torch.Tensor | None = None
+    xu0: torch.Tensor
+    xu1: torch.Tensor
+    xr: torch.Tensor
+    tr: torch.Tensor
+    ts0: torch.Tensor | None = None
+    ts1: torch.Tensor | None = None
     landmarks: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def __post_init__(self):
@@ -141,20 +177,20 @@ class MorphBatch:
                              f"{getattr(self.x0, 'shape', type(self.x0).__name__)}")
         d = self.x0.shape[1]
         ref = self.x0
-        for name in ("x0", "n0", "x1", "n1", "xu"):
+        for name in ("x0", "n0", "x1", "n1", "xu0", "xu1", "xr"):
             _check_points(f"MorphBatch.{name}", getattr(self, name), d, ref)
         for a, b in (("x0", "n0"), ("x1", "n1")):
             if getattr(self, a).shape != getattr(self, b).shape:
                 raise ValueError(f"MorphBatch.{b} must have the shape of {a}, {tuple(getattr(self, a).shape)}, "
                                  f"got {tuple(getattr(self, b).shape)}")
-        self.tu = _check_times("MorphBatch.tu", self.tu, self.xu.shape[0], ref)
-        if (self.xs is None) != (self.ts is None):
-            raise ValueError("MorphBatch.xs and MorphBatch.ts must be given together (points on S0 and "
-                             f"their times), got xs={'None' if self.xs is None else 'tensor'}, "
-                             f"ts={'None' if self.ts is None else 'tensor'}")
-        if self.xs is not None:
-            _check_points("MorphBatch.xs", self.xs, d, ref)
-            self.ts = _check_times("MorphBatch.ts", self.ts, self.xs.shape[0], ref)
+        self.tr = _check_times("MorphBatch.tr", self.tr, self.xr.shape[0], ref)
+        if (self.ts0 is None) != (self.ts1 is None):
+            raise ValueError("MorphBatch.ts0 and MorphBatch.ts1 must be given together (the times the S0 and "
+                             f"S1 samples are carried to), got ts0={'None' if self.ts0 is None else 'tensor'}, "
+                             f"ts1={'None' if self.ts1 is None else 'tensor'}")
+        if self.ts0 is not None:
+            self.ts0 = _check_times("MorphBatch.ts0", self.ts0, self.x0.shape[0], ref)
+            self.ts1 = _check_times("MorphBatch.ts1", self.ts1, self.x1.shape[0], ref)
         if self.landmarks is not None:
             if not isinstance(self.landmarks, (tuple, list)) or len(self.landmarks) != 2:
                 raise ValueError("MorphBatch.landmarks must be a pair (x0_lm, x1_lm) of (K, d) tensors, got "
@@ -176,23 +212,27 @@ class MorphBatch:
         def mv(t):
             return None if t is None else t.to(device=device, dtype=dtype)
         lm = None if self.landmarks is None else (mv(self.landmarks[0]), mv(self.landmarks[1]))
-        return MorphBatch(mv(self.x0), mv(self.n0), mv(self.x1), mv(self.n1), mv(self.xu), mv(self.tu),
-                          mv(self.xs), mv(self.ts), lm)
+        return MorphBatch(*(mv(getattr(self, f)) for f in _TENSOR_FIELDS), landmarks=lm)
+
+
+_TENSOR_FIELDS = ("x0", "n0", "x1", "n1", "xu0", "xu1", "xr", "tr", "ts0", "ts1")
 
 
 def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Generator | None = None,
-                       landmarks=None, bound: float = 1.0, fractions=(0.45, 0.45, 0.10),
-                       dtype: torch.dtype = torch.float32, device=None) -> MorphBatch:
-    """Draw a :class:`MorphBatch` of ``n`` points in all, split as the authors do.
+                       landmarks=None, bound: float = 1.0, reg_bound: float = 1.0,
+                       fractions=(0.45, 0.45), dtype: torch.dtype = torch.float32,
+                       device=None) -> MorphBatch:
+    """Draw a :class:`MorphBatch` of ``n`` points in all, split as the authors' data set does.
 
-    The authors' batches are 45% surface, 45% off-surface and 10% random-time points. Here:
+    With n_on = ceil(0.45 n), n_off = floor(0.45 n) and the rest n - n_on - n_off (about 10%):
 
-    * surface: ``round(0.45 n)`` points uniform by area on the shapes (with normals), half on S0
-      (the odd one there), half on S1 (:func:`efis_nb.sampling.sample_surface`);
-    * off-surface: ``round(0.45 n)`` points uniform in ``[-bound, bound]^d``, each with a uniform time
-      in [0, 1]; they serve the interior/exterior loss in both directions and the regularisers;
-    * random-time: the rest (about 10%) are further points on S0 with uniform times, carried along
-      their trajectories for the near-surface regularisers (``xs``, ``ts``).
+    * surface: n_on // 2 points uniform by area on each shape, with normals
+      (:func:`efis_nb.sampling.sample_surface`), and one uniform time m per S0 point: ts0 = m and
+      ts1 = 1 - m, the times the near-surface isometry carries them to (the authors' ``mid_surf_time``);
+    * off-surface: n_off // 2 points uniform in ``[-bound, bound]^d`` for each direction of the
+      interior/exterior loss (the authors draw them in [-1, 1]^d whatever their config's size);
+    * random-time: the rest, uniform in ``[-reg_bound, reg_bound]^d`` with uniform times in [0, 1], for
+      the regularisers (the authors' ``int_times``, in their config's ``size`` box: 3 in most configs).
 
     Parameters
     ----------
@@ -206,9 +246,11 @@ def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Ge
     landmarks : (x0_lm, x1_lm), optional
         (K, d) arrays or tensors of corresponding points, included as they are in every batch.
     bound : float
-        Half-width of the sampling box (paper: 1, the shapes being normalised into it).
-    fractions : (surface, off-surface, random-time)
-        Shares of ``n``; the random-time share is what is left after rounding the other two.
+        Half-width of the interior/exterior box (authors and paper: 1).
+    reg_bound : float
+        Half-width of the random-time box (paper text: 1; authors' configs: 3 or 1).
+    fractions : (surface, off-surface)
+        Shares of ``n`` (authors: 0.45, 0.45); the random-time share is the rest and must be positive.
     dtype, device
         Of the returned tensors (default device: ``efis_nb.device.default_device()``).
 
@@ -225,37 +267,48 @@ def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Ge
         raise ValueError(f"n must be an integer >= 10 (the batch is split into surface, off-surface and "
                          f"random-time points), got {n!r}")
     n = int(n)
-    if len(fractions) != 3 or not (fractions[0] > 0 and fractions[1] > 0
-                                   and fractions[0] + fractions[1] <= 1 + 1e-12):
-        raise ValueError(f"fractions must be (surface, off-surface, random-time) shares with positive "
-                         f"first two summing to at most 1, got {tuple(fractions)}")
-    fs, fu = float(fractions[0]), float(fractions[1])
-    n_surf = max(2, round(fs * n))
-    n_unif = max(1, round(fu * n))
-    n_time = max(0, n - n_surf - n_unif)
+    if len(fractions) != 2 or not (fractions[0] > 0 and fractions[1] > 0 and fractions[0] + fractions[1] < 1):
+        raise ValueError(f"fractions must be (surface, off-surface) shares, positive, summing to less than 1 "
+                         f"(the rest are random-time points), got {tuple(fractions)}")
+    n_on = math.ceil(float(fractions[0]) * n)
+    n_off = math.floor(float(fractions[1]) * n)
+    n_surf, n_unif = max(1, n_on // 2), max(1, n_off // 2)
+    n_time = max(1, n - n_on - n_off)
     dim0, dim1 = _shape_dim(shape0), _shape_dim(shape1)
     if dim0 is not None and dim1 is not None and dim0 != dim1:
         raise ValueError(f"shape0 and shape1 must have the same dimension, got {dim0} and {dim1}")
 
     kw = {"dtype": dtype, "device": device}
-    x0, n0 = sampling.sample_surface(shape0, (n_surf + 1) // 2, gen, **kw)
-    x1, n1 = sampling.sample_surface(shape1, n_surf // 2, gen, **kw)
+    x0, n0 = sampling.sample_surface(shape0, n_surf, gen, **kw)
+    x1, n1 = sampling.sample_surface(shape1, n_surf, gen, **kw)
     d = x0.shape[1]
-    xu = sampling.sample_volume(n_unif, d, bound, gen, **kw)
-    tu = sampling.sample_times(n_unif, gen, **kw)
-    xs = ts = None
-    if n_time > 0:
-        xs, _ = sampling.sample_surface(shape0, n_time, gen, **kw)
-        ts = sampling.sample_times(n_time, gen, **kw)
+    xu0 = sampling.sample_volume(n_unif, d, bound, gen, **kw)
+    xu1 = sampling.sample_volume(n_unif, d, bound, gen, **kw)
+    xr = sampling.sample_volume(n_time, d, reg_bound, gen, **kw)
+    tr = sampling.sample_times(n_time, gen, **kw)
+    m = sampling.sample_times(n_surf, gen, **kw)
     lm = None
     if landmarks is not None:
         a, b = landmarks
         lm = (torch.as_tensor(a).to(device=x0.device, dtype=dtype),
               torch.as_tensor(b).to(device=x0.device, dtype=dtype))
-    return MorphBatch(x0, n0, x1, n1, xu, tu, xs, ts, lm)
+    return MorphBatch(x0, n0, x1, n1, xu0, xu1, xr, tr, m, 1.0 - m, lm)
 
 
-# ---------------------------------------------------------------------------------------- per-term (reference)
+def advected_surface_points(flow, batch: MorphBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The near-surface isometry samples: [phi((x0, 0), ts0); phi((x1, 1), ts1 - 1)] and [ts0; ts1].
+
+    Evaluated without autograd (the authors detach them): (N0 + N1, d) points and (N0 + N1,) times.
+    """
+    if batch.ts0 is None:
+        raise ValueError("the batch has no times ts0, ts1 for its surface samples")
+    with torch.no_grad():                         # psi_t(psi_{t0}^{-1}(x)): phi for any flow with psi
+        z = flow.psi_inv(*_stack([(batch.x0, 0.0), (batch.x1, 1.0)]))[0]
+        ts = torch.cat([batch.ts0, batch.ts1])
+        return flow.psi(z, ts)[0], ts
+
+
+# ---------------------------------------------------------------------------------------- per-term (plain)
 def dirichlet_loss(flow, g0: Implicit, g1: Implicit, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """Dirichlet loss, Eq. (11): mean g1(phi((x0, 0), 1))^2 + mean g0(phi((x1, 1), -1))^2.
 
@@ -303,11 +356,11 @@ def neumann_loss(flow, g0: Implicit, g1: Implicit, x0: torch.Tensor, n0: torch.T
     return _neumann(grad0, n0, orientation_agnostic) + _neumann(grad1, n1, orientation_agnostic)
 
 
-def sign_loss(flow, g0: Implicit, g1: Implicit, x: torch.Tensor, *,
+def sign_loss(flow, g0: Implicit, g1: Implicit, xu0: torch.Tensor, xu1: torch.Tensor | None = None, *,
               sharpness: float = SIGN_SHARPNESS, kl: bool = False) -> torch.Tensor:
-    """Interior/exterior loss, Eq. (13), on points x uniform in the box, both directions:
+    """Interior/exterior loss, Eq. (13), both directions, one BCE mean over both halves (the authors'):
 
-    mean BCE(sigma(g1(phi((x, 0), 1))), sigma(g0(x))) + mean BCE(sigma(g0(phi((x, 1), -1))), sigma(g1(x)))
+    BCE over [sigma(g1(phi((xu0, 0), 1))); sigma(g0(phi((xu1, 1), -1)))] against [sigma(g0(xu0)); sigma(g1(xu1))]
 
     with sigma(g) = sigmoid(sharpness * g) (paper: 5) standing for the sign. The target is soft, so
     the minimum is not 0 but the mean binary entropy of the targets, reached when the advected signs
@@ -318,26 +371,30 @@ def sign_loss(flow, g0: Implicit, g1: Implicit, x: torch.Tensor, *,
     ----------
     flow : EFISFlow
     g0, g1 : implicits
-    x : (N, d) points
+    xu0, xu1 : (M0, d), (M1, d) points of the box for each direction (``xu1=None``: the same as xu0)
     kl : bool
         False (default): the BCE of Eq. (13). True: BCE minus the entropy of the targets, i.e. the KL
         divergence KL(target || prediction) >= 0, zero at the minimum. The gradient w.r.t. the flow is
-        the same; the value loses the floor, which depends on the batch (of order 1 for shapes of size
-        about 1 in [-1, 1]^d, so of order lambda_S = 100 in the total) and otherwise dominates the
+        the same; the value loses the floor, which depends on the batch (of order 0.3 for shapes of size
+        about 1 in [-1, 1]^d, so of order 30 at lambda_S = 100 in the total) and otherwise dominates the
         total loss late in training, and with it best-loss checkpoint selection.
 
     Returns
     -------
     0-d tensor
     """
+    xu1 = xu0 if xu1 is None else xu1
     with torch.no_grad():                         # the targets are data, not trained
-        s0, s1 = g0(x), g1(x)
-    return (_sign(g1(flow(x, 0.0, 1.0)), s0, sharpness, kl)
-            + _sign(g0(flow(x, 1.0, -1.0)), s1, sharpness, kl))
+        s0, s1 = g0(xu0), g1(xu1)
+    return _sign(g1(flow(xu0, 0.0, 1.0)), g0(flow(xu1, 1.0, -1.0)), s0, s1, sharpness, kl)
 
 
 def landmark_loss(flow, x0_lm: torch.Tensor, x1_lm: torch.Tensor) -> torch.Tensor:
-    """Landmark loss, Eq. (14): mean over pairs of |phi((a, 0), 1) - b|^2 + |phi((b, 1), -1) - a|^2.
+    """Landmark loss, Eq. (14): mean over coordinates of (phi((a, 0), 1) - b)^2, plus the same for
+    (phi((b, 1), -1) - a)^2.
+
+    The paper sums squared norms over pairs; the authors' (crashing) landmark code takes the mean over
+    the K x d coordinates, which keeps lambda_lm independent of K and is what we follow.
 
     Parameters
     ----------
@@ -346,13 +403,16 @@ def landmark_loss(flow, x0_lm: torch.Tensor, x1_lm: torch.Tensor) -> torch.Tenso
 
     Returns
     -------
-    0-d tensor (the paper sums over pairs; the mean keeps lambda_lm independent of K)
+    0-d tensor
     """
     return _landmarks(flow(x0_lm, 0.0, 1.0), flow(x1_lm, 1.0, -1.0), x0_lm, x1_lm)
 
 
 def isometry_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
-    """Isometry regularisation, Eq. (15): mean |J_psi_t(x)^T J_psi_t(x) - I|_F^2.
+    """Isometry regularisation, Eq. (15): mean over points and d x d entries of (J^T J - I)^2, J = J_psi_t(x).
+
+    (The authors write J J^T - I, whose entries have the same squared sum: J^T J and J J^T share their
+    eigenvalues.)
 
     Parameters
     ----------
@@ -399,27 +459,16 @@ def time_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------------------- all terms, shared passes
 def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: LossWeights | None = None, *,
-                 orientation_agnostic: bool = True, surface_points: str = "trajectory",
-                 sharpness: float = SIGN_SHARPNESS, sign_kl: bool = False
+                 orientation_agnostic: bool = True, sharpness: float = SIGN_SHARPNESS, sign_kl: bool = False
                  ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The morphing loss sum_k lambda_k L_k (Sec. 5, 5.1) with the network passes shared.
 
-    Passes. For an :class:`~efis_nb.flow.EFISFlow` both ways (S0 at t = 0 to t = 1, and S1 back) and
-    the regularisers share at most five batched calls with per-point times (see :func:`_fused_terms`):
-    ``psi_inv_derivatives`` on the surface points, ``psi_inv`` on the rest, ``psi_derivatives`` on the
-    surface points' latents at t_to and on the regulariser points, and ``psi`` on the rest. The
-    Neumann gradient comes from the forward-mode Jacobians (no double backward through the flow). Other
-    flows with the psi interface (a Neural Flow) take two batched calls per way and an autograd Neumann
-    gradient (:func:`_per_way_terms`); tests/test_losses.py checks that both paths agree.
-
-    Near-surface regularisers. The S0 samples ``xs`` sit on S_t = phi((S0, 0), t) at x_t = psi_t(zs),
-    zs = psi_0^{-1}(xs). Two readings of "apply Eq. (15)-(17) to the advected points":
-
-    * ``"trajectory"`` (default): the derivatives of psi_t at zs, the point that psi_t sends onto the
-      surface S_t. The Jacobian of the surface motion phi((., 0), t) at xs is
-      J_psi_t(zs) J_psi_0(zs)^{-1}, so this is where isometry of psi_t matters for the shapes.
-    * ``"advected"``: the derivatives of psi_t at x_t itself, the integrand of Eq. (15) read with x
-      ranging over samples of the intermediate shapes.
+    The terms and their reductions are those of the module docstring (the authors' effective
+    objective). Passes: for an :class:`~efis_nb.flow.EFISFlow` both ways (S0 at t = 0 to t = 1, and S1
+    back) and the regularisers share a few batched calls with per-point times (see
+    :func:`_fused_terms`); the Neumann gradient comes from forward-mode Jacobians (no double backward
+    through the flow). Other flows with the psi interface (a Neural Flow) take two batched calls per way
+    and an autograd Neumann gradient (:func:`_per_way_terms`); tests check that both paths agree.
 
     Parameters
     ----------
@@ -429,8 +478,6 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
     weights : LossWeights, optional (paper values by default)
     orientation_agnostic : bool
         Neumann normals up to sign (default, as the authors); see :func:`neumann_loss`.
-    surface_points : ``"trajectory"`` or ``"advected"``
-        Where the regularisers are evaluated for the ``xs`` samples (above).
     sharpness : float
         sigma(g) = sigmoid(sharpness g) in Eq. (13) (paper: 5).
     sign_kl : bool
@@ -450,8 +497,6 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
         raise TypeError(f"weights must be a LossWeights, got {type(w).__name__}")
     if not isinstance(batch, MorphBatch):
         raise TypeError(f"batch must be a MorphBatch, got {type(batch).__name__}")
-    if surface_points not in ("trajectory", "advected"):
-        raise ValueError(f"surface_points must be 'trajectory' or 'advected', got {surface_points!r}")
     if batch.dim != flow.dim:
         raise ValueError(f"batch points are {batch.dim}D but the flow is {flow.dim}D")
     on = {k: v > 0 for k, v in w.as_dict().items()}
@@ -460,14 +505,10 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
         raise ValueError("every loss weight is zero (or only landmarks are weighted and the batch has none): "
                          "nothing to compute")
     outer_grad = torch.is_grad_enabled()
-    terms: dict[str, torch.Tensor] = {}
-
     if hasattr(flow, "psi_inv_derivatives"):
-        terms.update(_fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, sharpness,
-                                  sign_kl, outer_grad))
+        terms = _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl, outer_grad)
     else:
-        terms.update(_per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points,
-                                    sharpness, sign_kl, outer_grad))
+        terms = _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl, outer_grad)
 
     wd = w.as_dict()
     terms = {k: terms[k] for k in wd if k in terms}                                   # canonical order
@@ -478,27 +519,24 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
     return total, terms
 
 
-def _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, sharpness, sign_kl,
+def _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl,
                    outer_grad) -> dict[str, torch.Tensor]:
     """The terms for any flow with the psi interface (e.g. a Neural Flow): two batched passes per way
     (:func:`_one_way`), then one forward-mode call for the regularisers."""
     terms: dict[str, torch.Tensor] = {}
     surf = on["dirichlet"] or on["neumann"]
-    regs = on["iso"] or on["vol"] or on["time"]
     # the Neumann gradients need autograd even when the caller evaluates under no_grad
     with torch.enable_grad() if on["neumann"] else contextlib.nullcontext():
         ways = []                                 # way 0: from S0 at t0 = 0 to t = 1; way 1: back from S1
-        for side, (x_surf, g_dst, t_from, t_to) in enumerate(((batch.x0, g1, 0.0, 1.0),
-                                                              (batch.x1, g0, 1.0, 0.0))):
+        for side, (x_surf, xu, g_dst, t_from, t_to) in enumerate(((batch.x0, batch.xu0, g1, 0.0, 1.0),
+                                                                  (batch.x1, batch.xu1, g0, 1.0, 0.0))):
             parts = {}
             if surf:
                 parts["surf"] = x_surf.detach().requires_grad_(True) if on["neumann"] else x_surf
             if on["sign"]:
-                parts["unif"] = batch.xu
+                parts["unif"] = xu
             if on["landmarks"]:
                 parts["lm"] = batch.landmarks[side]
-            if side == 0 and regs and batch.xs is not None:
-                parts["adv"] = batch.xs           # only needs psi_0^{-1}: shares the first pass
             ways.append(_one_way(flow, g_dst, parts, t_from, t_to, on["neumann"], outer_grad))
         if on["dirichlet"]:
             terms["dirichlet"] = _dirichlet(ways[0]["g_surf"], ways[1]["g_surf"])
@@ -507,41 +545,41 @@ def _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points
                                 + _neumann(ways[1]["grad"], batch.n1, orientation_agnostic))
     if on["sign"]:
         with torch.no_grad():                     # the targets are data, not trained
-            s0, s1 = g0(batch.xu), g1(batch.xu)
-        terms["sign"] = (_sign(ways[0]["g_unif"], s0, sharpness, sign_kl)
-                         + _sign(ways[1]["g_unif"], s1, sharpness, sign_kl))
+            s0, s1 = g0(batch.xu0), g1(batch.xu1)
+        terms["sign"] = _sign(ways[0]["g_unif"], ways[1]["g_unif"], s0, s1, sharpness, sign_kl)
     if on["landmarks"]:
         a, b = batch.landmarks
         terms["landmarks"] = _landmarks(ways[0]["y_lm"], ways[1]["y_lm"], a, b)
-    if regs:
-        terms.update(_regularisers(flow, batch, ways[0].get("z_adv"), on, surface_points))
+    if on["iso"] or on["vol"] or on["time"]:
+        adv = advected_surface_points(flow, batch) if (on["iso"] and batch.ts0 is not None) else None
+        terms.update(_regularisers(flow, batch, adv, on))
     return terms
 
 
-def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, sharpness, sign_kl,
+def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl,
                  outer_grad) -> dict[str, torch.Tensor]:
     """The terms for an :class:`~efis_nb.flow.EFISFlow`, both ways in the same batched calls.
 
-    Every call takes per-point times, so the two ways (from S0 at t = 0 to 1 and back from S1) and the
-    regularisers share calls, at most five in all:
+    Every call takes per-point times, so the two ways (from S0 at t = 0 to 1 and back from S1) share
+    calls:
 
     1. ``psi_inv_derivatives`` on [x0 @ 0; x1 @ 1] (Neumann only): z = psi_from^{-1}(x) and
        J_inv = d psi_from^{-1}/dx at once;
-    2. ``psi_inv`` on the other points: [xs @ 0; xu @ 0; xu @ 1; landmarks] (and the surface points
-       when there is no Neumann term);
+    2. ``psi_inv`` on the other points: [xu0 @ 0; xu1 @ 1; landmarks] (and the surface points when
+       there is no Neumann term);
     3. ``psi_derivatives(..., with_dt=False)`` on [z0 @ 1; z1 @ 0]: the surface images y with J_psi_to
-       (no time direction, which halves the tangent products of the x; y; z layers), and
-       ``psi_derivatives`` on [xu @ tu; zs @ ts]: J, log-det and d psi/dt for Eq. (15)-(17);
-    4. ``psi`` on the rest at t_to (uniform points, landmarks).
+       (no time direction, which halves the tangent products of the x; y; z layers);
+    4. ``psi`` on the rest at t_to (uniform points, landmarks);
+    5. without autograd, ``psi`` on [z0 @ ts0; z1 @ ts1]: the advected surface samples (detached), then
+       ``psi_derivatives`` on [xr @ tr; advected @ ts]: J, log-det and d psi/dt for Eq. (15)-(17).
 
     Neumann by forward mode, no double backward through the flow: grad_x g(phi(x)) = J_phi^T grad g(y)
     with J_phi = J_psi_to(z) J_inv, so the gradient is J_inv^T (J_psi_to^T grad g(y)).
     """
     terms: dict[str, torch.Tensor] = {}
     surf, neu = on["dirichlet"] or on["neumann"], on["neumann"]
-    regs = on["iso"] or on["vol"] or on["time"]
     lm = batch.landmarks if on["landmarks"] else None
-    x0, x1, xu = batch.x0, batch.x1, batch.xu
+    x0, x1 = batch.x0, batch.x1
     z: dict[str, torch.Tensor] = {}
     J_inv = None
     if neu:
@@ -550,10 +588,8 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
     inv = {}                                                   # key: (points, t_from)
     if surf and not neu:
         inv.update(s0=(x0, 0.0), s1=(x1, 1.0))
-    if regs and batch.xs is not None:
-        inv["adv"] = (batch.xs, 0.0)
     if on["sign"]:
-        inv.update(u0=(xu, 0.0), u1=(xu, 1.0))
+        inv.update(u0=(batch.xu0, 0.0), u1=(batch.xu1, 1.0))
     if lm is not None:
         inv.update(lm0=(lm[0], 0.0), lm1=(lm[1], 1.0))
     z.update(_call(lambda x, t: flow.psi_inv(x, t)[0], inv))
@@ -563,8 +599,16 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
     if neu:     # images of the surface points with J_psi_to (spatial directions only: t_to is fixed)
         y_s, _, J_to, _ = flow.psi_derivatives(*_stack([(z["s0"], 1.0), (z["s1"], 0.0)]), with_dt=False)
         y["s0"], y["s1"] = torch.split(y_s, [x0.shape[0], x1.shape[0]])
-    if regs:
-        terms.update(_regularisers(flow, batch, z.get("adv"), on, surface_points))
+    if on["iso"] or on["vol"] or on["time"]:
+        adv = None
+        if on["iso"] and batch.ts0 is not None:
+            if "s0" in z:          # the surface latents are at hand: carry them to ts (no autograd)
+                with torch.no_grad():
+                    pts = flow.psi(*_stack([(z["s0"].detach(), batch.ts0), (z["s1"].detach(), batch.ts1)]))[0]
+                adv = (pts, torch.cat([batch.ts0, batch.ts1]))
+            else:
+                adv = advected_surface_points(flow, batch)
+        terms.update(_regularisers(flow, batch, adv, on))
     fwd = {k: (z[k], to[k]) for k in ("s0", "s1", "u0", "u1", "lm0", "lm1") if k in z and k not in y}
     y.update(_call(lambda x, t: flow.psi(x, t)[0], fwd))
 
@@ -592,27 +636,30 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, surface_points, 
                             + _neumann(gr1, batch.n1, orientation_agnostic))
     if on["sign"]:
         with torch.no_grad():                     # the targets are data, not trained
-            s0, s1 = g0(xu), g1(xu)
-        terms["sign"] = _sign(g["u0"], s0, sharpness, sign_kl) + _sign(g["u1"], s1, sharpness, sign_kl)
+            s0, s1 = g0(batch.xu0), g1(batch.xu1)
+        terms["sign"] = _sign(g["u0"], g["u1"], s0, s1, sharpness, sign_kl)
     if lm is not None:
         terms["landmarks"] = _landmarks(y["lm0"], y["lm1"], *lm)
     return terms
 
 
-def _regularisers(flow, batch, zs, on, surface_points) -> dict[str, torch.Tensor]:
-    """Eq. (15)-(17) from one forward-mode call at [xu @ tu; zs-or-x_t @ ts] (zs = psi_0^{-1}(xs) or None)."""
-    xr, tr = batch.xu, batch.tu
-    if zs is not None:
-        pts = zs if surface_points == "trajectory" else flow.psi(zs, batch.ts)[0]
-        xr, tr = torch.cat([xr, pts]), torch.cat([tr, batch.ts])
-    _, logdet, J, dy_dt = flow.psi_derivatives(xr, tr)
+def _regularisers(flow, batch, adv, on) -> dict[str, torch.Tensor]:
+    """Eq. (15)-(17) from one forward-mode call at [xr @ tr; adv] (adv: detached (points, times) or None).
+
+    Volume and time at (xr, tr) only; isometry as the mean there plus the mean at the advected samples.
+    """
+    xr, tr = batch.xr, batch.tr
+    n = xr.shape[0]
+    if adv is not None:
+        xr, tr = torch.cat([xr, adv[0]]), torch.cat([tr, adv[1]])
+    _, logdet, J, dy_dt = flow.psi_derivatives(xr, tr, with_dt=on["time"])
     terms = {}
     if on["iso"]:
-        terms["iso"] = _isometry(J)
+        terms["iso"] = _isometry(J[:n]) + (_isometry(J[n:]) if adv is not None else 0.0)
     if on["vol"]:
-        terms["vol"] = _volume(logdet)
+        terms["vol"] = _volume(logdet[:n])
     if on["time"]:
-        terms["time"] = _time(dy_dt)
+        terms["time"] = _time(dy_dt[:n])
     return terms
 
 
@@ -687,23 +734,27 @@ def _neumann(grad: torch.Tensor, normal: torch.Tensor, orientation_agnostic: boo
     return (1.0 - cos).mean()
 
 
-def _sign(pred_g: torch.Tensor, target_g: torch.Tensor, sharpness: float, kl: bool = False) -> torch.Tensor:
+def _sign(pred0: torch.Tensor, pred1: torch.Tensor, target0: torch.Tensor, target1: torch.Tensor,
+          sharpness: float, kl: bool = False) -> torch.Tensor:
+    """One BCE mean over both directions (the authors' ``BCELoss`` on the concatenation), from logits."""
+    logits = sharpness * torch.cat([pred0, pred1])
+    target_g = torch.cat([target0, target1])
     target = torch.sigmoid(sharpness * target_g)
-    bce = F.binary_cross_entropy_with_logits(sharpness * pred_g, target)
+    bce = F.binary_cross_entropy_with_logits(logits, target)
     if kl:   # minus the entropy of the soft targets (a constant for the flow): KL(target || prediction)
         bce = bce - F.binary_cross_entropy_with_logits(sharpness * target_g, target).detach()
     return bce
 
 
 def _landmarks(y0: torch.Tensor, y1: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return ((y0 - b).pow(2).sum(-1) + (y1 - a).pow(2).sum(-1)).mean()
+    return (y0 - b).pow(2).mean() + (y1 - a).pow(2).mean()          # means over the K x d coordinates
 
 
 def _isometry(J: torch.Tensor) -> torch.Tensor:
     d = J.shape[-1]
     JtJ = J.transpose(-1, -2) @ J                                                      # (N, d, d)
     eye = torch.eye(d, dtype=J.dtype, device=J.device)
-    return (JtJ - eye).pow(2).sum((-1, -2)).mean()
+    return (JtJ - eye).pow(2).mean()                                  # mean over N x d x d entries
 
 
 def _volume(logdet: torch.Tensor) -> torch.Tensor:

@@ -39,12 +39,13 @@ def make_batch(centre1=(0.0, 0.0, 0.0), landmarks=True, seed=0, same_landmarks=F
     g = torch.Generator().manual_seed(seed + 100)
     x0, n0 = sphere_samples(64, seed)
     x1, n1 = sphere_samples(48, seed + 1, centre=centre1)
-    xu = (2 * torch.rand(80, 3, generator=g, dtype=D) - 1)
-    tu = torch.rand(80, generator=g, dtype=D)
-    xs, _ = sphere_samples(24, seed + 2)
-    ts = torch.rand(24, generator=g, dtype=D)
+    xu0 = (2 * torch.rand(80, 3, generator=g, dtype=D) - 1)
+    xu1 = (2 * torch.rand(70, 3, generator=g, dtype=D) - 1)
+    xr = 3 * (2 * torch.rand(40, 3, generator=g, dtype=D) - 1)
+    tr = torch.rand(40, generator=g, dtype=D)
+    ts0, ts1 = torch.rand(64, generator=g, dtype=D), torch.rand(48, generator=g, dtype=D)
     lm = (x0[:6].clone(), (x0 if same_landmarks else x1)[:6].clone()) if landmarks else None
-    return MorphBatch(x0, n0, x1, n1, xu, tu, xs, ts, lm)
+    return MorphBatch(x0, n0, x1, n1, xu0, xu1, xr, tr, ts0, ts1, lm)
 
 
 def identity_flow():
@@ -78,7 +79,7 @@ def test_identity_flow_same_shape_is_at_the_floor():
     assert terms["landmarks"] == 0.0           # identical pairs, identity flow: exactly
     for k in ("iso", "vol", "time"):           # psi_t = id exactly at initialisation
         assert terms[k] == 0.0, k
-    floor = 2 * entropy(torch.sigmoid(5 * g(b.xu))).mean()   # soft targets: BCE floor = entropy
+    floor = entropy(torch.sigmoid(5 * g(torch.cat([b.xu0, b.xu1])))).mean()   # soft targets: BCE floor = entropy
     assert abs(terms["sign"] - floor) < 1e-12
     assert floor > 0.1
 
@@ -91,7 +92,7 @@ def test_every_term_positive_when_flow_or_target_differs():
     # identity flow, shifted target: the data terms see it, the regularisers do not
     b = make_batch(centre1=SHIFT, landmarks=False)
     _, terms = morph_losses(identity_flow(), g0, g1, b)
-    floor = (entropy(torch.sigmoid(5 * g0(b.xu))).mean() + entropy(torch.sigmoid(5 * g1(b.xu))).mean())
+    floor = torch.cat([entropy(torch.sigmoid(5 * g0(b.xu0))), entropy(torch.sigmoid(5 * g1(b.xu1)))]).mean()
     assert terms["dirichlet"] > 1e-3 and terms["neumann"] > 1e-3 and terms["sign"] > floor + 1e-3
     assert "landmarks" not in terms
 
@@ -105,24 +106,40 @@ def test_dirichlet_matches_brute_force():
     assert torch.allclose(dirichlet_loss(flow, g0, g1, x0, x1), s0 + s1, rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("surface_points", ["trajectory", "advected"])
-def test_shared_passes_equal_per_term_evaluation(surface_points):
+def test_shared_passes_equal_per_term_evaluation():
     flow, g0, g1, b = shifted_case()
-    _, terms = morph_losses(flow, g0, g1, b, surface_points=surface_points)
-    zs = flow.psi_inv(b.xs, 0.0)[0]
-    ps = zs if surface_points == "trajectory" else flow.psi(zs, b.ts)[0]
-    xr, tr = torch.cat([b.xu, ps]), torch.cat([b.tu, b.ts])
+    _, terms = morph_losses(flow, g0, g1, b)
+    adv, ts = torch.cat([flow(b.x0, 0.0, b.ts0), flow(b.x1, 1.0, b.ts1 - 1.0)]), torch.cat([b.ts0, b.ts1])
     ref = {
         "dirichlet": dirichlet_loss(flow, g0, g1, b.x0, b.x1),
         "neumann": neumann_loss(flow, g0, g1, b.x0, b.n0, b.x1, b.n1),
-        "sign": sign_loss(flow, g0, g1, b.xu),
+        "sign": sign_loss(flow, g0, g1, b.xu0, b.xu1),
         "landmarks": landmark_loss(flow, *b.landmarks),
-        "iso": isometry_loss(flow, xr, tr),
-        "vol": volume_loss(flow, xr, tr),
-        "time": time_loss(flow, xr, tr),
+        "iso": isometry_loss(flow, b.xr, b.tr) + isometry_loss(flow, adv, ts),
+        "vol": volume_loss(flow, b.xr, b.tr),
+        "time": time_loss(flow, b.xr, b.tr),
     }
     for k in ALL:
         assert torch.allclose(terms[k], ref[k], rtol=1e-10, atol=1e-300), (k, float(terms[k]), float(ref[k]))
+
+
+def test_reductions_are_the_authors():
+    """Landmarks: a mean over coordinates; isometry: a mean over the d x d entries; sign: one mean over
+    both halves. Checked against the per-element sums on a perturbed flow."""
+    flow, g0, g1, b = shifted_case()
+    a, c = b.landmarks
+    k, d = a.shape
+    per_pair = ((flow(a, 0.0, 1.0) - c).pow(2).sum(1) + (flow(c, 1.0, -1.0) - a).pow(2).sum(1)).mean()
+    assert torch.allclose(landmark_loss(flow, a, c), per_pair / d, rtol=1e-12)
+    J = flow.jacobian(b.xr, b.tr)
+    frob = (J.transpose(1, 2) @ J - torch.eye(d, dtype=D)).pow(2).sum((1, 2)).mean()
+    assert torch.allclose(isometry_loss(flow, b.xr, b.tr), frob / d**2, rtol=1e-12)
+    m0, m1 = len(b.xu0), len(b.xu1)
+    assert m0 != m1                                    # so that one mean differs from a mean of means
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    h0 = bce(5 * g1(flow(b.xu0, 0.0, 1.0)), torch.sigmoid(5 * g0(b.xu0)))      # mean from S0's side
+    h1 = bce(5 * g0(flow(b.xu1, 1.0, -1.0)), torch.sigmoid(5 * g1(b.xu1)))     # mean from S1's side
+    assert torch.allclose(sign_loss(flow, g0, g1, b.xu0, b.xu1), (m0 * h0 + m1 * h1) / (m0 + m1), rtol=1e-12)
 
 
 class _PsiOnly(torch.nn.Module):
@@ -141,16 +158,15 @@ class _PsiOnly(torch.nn.Module):
     def psi_inv(self, y, t):
         return self.flow.psi_inv(y, t)
 
-    def psi_derivatives(self, x, t):
-        return self.flow.psi_derivatives(x, t)
+    def psi_derivatives(self, x, t, with_dt=True):
+        return self.flow.psi_derivatives(x, t, with_dt=with_dt)
 
 
-@pytest.mark.parametrize("surface_points", ["trajectory", "advected"])
-def test_fused_and_per_way_paths_agree(surface_points):
+def test_fused_and_per_way_paths_agree():
     """EFISFlow takes the fused calls; other flows the per-way ones: same terms, same gradients."""
     flow, g0, g1, b = shifted_case()
-    total, terms = morph_losses(flow, g0, g1, b, surface_points=surface_points)
-    total_ref, ref = morph_losses(_PsiOnly(flow), g0, g1, b, surface_points=surface_points)
+    total, terms = morph_losses(flow, g0, g1, b)
+    total_ref, ref = morph_losses(_PsiOnly(flow), g0, g1, b)
     assert list(terms) == list(ref) == list(ALL)
     for k in ALL:
         assert torch.allclose(terms[k], ref[k], rtol=1e-10, atol=1e-300), k
@@ -163,14 +179,14 @@ def test_gradients_of_shared_total_equal_per_term_gradients():
     flow = perturbed_flow()
     g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
     b = make_batch(centre1=SHIFT, landmarks=False)
-    b = MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu)     # no advected points: regularisers on (xu, tu)
+    b = MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr)   # no advected points: regularisers on (xr, tr)
     w = LossWeights()
     total, _ = morph_losses(flow, g0, g1, b, w)
     grads = torch.autograd.grad(total, list(flow.parameters()))
     ref = (w.dirichlet * dirichlet_loss(flow, g0, g1, b.x0, b.x1)
            + w.neumann * neumann_loss(flow, g0, g1, b.x0, b.n0, b.x1, b.n1)
-           + w.sign * sign_loss(flow, g0, g1, b.xu) + w.iso * isometry_loss(flow, b.xu, b.tu)
-           + w.vol * volume_loss(flow, b.xu, b.tu) + w.time * time_loss(flow, b.xu, b.tu))
+           + w.sign * sign_loss(flow, g0, g1, b.xu0, b.xu1) + w.iso * isometry_loss(flow, b.xr, b.tr)
+           + w.vol * volume_loss(flow, b.xr, b.tr) + w.time * time_loss(flow, b.xr, b.tr))
     ref_grads = torch.autograd.grad(ref, list(flow.parameters()))
     norm = math.sqrt(sum(float(r.pow(2).sum()) for r in ref_grads))
     assert norm > 1e-3
@@ -228,16 +244,16 @@ def test_zero_weights_switch_terms_off_and_skip_work():
     assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 1, "psi_inv": 1, "psi": 1}
     for name in calls:
         calls[name] = 0
-    morph_losses(flow, g0, g1, b)                   # everything: one more forward-mode call (with d/dt)
-    assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 2, "psi_inv": 1, "psi": 1}
+    morph_losses(flow, g0, g1, b)   # everything: the advected samples (no autograd), one forward-mode call
+    assert calls == {"psi_inv_derivatives": 1, "psi_derivatives": 2, "psi_inv": 1, "psi": 2}
     for name in calls:
         calls[name] = 0
     only_regs = LossWeights(dirichlet=0, neumann=0, sign=0, landmarks=0)
     morph_losses(flow, g0, g1, b, only_regs)
-    # psi_0^{-1}(xs), then one forward-mode pass
-    assert calls == {"psi_inv_derivatives": 0, "psi_derivatives": 1, "psi_inv": 1, "psi": 0}
+    # the advected samples (psi_inv then psi, no autograd), then one forward-mode pass
+    assert calls == {"psi_inv_derivatives": 0, "psi_derivatives": 1, "psi_inv": 1, "psi": 1}
     with pytest.raises(ValueError, match="zero"):
-        morph_losses(flow, g0, g1, MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu),
+        morph_losses(flow, g0, g1, MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr),
                      LossWeights(0, 0, 0, 0, 0, 0, 1.0))
 
 
@@ -245,10 +261,10 @@ def test_sign_kl_option_removes_the_floor_not_the_gradient():
     g0, g1 = Sphere(R), Sphere(R, centre=SHIFT)
     b = make_batch(centre1=SHIFT)
     ident = identity_flow()
-    assert abs(sign_loss(ident, g0, g0, b.xu, kl=True)) < 1e-14          # at the minimiser: 0, not H
+    assert abs(sign_loss(ident, g0, g0, b.xu0, b.xu1, kl=True)) < 1e-14          # at the minimiser: 0, not H
     flow = perturbed_flow()
-    bce, kl = sign_loss(flow, g0, g1, b.xu), sign_loss(flow, g0, g1, b.xu, kl=True)
-    floor = entropy(torch.sigmoid(5 * g0(b.xu))).mean() + entropy(torch.sigmoid(5 * g1(b.xu))).mean()
+    bce, kl = sign_loss(flow, g0, g1, b.xu0, b.xu1), sign_loss(flow, g0, g1, b.xu0, b.xu1, kl=True)
+    floor = torch.cat([entropy(torch.sigmoid(5 * g0(b.xu0))), entropy(torch.sigmoid(5 * g1(b.xu1)))]).mean()
     assert torch.allclose(bce - kl, floor, rtol=1e-12) and kl > 1e-4
     params = list(flow.parameters())
     for a, c in zip(torch.autograd.grad(bce, params), torch.autograd.grad(kl, params)):
@@ -268,13 +284,15 @@ def test_neumann_orientation_option():
 def test_batch_validation_and_weights():
     b = make_batch()
     with pytest.raises(ValueError, match="n0"):
-        MorphBatch(b.x0, b.n0[:-1], b.x1, b.n1, b.xu, b.tu)
+        MorphBatch(b.x0, b.n0[:-1], b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr)
     with pytest.raises(ValueError, match="together"):
-        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu, xs=b.xs)
-    with pytest.raises(ValueError, match="tu"):
-        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu, b.tu[:-1])
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr, ts0=b.ts0)
+    with pytest.raises(ValueError, match="tr"):
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr[:-1])
+    with pytest.raises(ValueError, match="ts1"):
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr, b.ts0, b.ts1[:-1])
     with pytest.raises(ValueError, match="NaN"):
-        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu.clone().fill_(float("nan")), b.tu)
+        MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0.clone().fill_(float("nan")), b.xu1, b.xr, b.tr)
     with pytest.raises(ValueError, match="iso"):
         LossWeights(iso=-1.0)
     assert LossWeights().as_dict() == {"dirichlet": 1e4, "neumann": 1e2, "sign": 1e2, "iso": 1e1, "vol": 1.0,
@@ -289,17 +307,20 @@ def test_sample_morph_batch_split_and_determinism():
     m0 = trimesh.creation.icosphere(subdivisions=3, radius=R)
     m1 = trimesh.creation.box(extents=(0.8, 0.6, 0.7))
     lm = (np.zeros((3, 3)), np.ones((3, 3)) * 0.1)
-    b = sample_morph_batch(m0, m1, 1000, seed=3, landmarks=lm, dtype=D, device="cpu")
-    assert (len(b.x0), len(b.x1), len(b.xu), len(b.xs)) == (225, 225, 450, 100)
+    b = sample_morph_batch(m0, m1, 1001, seed=3, landmarks=lm, reg_bound=3.0, dtype=D, device="cpu")
+    # the authors' split: ceil(0.45 n) surface and floor(0.45 n) off-surface points, halved per shape
+    assert (len(b.x0), len(b.x1), len(b.xu0), len(b.xu1), len(b.xr)) == (225, 225, 225, 225, 1001 - 451 - 450)
     assert b.x0.dtype == D and b.landmarks[0].shape == (3, 3)
     r = b.x0.norm(dim=1)
     assert float(r.max()) <= R + 1e-9 and float(r.min()) > 0.98 * R        # on the icosphere
-    assert float(b.xs.norm(dim=1).min()) > 0.98 * R
     assert torch.allclose(b.x1.abs().max(0).values, torch.tensor([0.4, 0.3, 0.35], dtype=D), atol=0.02)
-    assert float(b.xu.abs().max()) <= 1.0 and 0 <= float(b.tu.min()) and float(b.tu.max()) <= 1
+    assert float(b.xu0.abs().max()) <= 1.0 and float(b.xu1.abs().max()) <= 1.0
+    assert 2.5 < float(b.xr.abs().max()) <= 3.0                              # the random-time box [-3, 3]^3
+    assert 0 <= float(b.tr.min()) and float(b.tr.max()) <= 1
+    assert torch.allclose(b.ts0 + b.ts1, torch.ones(225, dtype=D))          # S1 samples go to 1 - m
     assert torch.allclose(b.n0.norm(dim=1), torch.ones(225, dtype=D))
-    again = sample_morph_batch(m0, m1, 1000, seed=3, dtype=D, device="cpu")
-    assert torch.equal(again.x0, b.x0) and torch.equal(again.ts, b.ts)
+    again = sample_morph_batch(m0, m1, 1001, seed=3, reg_bound=3.0, dtype=D, device="cpu")
+    assert torch.equal(again.x0, b.x0) and torch.equal(again.ts0, b.ts0) and torch.equal(again.xr, b.xr)
     gen = torch.Generator().manual_seed(3)
     first = sample_morph_batch(m0, m1, 100, generator=gen, dtype=D, device="cpu")
     second = sample_morph_batch(m0, m1, 100, generator=gen, dtype=D, device="cpu")

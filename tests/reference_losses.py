@@ -1,0 +1,84 @@
+"""A plain transcription of the authors' morphing loss (src/losses/loss_morphing.py, LossMorphing), one term
+per line, for tests/test_reference_losses.py to hold efis_nb.losses.morph_losses against.
+
+Written from the authors' formulas, not from efis_nb.losses: plain flow calls phi = flow(x, t0, t), autograd
+for every derivative (spatial gradients, Jacobian rows as in their ``jacobien``, d psi/dt), the Dirichlet
+term through the random middle time as they evaluate it, torch's ``BCELoss`` on probabilities and
+``CosineSimilarity`` as they call them. Their loss dict holds weighted terms; here each term is returned
+unweighted with the total, so the two can be compared term by term.
+
+Mapping of their tensors to a MorphBatch ``b``: pc_for = b.x0 (time 0), pc_bac = b.x1 (time 1),
+n_for / n_bac = b.n0 / b.n1, sign_for = b.xu0 (time 0), sign_bac = b.xu1 (time 1),
+gt_sign = [g0(sign_for); g1(sign_bac)], timepts = (b.xr, b.tr), mid_surf_time = b.ts0 (and b.ts1 = 1 - b.ts0
+for the S1 points, which they send to time 1 - m), lms = b.landmarks.
+"""
+import torch
+
+
+def _grad(y, x):
+    return torch.autograd.grad(y, x, torch.ones_like(y), create_graph=True)[0]
+
+
+def _jacobian_rows(y, x):
+    """d y_i / d x as rows, like their ``jacobien``: (N, d_out, d_in)."""
+    return torch.stack([_grad(y[:, i], x) for i in range(y.shape[1])], dim=1)
+
+
+def authors_loss(flow, g0, g1, b, w):
+    """(total, terms): their seven terms on batch ``b`` with weights ``w`` (a LossWeights)."""
+    cosim = torch.nn.CosineSimilarity(dim=1, eps=1e-8)
+    bce = torch.nn.BCELoss(reduction="mean")
+    d = b.x0.shape[1]
+    terms = {}
+
+    # Dirichlet (Eq. 11): through the middle time m, x -> phi((x, 0), m) -> phi(., 1 - m)
+    m = b.ts0
+    y_mid_for = flow(b.x0, 0.0, m)
+    t_mid_bac = b.ts1                                    # their 1 - m
+    y_mid_bac = flow(b.x1, 1.0, t_mid_bac - 1.0)
+    y_for = flow(y_mid_for, m, 1.0 - m)
+    y_bac = flow(y_mid_bac, t_mid_bac, -t_mid_bac)
+    terms["dirichlet"] = (g0(y_bac) ** 2).mean() + (g1(y_for) ** 2).mean()
+
+    # Neumann (Eq. 12): gradient of g(phi(x)) w.r.t. x, flipped to agree with the normal
+    pc_for = b.x0.detach().requires_grad_(True)
+    pc_bac = b.x1.detach().requires_grad_(True)
+    pred_n_for = _grad(g1(flow(pc_for, 0.0, 1.0)), pc_for)
+    pred_n_bac = _grad(g0(flow(pc_bac, 1.0, -1.0)), pc_bac)
+    pred_n_for = pred_n_for * torch.sign((pred_n_for * b.n0).sum(-1, keepdim=True))
+    pred_n_bac = pred_n_bac * torch.sign((pred_n_bac * b.n1).sum(-1, keepdim=True))
+    terms["neumann"] = (1 - cosim(pred_n_bac, b.n1)).mean() + (1 - cosim(pred_n_for, b.n0)).mean()
+
+    # interior / exterior (Eq. 13): one BCE over both halves
+    with torch.no_grad():
+        gt_sign = torch.cat([g0(b.xu0), g1(b.xu1)])
+    pred_sign = torch.cat([torch.sigmoid(5 * g1(flow(b.xu0, 0.0, 1.0))),
+                           torch.sigmoid(5 * g0(flow(b.xu1, 1.0, -1.0)))])
+    terms["sign"] = bce(pred_sign, torch.sigmoid(5 * gt_sign))
+
+    # landmarks (Eq. 14): mean over coordinates, both directions (their intended reduction)
+    if b.landmarks is not None:
+        a, c = b.landmarks
+        terms["landmarks"] = ((flow(a, 0.0, 1.0) - c) ** 2).mean() + ((flow(c, 1.0, -1.0) - a) ** 2).mean()
+
+    # time (Eq. 17) and volume (Eq. 16) at the random-time points: d psi_t(x)/dt and log det of psi_t
+    t = b.tr[:, None].clone().requires_grad_(True)
+    y_t, logdet = flow.psi(b.xr, t)
+    time_grad = torch.stack([_grad(y_t[:, i], t)[:, 0] for i in range(d)], dim=1)
+    terms["time"] = (time_grad ** 2).sum(-1).mean()
+    terms["vol"] = (logdet ** 2).mean()
+
+    # isometry (Eq. 15): mean over entries of (J J^T - I)^2 at the random-time points, plus the same at
+    # the surface points carried to the middle times, detached
+    mid_surf = torch.cat([y_mid_for, y_mid_bac]).detach()
+    mid_time = torch.cat([m, t_mid_bac])
+    eye = torch.eye(d, dtype=b.x0.dtype)
+    terms["iso"] = 0.0
+    for pts, times in ((b.xr, b.tr), (mid_surf, mid_time)):
+        p = pts.detach().requires_grad_(True)
+        jac = _jacobian_rows(flow.psi(p, times)[0], p)
+        terms["iso"] = terms["iso"] + ((jac @ jac.mT - eye) ** 2).mean()
+
+    weights = w.as_dict()
+    total = sum(weights[k] * v for k, v in terms.items())
+    return total, terms
