@@ -102,8 +102,8 @@ class _NeuralFlowCoupling(TimeCoupling):
       rate alpha per changed coordinate and per network, started at 1.
     """
 
-    def __init__(self, dim, kept, width, depth, w0, s_max, time_embedding="linear"):
-        super().__init__(dim, kept, width, depth, w0, s_max)
+    def __init__(self, dim, kept, width, depth, w0, s_max, time_embedding="linear", first_fan_in=None):
+        super().__init__(dim, kept, width, depth, w0, s_max, first_fan_in=first_fan_in)
         if time_embedding not in NF_TIME_EMBEDDINGS:
             raise ValueError(f"time_embedding must be one of {NF_TIME_EMBEDDINGS}, got {time_embedding!r}")
         self.time_embedding_kind = time_embedding
@@ -179,8 +179,9 @@ class NeuralFlow(_Backbone):
         self.config = make_config(dim, preset, **overrides)
         self.preset, self.evaluation, self.time_embedding = preset, evaluation, time_embedding
         c = self.config
+        fan_in = c.dim + 1 if c.siren_init == "authors" else None
         self.layers = nn.ModuleList(_NeuralFlowCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max,
-                                                        time_embedding)
+                                                        time_embedding, fan_in)
                                     for kept in c.resolved_masks())
 
     @property

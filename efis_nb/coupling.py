@@ -201,10 +201,14 @@ class TimeCoupling(nn.Module):
         SIREN frequency: every hidden layer computes sin(w0 (W h + b)) (paper and authors' code: 60).
     s_max : float
         Bound of the soft-clamped log-scale (see module docstring).
+    first_fan_in : int, optional
+        Fan-in n of the SIREN first-layer bound, W_in ~ U(-1/n, 1/n), b_in ~ U(-1/sqrt(n), 1/sqrt(n)).
+        Default: the layer's real input size |I| + 1. The authors' networks take the masked full position
+        and t, so their n is d + 1 for every layer (:class:`efis_nb.flow.FlowConfig`, ``siren_init``).
     """
 
     def __init__(self, dim: int, kept, width: int = 128, depth: int = 2, w0: float = 60.0,
-                 s_max: float = 3.0):
+                 s_max: float = 3.0, first_fan_in: int | None = None):
         super().__init__()
         kept = tuple(sorted(int(i) for i in kept))
         if not kept or len(kept) >= dim or len(set(kept)) != len(kept) or min(kept) < 0 or max(kept) >= dim:
@@ -217,6 +221,7 @@ class TimeCoupling(nn.Module):
         self.register_buffer("_I", torch.tensor(self.kept), persistent=False)
         self.register_buffer("_J", torch.tensor(self.changed), persistent=False)
         n_in, n_out = len(kept) + 1, len(self.changed)
+        self.first_fan_in = n_in if first_fan_in is None else int(first_fan_in)
         # Leading axis 2: index 0 is the log-scale network s, index 1 the translation network v.
         # Weights are stored transposed, (2, fan_in, fan_out), ready for baddbmm.
         self.w_in = nn.Parameter(torch.empty(2, n_in, width))
@@ -231,7 +236,7 @@ class TimeCoupling(nn.Module):
     @torch.no_grad()
     def reset_parameters(self):
         """SIREN initialisation (Sitzmann et al. 2020), last layers zero: psi~_t = id for every t."""
-        n_in = self.w_in.shape[1]
+        n_in = self.first_fan_in
         self.w_in.uniform_(-1.0 / n_in, 1.0 / n_in)
         self.b_in.uniform_(-1.0 / math.sqrt(n_in), 1.0 / math.sqrt(n_in))
         bound = math.sqrt(6.0 / self.width) / self.w0

@@ -49,6 +49,10 @@ class FlowConfig:
     w0 : float            SIREN frequency (paper and authors' code: 60).
     s_max : float         bound of the soft-clamped log-scale per layer (see efis_nb.coupling).
     masks : tuple         kept blocks I per layer; None -> :func:`efis_nb.coupling.default_masks`.
+    siren_init : str      fan-in n of the SIREN first-layer bound U(-1/n, 1/n): ``"authors"`` (default):
+                          n = d + 1 for every layer, as in the authors' code, whose networks take the masked
+                          full position (d values) and t; ``"inputs"``: n = |I| + 1, the inputs our networks
+                          really take (Sitzmann's rule applied to them; 2 or 3 in 3D instead of 4).
     """
 
     dim: int = 3
@@ -58,6 +62,7 @@ class FlowConfig:
     w0: float = 60.0
     s_max: float = 3.0
     masks: tuple | None = None
+    siren_init: str = "authors"
 
     def resolved_masks(self) -> tuple[tuple[int, ...], ...]:
         if self.masks is None:
@@ -97,6 +102,8 @@ def make_config(dim: int = 3, preset: str = "paper", **overrides) -> FlowConfig:
     if cfg.dim < 2:
         raise ValueError(f"EFISFlow needs dim >= 2, got dim={cfg.dim}")
     cfg.resolved_masks()  # validate now
+    if cfg.siren_init not in ("authors", "inputs"):
+        raise ValueError(f"siren_init must be 'authors' or 'inputs', got {cfg.siren_init!r}")
     return cfg
 
 
@@ -169,8 +176,10 @@ class EFISFlow(FlowInputs):
         self.config = make_config(dim, preset, **overrides)
         self.preset = preset
         c = self.config
+        fan_in = c.dim + 1 if c.siren_init == "authors" else None
         self.layers = nn.ModuleList(
-            TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max) for kept in c.resolved_masks())
+            TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
+            for kept in c.resolved_masks())
 
     @classmethod
     def from_config(cls, config: FlowConfig | dict) -> "EFISFlow":

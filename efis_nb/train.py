@@ -113,6 +113,24 @@ class TrainConfig:
     restart_at : float | None   fraction of ``steps`` at which the best weights are reloaded and Adam is
                                 re-created at ``lr * restart_lr_factor`` (paper: 0.8); None disables it.
     restart_lr_factor : float   (paper: 0.1).
+    restart_below : float | None  also restart (once) as soon as the best total loss is below this
+                                (authors: 1.0, their "sufficient quality ... switching to overfitting").
+    best_improvement : float    before the restart, a step's weights become the best only when its loss is
+                                below best / (1 + best_improvement) (authors: 0.025, their threshold
+                                1.025; after the restart any improvement counts, as theirs).
+    reload_factor : float | None  when a step's loss exceeds this times the best loss, reload the best
+                                weights and re-create Adam at ``lr * reload_lr_factor`` (authors: 20).
+    reload_lr_factor : float    (authors: 0.5).
+    stop_dirichlet, stop_time : float | None  stop early when the *weighted* Dirichlet term is below
+                                ``stop_dirichlet`` and the weighted time term below ``stop_time`` (authors:
+                                0.01 and 0.1; morphing tasks only, see :class:`Schedule`).
+    min_lr : float | None       stop ("failed to converge") when the learning rate falls below (authors: 1e-9).
+    regulariser_bound : float   half-width B of the box [-B, B]^d of the random-time points where the
+                                regularisers (Eq. 15-17) are evaluated (:func:`efis_nb.losses.sample_morph_batch`).
+                                Paper text: 1; the authors' configs: 3 for most shapes (1 for armadillo-blob).
+    equalise_volumes : bool     before a morph, rescale the larger shape about the origin until both
+                                insides have the same volume (:func:`equalise_volumes`; the authors always do
+                                it for morphing, ``util.scale_volume``).
     seed : int                  seeds the batch generator (and, in :func:`morph`, the flow's SIREN
                                 initialisation; the flow still starts at the identity exactly).
     flow_preset : str           EFISFlow preset used by :func:`morph` ("paper", "laptop", "ci").
@@ -141,6 +159,15 @@ class TrainConfig:
     grad_clip: float | None = 1.0
     restart_at: float | None = 0.8
     restart_lr_factor: float = 0.1
+    restart_below: float | None = None
+    best_improvement: float = 0.0
+    reload_factor: float | None = None
+    reload_lr_factor: float = 0.5
+    stop_dirichlet: float | None = None
+    stop_time: float | None = None
+    min_lr: float | None = None
+    regulariser_bound: float = 1.0
+    equalise_volumes: bool = False
     seed: int = 0
     flow_preset: str = "laptop"
     device: str | None = None
@@ -162,13 +189,16 @@ class TrainConfig:
         for name in positive_int:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("lr", "restart_lr_factor", "rollback_lr_factor"):
+        for name in ("lr", "restart_lr_factor", "rollback_lr_factor", "reload_lr_factor", "regulariser_bound"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("grad_clip", "time_budget_s", "explosion_factor"):
+        for name in ("grad_clip", "time_budget_s", "explosion_factor", "restart_below", "reload_factor",
+                     "stop_dirichlet", "stop_time", "min_lr"):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0 or None, got {v}")
+        if self.best_improvement < 0:
+            raise ValueError(f"TrainConfig.best_improvement must be >= 0, got {self.best_improvement}")
         if self.weight_decay < 0:
             raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay}")
         if self.restart_at is not None and not 0 < self.restart_at < 1:
@@ -209,11 +239,19 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: ``ci``: flow preset "ci" (6 layers, 2 x 32), batch 400, 100 steps: the smallest run that still shows
 #: the effect (sphere -> rounded box: Chamfer 1.8e-4 after 25 steps, 2 s of CPU), for tests and
 #: ``EFIS_PRESET=ci`` notebooks.
+#: The authors' schedule (their train.py, see :class:`Schedule`), part of every preset. The plain
+#: :class:`TrainConfig` defaults leave it off (best on any improvement, no early restart, reload or stop),
+#: which is what a generic ``Trainer`` on another loss gets.
+AUTHORS_SCHEDULE: dict = dict(restart_at=0.8, restart_lr_factor=0.1, restart_below=1.0, best_improvement=0.025,
+                              reload_factor=20.0, reload_lr_factor=0.5, stop_dirichlet=0.01, stop_time=0.1,
+                              min_lr=1e-9)
+
 TRAIN_PRESETS: dict[str, dict] = {
-    "paper": dict(steps=45001, batch_size=20000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
-                  restart_at=0.8, restart_lr_factor=0.1, flow_preset="paper", callback_every=500),
-    "laptop": dict(num_threads=1),
-    "ci": dict(steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25, num_threads=1),
+    "paper": dict(AUTHORS_SCHEDULE, steps=45001, batch_size=20000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
+                  flow_preset="paper", callback_every=500, regulariser_bound=3.0, equalise_volumes=True),
+    "laptop": dict(AUTHORS_SCHEDULE, num_threads=1),
+    "ci": dict(AUTHORS_SCHEDULE, steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25,
+               num_threads=1),
 }
 
 
@@ -278,6 +316,83 @@ def _check_field_types(obj) -> None:
 def _accepts_float_only(tp) -> bool:
     args = typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)
     return float in args and int not in args
+
+
+# ---------------------------------------------------------------------------------------------------- schedule
+class Schedule:
+    """The authors' training schedule (their ``train.py``), decided once per step from the config.
+
+    Rules, with the :data:`AUTHORS_SCHEDULE` values (every preset) and where the authors' code has them:
+
+    1. Best weights. A step's weights become the best when its loss is below
+       ``best / (1 + best_improvement)`` (theirs: ``best_loss > 1.025 * loss``), not during the first four
+       steps (their ``e > 3``); after the restart any improvement counts (their threshold becomes 1).
+       Difference kept: we store the weights the loss was evaluated at; theirs are stored after the
+       optimiser step that followed, one update later than the loss they are filed under.
+    2. Restart (their ``reload_quality``, "switching to overfitting"), once: at ``restart_at`` of the
+       steps (``Trainer.fit``'s own check) or as soon as the best loss is below ``restart_below``
+       (theirs: 1): reload the best weights, Adam anew at ``lr * restart_lr_factor``.
+       Note: :func:`morph` reports the sign term as a KL divergence, whose floor is 0, where the authors'
+       BCE total has the targets' entropy as floor (lambda_S x ~0.3 = ~30 here), below which 1 cannot be
+       reached; so with KL reporting this rule can fire where theirs never would (see BENCHMARKS.md for
+       what was measured on the laptop preset).
+    3. Explosion reload (their ``reload_explosion``): after step 10, a loss above ``reload_factor`` times
+       the best reloads the best weights and re-creates Adam at ``lr * reload_lr_factor`` (theirs: 20, 1/2;
+       without best weights they stop).
+    4. Early stop: the *weighted* Dirichlet term below ``stop_dirichlet`` and the weighted time term below
+       ``stop_time`` (theirs: 0.01, 0.1). Needs ``schedule.weights``, a dict of the loss weights, which
+       :func:`build_morph_trainer` sets; other tasks do not stop this way.
+    5. Stop when the learning rate falls below ``min_lr`` (theirs: 1e-9, "failed to converge").
+
+    Their NaN stop is left to :class:`Trainer`'s guard (rollback, then :class:`TrainingDiverged`).
+    """
+
+    BEST_AFTER = 3               # no best weights during steps 0..3 (the authors' e > 3)
+    RELOAD_AFTER = 10            # no explosion reload during steps 0..10 (the authors' e > 10)
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.weights: dict | None = None            # loss weights, for the early stop (morphing)
+
+    def is_best(self, trainer: Trainer, value: float, step: int) -> bool:
+        """Whether the weights at which ``value`` was evaluated become the best (rule 1)."""
+        if self.config.best_improvement == 0.0:        # plain: any improvement, from the first step
+            return value < trainer.best_loss
+        if step <= self.BEST_AFTER:
+            return False
+        factor = 1.0 if trainer.restarted else 1.0 + self.config.best_improvement
+        return value * factor < trainer.best_loss
+
+    def after_step(self, trainer: Trainer) -> str | None:
+        """Rules 2-5 after step ``trainer.step``; returns a stop message, or None to go on."""
+        cfg = self.config
+        rec = trainer.history[-1] if trainer.history and trainer.history[-1]["step"] == trainer.step else None
+        if rec is None:                                 # the step was rolled back by the guard
+            return None
+        if (cfg.restart_below is not None and not trainer.restarted and trainer.best_state is not None
+                and trainer.best_loss < cfg.restart_below):
+            trainer._restart()
+        w = self.weights
+        if (w is not None and cfg.stop_dirichlet is not None and cfg.stop_time is not None
+                and "dirichlet" in rec and "time" in rec
+                and w["dirichlet"] * rec["dirichlet"] < cfg.stop_dirichlet and w["time"] * rec["time"] < cfg.stop_time):
+            return (f"converged at step {trainer.step}: weighted Dirichlet {w['dirichlet'] * rec['dirichlet']:.3g} "
+                    f"< {cfg.stop_dirichlet:g} and weighted time {w['time'] * rec['time']:.3g} < {cfg.stop_time:g}")
+        if (cfg.reload_factor is not None and trainer.step > self.RELOAD_AFTER
+                and rec["total"] > cfg.reload_factor * trainer.best_loss):
+            if trainer.best_state is None:
+                return f"loss {rec['total']:.4g} exploded at step {trainer.step} before any best weights"
+            old = trainer.lr
+            trainer.model.load_state_dict(trainer.best_state)
+            trainer.lr = old * cfg.reload_lr_factor
+            trainer.optimizer = trainer._make_optimizer(trainer.lr)
+            trainer._snapshot = trainer._take_snapshot()
+            trainer._event("reload", f"step {trainer.step}: loss {rec['total']:.4g} > {cfg.reload_factor:g} x the "
+                                     f"best {trainer.best_loss:.4g}; reloaded the best weights (step "
+                                     f"{trainer.best_step}) and restarted Adam at lr {old:.3g} -> {trainer.lr:.3g}")
+        if cfg.min_lr is not None and trainer.lr < cfg.min_lr:
+            return f"failed to converge: learning rate {trainer.lr:.3g} < {cfg.min_lr:g} at step {trainer.step}"
+        return None
 
 
 # ---------------------------------------------------------------------------------------------------- trainer
@@ -381,6 +496,7 @@ class Trainer:
         self._recent: deque = deque(maxlen=config.guard_window)
         self._snapshot = self._take_snapshot()
         self._live_state: dict | None = None   # training state kept aside while the best is shown
+        self.schedule = Schedule(config)       # the authors' schedule (see Schedule)
         self.summary = ""                      # one line about the last fit, printed at its end
 
     # ------------------------------------------------------------------ public
@@ -419,8 +535,13 @@ class Trainer:
                     self._restart()
                 self.elapsed_s = elapsed0 + time.perf_counter() - start
                 self._one_step()
+                stop = self.schedule.after_step(self)          # Schedule: restart, reload, early stops
                 self.step += 1
                 bar.update(1)
+                if stop is not None:                           # Schedule: early stop
+                    self.stop_reason = stop
+                    self._event("stop", stop)
+                    break
                 if self.history and (self.step % postfix_every == 0 or self.step == cfg.steps):
                     bar.set_postfix(_postfix(self.history[-1]), refresh=False)
                 if (self.checkpoint_path is not None and cfg.checkpoint_every is not None
@@ -570,7 +691,7 @@ class Trainer:
             self._rollback(step, problem)
             return
         # the parameters at which this loss was evaluated are good: best / snapshot them before the update
-        if value < self.best_loss:
+        if self.schedule.is_best(self, value, step):        # Schedule: best weights
             self.best_loss, self.best_step = value, step
             self.best_state = _clone_state(self.model.state_dict())
         if self.accepted % cfg.snapshot_every == 0:
@@ -775,6 +896,62 @@ def load_shape(spec, *, sdf: dict | None = None, sdf_cache=None):
                         description=f"mesh file {path} (SIREN SDF)")
 
 
+def inside_volume(g, dim: int, *, res: int | None = None, bound: float = 1.0) -> float:
+    """Volume of {g < 0} in [-bound, bound]^d by counting the nodes of a ``res``^d grid (the authors'
+    ``eval_mass_sdf``: (2 bound)^d * count / res^d). Default ``res``: 128 in 3D, 512 in 2D."""
+    from efis_nb import meshing
+    res = (128 if dim == 3 else 512) if res is None else int(res)
+    with torch.no_grad():
+        values = meshing.evaluate_grid(g, res, bound, dim=dim, progress=False)
+    return float((2.0 * bound) ** dim * np.count_nonzero(values < 0) / res ** dim)
+
+
+def equalise_volumes(shape0, shape1, *, res: int | None = None, tol: float = 1e-3, max_iter: int = 10):
+    """Rescale the shape with the larger inside about the origin until both insides have the same volume.
+
+    The authors' ``util.scale_volume``, which their ``train.py`` applies before every morph: volumes of
+    {g < 0} counted on a grid over [-1, 1]^d (:func:`inside_volume`), the larger shape replaced by
+    g'(x) = alpha g(x / alpha) (:class:`efis_nb.implicit.Scale`, an SDF stays an SDF) with its mesh or
+    polyline scaled by alpha, alpha < 1 refined by alpha <- alpha (V_small / V(alpha))^(1/d) until
+    |V(alpha) - V_small| <= ``tol`` (theirs: 1e-3, by a damped search; the grid count moves in steps, so
+    the closest alpha of ``max_iter`` tries is kept). A volume-preserving regulariser
+    (Eq. 16) then does not fight the morph.
+
+    Returns
+    -------
+    shape0, shape1 : Shape   the pair, one of them rescaled (new objects; the inputs are not modified)
+    alpha : float            the scale (1.0 when the volumes already agree)
+    scaled : int             0 or 1, which shape was rescaled
+    """
+    from efis_nb.implicit import Scale
+    d = shape0.dim
+    v0, v1 = inside_volume(shape0.implicit, d, res=res), inside_volume(shape1.implicit, d, res=res)
+    if min(v0, v1) <= 0:
+        raise ValueError(f"cannot equalise volumes: the inside of {'S0' if v0 <= 0 else 'S1'} has no grid node "
+                         f"in [-1, 1]^{d} (volumes {v0:.4g}, {v1:.4g})")
+    scaled = 0 if v0 > v1 else 1
+    big, target = (shape0, v1) if scaled == 0 else (shape1, v0)
+    alpha, vol = 1.0, max(v0, v1)
+    best = (abs(vol - target), alpha)
+    for _ in range(max_iter):          # the grid count moves in steps: keep the closest alpha seen
+        if best[0] <= tol:
+            break
+        alpha *= (target / vol) ** (1.0 / d)
+        vol = inside_volume(Scale(big.implicit, alpha), d, res=res)
+        best = min(best, (abs(vol - target), alpha))
+    alpha = best[1]
+    if alpha == 1.0:
+        return shape0, shape1, 1.0, scaled
+    mesh = None if big.mesh is None else big.mesh.copy()
+    if mesh is not None:
+        mesh.vertices = np.asarray(mesh.vertices) * alpha
+    poly = None if big.polyline is None else [np.asarray(c) * alpha for c in big.polyline]
+    new = dataclasses.replace(big, implicit=Scale(big.implicit, alpha).requires_grad_(False), mesh=mesh,
+                              polyline=poly, description=f"{big.description} (scaled by {alpha:.4f} to "
+                                                         f"equal volume)")
+    return (new, shape1, alpha, 0) if scaled == 0 else (shape0, new, alpha, 1)
+
+
 def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
           landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None, resume: bool = False,
           sdf: dict | None = None, **overrides) -> MorphResult:
@@ -842,6 +1019,14 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         raise ValueError(f"source and target must have the same dimension, got {shape0.dim}D "
                          f"({getattr(shape0, 'name', source)}) and {shape1.dim}D ({getattr(shape1, 'name', target)})")
     cfg = train_config(preset, **overrides) if config is None else config.replace(**overrides)
+    volume_scale = None
+    if cfg.equalise_volumes:               # the authors' util.scale_volume, before training
+        shape0, shape1, alpha, which = equalise_volumes(shape0, shape1)
+        volume_scale = {"alpha": alpha, "scaled": which}
+        if landmarks is not None and alpha != 1.0:
+            lm = [np.asarray(a, dtype=float) for a in landmarks]
+            lm[which] = lm[which] * alpha
+            landmarks = tuple(lm)
     if weights is None:
         w = LossWeights()
     elif isinstance(weights, dict):
@@ -860,16 +1045,19 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     def loss_fn(model, step, generator):
         # drawn on the CPU from the trainer's generator (so the same on every device), then moved
         batch = sample_morph_batch(shape0, shape1, cfg.batch_size, generator=generator, landmarks=landmarks,
-                                   dtype=dtype, device=trainer_device)
+                                   reg_bound=cfg.regulariser_bound, dtype=dtype, device=trainer_device)
         # sign term reported as a KL divergence: the same gradient as the paper's BCE (Eq. 13), but its
-        # floor is 0 instead of the batch's target entropy (~1 x weight 1e2), which would otherwise
+        # floor is 0 instead of the batch's target entropy (~0.3 x weight 1e2), which would otherwise
         # drown the other terms in the total that best-weights tracking and the guard compare
         return morph_losses(model, g0, g1, batch, w, sign_kl=True)
 
     meta = {"task": "morph", "source": ident0, "target": ident1,
             "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),
             "landmarks": landmarks is not None}
+    if volume_scale is not None:
+        meta["volume_scale"] = volume_scale
     trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, checkpoint_path=checkpoint, meta=meta)
+    trainer.schedule.weights = w.as_dict()            # Schedule's early stop compares weighted terms
     # for callbacks (live plots of the morph): the shapes and weights of the task
     trainer.source, trainer.target, trainer.weights = shape0, shape1, w
     trainer.g0, trainer.g1 = g0, g1

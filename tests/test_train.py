@@ -45,7 +45,9 @@ def tiny_flow(seed=0, **kw):
 
 
 def cfg(**kw):
-    base = dict(steps=30, lr=2e-3, dtype="float64", restart_at=None, device="cpu", callback_every=5)
+    base = dict(steps=30, lr=2e-3, dtype="float64", restart_at=None, device="cpu", callback_every=5,
+                # the generic trainer's mechanics: best on any improvement, no early restart, reload or stop
+                best_improvement=0.0, restart_below=None, reload_factor=None, stop_dirichlet=None, min_lr=None)
     return train_config("ci", **{**base, **kw})
 
 
