@@ -53,7 +53,10 @@ from .flow import EFISFlow, FlowInputs, make_config
 __all__ = [
     "IResNetFlow",
     "NODEFlow",
+    "NeuralConjugateFlow",
     "NeuralFlow",
+    "PAPER_TABLE2",
+    "TABLE2_MODELS",
     "compare_backbones",
     "format_table",
     "similar_size_models",
@@ -305,6 +308,10 @@ def _velocity_parameters(dim: int, width: int, depth: int) -> int:
     return (dim + 2) * width + (depth - 1) * (width * width + width) + width * dim + dim
 
 
+#: The authors' NODE velocity network (``src/models/Node.py``): a SIREN (d + 1) -> 256 (x 6) -> d, w0 = 30.
+NODE_AUTHORS_WIDTH, NODE_AUTHORS_DEPTH, NODE_AUTHORS_W0 = 256, 6, 30.0
+
+
 class NODEFlow(_Backbone):
     """Neural ODE flow: dx/dt = v(x, t), integrated with torchdiffeq (Chen et al. 2018, 2019).
 
@@ -320,14 +327,17 @@ class NODEFlow(_Backbone):
     dim : int
         Dimension d.
     preset : str
-        EFIS preset whose parameter count the velocity network matches (when ``width`` is None).
+        ``"paper"``: the authors' velocity network, 6 hidden sine layers of 256 (w0 = 30) on (x, t)
+        (331,011 parameters in 3D; the paper's Table 2 lists 413,699, which we cannot account for);
+        other presets: the same depth and activation, the width chosen so that the parameter count
+        matches ``EFISFlow(dim, preset)`` (when ``width`` is None).
     width, depth : int, optional
-        Hidden width (default: chosen so the parameter count matches ``EFISFlow(dim, preset)``) and number
-        of hidden layers (default 3).
-    activation : {"tanh", "sine"}
-        Hidden activation; ``w0`` is the SIREN frequency for ``"sine"``.
+        Hidden width and number of hidden layers (default: see ``preset``; depth 6).
+    activation : {"sine", "tanh"}
+        Hidden activation (default sine, the authors' SIREN); ``w0`` is the SIREN frequency (30).
     method, rtol, atol, options
-        Passed to ``torchdiffeq.odeint`` (default dopri5, rtol 1e-5, atol 1e-6).
+        Passed to ``torchdiffeq.odeint``: default dopri5 with torchdiffeq's defaults rtol 1e-7,
+        atol 1e-9, which the authors use (they pass none).
     adjoint : bool
         Use ``odeint_adjoint`` (constant memory in the number of steps, gradients by a backward solve).
         Gradients w.r.t. the times t0, t are then not available (an error is raised if they are asked for).
@@ -339,9 +349,10 @@ class NODEFlow(_Backbone):
         backward solve adds to it).
     """
 
-    def __init__(self, dim: int = 3, preset: str = "paper", *, width: int | None = None, depth: int = 3,
-                 activation: str = "tanh", w0: float = 30.0, method: str = "dopri5", rtol: float = 1e-5,
-                 atol: float = 1e-6, options: dict | None = None, adjoint: bool = False):
+    def __init__(self, dim: int = 3, preset: str = "paper", *, width: int | None = None,
+                 depth: int = NODE_AUTHORS_DEPTH, activation: str = "sine", w0: float = NODE_AUTHORS_W0,
+                 method: str = "dopri5", rtol: float = 1e-7, atol: float = 1e-9, options: dict | None = None,
+                 adjoint: bool = False):
         super().__init__()
         if int(dim) < 1:
             raise ValueError(f"NODEFlow needs dim >= 1, got dim={dim}")
@@ -350,7 +361,9 @@ class NODEFlow(_Backbone):
         if not (rtol > 0 and atol > 0):
             raise ValueError(f"rtol and atol must be positive, got rtol={rtol}, atol={atol}")
         self._dim, self.preset = int(dim), preset
-        if width is None:
+        if width is None and preset == "paper":
+            width = NODE_AUTHORS_WIDTH
+        elif width is None:
             target = _efis_parameters(self._dim, preset)
             width = _closest_width(lambda w: _velocity_parameters(self._dim, w, depth), target)
         self.velocity = _VelocityMLP(self._dim, int(width), int(depth), activation, w0)
@@ -417,14 +430,19 @@ class _ResidualBlock(nn.Module):
     W / sigma(W), sigma by power iteration) and the activations (ELU or tanh) are 1-Lipschitz, so the MLP
     is 1-Lipschitz in (x, t), hence in x. The gain gamma starts at 0 (the block is the identity, like EFIS's
     zero last layers; a zero *weight* cannot be spectrally normalised).
+
+    With ``pos_enc_freq`` = F > 0 the MLP first sees the authors' Lipschitz-bounded positional encoding of
+    u = (x, t) (their ``LipBoundedPosEnc``): [sin(c_k u) / c_k, cos(c_k u) / c_k (k < F), u] / sqrt(2F + 1),
+    c_k = 2^k pi, which is 1-Lipschitz too.
     """
 
-    def __init__(self, dim, width, depth, coeff, activation):
+    def __init__(self, dim, width, depth, coeff, activation, pos_enc_freq=0):
         super().__init__()
         if activation not in ("elu", "tanh"):
             raise ValueError(f"activation must be 'elu' or 'tanh', got {activation!r}")
-        self.coeff, self.activation = float(coeff), activation
-        sizes = [dim + 1] + [width] * depth + [dim]
+        self.coeff, self.activation, self.pos_enc_freq = float(coeff), activation, int(pos_enc_freq)
+        self.register_buffer("_freq", (2.0 ** torch.arange(self.pos_enc_freq)) * math.pi, persistent=False)
+        sizes = [(dim + 1) * (2 * self.pos_enc_freq + 1)] + [width] * depth + [dim]
         self.linears = nn.ModuleList(spectral_norm(nn.Linear(a, b)) for a, b in itertools.pairwise(sizes))
         self.gain = nn.Parameter(torch.zeros(()))
 
@@ -432,6 +450,11 @@ class _ResidualBlock(nn.Module):
         """The residual g(x, t): x (N, d), t (N, 1) -> (N, d)."""
         act = nn.functional.elu if self.activation == "elu" else torch.tanh
         h = torch.cat([x, t], dim=1)
+        if self.pos_enc_freq:
+            c = self._freq.to(h.dtype)                                              # (F,)
+            z = h[:, :, None] * c                                                   # (N, d + 1, F)
+            h = torch.cat([(torch.sin(z) / c).flatten(1), (torch.cos(z) / c).flatten(1), h], dim=1)
+            h = h / math.sqrt(2 * self.pos_enc_freq + 1)
         for lin in self.linears[:-1]:
             h = act(lin(h))
         return (self.coeff * torch.tanh(self.gain)) * self.linears[-1](h)
@@ -456,8 +479,9 @@ class _ResidualBlock(nn.Module):
         return bound
 
 
-def _iresnet_parameters(dim: int, width: int, depth: int, n_blocks: int) -> int:
-    return n_blocks * (_velocity_parameters(dim, width, depth) + 1)
+def _iresnet_parameters(dim: int, width: int, depth: int, n_blocks: int, pos_enc_freq: int = 0) -> int:
+    n_in = (dim + 1) * (2 * pos_enc_freq + 1)
+    return n_blocks * ((n_in + 1) * width + (depth - 1) * (width * width + width) + width * dim + dim + 1)
 
 
 class IResNetFlow(_Backbone):
@@ -480,7 +504,10 @@ class IResNetFlow(_Backbone):
     n_blocks, width, depth : int, optional
         Architecture; each g_k is an MLP (d + 1) -> width (x depth) -> d.
     coeff : float
-        Spectral-norm coefficient c in (0, 1) (Behrmann et al.: 0.9).
+        Spectral-norm coefficient c in (0, 1] (Behrmann et al.: 0.9; the authors of EFIS: none, i.e. 1;
+        the gain tanh(gamma) < 1 keeps every block a contraction).
+    pos_enc_freq : int
+        Frequencies F of the Lipschitz-bounded positional encoding of (x, t) (0: none; the authors: 5).
     n_iter : int
         Maximum number of fixed-point iterations per block (default 100).
     tol : float, optional
@@ -502,12 +529,14 @@ class IResNetFlow(_Backbone):
 
     def __init__(self, dim: int = 3, preset: str = "paper", *, n_blocks: int | None = None,
                  width: int | None = None, depth: int | None = None, coeff: float = 0.9, n_iter: int = 100,
-                 tol: float | None = None, activation: str = "elu"):
+                 tol: float | None = None, activation: str = "elu", pos_enc_freq: int = 0):
         super().__init__()
         if int(dim) < 1:
             raise ValueError(f"IResNetFlow needs dim >= 1, got dim={dim}")
-        if not 0.0 < coeff < 1.0:
-            raise ValueError(f"coeff must be in (0, 1) for the residual blocks to be invertible, got {coeff}")
+        if not 0.0 < coeff <= 1.0:
+            raise ValueError(f"coeff must be in (0, 1] for the residual blocks to be invertible, got {coeff}")
+        if pos_enc_freq < 0:
+            raise ValueError(f"pos_enc_freq must be >= 0, got {pos_enc_freq}")
         if n_iter < 1:
             raise ValueError(f"n_iter must be >= 1, got {n_iter}")
         if tol is not None and tol < 0:
@@ -520,13 +549,25 @@ class IResNetFlow(_Backbone):
             raise ValueError(f"n_blocks and depth must be >= 1, got n_blocks={n_blocks}, depth={depth}")
         if width is None:
             target = _efis_parameters(self._dim, preset)
-            width = _closest_width(lambda w: _iresnet_parameters(self._dim, w, depth, n_blocks), target)
-        self.blocks = nn.ModuleList(_ResidualBlock(self._dim, int(width), depth, coeff, activation)
+            width = _closest_width(lambda w: _iresnet_parameters(self._dim, w, depth, n_blocks, pos_enc_freq),
+                                   target)
+        self.blocks = nn.ModuleList(_ResidualBlock(self._dim, int(width), depth, coeff, activation, pos_enc_freq)
                                     for _ in range(n_blocks))
+        self.pos_enc_freq = int(pos_enc_freq)
         self.width, self.depth, self.coeff = int(width), depth, float(coeff)
         self.n_iter, self.tol = int(n_iter), tol
         self.fixed_point_iterations: list[int] = []
         self.refresh_spectral_norms_()
+
+    @classmethod
+    def authors(cls, dim: int = 3, preset: str = "paper", **overrides) -> IResNetFlow:
+        """The authors' iResNet (``src/models/iResNet.py``): 6 blocks, MLPs of two hidden layers (width 256
+        at the paper preset, else matched to EFIS's parameter count), ELU, the Lipschitz-bounded positional
+        encoding with 5 frequencies, spectral norm without coefficient, and 15 fixed-point iterations per
+        block, no tolerance (468,504 parameters in 3D with our gains; Table 2 lists 407,862)."""
+        kw = dict(n_blocks=6, depth=2, pos_enc_freq=5, n_iter=15, tol=0.0, coeff=1.0,
+                  width=256 if preset == "paper" else None)
+        return cls(dim, preset, **{**kw, **overrides})
 
     @property
     def dim(self) -> int:
@@ -611,15 +652,128 @@ class IResNetFlow(_Backbone):
 
     def extra_repr(self) -> str:
         return (f"dim={self.dim}, n_blocks={len(self.blocks)}, width={self.width}, depth={self.depth}, "
-                f"coeff={self.coeff}, n_iter={self.n_iter}, tol={self.tol}, "
+                f"coeff={self.coeff}, pos_enc_freq={self.pos_enc_freq}, n_iter={self.n_iter}, tol={self.tol}, "
+                f"parameters={self.num_parameters():,}")
+
+
+# ---------------------------------------------------------------------------------------------- NCF
+class NeuralConjugateFlow(_Backbone):
+    """Neural Conjugate Flow (Bizzi et al. 2024): phi((x, t0), t) = H^{-1}(exp(t A) H(x)).
+
+    H is a static RealNVP (coupling layers without time: EFIS's layers with t held at 0, same masks, width,
+    depth and SIREN networks), A = [[M, b], [0, 0]] the generator of an affine flow acting on homogeneous
+    coordinates, as in the authors' ``NCF.py`` (``StatRealNVP`` + ``AffineFlow``, general linear M).
+    exp((s + t) A) = exp(s A) exp(t A) makes it a flow exactly (up to the round-off of ``matrix_exp`` and of
+    H, H^{-1}); it is time-homogeneous, so t0 is checked and ignored. The price is expressiveness: every
+    trajectory is conjugate to one affine flow (Sec. 2).
+
+    A starts at 0 and H's last layers at 0 (phi = id); :meth:`perturb_` randomises both (the authors draw
+    M ~ xavier_normal / (10 d), b ~ N(0, 1) / 10 at construction).
+
+    Parameters
+    ----------
+    dim : int
+    preset : str
+        Flow preset of H (:data:`efis_nb.flow.PRESETS`).
+    **overrides
+        ``n_layers``, ``width``, ``depth``, ``w0``, ``s_max``, ``masks``, ``siren_init`` as for EFISFlow.
+    """
+
+    def __init__(self, dim: int = 3, preset: str = "paper", **overrides):
+        super().__init__()
+        self.config = make_config(dim, preset, **overrides)
+        self.preset = preset
+        c = self.config
+        fan_in = c.dim + 1 if c.siren_init == "authors" else None
+        self.layers = nn.ModuleList(TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
+                                    for kept in c.resolved_masks())
+        self.M = nn.Parameter(torch.zeros(c.dim, c.dim))
+        self.b = nn.Parameter(torch.zeros(c.dim))
+
+    @property
+    def dim(self) -> int:
+        return self.config.dim
+
+    @torch.no_grad()
+    def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None) -> NeuralConjugateFlow:
+        """Randomise H's zero last layers (std ``scale / sqrt(width)``) and the generator, M ~ N(0, (scale/d)^2),
+        b ~ N(0, scale^2), in place."""
+        for layer in self.layers:
+            layer.perturb_(scale, generator)
+        d = self.config.dim
+        for p, std in ((self.M, scale / d), (self.b, scale)):
+            p.copy_((torch.randn(p.shape, generator=generator, dtype=p.dtype) * std).to(p.device))
+        return self
+
+    def H(self, x: torch.Tensor) -> torch.Tensor:
+        """The static conjugation H(x): (N, d) -> (N, d)."""
+        t = x.new_zeros(x.shape[0], 1)
+        for layer in self.layers:
+            x = layer(x, t)[0]
+        return x
+
+    def H_inv(self, y: torch.Tensor) -> torch.Tensor:
+        """H^{-1}(y) in closed form: (N, d) -> (N, d)."""
+        t = y.new_zeros(y.shape[0], 1)
+        for layer in reversed(self.layers):
+            y = layer.inverse(y, t)[0]
+        return y
+
+    def affine_flow(self, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """exp(t A) applied to y in homogeneous coordinates: y (N, d), t (N, 1) -> (N, d)."""
+        d = self.config.dim
+        A = torch.cat([torch.cat([self.M, self.b[:, None]], dim=1), self.M.new_zeros(1, d + 1)])   # (d+1, d+1)
+        E = torch.linalg.matrix_exp(t[:, :, None] * A)                                            # (N, d+1, d+1)
+        return (E[:, :d, :d] @ y[:, :, None])[:, :, 0] + E[:, :d, d]
+
+    def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
+        """phi((x, t0), t) = H^{-1}(exp(t A) H(x)): (N, d) -> (N, d); t0 validated and ignored."""
+        x = self._check_x(x)
+        n = x.shape[0]
+        self._time(t0, n, "t0")
+        return self.H_inv(self.affine_flow(self.H(x), self._time(t, n)))
+
+    def inverse(self, y: torch.Tensor, t0, t) -> torch.Tensor:
+        """Inverse of ``model(., t0, t)``: phi((y, t0 + t), -t) = H^{-1}(exp(-t A) H(y))."""
+        y = self._check_x(y, "y")
+        n = y.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n)
+        return self.forward(y, t0 + t, -t)
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return (f"dim={c.dim}, preset={self.preset!r}, n_layers={c.n_layers}, width={c.width}, "
+                f"depth={c.depth}, w0={c.w0}, generator='affine (general linear)', "
                 f"parameters={self.num_parameters():,}")
 
 
 # ---------------------------------------------------------------------------------------------- sizing
+#: The models of Table 2, in the paper's column order, and how each is built here.
+TABLE2_MODELS = ("EFIS", "iResNet", "NeuralFlow", "NCF", "NODE", "Adjoint-NODE")
+
+
+def _table2_builders():
+    return {
+        "EFIS": EFISFlow,
+        "iResNet": IResNetFlow.authors,
+        "NeuralFlow": NeuralFlow,
+        "NCF": NeuralConjugateFlow,
+        "NODE": NODEFlow,
+        "Adjoint-NODE": functools.partial(NODEFlow, adjoint=True),
+    }
+
+
 def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | dict | None = None, seed: int = 0,
-                        dtype: torch.dtype | None = None, device=None, rel_tol: float = 0.1,
-                        options: dict | None = None) -> dict[str, nn.Module]:
-    """EFIS and the three baselines at about the same parameter count (Table 2's "models of similar size").
+                        dtype: torch.dtype | None = None, device=None, rel_tol: float = 0.25,
+                        options: dict | None = None, models=TABLE2_MODELS) -> dict[str, nn.Module]:
+    """EFIS and the baselines of Table 2 (the paper's "models of similar size"), in its column order.
+
+    ``EFIS`` (:class:`~efis_nb.flow.EFISFlow`), ``iResNet`` (:meth:`IResNetFlow.authors`), ``NeuralFlow``
+    (linear time factor, evaluated as a flow), ``NCF`` (:class:`NeuralConjugateFlow`), ``NODE`` and
+    ``Adjoint-NODE`` (:class:`NODEFlow`, the authors' velocity network and tolerances, the second with
+    ``adjoint=True``: the same ODE, so the same errors, other times and memory). At the ``paper`` preset
+    the baselines have the authors' sizes (NODE 331,011, iResNet 468,504 parameters in 3D, against EFIS's
+    411,684); at the other presets their widths are matched to EFIS's count.
 
     Parameters
     ----------
@@ -636,41 +790,65 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
     dtype, device : optional
         Move the models there (default: torch's default dtype, CPU).
     rel_tol : float
-        Every baseline's parameter count must be within ``rel_tol`` of EFIS's (else RuntimeError).
+        Every model's parameter count must be within ``rel_tol`` of EFIS's (else RuntimeError).
     options : dict name -> dict, optional
-        Extra keyword arguments per model, e.g. ``{"NODE": {"rtol": 1e-7, "adjoint": True},
-        "iResNet": {"n_iter": 5}}`` (size options that break the ``rel_tol`` match are errors).
+        Extra keyword arguments per model, e.g. ``{"NODE": {"rtol": 1e-5}, "iResNet": {"n_iter": 5}}``
+        (size options that break the ``rel_tol`` match are errors).
+    models : sequence of names
+        Which of :data:`TABLE2_MODELS` to build (default all six).
 
     Returns
     -------
-    dict with keys ``"EFIS"``, ``"NeuralFlow"``, ``"NODE"``, ``"iResNet"`` (insertion order is table order).
+    dict name -> model, in the order of ``models``.
     """
-    classes = {"EFIS": EFISFlow, "NeuralFlow": NeuralFlow, "NODE": NODEFlow, "iResNet": IResNetFlow}
-    options = dict(options or {})
-    unknown = set(options) - set(classes)
+    classes = _table2_builders()
+    unknown = [m for m in models if m not in classes]
     if unknown:
-        raise KeyError(f"options name unknown models {sorted(unknown)}; models are {list(classes)}")
+        raise KeyError(f"unknown models {unknown}; models are {list(classes)}")
+    options = dict(options or {})
+    unknown = set(options) - set(models)
+    if unknown:
+        raise KeyError(f"options name unknown models {sorted(unknown)}; models are {list(models)}")
     with torch.random.fork_rng(devices=[]):        # reproducible initial weights, global RNG untouched
         torch.manual_seed(seed)
-        models = {name: cls(dim, preset, **options.get(name, {})) for name, cls in classes.items()}
-    n_ref = models["EFIS"].num_parameters()
-    for name, m in models.items():
+        built = {name: classes[name](dim, preset, **options.get(name, {})) for name in models}
+    n_ref = _efis_parameters(dim, preset)
+    for name, m in built.items():
         if abs(m.num_parameters() - n_ref) > rel_tol * n_ref:
             raise RuntimeError(f"{name} has {m.num_parameters()} parameters, more than {rel_tol:.0%} away "
                                f"from EFIS's {n_ref} at preset {preset!r}")
     if isinstance(perturb, dict):
-        unknown = set(perturb) - set(models)
+        unknown = set(perturb) - set(built)
         if unknown:
-            raise KeyError(f"perturb names unknown models {sorted(unknown)}; models are {list(models)}")
+            raise KeyError(f"perturb names unknown models {sorted(unknown)}; models are {list(built)}")
         scales = dict(perturb)
     else:
-        scales = {name: perturb for name in models} if perturb is not None else {}
+        scales = {name: perturb for name in built} if perturb is not None else {}
     gen = torch.Generator().manual_seed(seed)
-    for name, m in models.items():
+    for name, m in built.items():
         m.to(dtype=dtype, device=device)
         if scales.get(name) is not None:
             m.perturb_(scales[name], gen)
-    return models
+    return built
+
+
+#: The paper's Table 2 ("Explicit flows for implicit surfaces", SIGGRAPH 2026): 5000 untrained inputs on a
+#: V100, float32. E_inv and E_group as (mean, std) in units of 1e-8 (as printed there), times in ms,
+#: memory in MB.
+PAPER_TABLE2 = {
+    "EFIS":         dict(parameters=421302, E_inv=(11.46, 74.32), E_group=(10.22, 28.51),
+                         forward_ms=19.65, autodiff_ms=82.24, memory_mb=492.7),
+    "iResNet":      dict(parameters=407862, E_inv=(3348.0, 3152.0), E_group=(418.6, 477.5),
+                         forward_ms=130.1, autodiff_ms=167.7, memory_mb=3088.0),
+    "NeuralFlow":   dict(parameters=421302, E_inv=(4.295, 6.671), E_group=(267.0, 351.2),
+                         forward_ms=36.15, autodiff_ms=104.8, memory_mb=487.4),
+    "NCF":          dict(parameters=417948, E_inv=(25.68, 131.2), E_group=(28.31, 96.08),
+                         forward_ms=18.71, autodiff_ms=80.03, memory_mb=484.3),
+    "NODE":         dict(parameters=413699, E_inv=(22.08, 30.00), E_group=(17.33, 23.07),
+                         forward_ms=26.58, autodiff_ms=123.4, memory_mb=2585.0),
+    "Adjoint-NODE": dict(parameters=413699, E_inv=(22.08, 30.00), E_group=(17.33, 23.07),
+                         forward_ms=27.82, autodiff_ms=2022.0, memory_mb=0.1538),
+}
 
 
 # ---------------------------------------------------------------------------------------------- measuring
@@ -733,7 +911,8 @@ def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, r
     list of dict, one per model, with keys
         ``model``, ``parameters``,
         ``E_inv``, ``E_group``: Eq. (20), (21) by Monte Carlo (:mod:`efis_nb.metrics`), x uniform in
-        [-1, 1]^d, t uniform in [0, 1], (t, s) uniform with t + s in [0, 1],
+        [-1, 1]^d, t uniform in [0, 1], (t, s) uniform with t + s in [0, 1]; ``E_inv_std``,
+        ``E_group_std``: the standard deviations of the per-point squared errors (Table 2's "+-"),
         ``forward_ms`` (median), ``forward_ms_std``: ``model(x, 0, t)`` under ``torch.no_grad``,
         ``autodiff_ms`` (median), ``autodiff_ms_std``: forward and ``backward()`` of the sum of the outputs,
         w.r.t. the inputs x *and* all parameters (what a training step with a gradient loss needs),
@@ -770,8 +949,9 @@ def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:
     gen = torch.Generator().manual_seed(seed)
     x = (torch.rand(n, dim, generator=gen, dtype=dtype) * 2 - 1).to(device)
     t = torch.rand(n, generator=gen, dtype=dtype).to(device)
-    e_inv = metrics.inversion_error(model, n=n, dim=dim, seed=seed, inverse=getattr(model, "inverse", None))
-    e_group = metrics.group_error(model, n=n, dim=dim, seed=seed)
+    e_inv = metrics.inversion_error(model, n=n, dim=dim, seed=seed, inverse=getattr(model, "inverse", None),
+                                    reduce=False).double()
+    e_group = metrics.group_error(model, n=n, dim=dim, seed=seed, reduce=False).double()
 
     def forward():
         return model(x, 0.0, t)
@@ -799,40 +979,57 @@ def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:
         _sync(device)
         peak_mb = (torch.cuda.max_memory_allocated(device) - base) / 2**20
     model.zero_grad(set_to_none=True)
-    return {"parameters": int(model.num_parameters()), "E_inv": float(e_inv), "E_group": float(e_group),
+    return {"parameters": int(model.num_parameters()), "E_inv": float(e_inv.mean()),
+            "E_inv_std": float(e_inv.std()), "E_group": float(e_group.mean()), "E_group_std": float(e_group.std()),
             "forward_ms": statistics.median(fwd), "forward_ms_std": statistics.pstdev(fwd),
             "autodiff_ms": statistics.median(ad), "autodiff_ms_std": statistics.pstdev(ad),
             "saved_mb": saved / 2**20, "peak_mb": peak_mb, "nfe": nfe, "displacement": displacement,
             "device": str(device), "dtype": str(dtype).replace("torch.", "")}
 
 
-def format_table(rows: list[dict]) -> str:
-    """A plain-text table of :func:`compare_backbones` rows (one line per model), aligned with spaces."""
+def format_table(rows: list[dict], *, paper: bool = False) -> str:
+    """A plain-text table of :func:`compare_backbones` rows (one line per model), aligned with spaces.
+
+    With ``paper=True`` every model of :data:`PAPER_TABLE2` gets a second line, ``  paper (V100)``, with the
+    paper's numbers in the same units (errors converted from its 1e-8 units; its memory in the memory
+    column, against our saved-for-backward MB on a CPU or peak MB on CUDA).
+    """
     if not rows:
         raise ValueError("format_table needs at least one row")
     cols = [("model", "model", str),
             ("parameters", "params", lambda v: f"{v:,}"),
-            ("E_inv", "E_inv", lambda v: f"{v:.3e}"),
-            ("E_group", "E_group", lambda v: f"{v:.3e}"),
-            ("forward_ms", "forward ms", None),
-            ("autodiff_ms", "auto-diff ms", None),
-            ("saved_mb", "saved MB", lambda v: f"{v:.2f}"),
-            ("peak_mb", "peak MB", lambda v: "-" if v is None else f"{v:.1f}"),
+            ("E_inv", "E_inv (mean ± std)", "pm"),
+            ("E_group", "E_group (mean ± std)", "pm"),
+            ("forward_ms", "forward ms", "ms"),
+            ("autodiff_ms", "auto-diff ms", "ms"),
+            ("saved_mb", "memory MB", "mem"),
             ("nfe", "NFE", lambda v: "-" if v is None else str(v)),
             ("displacement", "mean |phi-x|", lambda v: f"{v:.3f}")]
     missing = [k for k, _, _ in cols if any(k not in r for r in rows)]
     if missing:
         raise KeyError(f"rows lack the keys {missing}; expected rows from compare_backbones")
     header = [h for _, h, _ in cols]
+
+    def cell(r, key, fmt):
+        if fmt == "pm":
+            return f"{r[key]:.2e} ± {r[key + '_std']:.1e}"
+        if fmt == "ms":
+            return f"{r[key]:.1f} ± {r[key + '_std']:.1f}"
+        if fmt == "mem":
+            return f"{r['peak_mb']:.1f} peak" if r.get("peak_mb") is not None else f"{r[key]:.2f} saved"
+        return fmt(r[key])
+
+    def paper_line(name):
+        p = PAPER_TABLE2[name]
+        return ["  paper (V100)", f"{p['parameters']:,}", f"{p['E_inv'][0] * 1e-8:.2e} ± {p['E_inv'][1] * 1e-8:.1e}",
+                f"{p['E_group'][0] * 1e-8:.2e} ± {p['E_group'][1] * 1e-8:.1e}", f"{p['forward_ms']:g}",
+                f"{p['autodiff_ms']:g}", f"{p['memory_mb']:g}", "", ""]
+
     body = []
     for r in rows:
-        line = []
-        for key, _, fmt in cols:
-            if fmt is None:
-                line.append(f"{r[key]:.1f} ± {r[key + '_std']:.1f}")
-            else:
-                line.append(fmt(r[key]))
-        body.append(line)
+        body.append([cell(r, key, fmt) for key, _, fmt in cols])
+        if paper and r["model"] in PAPER_TABLE2:
+            body.append(paper_line(r["model"]))
     widths = [max(len(row[i]) for row in [header] + body) for i in range(len(cols))]
 
     def fmt_line(cells):

@@ -1,9 +1,10 @@
 """The comparison backbones of Sec. 9 / Table 2 (efis_nb/baselines.py), in float64 on small models.
 
 What each backbone should and should not satisfy (module docstring of efis_nb.baselines):
-Neural Flow: identity at t = 0 and inverse exact, group law broken; NODE: flow laws up to the solver
+Neural Flow: identity at t = 0 and inverse exact, group law exact when evaluated as the paper does
+(F_{t0+t} o F_{t0}^{-1}), broken as a trajectory map F(x, t); NODE: flow laws up to the solver
 tolerance, at a cost in velocity evaluations; iResNet: flow laws up to the fixed-point error, residuals
-1/coeff-contractive. Every model is perturbed first, and each test checks that it really moves points.
+1/coeff-contractive; NCF: a flow exactly. Every model is perturbed first, and each test checks that it really moves points.
 Costs are compared by counting evaluations, never by wall-clock time.
 """
 import functools
@@ -15,7 +16,10 @@ import torch
 
 from efis_nb import EFISFlow
 from efis_nb.baselines import (
+    PAPER_TABLE2,
+    TABLE2_MODELS,
     IResNetFlow,
+    NeuralConjugateFlow,
     NeuralFlow,
     NODEFlow,
     compare_backbones,
@@ -48,13 +52,15 @@ def gen(seed=0):
     return torch.Generator().manual_seed(seed)
 
 
-def neural_flow(dim, scale=0.5, seed=0):
+def neural_flow(dim, scale=0.5, seed=0, **kw):
     torch.manual_seed(seed)
-    return NeuralFlow(dim, "ci", n_layers=4, width=16).double().perturb_(scale, gen(seed))
+    return NeuralFlow(dim, "ci", n_layers=4, width=16, **kw).double().perturb_(scale, gen(seed))
 
 
 def node(dim=2, tol=1e-6, seed=0, **kw):
+    """A small tanh NODE (solver properties; the authors' SIREN velocity is built in the sizing tests)."""
     torch.manual_seed(seed)
+    kw = {"activation": "tanh", **kw}
     return NODEFlow(dim, width=16, depth=2, rtol=tol, atol=tol, **kw).double().perturb_(1.0, gen(seed))
 
 
@@ -65,18 +71,39 @@ def iresnet(dim=2, seed=0, **kw):
 
 # ---------------------------------------------------------------------------------------------- Neural Flow
 @pytest.mark.parametrize("dim", [2, 3])
-def test_neural_flow_identity_at_zero_inverse_exact_group_law_broken(dim):
-    m = neural_flow(dim)
+@pytest.mark.parametrize("time_embedding", ["linear", "tanh"])
+def test_neural_flow_laws_in_both_evaluations(dim, time_embedding):
+    traj = neural_flow(dim, evaluation="trajectory", time_embedding=time_embedding)
+    flow = neural_flow(dim, time_embedding=time_embedding)              # the paper's evaluation
+    flow.load_state_dict(traj.state_dict())
     x = points(dim)
     t, s = times_ts()
-    y = m(x, 0.0, t)
+    y = traj(x, 0.0, t)
     assert (y - x).norm(dim=1).mean() > 0.05, "the perturbed Neural Flow barely moves points"
-    assert torch.equal(m(x, 0.0, 0.0), x), "u(0) = 0 must make F(., 0) the identity exactly"
-    assert sq(m.inverse(y, 0.0, t), x) < 1e-20                          # E_inv at round-off
-    e_group = sq(m(m(x, 0.0, t), t, s), m(x, 0.0, t + s))               # F(F(x,t),s) vs F(x,t+s)
-    assert e_group > 1e-4, f"Neural Flows have no group law, yet E_group = {e_group:.2e}"
-    # phi_NF((x, t0), t) = F(x, t) for any t0 (Table 2's evaluation)
-    assert torch.equal(m(x, 0.7, t), m(x, 0.0, t))
+    assert torch.equal(traj(x, 0.0, 0.0), x), "u(0) = 0 must make F(., 0) the identity exactly"
+    assert torch.allclose(flow(x, 0.0, t), y, rtol=0, atol=1e-14)       # from t0 = 0 both are F(x, t)
+    assert sq(traj.inverse(y, 0.0, t), x) < 1e-20                       # E_inv at round-off
+    e_group = sq(traj(traj(x, 0.0, t), t, s), traj(x, 0.0, t + s))      # F(F(x,t),s) vs F(x,t+s)
+    assert e_group > 1e-4, f"F(x, t) has no group law, yet E_group = {e_group:.2e}"
+    assert torch.equal(traj(x, 0.7, t), traj(x, 0.0, t))                # t0 is ignored by F(x, t)
+    # F_{t0+t} o F_{t0}^{-1}: a flow by construction (Table 2's NF column), E_group at round-off
+    assert sq(flow(flow(x, 0.0, t), t, s), flow(x, 0.0, t + s)) < 1e-24
+    assert sq(flow.inverse(flow(x, 0.3, t), 0.3, t), x) < 1e-24
+    assert sq(flow(x, 0.7, 0.0), x) < 1e-26
+
+
+def test_neural_flow_linear_time_factor_is_the_papers():
+    """Eq. (A10) with u(t) = t: the layer's log-scale is t s(x_I, t), so log det F(., t) = t sum s, and the
+    model has exactly EFIS's parameters (Table 2: 421,302 for both)."""
+    m = neural_flow(3)
+    x = points(3, n=16)
+    layer = m.layers[0]
+    t = torch.full((16, 1), 0.4, dtype=torch.float64)
+    s_, _, _, _ = layer._nets(torch.cat([x[:, layer._I], t], dim=1))
+    assert torch.allclose(layer(x, t)[1], 0.4 * s_.sum(1), rtol=1e-12)
+    e = EFISFlow(3, "ci", n_layers=4, width=16)
+    assert m.num_parameters() == e.num_parameters()
+    assert neural_flow(3, time_embedding="tanh").num_parameters() > e.num_parameters()
 
 
 def test_neural_flow_logdet_matches_autograd_jacobian():
@@ -199,12 +226,49 @@ def test_iresnet_errors_decrease_with_fixed_point_iterations():
     assert max(m.fixed_point_iterations) < m.n_iter and sq(m.inverse(y, 0.0, t), x) < 1e-24
 
 
+def test_iresnet_authors_settings():
+    """The authors' iResNet: 6 blocks, 2 hidden layers of 256, a 5-frequency Lipschitz-bounded encoding of
+    (x, t), 15 fixed-point iterations; the encoding is 1-Lipschitz, so the blocks stay contractions."""
+    m = IResNetFlow.authors(3)
+    assert (len(m.blocks), m.width, m.depth, m.pos_enc_freq, m.n_iter, m.tol) == (6, 256, 2, 5, 15, 0.0)
+    assert m.blocks[0].linears[0].in_features == 4 * 11
+    assert m.num_parameters() == 6 * (45 * 256 + 257 * 256 + 256 * 3 + 3 + 1)
+    small = IResNetFlow.authors(2, "ci", width=12).double().perturb_(2.0, gen(0)).eval()
+    x = points(2, n=16)
+    t = torch.full((16, 1), 0.3, dtype=torch.float64)
+    for block, bound in zip(small.blocks, small.lipschitz_bounds()):
+        sigma = _jacobian_spectral_norm(functools.partial(block.g, t=t), x)
+        assert 1e-3 < float(sigma.max()) <= bound * (1 + 1e-9) < 1.0
+    y = small(x, 0.0, 0.6)
+    assert small.fixed_point_iterations == [15] * 6 and sq(y, x) > 1e-3
+
+
+def test_neural_conjugate_flow_is_a_flow_of_conjugate_affine_motions():
+    torch.manual_seed(0)
+    m = NeuralConjugateFlow(3, "ci", n_layers=4, width=16).double().perturb_(0.5, gen(0))
+    x = points(3)
+    t, s = times_ts()
+    y = m(x, 0.0, t)
+    assert (y - x).norm(dim=1).mean() > 0.05
+    assert sq(m(m(x, 0.0, t), t, s), m(x, 0.0, t + s)) < 1e-24          # exp((s + t) A) = exp(sA) exp(tA)
+    assert sq(m.inverse(y, 0.0, t), x) < 1e-24
+    assert sq(m(x, 0.4, 0.0), x) < 1e-26
+    # H conjugates: H(phi(x, t)) = exp(tA) H(x), an affine motion in H's coordinates (closed form for
+    # one time: exp(tA) = sum_k (tA)^k / k!)
+    d = 3
+    A = torch.cat([torch.cat([m.M, m.b[:, None]], 1), torch.zeros(1, d + 1, dtype=torch.float64)])
+    E = sum(torch.linalg.matrix_power(0.6 * A, k) / float(math.factorial(k)) for k in range(25))
+    hx = m.H(x)
+    assert torch.allclose(m.H(m(x, 0.0, 0.6)), hx @ E[:d, :d].T + E[:d, d], atol=1e-12)
+    assert torch.allclose(m.H_inv(hx), x, atol=1e-13)
+
+
 # ---------------------------------------------------------------------------------------------- sizes, table
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("preset", ["ci", "laptop"])
 def test_similar_size_models_match_efis_parameter_count(dim, preset):
     models = similar_size_models(dim, preset)
-    assert list(models) == ["EFIS", "NeuralFlow", "NODE", "iResNet"]
+    assert list(models) == list(TABLE2_MODELS) == ["EFIS", "iResNet", "NeuralFlow", "NCF", "NODE", "Adjoint-NODE"]
     n_ref = EFISFlow(dim, preset).num_parameters()
     for name, m in models.items():
         assert m.dim == dim
@@ -212,19 +276,33 @@ def test_similar_size_models_match_efis_parameter_count(dim, preset):
         # identity initialisation: every model starts as the identity map
         x = points(dim, n=8).float()
         assert torch.allclose(m(x, 0.0, 0.7), x, atol=1e-6), name
+    node, adj = models["NODE"], models["Adjoint-NODE"]
+    assert (node.rtol, node.atol, node.method, adj.adjoint, node.adjoint) == (1e-7, 1e-9, "dopri5", True, False)
+    assert node.velocity.activation == "sine" and len(node.velocity.hidden) == 6 and node.velocity.w0 == 30
+    assert models["iResNet"].pos_enc_freq == 5 and models["iResNet"].n_iter == 15
+
+
+def test_paper_preset_baselines_have_the_authors_sizes():
+    models = similar_size_models(3, "paper", models=("NODE", "iResNet", "NeuralFlow", "NCF"))
+    assert models["NODE"].velocity.width == 256 and models["NODE"].num_parameters() == 331011
+    assert models["iResNet"].width == 256
+    assert models["NeuralFlow"].num_parameters() == EFISFlow(3, "paper").num_parameters()
+    assert set(PAPER_TABLE2) == set(TABLE2_MODELS)
 
 
 def test_compare_backbones_rows_and_robust_orderings():
     torch.manual_seed(0)
     models = {"EFIS": EFISFlow(2, "ci", n_layers=4, width=16).double().perturb_(0.5, gen(0)),
               "NeuralFlow": neural_flow(2),
+              "NeuralFlow (F(x, t))": neural_flow(2, evaluation="trajectory"),
               "NODE": node(2),
               "iResNet": iresnet(2),
               "iResNet (2 it.)": iresnet(2, n_iter=2)}
     rows = compare_backbones(models, dim=2, n=200, seed=0, repeats=1)
     assert [r["model"] for r in rows] == list(models)
     by = {r["model"]: r for r in rows}
-    keys = {"model", "parameters", "E_inv", "E_group", "forward_ms", "forward_ms_std", "autodiff_ms",
+    keys = {"model", "parameters", "E_inv", "E_inv_std", "E_group", "E_group_std", "forward_ms",
+            "forward_ms_std", "autodiff_ms",
             "autodiff_ms_std", "saved_mb", "peak_mb", "nfe", "displacement", "device", "dtype"}
     for r in rows:
         assert keys <= set(r), keys - set(r)
@@ -233,12 +311,17 @@ def test_compare_backbones_rows_and_robust_orderings():
             assert math.isfinite(r[k]) and r[k] > 0, (r["model"], k, r[k])
         assert math.isfinite(r["E_inv"]) and math.isfinite(r["E_group"]) and r["E_inv"] >= 0
         assert r["dtype"] == "float64" and r["peak_mb"] is None                       # CPU
-    assert by["EFIS"]["E_group"] < 1e-3 * by["NeuralFlow"]["E_group"]
+    assert by["EFIS"]["E_group"] < 1e-3 * by["NeuralFlow (F(x, t))"]["E_group"]
     assert by["EFIS"]["E_inv"] < 1e-3 * by["iResNet (2 it.)"]["E_inv"]
     assert by["NODE"]["nfe"] > 2 and by["EFIS"]["nfe"] is None                       # EFIS: 2 passes
+    assert by["NeuralFlow"]["E_group"] < 1e-20                                       # as a flow: exact
     table = format_table(rows)
     lines = table.splitlines()
     assert len(lines) == 2 + len(rows) and all(name in table for name in models)
+    with_paper = format_table(rows, paper=True).splitlines()
+    # one "paper (V100)" line under each model of the paper's table (EFIS, NeuralFlow, NODE, iResNet)
+    assert len(with_paper) == len(lines) + 4 and sum("paper (V100)" in ln for ln in with_paper) == 4
+    assert "1.15e-07" in with_paper[3]                                               # EFIS E_inv, 11.46e-8
 
 
 def test_adjoint_node_saves_less_for_backward():
@@ -270,7 +353,7 @@ def test_bad_arguments_raise_clear_errors(make):
 
 def test_bad_constructor_and_comparison_arguments():
     with pytest.raises(ValueError, match="coeff"):
-        IResNetFlow(2, "ci", coeff=1.0)
+        IResNetFlow(2, "ci", coeff=1.5)
     with pytest.raises(ValueError, match="n_iter"):
         IResNetFlow(2, "ci", n_iter=0)
     with pytest.raises(ValueError, match="rtol"):
@@ -284,7 +367,9 @@ def test_bad_constructor_and_comparison_arguments():
     with pytest.raises(RuntimeError, match="parameters"):
         similar_size_models(2, "ci", options={"NODE": {"width": 8}})
     with pytest.raises(KeyError, match="unknown models"):
-        similar_size_models(2, "ci", perturb={"NCF": 0.1})
+        similar_size_models(2, "ci", perturb={"NDE": 0.1})
+    with pytest.raises(KeyError, match="unknown models"):
+        similar_size_models(2, "ci", models=("EFIS", "Flow++"))
 
 
 def test_similar_size_models_are_reproducible():
