@@ -812,6 +812,8 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
     with torch.random.fork_rng(devices=[]):        # reproducible initial weights, global RNG untouched
         torch.manual_seed(seed)
         built = {name: classes[name](dim, preset, **options.get(name, {})) for name in models}
+    if "NODE" in built and "Adjoint-NODE" in built:    # one ODE, two ways to differentiate it
+        built["Adjoint-NODE"].load_state_dict(built["NODE"].state_dict())
     n_ref = _efis_parameters(dim, preset)
     for name, m in built.items():
         if abs(m.num_parameters() - n_ref) > rel_tol * n_ref:
@@ -828,7 +830,10 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
     for name, m in built.items():
         m.to(dtype=dtype, device=device)
         if scales.get(name) is not None:
-            m.perturb_(scales[name], gen)
+            if name == "Adjoint-NODE" and "NODE" in built and scales.get("NODE") == scales[name]:
+                m.load_state_dict(built["NODE"].state_dict())       # the same perturbed ODE
+            else:
+                m.perturb_(scales[name], gen)
     return built
 
 
