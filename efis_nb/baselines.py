@@ -9,26 +9,34 @@ Every model here is an ``nn.Module`` with
 so :func:`efis_nb.metrics.inversion_error` / :func:`efis_nb.metrics.group_error`, :func:`compare_backbones`
 and the notebooks treat them like EFIS. Times t0, t are python floats, 0-d tensors, (N,) or (N, 1).
 
-The three backbones, and why each one does or does not satisfy the flow laws of Definition 1:
+The five backbones of Table 2 (the authors' models, ``src/models/*.py``), and why each one does or does
+not satisfy the flow laws of Definition 1:
 
 ``NeuralFlow`` (Bilos et al. 2021, paper App. E, Eq. A10)
-    F(x, t) = coupling layers whose log-scale and translation are multiplied by a time embedding
-    u(t) with u(0) = 0, so F(x, 0) = x exactly. F is *one* trajectory map: the solution that starts at x
-    is t -> F(x, t). Following the paper's comparison we evaluate it as phi_NF((x, t0), t) := F(x, t)
-    (t0 is accepted and ignored, as a Neural Flow has no notion of a start time) and its inverse as
-    F^{-1}(y, t). Hence E_inv = ||F^{-1}(F(x, t), t) - x||^2 is at round-off, but
-    E_group = ||F(F(x, t), s) - F(x, t + s)||^2 is not small: F(F(x, t), s) != F(x, t + s) (no group law,
-    as Bizzi et al. 2024 noticed, paper Sec. 2), which is the large E_group of the NF column in Table 2.
+    F(x, t) = coupling layers whose log-scale and translation are multiplied by u(t) = t (the paper's
+    linear factor; ``time_embedding="tanh"`` gives Bilos et al.'s tanh(alpha t)), so F(x, 0) = x exactly.
+    The paper (and the authors' code) evaluates it like EFIS, phi((x, t0), t) = F(F^{-1}(x, t0), t0 + t),
+    which is a flow by construction: E_inv and E_group at round-off (Table 2: 4.3e-8, 2.7e-6).
+    ``evaluation="trajectory"`` gives the map a Neural Flow is defined as, phi := F(x, t), inverse
+    F^{-1}(y, t): E_inv at round-off but F(F(x, t), s) != F(x, t + s), no group law (Bizzi et al. 2024).
 ``NODEFlow`` (Chen et al. 2018/2019)
-    A velocity network v(x, t) integrated by torchdiffeq (dopri5 by default):
-    phi((x, t0), t) = x(t0 + t) with dx/dt = v(x, t), x(t0) = x; the inverse integrates back.
-    A true flow, so group law and inverse hold, but only up to the solver tolerance, at the cost of many
-    velocity evaluations (``model.nfe`` counts them).
+    A velocity network v(x, t) (the authors': a SIREN, 6 x 256, w0 = 30) integrated by torchdiffeq
+    (dopri5, rtol 1e-7, atol 1e-9): phi((x, t0), t) = x(t0 + t) with dx/dt = v(x, t), x(t0) = x; the
+    inverse integrates back. A true flow, but group law and inverse hold only up to the solver tolerance,
+    at the cost of many velocity evaluations (``model.nfe`` counts them). ``adjoint=True`` is Table 2's
+    Adjoint-NODE: the same ODE, gradients by a backward solve (no stored activations).
 ``IResNetFlow`` (Behrmann et al. 2019)
     The EFIS construction of Eq. (4), phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)), with psi_t a stack
     of residual blocks x + g(x, t), Lip(g) < 1 by spectral normalisation. psi_t is exact, psi_t^{-1}
     is a fixed-point iteration, so both E_inv and E_group equal the fixed-point error, which
-    decreases geometrically with the number of iterations.
+    decreases geometrically with the number of iterations (:meth:`IResNetFlow.authors`: 15).
+``NeuralConjugateFlow`` (Bizzi et al. 2024)
+    H^{-1}(exp(t A) H(x)) with H a static RealNVP and A an affine generator: a flow exactly (up to
+    round-off), every motion conjugate to one affine flow.
+
+:func:`similar_size_models` builds the six columns of Table 2 (EFIS, iResNet, Neural Flow, NCF, NODE,
+Adjoint-NODE); :data:`PAPER_TABLE2` holds the paper's numbers, which ``format_table(rows, paper=True)``
+prints under ours.
 
 Measuring (:func:`compare_backbones`, :func:`format_table`): Monte Carlo E_inv, E_group as Eq. (20, 21),
 forward and auto-diff times, and the memory that reverse-mode differentiation needs.
@@ -809,16 +817,20 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
     unknown = set(options) - set(models)
     if unknown:
         raise KeyError(f"options name unknown models {sorted(unknown)}; models are {list(models)}")
+    if "NODE" in options and "Adjoint-NODE" not in options:     # the same ODE unless told otherwise
+        options["Adjoint-NODE"] = dict(options["NODE"])
     with torch.random.fork_rng(devices=[]):        # reproducible initial weights, global RNG untouched
         torch.manual_seed(seed)
         built = {name: classes[name](dim, preset, **options.get(name, {})) for name in models}
-    if "NODE" in built and "Adjoint-NODE" in built:    # one ODE, two ways to differentiate it
-        built["Adjoint-NODE"].load_state_dict(built["NODE"].state_dict())
     n_ref = _efis_parameters(dim, preset)
     for name, m in built.items():
         if abs(m.num_parameters() - n_ref) > rel_tol * n_ref:
             raise RuntimeError(f"{name} has {m.num_parameters()} parameters, more than {rel_tol:.0%} away "
                                f"from EFIS's {n_ref} at preset {preset!r}")
+    same_ode = ("NODE" in built and "Adjoint-NODE" in built
+                and options.get("NODE", {}) == {k: v for k, v in options.get("Adjoint-NODE", {}).items()})
+    if same_ode:                                   # one ODE, two ways to differentiate it
+        built["Adjoint-NODE"].load_state_dict(built["NODE"].state_dict())
     if isinstance(perturb, dict):
         unknown = set(perturb) - set(built)
         if unknown:
@@ -830,7 +842,7 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
     for name, m in built.items():
         m.to(dtype=dtype, device=device)
         if scales.get(name) is not None:
-            if name == "Adjoint-NODE" and "NODE" in built and scales.get("NODE") == scales[name]:
+            if name == "Adjoint-NODE" and same_ode and scales.get("NODE") == scales[name]:
                 m.load_state_dict(built["NODE"].state_dict())       # the same perturbed ODE
             else:
                 m.perturb_(scales[name], gen)
@@ -896,7 +908,8 @@ def _saved_tensor_bytes(fn, exclude):
     return out, sum(seen.values())
 
 
-def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, repeats: int = 3) -> list[dict]:
+def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, repeats: int = 3,
+                      num_threads: int | None = 1) -> list[dict]:
     """Measure the models like Table 2: parameters, E_inv, E_group, forward/auto-diff time, memory.
 
     Parameters
@@ -910,6 +923,11 @@ def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, r
         Seed of the points and times (the same for every model).
     repeats : int
         Timed repetitions (after one warm-up run).
+    num_threads : int or None
+        torch CPU threads while measuring (restored afterwards); None leaves torch's setting. Default 1:
+        for these small models on a shared CPU one thread was steadier and, under load, up to 10x faster
+        (notebook 01 at the ci preset, measured here: the NODE columns took 170 s with 2 threads, 12 s
+        with one).
 
     Returns
     -------
@@ -939,12 +957,16 @@ def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, r
         raise ValueError("models must be a non-empty dict name -> model")
     if n < 1 or repeats < 1:
         raise ValueError(f"n and repeats must be >= 1, got n={n}, repeats={repeats}")
-    rows = []
     for name, model in models.items():
         if getattr(model, "dim", None) != dim:
             raise ValueError(f"model {name!r} has dim={getattr(model, 'dim', None)}, expected dim={dim}")
-        rows.append({"model": name, **_measure(model, dim, n, seed, repeats)})
-    return rows
+    threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(int(num_threads))
+    try:
+        return [{"model": name, **_measure(model, dim, n, seed, repeats)} for name, model in models.items()]
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:

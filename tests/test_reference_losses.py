@@ -53,13 +53,16 @@ def test_the_near_surface_samples_are_detached():
     w = LossWeights(dirichlet=0, neumann=0, sign=0, vol=0, time=0, landmarks=0)
     _, terms = morph_losses(flow, g0, g1, b, w)
     params = [p for p in flow.parameters() if p.requires_grad]
-    g_detached = torch.autograd.grad(terms["iso"], params)
-    # the same samples, differentiable: a different gradient
-    pts = torch.cat([flow(b.x0, 0.0, b.ts0), flow(b.x1, 1.0, b.ts1 - 1.0)])
-    ts = torch.cat([b.ts0, b.ts1])
+    g_total = torch.autograd.grad(terms["iso"], params)
     from efis_nb.losses import isometry_loss
-    moving = isometry_loss(flow, b.xr, b.tr) + isometry_loss(flow, pts, ts)
-    assert torch.allclose(moving, terms["iso"], rtol=1e-10)
-    g_moving = torch.autograd.grad(moving, params)
-    diff = sum(float((a - c).pow(2).sum()) for a, c in zip(g_detached, g_moving)) ** 0.5
-    assert diff > 1e-3 * sum(float(c.pow(2).sum()) for c in g_moving) ** 0.5
+    pts = torch.cat([flow(b.x0, 0.0, b.ts0), flow(b.x1, 1.0, b.ts1 - 1.0)])     # differentiable samples
+    ts = torch.cat([b.ts0, b.ts1])
+    fixed = isometry_loss(flow, b.xr, b.tr) + isometry_loss(flow, pts.detach(), ts)
+    assert torch.allclose(fixed, terms["iso"], rtol=1e-10)
+    for a, c in zip(g_total, torch.autograd.grad(fixed, params)):              # the samples are data
+        assert torch.allclose(a, c, rtol=1e-8, atol=1e-12 * float(c.abs().max()))
+    # had the samples moved with the parameters, the near-surface part's gradient would differ a lot
+    g_fixed = torch.autograd.grad(isometry_loss(flow, pts.detach(), ts), params)
+    g_moving = torch.autograd.grad(isometry_loss(flow, pts, ts), params)
+    norm = lambda gs: sum(float(g.pow(2).sum()) for g in gs) ** 0.5               # noqa: E731
+    assert norm([a - c for a, c in zip(g_fixed, g_moving)]) > 0.05 * norm(g_moving)
