@@ -925,9 +925,9 @@ def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, r
         Timed repetitions (after one warm-up run).
     num_threads : int or None
         torch CPU threads while measuring (restored afterwards); None leaves torch's setting. Default 1:
-        for these small models on a shared CPU one thread was steadier and, under load, up to 10x faster
-        (notebook 01 at the ci preset, measured here: the NODE columns took 170 s with 2 threads, 12 s
-        with one).
+        for these small models on a shared CPU one thread is steadier and much faster under load
+        (notebook 01's ci table, the six models at 300 points, measured side by side on this 2-core
+        machine at a load average of about 6: 328 s with 2 threads, 10.2 s with one).
 
     Returns
     -------
