@@ -42,7 +42,8 @@ class NaiveCoupling(nn.Module):
 
     def _sv(self, x, t):
         u = torch.cat([x * self.mask, t], dim=1)
-        s = self.s_max * torch.tanh(self.s(u) / self.s_max) * (1 - self.mask)
+        raw = self.s(u)
+        s = (raw if self.s_max is None else self.s_max * torch.tanh(raw / self.s_max)) * (1 - self.mask)
         v = self.v(u) * (1 - self.mask)
         return s, v
 
@@ -58,7 +59,7 @@ class NaiveCoupling(nn.Module):
 class NaiveFlow(nn.Module):
     """psi_t, psi_t^{-1}, phi and autograd derivatives, the plain way."""
 
-    def __init__(self, dim, masks, width=128, depth=2, w0=60.0, s_max=3.0):
+    def __init__(self, dim, masks, width=128, depth=2, w0=60.0, s_max=None):
         super().__init__()
         self.dim = dim
         self.layers = nn.ModuleList(NaiveCoupling(dim, m, width, depth, w0, s_max) for m in masks)

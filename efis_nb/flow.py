@@ -47,7 +47,8 @@ class FlowConfig:
     n_layers : int        number of coupling layers (paper: 12).
     width, depth : int    hidden width / number of hidden layers of each s and v MLP (paper: 128, 2).
     w0 : float            SIREN frequency (paper and authors' code: 60).
-    s_max : float         bound of the soft-clamped log-scale per layer (see efis_nb.coupling).
+    s_max : float | None  bound of a soft clamp of the log-scale per layer (see efis_nb.coupling); None
+                          (default): none, as in the paper and the authors' code (measured not to matter).
     masks : tuple         kept blocks I per layer; None -> :func:`efis_nb.coupling.default_masks`.
     siren_init : str      fan-in n of the SIREN first-layer bound U(-1/n, 1/n): ``"authors"`` (default):
                           n = d + 1 for every layer, as in the authors' code, whose networks take the masked
@@ -60,7 +61,7 @@ class FlowConfig:
     width: int = 128
     depth: int = 2
     w0: float = 60.0
-    s_max: float = 3.0
+    s_max: float | None = None
     masks: tuple | None = None
     siren_init: str = "authors"
 

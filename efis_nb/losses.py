@@ -46,8 +46,9 @@ Deliberate deviations, each with its reason
 -------------------------------------------
 * Shared passes. :func:`morph_losses` evaluates the same numbers in a few batched calls with per-point
   times (:func:`_fused_terms`), Neumann gradients by forward-mode Jacobians instead of a double backward,
-  Dirichlet directly at phi((x, 0), 1) instead of through a middle time (equal by the group law): 2-3x
-  faster here (BENCHMARKS.md). tests/test_reference_losses.py checks it against a plain transcription of
+  Dirichlet directly at phi((x, 0), 1) instead of through a middle time (equal by the group law): a
+  training step 2.5-3.7x faster than the plain way in BENCHMARKS.md's runs (measured on the objective
+  before it was made the authors'; the structure of the passes is the same). tests/test_reference_losses.py checks it against a plain transcription of
   the authors' formulas (tests/reference_losses.py) to 1e-6 in float64, values and gradients.
 * Sign term reported as a KL divergence (``sign_kl=True`` in :func:`efis_nb.train.morph`): the BCE minus
   the targets' entropy, the same gradient, but its floor is 0 instead of the batch's entropy (~0.3 nats
