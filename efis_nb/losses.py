@@ -48,12 +48,14 @@ Deliberate deviations, each with its reason
   times (:func:`_fused_terms`), Neumann gradients by forward-mode Jacobians instead of a double backward,
   Dirichlet directly at phi((x, 0), 1) instead of through a middle time (equal by the group law): a
   training step 2.5-3.7x faster than the plain way in BENCHMARKS.md's runs (measured on the objective
-  before it was made the authors'; the structure of the passes is the same). tests/test_reference_losses.py checks it against a plain transcription of
-  the authors' formulas (tests/reference_losses.py) to 1e-6 in float64, values and gradients.
+  before it was made the authors'; the structure of the passes is the same).
+  tests/test_reference_losses.py checks it against a plain transcription of the authors' formulas
+  (tests/reference_losses.py) to 1e-6 in float64, values and gradients.
 * Sign term reported as a KL divergence (``sign_kl=True`` in :func:`efis_nb.train.morph`): the BCE minus
-  the targets' entropy, the same gradient, but its floor is 0 instead of the batch's entropy (~0.3 nats
-  here, 30 in the weighted total), which would otherwise dominate the total that best-weight tracking
-  and the schedule compare. The default of :func:`morph_losses` is the authors' BCE.
+  the targets' entropy, the same gradient, but its floor is 0 instead of the batch's entropy (0.39 nats
+  for the demo's sphere and rounded box, 39 in the weighted total), which would otherwise dominate the
+  total that best-weight tracking and the schedule compare. The default of :func:`morph_losses` is the
+  authors' BCE.
 * Surface samples are uniform by area (:func:`efis_nb.sampling.sample_surface`); the authors' mesh
   sampler draws faces by area but barycentric weights w / sum(w), w ~ U(0, 1)^3, which concentrates
   points towards face centroids (their own comment: "not an uniform mesh sampler"). They also jitter the
@@ -376,8 +378,8 @@ def sign_loss(flow, g0: Implicit, g1: Implicit, xu0: torch.Tensor, xu1: torch.Te
     kl : bool
         False (default): the BCE of Eq. (13). True: BCE minus the entropy of the targets, i.e. the KL
         divergence KL(target || prediction) >= 0, zero at the minimum. The gradient w.r.t. the flow is
-        the same; the value loses the floor, which depends on the batch (of order 0.3 for shapes of size
-        about 1 in [-1, 1]^d, so of order 30 at lambda_S = 100 in the total) and otherwise dominates the
+        the same; the value loses the floor, which depends on the batch (0.39 for the demo's shapes of size
+        about 1 in [-1, 1]^d, so 39 at lambda_S = 100 in the total) and otherwise dominates the
         total loss late in training, and with it best-loss checkpoint selection.
 
     Returns

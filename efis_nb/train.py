@@ -233,12 +233,17 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: ``paper``: the authors' setting (paper network, batch 20000, 45001 steps, Adam 5e-5, weight decay 1e-5,
 #: clip 1.0, best-reload + lr/10 restart at 80 %); days on a CPU, hours on a GPU.
 #: ``laptop``: flow preset "laptop" (6 layers, 2 x 64), batch 1000, 200 steps, Adam 1e-3, one thread.
-#: Measured on a shared 2-core CPU: about 0.12 s of CPU per step (25 s in all); sphere -> rounded box
-#: reaches Chamfer 1.7e-4 after 25 steps (4 s of CPU) and 1e-4 at the end (30000-sample Chamfer of
-#: the res-64 forward mesh at t = 1, whose own sampling floor is 9e-5); lr 3e-3 diverged there.
+#: Re-measured with the authors' objective and schedule (``make demo``, on the shared 2-core CPU at a
+#: load average of about 7): 200 steps in 36.8 s, Chamfer of the res-64 meshes 9.5e-5 (forward, t = 1)
+#: and 9.7e-5 (backward, t = 0), at the sampling floor of the measure (about 9e-5); no retuning needed.
 #: ``ci``: flow preset "ci" (6 layers, 2 x 32), batch 400, 100 steps: the smallest run that still shows
-#: the effect (sphere -> rounded box: Chamfer 1.8e-4 after 25 steps, 2 s of CPU), for tests and
-#: ``EFIS_PRESET=ci`` notebooks.
+#: the effect, for tests and ``EFIS_PRESET=ci`` notebooks.
+#: Every preset has the authors' schedule (:data:`AUTHORS_SCHEDULE`). The random-time box: the paper
+#: preset uses the authors' most common config, [-3, 3]^3; laptop and ci the paper's text, [-1, 1]^d
+#: (the demo morph measured the same with 3: Chamfer 9.44e-5 / 9.75e-5 against 9.36e-5 / 9.71e-5). Volume
+#: equalisation: on at the paper preset, as the authors always do; off at laptop and ci, so that the
+#: notebooks' shapes (and the metrics against them) are the shapes they name (the demo's sphere would
+#: be shrunk by 0.92 to the rounded box's inside volume).
 #: The authors' schedule (their train.py, see :class:`Schedule`), part of every preset. The plain
 #: :class:`TrainConfig` defaults leave it off (best on any improvement, no early restart, reload or stop),
 #: which is what a generic ``Trainer`` on another loss gets.
@@ -333,9 +338,12 @@ class Schedule:
        steps (``Trainer.fit``'s own check) or as soon as the best loss is below ``restart_below``
        (theirs: 1): reload the best weights, Adam anew at ``lr * restart_lr_factor``.
        Note: :func:`morph` reports the sign term as a KL divergence, whose floor is 0, where the authors'
-       BCE total has the targets' entropy as floor (lambda_S x ~0.3 = ~30 here), below which 1 cannot be
-       reached; so with KL reporting this rule can fire where theirs never would (see BENCHMARKS.md for
-       what was measured on the laptop preset).
+       BCE total has the targets' entropy as floor (lambda_S x 0.39 = 39 for the demo shapes), below
+       which 1 cannot be reached; so with KL reporting this rule can fire where theirs never would.
+       Measured on the laptop demo morph (sphere -> rounded box, 200 steps): it fired at step 108,
+       against step 160 (the 80 % rule) with ``restart_below=None``, and both ended at the same quality
+       (30000-sample Chamfer of the flow's own output, forward / backward: 9.36e-5 / 9.71e-5 and
+       9.36e-5 / 9.73e-5).
     3. Explosion reload (their ``reload_explosion``): after step 10, a loss above ``reload_factor`` times
        the best reloads the best weights and re-creates Adam at ``lr * reload_lr_factor`` (theirs: 20, 1/2;
        without best weights they stop).
@@ -1047,8 +1055,8 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         batch = sample_morph_batch(shape0, shape1, cfg.batch_size, generator=generator, landmarks=landmarks,
                                    reg_bound=cfg.regulariser_bound, dtype=dtype, device=trainer_device)
         # sign term reported as a KL divergence: the same gradient as the paper's BCE (Eq. 13), but its
-        # floor is 0 instead of the batch's target entropy (~0.3 x weight 1e2), which would otherwise
-        # drown the other terms in the total that best-weights tracking and the guard compare
+        # floor is 0 instead of the batch's target entropy (0.39 nats x weight 1e2 for the demo shapes),
+        # which would otherwise drown the other terms in the total that best-weights tracking and the guard compare
         return morph_losses(model, g0, g1, batch, w, sign_kl=True)
 
     meta = {"task": "morph", "source": ident0, "target": ident1,

@@ -4,7 +4,8 @@ What each backbone should and should not satisfy (module docstring of efis_nb.ba
 Neural Flow: identity at t = 0 and inverse exact, group law exact when evaluated as the paper does
 (F_{t0+t} o F_{t0}^{-1}), broken as a trajectory map F(x, t); NODE: flow laws up to the solver
 tolerance, at a cost in velocity evaluations; iResNet: flow laws up to the fixed-point error, residuals
-1/coeff-contractive; NCF: a flow exactly. Every model is perturbed first, and each test checks that it really moves points.
+1/coeff-contractive; NCF: a flow exactly. Every model is perturbed first, and each test checks that it
+really moves points.
 Costs are compared by counting evaluations, never by wall-clock time.
 """
 import functools
