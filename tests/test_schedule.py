@@ -8,7 +8,15 @@ import torch
 
 from efis_nb import shapes
 from efis_nb.implicit import Circle, Sphere
-from efis_nb.train import AUTHORS_SCHEDULE, TRAIN_PRESETS, Trainer, equalise_volumes, inside_volume, train_config
+from efis_nb.train import (
+    AUTHORS_SCHEDULE,
+    TRAIN_PRESETS,
+    TrainConfig,
+    Trainer,
+    equalise_volumes,
+    inside_volume,
+    train_config,
+)
 
 
 def scripted(values, terms=None):
@@ -34,6 +42,12 @@ def test_every_preset_has_the_authors_schedule():
         for k, v in AUTHORS_SCHEDULE.items():
             assert getattr(cfg, k) == v, (name, k)
     assert AUTHORS_SCHEDULE["best_improvement"] == 0.025 and AUTHORS_SCHEDULE["reload_factor"] == 20.0
+    paper, laptop = train_config("paper"), train_config("laptop")
+    assert (paper.regulariser_bound, paper.equalise_volumes) == (3.0, True)       # the authors' configs
+    assert (laptop.regulariser_bound, laptop.equalise_volumes) == (1.0, False)    # the paper's text
+    plain = TrainConfig()                                                         # a generic trainer
+    assert (plain.best_improvement, plain.restart_below, plain.reload_factor, plain.stop_dirichlet) == \
+        (0.0, None, None, None)
 
 
 def test_best_kept_only_on_a_2_5_percent_improvement_after_step_3():
@@ -113,3 +127,19 @@ def test_equalise_volumes_scales_the_larger_shape():
     dd = Shape("d", 2, Circle(0.6), polyline=None)
     _, dd2, alpha, which = equalise_volumes(c, dd)
     assert which == 1 and alpha == pytest.approx(0.5, rel=5e-3) and math.isclose(dd2.implicit.s, alpha)
+
+
+def test_morph_pipeline_equalises_volumes_when_asked():
+    from efis_nb.train import build_morph_trainer
+    lm = (np.array([[0.0, 0.0, 0.6]]), np.array([[0.0, 0.0, 0.35]]))
+    trainer, s0, s1, _ = build_morph_trainer("sphere", "rounded_box", "ci", equalise_volumes=True, landmarks=lm,
+                                             device="cpu")
+    scale = trainer.meta["volume_scale"]
+    assert scale["scaled"] == 0 and 0.9 < scale["alpha"] < 0.95            # the sphere is the larger inside
+    assert s1 is trainer.target and s0.name == "sphere" and s0.implicit.s == scale["alpha"]
+    assert abs(inside_volume(s0.implicit, 3) - inside_volume(s1.implicit, 3)) < 3e-3
+    assert trainer.schedule.weights["dirichlet"] == 1e4                      # the early stop sees the weights
+    batch_total, terms = trainer.loss_fn(trainer.model, 0, torch.Generator().manual_seed(0))
+    assert torch.isfinite(batch_total) and "landmarks" in terms
+    plain, p0, _, _ = build_morph_trainer("sphere", "rounded_box", "ci", device="cpu")
+    assert "volume_scale" not in plain.meta and p0.implicit is shapes.get("sphere").implicit
