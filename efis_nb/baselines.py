@@ -9,26 +9,34 @@ Every model here is an ``nn.Module`` with
 so :func:`efis_nb.metrics.inversion_error` / :func:`efis_nb.metrics.group_error`, :func:`compare_backbones`
 and the notebooks treat them like EFIS. Times t0, t are python floats, 0-d tensors, (N,) or (N, 1).
 
-The three backbones, and why each one does or does not satisfy the flow laws of Definition 1:
+The five backbones of Table 2 (the authors' models, ``src/models/*.py``), and why each one does or does
+not satisfy the flow laws of Definition 1:
 
 ``NeuralFlow`` (Bilos et al. 2021, paper App. E, Eq. A10)
-    F(x, t) = coupling layers whose log-scale and translation are multiplied by a time embedding
-    u(t) with u(0) = 0, so F(x, 0) = x exactly. F is *one* trajectory map: the solution that starts at x
-    is t -> F(x, t). Following the paper's comparison we evaluate it as phi_NF((x, t0), t) := F(x, t)
-    (t0 is accepted and ignored, as a Neural Flow has no notion of a start time) and its inverse as
-    F^{-1}(y, t). Hence E_inv = ||F^{-1}(F(x, t), t) - x||^2 is at round-off, but
-    E_group = ||F(F(x, t), s) - F(x, t + s)||^2 is not small: F(F(x, t), s) != F(x, t + s) (no group law,
-    as Bizzi et al. 2024 noticed, paper Sec. 2), which is the large E_group of the NF column in Table 2.
+    F(x, t) = coupling layers whose log-scale and translation are multiplied by u(t) = t (the paper's
+    linear factor; ``time_embedding="tanh"`` gives Bilos et al.'s tanh(alpha t)), so F(x, 0) = x exactly.
+    The paper (and the authors' code) evaluates it like EFIS, phi((x, t0), t) = F(F^{-1}(x, t0), t0 + t),
+    which is a flow by construction: E_inv and E_group at round-off (Table 2: 4.3e-8, 2.7e-6).
+    ``evaluation="trajectory"`` gives the map a Neural Flow is defined as, phi := F(x, t), inverse
+    F^{-1}(y, t): E_inv at round-off but F(F(x, t), s) != F(x, t + s), no group law (Bizzi et al. 2024).
 ``NODEFlow`` (Chen et al. 2018/2019)
-    A velocity network v(x, t) integrated by torchdiffeq (dopri5 by default):
-    phi((x, t0), t) = x(t0 + t) with dx/dt = v(x, t), x(t0) = x; the inverse integrates back.
-    A true flow, so group law and inverse hold, but only up to the solver tolerance, at the cost of many
-    velocity evaluations (``model.nfe`` counts them).
+    A velocity network v(x, t) (the authors': a SIREN, 6 x 256, w0 = 30) integrated by torchdiffeq
+    (dopri5, rtol 1e-7, atol 1e-9): phi((x, t0), t) = x(t0 + t) with dx/dt = v(x, t), x(t0) = x; the
+    inverse integrates back. A true flow, but group law and inverse hold only up to the solver tolerance,
+    at the cost of many velocity evaluations (``model.nfe`` counts them). ``adjoint=True`` is Table 2's
+    Adjoint-NODE: the same ODE, gradients by a backward solve (no stored activations).
 ``IResNetFlow`` (Behrmann et al. 2019)
     The EFIS construction of Eq. (4), phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)), with psi_t a stack
     of residual blocks x + g(x, t), Lip(g) < 1 by spectral normalisation. psi_t is exact, psi_t^{-1}
     is a fixed-point iteration, so both E_inv and E_group equal the fixed-point error, which
-    decreases geometrically with the number of iterations.
+    decreases geometrically with the number of iterations (:meth:`IResNetFlow.authors`: 15).
+``NeuralConjugateFlow`` (Bizzi et al. 2024)
+    H^{-1}(exp(t A) H(x)) with H a static RealNVP and A an affine generator: a flow exactly (up to
+    round-off), every motion conjugate to one affine flow.
+
+:func:`similar_size_models` builds the six columns of Table 2 (EFIS, iResNet, Neural Flow, NCF, NODE,
+Adjoint-NODE); :data:`PAPER_TABLE2` holds the paper's numbers, which ``format_table(rows, paper=True)``
+prints under ours.
 
 Measuring (:func:`compare_backbones`, :func:`format_table`): Monte Carlo E_inv, E_group as Eq. (20, 21),
 forward and auto-diff times, and the memory that reverse-mode differentiation needs.
@@ -53,7 +61,10 @@ from .flow import EFISFlow, FlowInputs, make_config
 __all__ = [
     "IResNetFlow",
     "NODEFlow",
+    "NeuralConjugateFlow",
     "NeuralFlow",
+    "PAPER_TABLE2",
+    "TABLE2_MODELS",
     "compare_backbones",
     "format_table",
     "similar_size_models",
@@ -84,24 +95,39 @@ def _closest_width(count, target: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- Neural Flow
+#: Time embeddings u(t) of a Neural Flow layer (both vanish at t = 0, so F(x, 0) = x).
+NF_TIME_EMBEDDINGS = ("linear", "tanh")
+#: How a Neural Flow is evaluated as phi((x, t0), t) (see :class:`NeuralFlow`).
+NF_EVALUATIONS = ("flow", "trajectory")
+
+
 class _NeuralFlowCoupling(TimeCoupling):
-    """One layer of Eq. (A10): y_I = x_I, y_J = exp(u_s(t) s(x_I, t)) x_J + u_v(t) v(x_I, t).
+    """One layer of Eq. (A10): y_I = x_I, y_J = exp(u(t) s(x_I, t)) x_J + u(t) v(x_I, t).
 
     The networks s, v (two SIRENs evaluated together) and their initialisation are those of
-    :class:`efis_nb.coupling.TimeCoupling`. The time embedding is the Neural Flows ``TimeTanh``:
-    u(t) = tanh(alpha * t), one learnable rate alpha per changed coordinate and per network, so that
-    u(0) = 0 and the layer is the identity at t = 0 whatever the weights.
+    :class:`efis_nb.coupling.TimeCoupling`. The time embedding, u(0) = 0 in both cases:
+
+    * ``"linear"`` (default; the paper's Eq. A10 and the authors' ``Affine_Coupling_Sir_NF``):
+      u(t) = t, no extra parameter;
+    * ``"tanh"``: the Neural Flows ``TimeTanh`` of Bilos et al., u(t) = tanh(alpha t), one learnable
+      rate alpha per changed coordinate and per network, started at 1.
     """
 
-    def __init__(self, dim, kept, width, depth, w0, s_max):
-        super().__init__(dim, kept, width, depth, w0, s_max)
-        # alpha[0]: rates of u_s (log-scale), alpha[1]: rates of u_v (translation). Bilos et al. draw them
-        # at random (Xavier); we start them at 1 (u(t) = tanh(t)), which keeps the model deterministic
-        # under the seeded perturbations of the tests.
-        self.alpha = nn.Parameter(torch.ones(2, 1, len(self.changed)))
+    def __init__(self, dim, kept, width, depth, w0, s_max, time_embedding="linear", first_fan_in=None):
+        super().__init__(dim, kept, width, depth, w0, s_max, first_fan_in=first_fan_in)
+        if time_embedding not in NF_TIME_EMBEDDINGS:
+            raise ValueError(f"time_embedding must be one of {NF_TIME_EMBEDDINGS}, got {time_embedding!r}")
+        self.time_embedding_kind = time_embedding
+        if time_embedding == "tanh":
+            # alpha[0]: rates of u_s (log-scale), alpha[1]: rates of u_v (translation). Bilos et al. draw
+            # them at random (Xavier); we start them at 1 (u(t) = tanh(t)), which keeps the model
+            # deterministic under the seeded perturbations of the tests.
+            self.alpha = nn.Parameter(torch.ones(2, 1, len(self.changed)))
 
     def time_embedding(self, t: torch.Tensor) -> torch.Tensor:
-        """u(t) = tanh(alpha t): t (N, 1) -> (2, N, |J|) (index 0 multiplies s, index 1 multiplies v)."""
+        """u(t): t (N, 1) -> (2, N, |J|) or broadcastable (index 0 multiplies s, index 1 multiplies v)."""
+        if self.time_embedding_kind == "linear":
+            return t.expand(2, *t.shape)
         return torch.tanh(self.alpha * t)
 
     def forward(self, x, t):
@@ -127,20 +153,20 @@ class NeuralFlow(_Backbone):
     """Neural Flow of Bilos et al. (2021) with coupling layers (paper App. E, Eq. A10).
 
     F(x, t) is a stack of coupling layers whose log-scale s and translation v are multiplied by a time
-    embedding u(t) = tanh(alpha t) (the authors' ``TimeTanh``; alpha learnable, one rate per changed
-    coordinate), so F(x, 0) = x exactly and F(., t) is invertible in closed form. The s and v networks are
-    EFIS's (SIREN, fed with (x_I, t)), with the same masks, width and depth as ``EFISFlow(dim, preset)``:
-    the parameter counts agree up to the 2 |J| rates per layer.
+    embedding u(t) with u(0) = 0 (default u(t) = t, the paper's and the authors'), so F(x, 0) = x exactly
+    and F(., t) is invertible in closed form. The s and v networks are EFIS's (SIREN, fed with (x_I, t)),
+    with the same masks, width and depth as ``EFISFlow(dim, preset)``, hence the same parameter count
+    (Table 2: 421,302 for both).
 
-    Evaluation, as in the paper's Table 2: ``model(x, t0, t)`` is phi_NF((x, t0), t) := F(x, t), the
-    trajectory of x followed for a time t (t0 is checked and ignored: a Neural Flow has no start time),
-    and ``model.inverse(y, t0, t)`` is F^{-1}(y, t). So
+    Evaluation (``evaluation``):
 
-        E_inv   = ||F^{-1}(F(x, t), t) - x||^2       round-off (closed-form inverse)
-        E_group = ||F(F(x, t), s) - F(x, t + s)||^2  not small: F is not a flow (no group law, Sec. 2).
-
-    (Composing F(., t0 + t) o F(., t0)^{-1} would give a flow, but that is EFIS's construction, not Neural
-    Flows'; the u(0) = 0 condition is what the paper holds responsible for their initial inertia, Sec. 9.)
+    * ``"flow"`` (default; the paper's Table 2 and the authors' ``NeuralFlow.forward``): like EFIS,
+      phi((x, t0), t) = F(F^{-1}(x, t0), t0 + t), Eq. (4) with psi_t := F(., t). A flow by construction,
+      so E_inv and E_group are round-off (Table 2: 4.3e-8 and 2.7e-6 in float32);
+    * ``"trajectory"``: phi((x, t0), t) := F(x, t), the map a Neural Flow is defined as (one trajectory
+      map from t = 0; t0 is checked and ignored), with inverse F^{-1}(y, t). E_inv is round-off but
+      E_group = |F(F(x, t), s) - F(x, t + s)|^2 is of the order of the deformation: F is not a flow
+      (no group law, Bizzi et al. 2024, paper Sec. 2).
 
     Parameters
     ----------
@@ -148,16 +174,25 @@ class NeuralFlow(_Backbone):
         Dimension d (>= 2).
     preset : str
         Flow preset of :data:`efis_nb.flow.PRESETS` (``paper``, ``laptop``, ``ci``).
+    time_embedding : {"linear", "tanh"}
+        u(t) = t (default) or tanh(alpha t) (Bilos et al.'s TimeTanh, 2 |J| more parameters per layer).
+    evaluation : {"flow", "trajectory"}
+        See above.
     **overrides
         ``n_layers``, ``width``, ``depth``, ``w0``, ``s_max``, ``masks`` as for EFISFlow.
     """
 
-    def __init__(self, dim: int = 3, preset: str = "paper", **overrides):
+    def __init__(self, dim: int = 3, preset: str = "paper", *, time_embedding: str = "linear",
+                 evaluation: str = "flow", **overrides):
         super().__init__()
+        if evaluation not in NF_EVALUATIONS:
+            raise ValueError(f"evaluation must be one of {NF_EVALUATIONS}, got {evaluation!r}")
         self.config = make_config(dim, preset, **overrides)
-        self.preset = preset
+        self.preset, self.evaluation, self.time_embedding = preset, evaluation, time_embedding
         c = self.config
-        self.layers = nn.ModuleList(_NeuralFlowCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max)
+        fan_in = c.dim + 1 if c.siren_init == "authors" else None
+        self.layers = nn.ModuleList(_NeuralFlowCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max,
+                                                        time_embedding, fan_in)
                                     for kept in c.resolved_masks())
 
     @property
@@ -201,11 +236,10 @@ class NeuralFlow(_Backbone):
     psi = F
     psi_inv = F_inv
 
-    def psi_derivatives(self, x: torch.Tensor, t):
-        """F(x, t), log-det, spatial Jacobian (N, d, d) and dF/dt (N, d), by autograd (graph kept).
-
-        d reverse passes, one per output coordinate (the plain way: this backbone is for comparison).
-        """
+    def psi_derivatives(self, x: torch.Tensor, t, with_dt: bool = True):
+        """F(x, t), log-det, spatial Jacobian (N, d, d) and dF/dt (N, d) (None without ``with_dt``), by
+        autograd (graph kept): d reverse passes, one per output coordinate (the plain way: this
+        backbone is for comparison)."""
         x = self._check_x(x)
         n, d = x.shape
         t = self._time(t, n).clone()
@@ -218,24 +252,31 @@ class NeuralFlow(_Backbone):
                 gx, gt = torch.autograd.grad(y[:, i].sum(), (xg, t), create_graph=True)
                 rows.append(gx)
                 dts.append(gt[:, 0])
-        return y, logdet, torch.stack(rows, dim=1), torch.stack(dts, dim=1)
+        return y, logdet, torch.stack(rows, dim=1), (torch.stack(dts, dim=1) if with_dt else None)
 
     def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
-        """phi_NF((x, t0), t) := F(x, t), shape (N, d); t0 is validated and ignored (see class docstring)."""
+        """phi((x, t0), t): F(F^{-1}(x, t0), t0 + t) (``"flow"``) or F(x, t) (``"trajectory"``), (N, d)."""
         x = self._check_x(x)
-        self._time(t0, x.shape[0], "t0")
-        return self._F(x, self._time(t, x.shape[0]))[0]
+        n = x.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n)
+        if self.evaluation == "trajectory":
+            return self._F(x, t)[0]
+        return self._F(self._F_inv(x, t0)[0], t0 + t)[0]
 
     def inverse(self, y: torch.Tensor, t0, t) -> torch.Tensor:
-        """Inverse of ``model(., t0, t)``: F^{-1}(y, t), shape (N, d); t0 validated and ignored."""
+        """Inverse of ``model(., t0, t)``: phi((y, t0 + t), -t), or F^{-1}(y, t) (``"trajectory"``)."""
         y = self._check_x(y, "y")
-        self._time(t0, y.shape[0], "t0")
-        return self._F_inv(y, self._time(t, y.shape[0]))[0]
+        n = y.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n)
+        if self.evaluation == "trajectory":
+            return self._F_inv(y, t)[0]
+        return self.forward(y, t0 + t, -t)
 
     def extra_repr(self) -> str:
         c = self.config
+        u = "t" if self.time_embedding == "linear" else "tanh(alpha t)"
         return (f"dim={c.dim}, preset={self.preset!r}, n_layers={c.n_layers}, width={c.width}, "
-                f"depth={c.depth}, w0={c.w0}, time_embedding='tanh(alpha t)', "
+                f"depth={c.depth}, w0={c.w0}, time_embedding='{u}', evaluation={self.evaluation!r}, "
                 f"parameters={self.num_parameters():,}")
 
 
@@ -275,6 +316,10 @@ def _velocity_parameters(dim: int, width: int, depth: int) -> int:
     return (dim + 2) * width + (depth - 1) * (width * width + width) + width * dim + dim
 
 
+#: The authors' NODE velocity network (``src/models/Node.py``): a SIREN (d + 1) -> 256 (x 6) -> d, w0 = 30.
+NODE_AUTHORS_WIDTH, NODE_AUTHORS_DEPTH, NODE_AUTHORS_W0 = 256, 6, 30.0
+
+
 class NODEFlow(_Backbone):
     """Neural ODE flow: dx/dt = v(x, t), integrated with torchdiffeq (Chen et al. 2018, 2019).
 
@@ -290,14 +335,17 @@ class NODEFlow(_Backbone):
     dim : int
         Dimension d.
     preset : str
-        EFIS preset whose parameter count the velocity network matches (when ``width`` is None).
+        ``"paper"``: the authors' velocity network, 6 hidden sine layers of 256 (w0 = 30) on (x, t)
+        (331,011 parameters in 3D; the paper's Table 2 lists 413,699, which we cannot account for);
+        other presets: the same depth and activation, the width chosen so that the parameter count
+        matches ``EFISFlow(dim, preset)`` (when ``width`` is None).
     width, depth : int, optional
-        Hidden width (default: chosen so the parameter count matches ``EFISFlow(dim, preset)``) and number
-        of hidden layers (default 3).
-    activation : {"tanh", "sine"}
-        Hidden activation; ``w0`` is the SIREN frequency for ``"sine"``.
+        Hidden width and number of hidden layers (default: see ``preset``; depth 6).
+    activation : {"sine", "tanh"}
+        Hidden activation (default sine, the authors' SIREN); ``w0`` is the SIREN frequency (30).
     method, rtol, atol, options
-        Passed to ``torchdiffeq.odeint`` (default dopri5, rtol 1e-5, atol 1e-6).
+        Passed to ``torchdiffeq.odeint``: default dopri5 with torchdiffeq's defaults rtol 1e-7,
+        atol 1e-9, which the authors use (they pass none).
     adjoint : bool
         Use ``odeint_adjoint`` (constant memory in the number of steps, gradients by a backward solve).
         Gradients w.r.t. the times t0, t are then not available (an error is raised if they are asked for).
@@ -309,9 +357,10 @@ class NODEFlow(_Backbone):
         backward solve adds to it).
     """
 
-    def __init__(self, dim: int = 3, preset: str = "paper", *, width: int | None = None, depth: int = 3,
-                 activation: str = "tanh", w0: float = 30.0, method: str = "dopri5", rtol: float = 1e-5,
-                 atol: float = 1e-6, options: dict | None = None, adjoint: bool = False):
+    def __init__(self, dim: int = 3, preset: str = "paper", *, width: int | None = None,
+                 depth: int = NODE_AUTHORS_DEPTH, activation: str = "sine", w0: float = NODE_AUTHORS_W0,
+                 method: str = "dopri5", rtol: float = 1e-7, atol: float = 1e-9, options: dict | None = None,
+                 adjoint: bool = False):
         super().__init__()
         if int(dim) < 1:
             raise ValueError(f"NODEFlow needs dim >= 1, got dim={dim}")
@@ -320,7 +369,9 @@ class NODEFlow(_Backbone):
         if not (rtol > 0 and atol > 0):
             raise ValueError(f"rtol and atol must be positive, got rtol={rtol}, atol={atol}")
         self._dim, self.preset = int(dim), preset
-        if width is None:
+        if width is None and preset == "paper":
+            width = NODE_AUTHORS_WIDTH
+        elif width is None:
             target = _efis_parameters(self._dim, preset)
             width = _closest_width(lambda w: _velocity_parameters(self._dim, w, depth), target)
         self.velocity = _VelocityMLP(self._dim, int(width), int(depth), activation, w0)
@@ -387,14 +438,19 @@ class _ResidualBlock(nn.Module):
     W / sigma(W), sigma by power iteration) and the activations (ELU or tanh) are 1-Lipschitz, so the MLP
     is 1-Lipschitz in (x, t), hence in x. The gain gamma starts at 0 (the block is the identity, like EFIS's
     zero last layers; a zero *weight* cannot be spectrally normalised).
+
+    With ``pos_enc_freq`` = F > 0 the MLP first sees the authors' Lipschitz-bounded positional encoding of
+    u = (x, t) (their ``LipBoundedPosEnc``): [sin(c_k u) / c_k, cos(c_k u) / c_k (k < F), u] / sqrt(2F + 1),
+    c_k = 2^k pi, which is 1-Lipschitz too.
     """
 
-    def __init__(self, dim, width, depth, coeff, activation):
+    def __init__(self, dim, width, depth, coeff, activation, pos_enc_freq=0):
         super().__init__()
         if activation not in ("elu", "tanh"):
             raise ValueError(f"activation must be 'elu' or 'tanh', got {activation!r}")
-        self.coeff, self.activation = float(coeff), activation
-        sizes = [dim + 1] + [width] * depth + [dim]
+        self.coeff, self.activation, self.pos_enc_freq = float(coeff), activation, int(pos_enc_freq)
+        self.register_buffer("_freq", (2.0 ** torch.arange(self.pos_enc_freq)) * math.pi, persistent=False)
+        sizes = [(dim + 1) * (2 * self.pos_enc_freq + 1)] + [width] * depth + [dim]
         self.linears = nn.ModuleList(spectral_norm(nn.Linear(a, b)) for a, b in itertools.pairwise(sizes))
         self.gain = nn.Parameter(torch.zeros(()))
 
@@ -402,6 +458,11 @@ class _ResidualBlock(nn.Module):
         """The residual g(x, t): x (N, d), t (N, 1) -> (N, d)."""
         act = nn.functional.elu if self.activation == "elu" else torch.tanh
         h = torch.cat([x, t], dim=1)
+        if self.pos_enc_freq:
+            c = self._freq.to(h.dtype)                                              # (F,)
+            z = h[:, :, None] * c                                                   # (N, d + 1, F)
+            h = torch.cat([(torch.sin(z) / c).flatten(1), (torch.cos(z) / c).flatten(1), h], dim=1)
+            h = h / math.sqrt(2 * self.pos_enc_freq + 1)
         for lin in self.linears[:-1]:
             h = act(lin(h))
         return (self.coeff * torch.tanh(self.gain)) * self.linears[-1](h)
@@ -426,8 +487,9 @@ class _ResidualBlock(nn.Module):
         return bound
 
 
-def _iresnet_parameters(dim: int, width: int, depth: int, n_blocks: int) -> int:
-    return n_blocks * (_velocity_parameters(dim, width, depth) + 1)
+def _iresnet_parameters(dim: int, width: int, depth: int, n_blocks: int, pos_enc_freq: int = 0) -> int:
+    n_in = (dim + 1) * (2 * pos_enc_freq + 1)
+    return n_blocks * ((n_in + 1) * width + (depth - 1) * (width * width + width) + width * dim + dim + 1)
 
 
 class IResNetFlow(_Backbone):
@@ -450,7 +512,10 @@ class IResNetFlow(_Backbone):
     n_blocks, width, depth : int, optional
         Architecture; each g_k is an MLP (d + 1) -> width (x depth) -> d.
     coeff : float
-        Spectral-norm coefficient c in (0, 1) (Behrmann et al.: 0.9).
+        Spectral-norm coefficient c in (0, 1] (Behrmann et al.: 0.9; the authors of EFIS: none, i.e. 1;
+        the gain tanh(gamma) < 1 keeps every block a contraction).
+    pos_enc_freq : int
+        Frequencies F of the Lipschitz-bounded positional encoding of (x, t) (0: none; the authors: 5).
     n_iter : int
         Maximum number of fixed-point iterations per block (default 100).
     tol : float, optional
@@ -472,12 +537,14 @@ class IResNetFlow(_Backbone):
 
     def __init__(self, dim: int = 3, preset: str = "paper", *, n_blocks: int | None = None,
                  width: int | None = None, depth: int | None = None, coeff: float = 0.9, n_iter: int = 100,
-                 tol: float | None = None, activation: str = "elu"):
+                 tol: float | None = None, activation: str = "elu", pos_enc_freq: int = 0):
         super().__init__()
         if int(dim) < 1:
             raise ValueError(f"IResNetFlow needs dim >= 1, got dim={dim}")
-        if not 0.0 < coeff < 1.0:
-            raise ValueError(f"coeff must be in (0, 1) for the residual blocks to be invertible, got {coeff}")
+        if not 0.0 < coeff <= 1.0:
+            raise ValueError(f"coeff must be in (0, 1] for the residual blocks to be invertible, got {coeff}")
+        if pos_enc_freq < 0:
+            raise ValueError(f"pos_enc_freq must be >= 0, got {pos_enc_freq}")
         if n_iter < 1:
             raise ValueError(f"n_iter must be >= 1, got {n_iter}")
         if tol is not None and tol < 0:
@@ -490,13 +557,25 @@ class IResNetFlow(_Backbone):
             raise ValueError(f"n_blocks and depth must be >= 1, got n_blocks={n_blocks}, depth={depth}")
         if width is None:
             target = _efis_parameters(self._dim, preset)
-            width = _closest_width(lambda w: _iresnet_parameters(self._dim, w, depth, n_blocks), target)
-        self.blocks = nn.ModuleList(_ResidualBlock(self._dim, int(width), depth, coeff, activation)
+            width = _closest_width(lambda w: _iresnet_parameters(self._dim, w, depth, n_blocks, pos_enc_freq),
+                                   target)
+        self.blocks = nn.ModuleList(_ResidualBlock(self._dim, int(width), depth, coeff, activation, pos_enc_freq)
                                     for _ in range(n_blocks))
+        self.pos_enc_freq = int(pos_enc_freq)
         self.width, self.depth, self.coeff = int(width), depth, float(coeff)
         self.n_iter, self.tol = int(n_iter), tol
         self.fixed_point_iterations: list[int] = []
         self.refresh_spectral_norms_()
+
+    @classmethod
+    def authors(cls, dim: int = 3, preset: str = "paper", **overrides) -> IResNetFlow:
+        """The authors' iResNet (``src/models/iResNet.py``): 6 blocks, MLPs of two hidden layers (width 256
+        at the paper preset, else matched to EFIS's parameter count), ELU, the Lipschitz-bounded positional
+        encoding with 5 frequencies, spectral norm without coefficient, and 15 fixed-point iterations per
+        block, no tolerance (468,504 parameters in 3D with our gains; Table 2 lists 407,862)."""
+        kw = dict(n_blocks=6, depth=2, pos_enc_freq=5, n_iter=15, tol=0.0, coeff=1.0,
+                  width=256 if preset == "paper" else None)
+        return cls(dim, preset, **{**kw, **overrides})
 
     @property
     def dim(self) -> int:
@@ -581,15 +660,128 @@ class IResNetFlow(_Backbone):
 
     def extra_repr(self) -> str:
         return (f"dim={self.dim}, n_blocks={len(self.blocks)}, width={self.width}, depth={self.depth}, "
-                f"coeff={self.coeff}, n_iter={self.n_iter}, tol={self.tol}, "
+                f"coeff={self.coeff}, pos_enc_freq={self.pos_enc_freq}, n_iter={self.n_iter}, tol={self.tol}, "
+                f"parameters={self.num_parameters():,}")
+
+
+# ---------------------------------------------------------------------------------------------- NCF
+class NeuralConjugateFlow(_Backbone):
+    """Neural Conjugate Flow (Bizzi et al. 2024): phi((x, t0), t) = H^{-1}(exp(t A) H(x)).
+
+    H is a static RealNVP (coupling layers without time: EFIS's layers with t held at 0, same masks, width,
+    depth and SIREN networks), A = [[M, b], [0, 0]] the generator of an affine flow acting on homogeneous
+    coordinates, as in the authors' ``NCF.py`` (``StatRealNVP`` + ``AffineFlow``, general linear M).
+    exp((s + t) A) = exp(s A) exp(t A) makes it a flow exactly (up to the round-off of ``matrix_exp`` and of
+    H, H^{-1}); it is time-homogeneous, so t0 is checked and ignored. The price is expressiveness: every
+    trajectory is conjugate to one affine flow (Sec. 2).
+
+    A starts at 0 and H's last layers at 0 (phi = id); :meth:`perturb_` randomises both (the authors draw
+    M ~ xavier_normal / (10 d), b ~ N(0, 1) / 10 at construction).
+
+    Parameters
+    ----------
+    dim : int
+    preset : str
+        Flow preset of H (:data:`efis_nb.flow.PRESETS`).
+    **overrides
+        ``n_layers``, ``width``, ``depth``, ``w0``, ``s_max``, ``masks``, ``siren_init`` as for EFISFlow.
+    """
+
+    def __init__(self, dim: int = 3, preset: str = "paper", **overrides):
+        super().__init__()
+        self.config = make_config(dim, preset, **overrides)
+        self.preset = preset
+        c = self.config
+        fan_in = c.dim + 1 if c.siren_init == "authors" else None
+        self.layers = nn.ModuleList(TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
+                                    for kept in c.resolved_masks())
+        self.M = nn.Parameter(torch.zeros(c.dim, c.dim))
+        self.b = nn.Parameter(torch.zeros(c.dim))
+
+    @property
+    def dim(self) -> int:
+        return self.config.dim
+
+    @torch.no_grad()
+    def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None) -> NeuralConjugateFlow:
+        """Randomise H's zero last layers (std ``scale / sqrt(width)``) and the generator, M ~ N(0, (scale/d)^2),
+        b ~ N(0, scale^2), in place."""
+        for layer in self.layers:
+            layer.perturb_(scale, generator)
+        d = self.config.dim
+        for p, std in ((self.M, scale / d), (self.b, scale)):
+            p.copy_((torch.randn(p.shape, generator=generator, dtype=p.dtype) * std).to(p.device))
+        return self
+
+    def H(self, x: torch.Tensor) -> torch.Tensor:
+        """The static conjugation H(x): (N, d) -> (N, d)."""
+        t = x.new_zeros(x.shape[0], 1)
+        for layer in self.layers:
+            x = layer(x, t)[0]
+        return x
+
+    def H_inv(self, y: torch.Tensor) -> torch.Tensor:
+        """H^{-1}(y) in closed form: (N, d) -> (N, d)."""
+        t = y.new_zeros(y.shape[0], 1)
+        for layer in reversed(self.layers):
+            y = layer.inverse(y, t)[0]
+        return y
+
+    def affine_flow(self, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """exp(t A) applied to y in homogeneous coordinates: y (N, d), t (N, 1) -> (N, d)."""
+        d = self.config.dim
+        A = torch.cat([torch.cat([self.M, self.b[:, None]], dim=1), self.M.new_zeros(1, d + 1)])   # (d+1, d+1)
+        E = torch.linalg.matrix_exp(t[:, :, None] * A)                                            # (N, d+1, d+1)
+        return (E[:, :d, :d] @ y[:, :, None])[:, :, 0] + E[:, :d, d]
+
+    def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
+        """phi((x, t0), t) = H^{-1}(exp(t A) H(x)): (N, d) -> (N, d); t0 validated and ignored."""
+        x = self._check_x(x)
+        n = x.shape[0]
+        self._time(t0, n, "t0")
+        return self.H_inv(self.affine_flow(self.H(x), self._time(t, n)))
+
+    def inverse(self, y: torch.Tensor, t0, t) -> torch.Tensor:
+        """Inverse of ``model(., t0, t)``: phi((y, t0 + t), -t) = H^{-1}(exp(-t A) H(y))."""
+        y = self._check_x(y, "y")
+        n = y.shape[0]
+        t0, t = self._time(t0, n, "t0"), self._time(t, n)
+        return self.forward(y, t0 + t, -t)
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return (f"dim={c.dim}, preset={self.preset!r}, n_layers={c.n_layers}, width={c.width}, "
+                f"depth={c.depth}, w0={c.w0}, generator='affine (general linear)', "
                 f"parameters={self.num_parameters():,}")
 
 
 # ---------------------------------------------------------------------------------------------- sizing
+#: The models of Table 2, in the paper's column order, and how each is built here.
+TABLE2_MODELS = ("EFIS", "iResNet", "NeuralFlow", "NCF", "NODE", "Adjoint-NODE")
+
+
+def _table2_builders():
+    return {
+        "EFIS": EFISFlow,
+        "iResNet": IResNetFlow.authors,
+        "NeuralFlow": NeuralFlow,
+        "NCF": NeuralConjugateFlow,
+        "NODE": NODEFlow,
+        "Adjoint-NODE": functools.partial(NODEFlow, adjoint=True),
+    }
+
+
 def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | dict | None = None, seed: int = 0,
-                        dtype: torch.dtype | None = None, device=None, rel_tol: float = 0.1,
-                        options: dict | None = None) -> dict[str, nn.Module]:
-    """EFIS and the three baselines at about the same parameter count (Table 2's "models of similar size").
+                        dtype: torch.dtype | None = None, device=None, rel_tol: float = 0.25,
+                        options: dict | None = None, models=TABLE2_MODELS) -> dict[str, nn.Module]:
+    """EFIS and the baselines of Table 2 (the paper's "models of similar size"), in its column order.
+
+    ``EFIS`` (:class:`~efis_nb.flow.EFISFlow`), ``iResNet`` (:meth:`IResNetFlow.authors`), ``NeuralFlow``
+    (linear time factor, evaluated as a flow), ``NCF`` (:class:`NeuralConjugateFlow`), ``NODE`` and
+    ``Adjoint-NODE`` (:class:`NODEFlow`, the authors' velocity network and tolerances, the second with
+    ``adjoint=True``: the same ODE, so the same errors, other times and memory). At the ``paper`` preset
+    the baselines have the authors' sizes (NODE 331,011, iResNet 468,504 parameters in 3D, against EFIS's
+    411,684); at the other presets their widths are matched to EFIS's count.
 
     Parameters
     ----------
@@ -606,41 +798,74 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
     dtype, device : optional
         Move the models there (default: torch's default dtype, CPU).
     rel_tol : float
-        Every baseline's parameter count must be within ``rel_tol`` of EFIS's (else RuntimeError).
+        Every model's parameter count must be within ``rel_tol`` of EFIS's (else RuntimeError).
     options : dict name -> dict, optional
-        Extra keyword arguments per model, e.g. ``{"NODE": {"rtol": 1e-7, "adjoint": True},
-        "iResNet": {"n_iter": 5}}`` (size options that break the ``rel_tol`` match are errors).
+        Extra keyword arguments per model, e.g. ``{"NODE": {"rtol": 1e-5}, "iResNet": {"n_iter": 5}}``
+        (size options that break the ``rel_tol`` match are errors).
+    models : sequence of names
+        Which of :data:`TABLE2_MODELS` to build (default all six).
 
     Returns
     -------
-    dict with keys ``"EFIS"``, ``"NeuralFlow"``, ``"NODE"``, ``"iResNet"`` (insertion order is table order).
+    dict name -> model, in the order of ``models``.
     """
-    classes = {"EFIS": EFISFlow, "NeuralFlow": NeuralFlow, "NODE": NODEFlow, "iResNet": IResNetFlow}
-    options = dict(options or {})
-    unknown = set(options) - set(classes)
+    classes = _table2_builders()
+    unknown = [m for m in models if m not in classes]
     if unknown:
-        raise KeyError(f"options name unknown models {sorted(unknown)}; models are {list(classes)}")
+        raise KeyError(f"unknown models {unknown}; models are {list(classes)}")
+    options = dict(options or {})
+    unknown = set(options) - set(models)
+    if unknown:
+        raise KeyError(f"options name unknown models {sorted(unknown)}; models are {list(models)}")
+    if "NODE" in options and "Adjoint-NODE" not in options:     # the same ODE unless told otherwise
+        options["Adjoint-NODE"] = dict(options["NODE"])
     with torch.random.fork_rng(devices=[]):        # reproducible initial weights, global RNG untouched
         torch.manual_seed(seed)
-        models = {name: cls(dim, preset, **options.get(name, {})) for name, cls in classes.items()}
-    n_ref = models["EFIS"].num_parameters()
-    for name, m in models.items():
+        built = {name: classes[name](dim, preset, **options.get(name, {})) for name in models}
+    n_ref = _efis_parameters(dim, preset)
+    for name, m in built.items():
         if abs(m.num_parameters() - n_ref) > rel_tol * n_ref:
             raise RuntimeError(f"{name} has {m.num_parameters()} parameters, more than {rel_tol:.0%} away "
                                f"from EFIS's {n_ref} at preset {preset!r}")
+    same_ode = ("NODE" in built and "Adjoint-NODE" in built
+                and options.get("NODE", {}) == {k: v for k, v in options.get("Adjoint-NODE", {}).items()})
+    if same_ode:                                   # one ODE, two ways to differentiate it
+        built["Adjoint-NODE"].load_state_dict(built["NODE"].state_dict())
     if isinstance(perturb, dict):
-        unknown = set(perturb) - set(models)
+        unknown = set(perturb) - set(built)
         if unknown:
-            raise KeyError(f"perturb names unknown models {sorted(unknown)}; models are {list(models)}")
+            raise KeyError(f"perturb names unknown models {sorted(unknown)}; models are {list(built)}")
         scales = dict(perturb)
     else:
-        scales = {name: perturb for name in models} if perturb is not None else {}
+        scales = {name: perturb for name in built} if perturb is not None else {}
     gen = torch.Generator().manual_seed(seed)
-    for name, m in models.items():
+    for name, m in built.items():
         m.to(dtype=dtype, device=device)
         if scales.get(name) is not None:
-            m.perturb_(scales[name], gen)
-    return models
+            if name == "Adjoint-NODE" and same_ode and scales.get("NODE") == scales[name]:
+                m.load_state_dict(built["NODE"].state_dict())       # the same perturbed ODE
+            else:
+                m.perturb_(scales[name], gen)
+    return built
+
+
+#: The paper's Table 2 ("Explicit flows for implicit surfaces", SIGGRAPH 2026): 5000 untrained inputs on a
+#: V100, float32. E_inv and E_group as (mean, std) in units of 1e-8 (as printed there), times in ms,
+#: memory in MB.
+PAPER_TABLE2 = {
+    "EFIS":         dict(parameters=421302, E_inv=(11.46, 74.32), E_group=(10.22, 28.51),
+                         forward_ms=19.65, autodiff_ms=82.24, memory_mb=492.7),
+    "iResNet":      dict(parameters=407862, E_inv=(3348.0, 3152.0), E_group=(418.6, 477.5),
+                         forward_ms=130.1, autodiff_ms=167.7, memory_mb=3088.0),
+    "NeuralFlow":   dict(parameters=421302, E_inv=(4.295, 6.671), E_group=(267.0, 351.2),
+                         forward_ms=36.15, autodiff_ms=104.8, memory_mb=487.4),
+    "NCF":          dict(parameters=417948, E_inv=(25.68, 131.2), E_group=(28.31, 96.08),
+                         forward_ms=18.71, autodiff_ms=80.03, memory_mb=484.3),
+    "NODE":         dict(parameters=413699, E_inv=(22.08, 30.00), E_group=(17.33, 23.07),
+                         forward_ms=26.58, autodiff_ms=123.4, memory_mb=2585.0),
+    "Adjoint-NODE": dict(parameters=413699, E_inv=(22.08, 30.00), E_group=(17.33, 23.07),
+                         forward_ms=27.82, autodiff_ms=2022.0, memory_mb=0.1538),
+}
 
 
 # ---------------------------------------------------------------------------------------------- measuring
@@ -683,7 +908,8 @@ def _saved_tensor_bytes(fn, exclude):
     return out, sum(seen.values())
 
 
-def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, repeats: int = 3) -> list[dict]:
+def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, repeats: int = 3,
+                      num_threads: int | None = 1) -> list[dict]:
     """Measure the models like Table 2: parameters, E_inv, E_group, forward/auto-diff time, memory.
 
     Parameters
@@ -697,13 +923,19 @@ def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, r
         Seed of the points and times (the same for every model).
     repeats : int
         Timed repetitions (after one warm-up run).
+    num_threads : int or None
+        torch CPU threads while measuring (restored afterwards); None leaves torch's setting. Default 1:
+        for these small models on a shared CPU one thread is steadier and much faster under load
+        (notebook 01's ci table, the six models at 300 points, measured side by side on this 2-core
+        machine at a load average of about 6: 328 s with 2 threads, 10.2 s with one).
 
     Returns
     -------
     list of dict, one per model, with keys
         ``model``, ``parameters``,
         ``E_inv``, ``E_group``: Eq. (20), (21) by Monte Carlo (:mod:`efis_nb.metrics`), x uniform in
-        [-1, 1]^d, t uniform in [0, 1], (t, s) uniform with t + s in [0, 1],
+        [-1, 1]^d, t uniform in [0, 1], (t, s) uniform with t + s in [0, 1]; ``E_inv_std``,
+        ``E_group_std``: the standard deviations of the per-point squared errors (Table 2's "+-"),
         ``forward_ms`` (median), ``forward_ms_std``: ``model(x, 0, t)`` under ``torch.no_grad``,
         ``autodiff_ms`` (median), ``autodiff_ms_std``: forward and ``backward()`` of the sum of the outputs,
         w.r.t. the inputs x *and* all parameters (what a training step with a gradient loss needs),
@@ -725,12 +957,16 @@ def compare_backbones(models: dict, *, dim: int, n: int = 5000, seed: int = 0, r
         raise ValueError("models must be a non-empty dict name -> model")
     if n < 1 or repeats < 1:
         raise ValueError(f"n and repeats must be >= 1, got n={n}, repeats={repeats}")
-    rows = []
     for name, model in models.items():
         if getattr(model, "dim", None) != dim:
             raise ValueError(f"model {name!r} has dim={getattr(model, 'dim', None)}, expected dim={dim}")
-        rows.append({"model": name, **_measure(model, dim, n, seed, repeats)})
-    return rows
+    threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(int(num_threads))
+    try:
+        return [{"model": name, **_measure(model, dim, n, seed, repeats)} for name, model in models.items()]
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:
@@ -740,8 +976,9 @@ def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:
     gen = torch.Generator().manual_seed(seed)
     x = (torch.rand(n, dim, generator=gen, dtype=dtype) * 2 - 1).to(device)
     t = torch.rand(n, generator=gen, dtype=dtype).to(device)
-    e_inv = metrics.inversion_error(model, n=n, dim=dim, seed=seed, inverse=getattr(model, "inverse", None))
-    e_group = metrics.group_error(model, n=n, dim=dim, seed=seed)
+    e_inv = metrics.inversion_error(model, n=n, dim=dim, seed=seed, inverse=getattr(model, "inverse", None),
+                                    reduce=False).double()
+    e_group = metrics.group_error(model, n=n, dim=dim, seed=seed, reduce=False).double()
 
     def forward():
         return model(x, 0.0, t)
@@ -769,40 +1006,57 @@ def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:
         _sync(device)
         peak_mb = (torch.cuda.max_memory_allocated(device) - base) / 2**20
     model.zero_grad(set_to_none=True)
-    return {"parameters": int(model.num_parameters()), "E_inv": float(e_inv), "E_group": float(e_group),
+    return {"parameters": int(model.num_parameters()), "E_inv": float(e_inv.mean()),
+            "E_inv_std": float(e_inv.std()), "E_group": float(e_group.mean()), "E_group_std": float(e_group.std()),
             "forward_ms": statistics.median(fwd), "forward_ms_std": statistics.pstdev(fwd),
             "autodiff_ms": statistics.median(ad), "autodiff_ms_std": statistics.pstdev(ad),
             "saved_mb": saved / 2**20, "peak_mb": peak_mb, "nfe": nfe, "displacement": displacement,
             "device": str(device), "dtype": str(dtype).replace("torch.", "")}
 
 
-def format_table(rows: list[dict]) -> str:
-    """A plain-text table of :func:`compare_backbones` rows (one line per model), aligned with spaces."""
+def format_table(rows: list[dict], *, paper: bool = False) -> str:
+    """A plain-text table of :func:`compare_backbones` rows (one line per model), aligned with spaces.
+
+    With ``paper=True`` every model of :data:`PAPER_TABLE2` gets a second line, ``  paper (V100)``, with the
+    paper's numbers in the same units (errors converted from its 1e-8 units; its memory in the memory
+    column, against our saved-for-backward MB on a CPU or peak MB on CUDA).
+    """
     if not rows:
         raise ValueError("format_table needs at least one row")
     cols = [("model", "model", str),
             ("parameters", "params", lambda v: f"{v:,}"),
-            ("E_inv", "E_inv", lambda v: f"{v:.3e}"),
-            ("E_group", "E_group", lambda v: f"{v:.3e}"),
-            ("forward_ms", "forward ms", None),
-            ("autodiff_ms", "auto-diff ms", None),
-            ("saved_mb", "saved MB", lambda v: f"{v:.2f}"),
-            ("peak_mb", "peak MB", lambda v: "-" if v is None else f"{v:.1f}"),
+            ("E_inv", "E_inv (mean ± std)", "pm"),
+            ("E_group", "E_group (mean ± std)", "pm"),
+            ("forward_ms", "forward ms", "ms"),
+            ("autodiff_ms", "auto-diff ms", "ms"),
+            ("saved_mb", "memory MB", "mem"),
             ("nfe", "NFE", lambda v: "-" if v is None else str(v)),
             ("displacement", "mean |phi-x|", lambda v: f"{v:.3f}")]
     missing = [k for k, _, _ in cols if any(k not in r for r in rows)]
     if missing:
         raise KeyError(f"rows lack the keys {missing}; expected rows from compare_backbones")
     header = [h for _, h, _ in cols]
+
+    def cell(r, key, fmt):
+        if fmt == "pm":
+            return f"{r[key]:.2e} ± {r[key + '_std']:.1e}"
+        if fmt == "ms":
+            return f"{r[key]:.1f} ± {r[key + '_std']:.1f}"
+        if fmt == "mem":
+            return f"{r['peak_mb']:.1f} peak" if r.get("peak_mb") is not None else f"{r[key]:.2f} saved"
+        return fmt(r[key])
+
+    def paper_line(name):
+        p = PAPER_TABLE2[name]
+        return ["  paper (V100)", f"{p['parameters']:,}", f"{p['E_inv'][0] * 1e-8:.2e} ± {p['E_inv'][1] * 1e-8:.1e}",
+                f"{p['E_group'][0] * 1e-8:.2e} ± {p['E_group'][1] * 1e-8:.1e}", f"{p['forward_ms']:g}",
+                f"{p['autodiff_ms']:g}", f"{p['memory_mb']:g}", "", ""]
+
     body = []
     for r in rows:
-        line = []
-        for key, _, fmt in cols:
-            if fmt is None:
-                line.append(f"{r[key]:.1f} ± {r[key + '_std']:.1f}")
-            else:
-                line.append(fmt(r[key]))
-        body.append(line)
+        body.append([cell(r, key, fmt) for key, _, fmt in cols])
+        if paper and r["model"] in PAPER_TABLE2:
+            body.append(paper_line(r["model"]))
     widths = [max(len(row[i]) for row in [header] + body) for i in range(len(cols))]
 
     def fmt_line(cells):

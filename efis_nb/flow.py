@@ -49,8 +49,13 @@ class FlowConfig:
     n_layers : int        number of coupling layers (paper: 12).
     width, depth : int    hidden width / number of hidden layers of each s and v MLP (paper: 128, 2).
     w0 : float            SIREN frequency (paper and authors' code: 60).
-    s_max : float         bound of the soft-clamped log-scale per layer (see efis_nb.coupling).
+    s_max : float | None  bound of a soft clamp of the log-scale per layer (see efis_nb.coupling); None
+                          (default): none, as in the paper and the authors' code (measured not to matter).
     masks : tuple         kept blocks I per layer; None -> :func:`efis_nb.coupling.default_masks`.
+    siren_init : str      fan-in n of the SIREN first-layer bound U(-1/n, 1/n): ``"authors"`` (default):
+                          n = d + 1 for every layer, as in the authors' code, whose networks take the masked
+                          full position (d values) and t; ``"inputs"``: n = |I| + 1, the inputs our networks
+                          really take (Sitzmann's rule applied to them; 2 or 3 in 3D instead of 4).
     """
 
     dim: int = 3
@@ -58,8 +63,9 @@ class FlowConfig:
     width: int = 128
     depth: int = 2
     w0: float = 60.0
-    s_max: float = 3.0
+    s_max: float | None = None
     masks: tuple | None = None
+    siren_init: str = "authors"
 
     def resolved_masks(self) -> tuple[tuple[int, ...], ...]:
         if self.masks is None:
@@ -107,12 +113,17 @@ def make_config(dim: int = 3, preset: str = "paper", **overrides) -> FlowConfig:
             raise ValueError(f"EFISFlow option {name} must be >= 1, got {getattr(cfg, name)}")
     for name in ("w0", "s_max"):
         v = getattr(cfg, name)
+        if name == "s_max" and v is None:          # no soft clamp of the log-scale (the default)
+            continue
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) \
                 or not v > 0:
             raise ValueError(f"EFISFlow option {name} must be a finite number > 0, got {v!r}")
     cfg = dataclasses.replace(cfg, dim=int(cfg.dim), n_layers=int(cfg.n_layers), width=int(cfg.width),
-                              depth=int(cfg.depth), w0=float(cfg.w0), s_max=float(cfg.s_max))
+                              depth=int(cfg.depth), w0=float(cfg.w0),
+                              s_max=None if cfg.s_max is None else float(cfg.s_max))
     cfg.resolved_masks()  # validate now
+    if cfg.siren_init not in ("authors", "inputs"):
+        raise ValueError(f"siren_init must be 'authors' or 'inputs', got {cfg.siren_init!r}")
     return cfg
 
 
@@ -190,8 +201,10 @@ class EFISFlow(FlowInputs):
         self.config = make_config(dim, preset, **overrides)
         self.preset = preset
         c = self.config
+        fan_in = c.dim + 1 if c.siren_init == "authors" else None
         self.layers = nn.ModuleList(
-            TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max) for kept in c.resolved_masks())
+            TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
+            for kept in c.resolved_masks())
 
     @classmethod
     def from_config(cls, config: FlowConfig | dict) -> "EFISFlow":
