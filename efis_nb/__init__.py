@@ -8,11 +8,13 @@ __version__ = "0.1.0"
 
 from . import (baselines, fields, figure, implicit, losses, meshing, metrics, sampling, shapes,
                train)
-from .device import default_device, env_preset
+from .device import default_device, env_preset, short_warnings
 from .fields import MorphField, advect, compose_pairwise, trajectories
 from .flow import EFISFlow, FlowConfig
 from .losses import LossWeights
 from .train import Trainer, load_checkpoint, load_flow, morph, train_config
+
+short_warnings()                 # the package's warnings print as one line, without a source path
 
 __all__ = [
     "EFISFlow", "FlowConfig", "LossWeights", "MorphField", "Trainer", "__version__", "advect",

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from efis_nb._poster import StaticFallback, figure_png
 from efis_nb.device import progress_disabled
 
 __all__ = [
@@ -393,13 +394,14 @@ def motion_profile(traj) -> np.ndarray:
 
     Parameters
     ----------
-    traj : (T, N, 2) array-like, positions at increasing times (e.g. :func:`efis_nb.fields.trajectories`)
+    traj : (T, N, d) array-like, positions at increasing times (e.g. :func:`efis_nb.fields.trajectories`;
+        d = 2 or 3: the measure is the same for 3D morphs)
 
     Returns
     -------
     (T,) ndarray
     """
-    P = _trajectory_array(traj)
+    P = _trajectory_array(traj, dims=(2, 3))
     d = np.linalg.norm(P - P[:1], axis=-1).mean(axis=1)               # (T,)
     if not d[-1] > 0:
         raise ValueError("the points do not move between the first and the last time: no profile to compute")
@@ -696,40 +698,57 @@ def _reference_curves(g0, g1, res, bound):
     return ((_zero_curves(g0, res, bound), "--"), (_zero_curves(g1, res, bound), ":"))
 
 
-class Scrubber(widgets.VBox):
+class Scrubber(StaticFallback, widgets.VBox):
     """A time slider over precomputed frames of a 2D space-time field (built by :func:`scrub`).
+
+    Layout: Play, the slider (the full width of the picture) and the time above the picture, which is
+    shown at the size it was rendered (``size`` CSS pixels, shrunk with its aspect kept on a narrower
+    screen), so picture and slider fit on one screen together. Without a kernel (GitHub, nbconvert) the
+    output shows a PNG of the current frame and one line (:mod:`efis_nb._poster`).
 
     Attributes
     ----------
     times : (T,) ndarray
     frames : (T, res, res) ndarray, ``frames[k, i, j]`` = f((x_i, y_j), t_k) (the grid of efis_nb.meshing)
     trajectories : (T, N, 2) ndarray or None, positions of the tracked points at ``times``
-    images : list of T PNG byte strings, the rendered frames
+    images : list of T PNG byte strings, the rendered frames (``size`` x ``size`` pixels)
+    size : int, pixels of the picture
     slider, play : the controls (an IntSlider over frame indices, jslinked to a Play button)
     image : the ipywidgets.Image showing the current frame
     """
 
-    def __init__(self, times, frames, trajectories, images, bound: float, mode: str):
+    def __init__(self, times, frames, trajectories, images, bound: float, mode: str, size: int = 480):
         if not (len(times) == len(frames) == len(images)) or len(times) == 0:
             raise ValueError(f"need one frame and one image per time, got {len(times)} times, "
                              f"{len(frames)} frames, {len(images)} images")
         self.times, self.frames, self.trajectories, self.images = times, frames, trajectories, images
-        self.bound, self.mode = bound, mode
-        self.image = widgets.Image(value=images[0], format="png")
+        self.bound, self.mode, self.size = bound, mode, int(size)
+        width = f"{self.size}px"
+        # the picture at its own pixel size (no stretching), narrower screens shrink it keeping the aspect
+        self.image = widgets.Image(value=images[0], format="png", width=self.size, height=self.size,
+                                   layout=widgets.Layout(width=width, max_width="100%", height="auto"))
         self.slider = widgets.IntSlider(value=0, min=0, max=len(times) - 1, step=1, readout=False,
-                                        continuous_update=True, description="frame")
-        self.play = widgets.Play(value=0, min=0, max=len(times) - 1, step=1, interval=150)
+                                        continuous_update=True, description="frame",
+                                        layout=widgets.Layout(flex="1 1 auto", width="auto"))
+        self.play = widgets.Play(value=0, min=0, max=len(times) - 1, step=1, interval=150,
+                                 layout=widgets.Layout(flex="0 0 auto", width="auto"))
         widgets.jslink((self.play, "value"), (self.slider, "value"))
-        self.label = widgets.Label(value=self._label(0))
+        self.label = widgets.Label(value=self._label(0), layout=widgets.Layout(flex="0 0 auto"))
         self.slider.observe(self._on_change, names="value")
-        super().__init__([widgets.HBox([self.play, self.slider, self.label]), self.image])
+        controls = widgets.HBox([self.play, self.slider, self.label],
+                                layout=widgets.Layout(width=width, max_width="100%"))
+        super().__init__([controls, self.image], layout=widgets.Layout(width="auto"))
+        self.add_class("efis-scrubber-2d")          # a handle for styling and for tests/test_browser.py
 
     def __repr__(self) -> str:
         res = self.frames.shape[1]
         n = 0 if self.trajectories is None else self.trajectories.shape[1]
         return (f"Scrubber({len(self.times)} frames, t = {self.times[0]:g} .. {self.times[-1]:g}, mode "
-                f"{self.mode!r}, {res}x{res} grid over [-{self.bound:g}, {self.bound:g}]^2, {n} trajectories; "
-                "a live widget: run the notebook to scrub)")
+                f"{self.mode!r}, {res}x{res} grid over [-{self.bound:g}, {self.bound:g}]^2, {n} trajectories)")
+
+    def poster(self) -> bytes:
+        """PNG of the frame shown now (the static fallback of the widget's output)."""
+        return self.images[int(self.slider.value)]
 
     def _label(self, k: int) -> str:
         return f"t = {self.times[k]:.3f}  ({self.mode})"
@@ -749,7 +768,7 @@ class Scrubber(widgets.VBox):
 
 
 def scrub(field, times=None, *, res: int = 128, bound: float = 1.2, mode: str | None = "meanw", trajectories=None,
-          landmarks=None, show_shapes: bool = True, progress: bool = True, panel_size: float = 4.2):
+          landmarks=None, show_shapes: bool = True, progress: bool = True, size: int = 480):
     """A widget with a time slider showing f(x, t) as an image, its zero level set and trajectories (Fig. 22).
 
     Every frame is computed and rendered once, up front (one grid evaluation and one PNG per time), so
@@ -774,6 +793,9 @@ def scrub(field, times=None, *, res: int = 128, bound: float = 1.2, mode: str | 
         as crosses.
     show_shapes : draw the zero sets of g0 (dashed) and g1 (dotted) for reference (morph fields only).
     progress : a progress bar over the frames (also off when ``$EFIS_PROGRESS=0``).
+    size : int
+        Width and height of the picture in pixels (default 480): the frames are rendered at exactly this
+        size and shown at it, with the slider above them, so both fit on a laptop screen.
 
     Returns
     -------
@@ -782,6 +804,9 @@ def scrub(field, times=None, *, res: int = 128, bound: float = 1.2, mode: str | 
     """
     import matplotlib.pyplot as plt
 
+    size = int(size)
+    if size < 64:
+        raise ValueError(f"size is the picture's width in pixels and must be >= 64, got {size}")
     times = _check_times(np.linspace(0.0, 1.0, 21) if times is None else times)
     f, flow, g0, g1 = _resolve_field(field, mode)
     frames = _frames(f, times, res, bound, progress)
@@ -790,18 +815,17 @@ def scrub(field, times=None, *, res: int = 128, bound: float = 1.2, mode: str | 
     refs = _reference_curves(g0, g1, res, bound) if show_shapes else ()
     lim = _colour_limit(frames)
     images = []
-    fig, ax = plt.subplots(figsize=(panel_size, panel_size), layout="constrained")
+    dpi = 100
+    fig, ax = plt.subplots(figsize=(size / dpi, size / dpi), layout="constrained")
     try:
         for k, t in enumerate(times):
             ax.clear()
             _draw_frame(ax, frames[k], bound, lim, title=f"t = {t:.3f}", ref_curves=refs, traj=traj, k=k,
                         lm=lm, lm_target=lm_target)
-            buf = io.BytesIO()
-            fig.savefig(buf, format="png", dpi=80)
-            images.append(buf.getvalue())
+            images.append(figure_png(fig, dpi, close=False))
     finally:
         plt.close(fig)
-    return Scrubber(np.asarray(times), frames, traj, images, bound, mode)
+    return Scrubber(np.asarray(times), frames, traj, images, bound, mode, size=size)
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -818,12 +842,13 @@ def _cross(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _trajectory_array(traj) -> np.ndarray:
+def _trajectory_array(traj, dims=(2,)) -> np.ndarray:
     if isinstance(traj, torch.Tensor):
         traj = traj.detach().cpu().numpy()
     P = np.asarray(traj, dtype=np.float64)
-    if P.ndim != 3 or P.shape[2] != 2 or P.shape[0] == 0 or P.shape[1] == 0:
-        raise ValueError(f"trajectories must be a (T, N, 2) array, got shape {P.shape}")
+    if P.ndim != 3 or P.shape[2] not in dims or P.shape[0] == 0 or P.shape[1] == 0:
+        want = " or ".join(f"(T, N, {d})" for d in dims)
+        raise ValueError(f"trajectories must be a {want} array, got shape {P.shape}")
     if not np.isfinite(P).all():
         raise ValueError("trajectories contain NaN or infinite values")
     return P

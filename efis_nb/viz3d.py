@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ from tqdm.auto import tqdm
 from efis_nb import fields as _fields
 from efis_nb import meshing
 from efis_nb._atomic import atomic_write
+from efis_nb._poster import StaticFallback, figure_png
 from efis_nb.device import default_device, progress_disabled
 
 __all__ = [
@@ -56,6 +58,8 @@ __all__ = [
     "Scrubber",
     "advected_keyframes",
     "band_grid",
+    "compare_modes",
+    "default_live_res",
     "estimate_payload",
     "filmstrip",
     "live",
@@ -504,7 +508,7 @@ except ImportError as e:  # pragma: no cover - stated, not swallowed
     raise ImportError("efis_nb.viz3d needs ipywidgets (pip install ipywidgets)") from e
 
 
-class Scrubber(_widgets.VBox):
+class Scrubber(StaticFallback, _widgets.VBox):
     """The widget :func:`scrub` returns: a k3d plot, a time slider jslinked to ``plot.time``, Play.
 
     Attributes
@@ -529,17 +533,44 @@ class Scrubber(_widgets.VBox):
                                            max=float(times[-1]) if len(times) > 1 else float(times[0]) + 1.0,
                                            step=step if uniform else 1e-3, description="t",
                                            readout_format=".3f", continuous_update=True,
-                                           layout=_widgets.Layout(width="60%"))
+                                           layout=_widgets.Layout(flex="1 1 auto", width="auto"))
         self.link = _widgets.jslink((self.slider, "value"), (plot, "time"))
         self.play = _widgets.ToggleButton(value=False, description="Play", icon="play",
-                                          tooltip="animate t in the browser (k3d time series)")
+                                          tooltip="animate t in the browser (k3d time series)",
+                                          layout=_widgets.Layout(flex="0 0 auto", width="auto"))
         self.play.observe(self._on_play, names="value")
         self.info = _widgets.HTML(
             f"{len(times)} frames at {res}^3 over [-{bound}, {bound}]^3, t in [{times[0]:g}, {times[-1]:g}]: "
             f"{payload_bytes / 1e6:.2f} MB sent once, precomputed in {precompute_s:.1f} s; "
             "the slider runs in the browser.")
-        super().__init__([plot, _widgets.HBox([self.play, self.slider]), self.info])
+        self.bound = float(bound)
+        super().__init__([plot, _widgets.HBox([self.play, self.slider], layout=_widgets.Layout(width="100%")),
+                          self.info])
         self.add_class("efis-scrubber")          # a handle for styling and for tests/test_browser.py
+
+    def frame_index(self) -> int:
+        """Index of the precomputed time the slider is at (the frame k3d shows)."""
+        return int(np.argmin(np.abs(self.times - float(self.slider.value))))
+
+    def poster(self) -> bytes:
+        """PNG of the frame shown now (the widget's static fallback): the morph's mesh, else the advected
+        mesh, with the trajectories and moving points when there are some."""
+        k = self.frame_index()
+        key = time_key(self.times[k])
+        if self.meshes is not None:
+            mesh = self.meshes[k]
+        elif "advected" in self.keyframes:
+            kf = self.keyframes["advected"]
+            mesh = trimesh.Trimesh(kf.vertices[key], kf.indices, process=False)
+        else:
+            mesh = trimesh.Trimesh()
+        lines = points = None
+        if "trajectory points" in self.keyframes:
+            pos = self.keyframes["trajectory points"].vertices
+            lines = np.stack([pos[time_key(t)] for t in self.times])            # (T, N, 3)
+            points = pos[key]
+        return _poster_png([mesh], [f"t = {self.times[k]:.3f} (frame {k + 1} of {len(self.times)})"],
+                           self.bound, lines=lines, points=points)
 
     def _on_play(self, change) -> None:
         if change["new"]:
@@ -687,26 +718,55 @@ def _add_landmarks(plot, landmarks, flow, times, t0, keyframes) -> int:
 
 
 # ---------------------------------------------------------------------------------------- live re-meshing
-class LiveView(_widgets.VBox):
-    """Re-meshes f(., t) at any t on every slider change (see the module docstring for the k3d bug it avoids).
+#: Grid nodes per axis of the live view by default, per device type: on a CPU 64^3 re-meshes the laptop
+#: preset's morph in about 0.4-0.55 s (2-core CPU, one torch thread, shared machine), 96^3 took 1.0-1.1 s.
+LIVE_RES = {"cpu": 64, "cuda": 128}
 
-    Use :func:`live` to build one. :meth:`update` does the work and can be called directly.
+
+def default_live_res(device=None) -> int:
+    """The live view's default grid resolution on ``device`` (default: :func:`efis_nb.default_device`)."""
+    import torch
+
+    kind = torch.device(device if device is not None else default_device()).type
+    return LIVE_RES.get(kind, LIVE_RES["cpu"])
+
+
+class LiveView(StaticFallback, _widgets.VBox):
+    """Re-meshes f(., t) at any t when the slider moves (see the module docstring for the k3d bug it avoids).
+
+    Use :func:`live` to build one. :meth:`update` re-meshes from code (and moves the slider to its t).
+
+    A slider move (or a mode switch) is a *request*: the widget says "computing t = ..." at once, and
+    a worker thread meshes the latest request, sends it and says what it did. Requests that arrive
+    while a mesh is being computed replace each other, so after a quick drag only the last position is
+    computed (``requests`` counts the moves, ``computed`` the meshes made for them) and the kernel stays
+    free. :meth:`wait` blocks until the view shows the latest request.
 
     Attributes
     ----------
     plot : k3d.Plot, mesh : k3d Mesh (padded arrays), slider : FloatSlider (``continuous_update=True``),
     modes : ToggleButtons (forw / backw / meanw, for a MorphField, else None), info : HTML,
-    vertex_capacity, face_capacity : int, timings : list of dicts (one per update), last_mesh : trimesh.Trimesh
+    vertex_capacity, face_capacity : int, timings : list of dicts (one per mesh made),
+    last_mesh : trimesh.Trimesh, requests, computed : int, res : int
     """
 
-    def __init__(self, field, *, t: float = 0.5, res: int = 96, bound: float = 1.2, mode: str | None = "meanw",
-                 capacity: tuple[int, int] | None = None, show_shapes: bool = True, height: int = 420,
-                 menu: bool = True, band: bool = True, num_threads: int | None = None):
+    def __init__(self, field, *, t: float = 0.5, res: int | None = None, bound: float = 1.2,
+                 mode: str | None = "meanw", capacity: tuple[int, int] | None = None, show_shapes: bool = True,
+                 height: int = 420, menu: bool = True, band: bool = True, num_threads: int | None = None):
         _check_field(field)
+        if res is None:
+            res = default_live_res(_field_dtype_device(field)[1])
         self.base_field, self.res, self.bound, self.band = field, int(res), float(bound), bool(band)
         self.num_threads = num_threads
         self.field = _with_mode(field, mode)
         self.timings: list[dict] = []
+        self.requests = self.computed = 0
+        self._lock = threading.Lock()           # guards _pending, _worker, the counters and info
+        self._compute = threading.Lock()        # one re-meshing at a time
+        self._pending: float | None = None
+        self._worker: threading.Thread | None = None
+        self._quiet = False                     # True while update() moves the slider itself
+        self._error: BaseException | None = None
         k3d = _k3d()
         self.plot = _new_plot(bound, height, menu)
         ends = _end_meshes(field, self.res, self.bound) if show_shapes or capacity is None else (None, None)
@@ -718,27 +778,30 @@ class LiveView(_widgets.VBox):
         V, I = pad_mesh(first[0].vertices, first[0].faces, *self._fit(first[0]))
         self.mesh = k3d.mesh(V, I, color=COLORS["morph"], flat_shading=False, name="morph (live)")
         self.plot += self.mesh
-        if show_shapes:
-            for m, name in zip(ends, ("source", "target")):
-                if m is not None and len(m.faces):
-                    self.plot += k3d.mesh(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32),
-                                          color=COLORS[name], opacity=_FAINT, flat_shading=False, name=name)
+        self.end_meshes = [m if show_shapes and m is not None and len(m.faces) else None for m in ends]
+        for m, name in zip(self.end_meshes, ("source", "target")):
+            if m is not None:
+                self.plot += k3d.mesh(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32),
+                                      color=COLORS[name], opacity=_FAINT, flat_shading=False, name=name)
         self.last_mesh = first[0]
         self.slider = _widgets.FloatSlider(value=float(t), min=0.0, max=1.0, step=1e-3, description="t",
                                            readout_format=".3f", continuous_update=True,
-                                           layout=_widgets.Layout(width="60%"))
-        self.slider.observe(lambda change: self.update(change["new"]), names="value")
+                                           layout=_widgets.Layout(flex="1 1 auto", width="auto"))
+        self.slider.observe(self._on_slider, names="value")
         self.modes = None
         if isinstance(field, _fields.MorphField):
             self.modes = _widgets.ToggleButtons(options=list(_fields.MODES), value=self.field.mode,
-                                                tooltips=["f0 (Eq. 18)", "f1 (Eq. 19)", "blend (Sec. 5.2)"])
+                                                tooltips=["f0 (Eq. 18)", "f1 (Eq. 19)", "blend (Sec. 5.2)"],
+                                                style={"button_width": "4.5em"},
+                                                layout=_widgets.Layout(flex="0 0 auto", width="auto"))
             self.modes.observe(self._on_mode, names="value")
         self.info = _widgets.HTML()
-        self._record(float(t), first[1], first[2], first[0], 0.0)
         row = [self.slider] + ([self.modes] if self.modes is not None else [])
-        super().__init__([self.plot, _widgets.HBox(row), self.info])
+        super().__init__([self.plot, _widgets.HBox(row, layout=_widgets.Layout(width="100%")), self.info])
         self.add_class("efis-live")
+        self._record(float(t), first[1], first[2], first[0], 0.0)
 
+    # -- meshing
     def _remesh(self, t: float):
         with _threads(self.num_threads):
             return _mesh_at(self.field, t, self.res, self.bound, self.band)
@@ -754,43 +817,123 @@ class LiveView(_widgets.VBox):
     def _record(self, t, grid_s, mc_s, mesh, send_s) -> dict:
         rec = {"t": t, "grid_ms": 1e3 * grid_s, "marching_cubes_ms": 1e3 * mc_s, "send_ms": 1e3 * send_s,
                "vertices": len(mesh.vertices), "faces": len(mesh.faces)}
-        self.timings.append(rec)
-        self.info.value = (f"t = {t:.3f}, {self.res}^3 grid, mode {getattr(self.field, 'mode', '-')}: "
+        with self._lock:
+            self.timings.append(rec)
+            if self._pending is None:           # else a newer request is waiting: keep saying "computing"
+                self._show_done(rec)
+        return rec
+
+    def _show_done(self, rec) -> None:
+        dropped = self.requests - self.computed
+        moves = (f"; {self.computed} of {self.requests} slider requests computed ({dropped} stale ones dropped)"
+                 if self.requests else "")
+        self.info.value = (f"t = {rec['t']:.3f}, {self.res}^3 grid, mode {getattr(self.field, 'mode', '-')}: "
                            f"field on the grid {rec['grid_ms']:.0f} ms, "
                            f"marching cubes {rec['marching_cubes_ms']:.0f} ms, "
                            f"sent in {rec['send_ms']:.1f} ms; {rec['faces']} triangles "
-                           f"(capacity {self.face_capacity})")
-        return rec
+                           f"(capacity {self.face_capacity}){moves}")
+        self.remove_class("efis-computing")
+
+    def _show_computing(self, t: float) -> None:
+        self.info.value = (f"<b>computing</b> t = {t:.3f} ({self.res}^3 grid, mode "
+                           f"{getattr(self.field, 'mode', '-')}) ...")
+        self.add_class("efis-computing")
+
+    def _make(self, t: float) -> dict:
+        with self._compute:
+            mesh, grid_s, mc_s = self._remesh(t)
+            start = time.perf_counter()
+            V, I = pad_mesh(mesh.vertices, mesh.faces, *self._fit(mesh))
+            _send_geometry(self.mesh, V, I)
+            send_s = time.perf_counter() - start
+            self.last_mesh = mesh
+            return self._record(t, grid_s, mc_s, mesh, send_s)
 
     def update(self, t: float) -> dict:
-        """Re-mesh at time ``t``, send the padded arrays (vertices, then indices) and return the timings
+        """Re-mesh at time ``t`` now (from code), move the slider to ``t``, send the padded arrays
+        (vertices, then indices) and return the timings
         ``{"t", "grid_ms", "marching_cubes_ms", "send_ms", "vertices", "faces"}``."""
         t = float(t)
         if not 0.0 <= t <= 1.0:
             raise ValueError(f"t must lie in [0, 1], got {t}")
-        mesh, grid_s, mc_s = self._remesh(t)
-        start = time.perf_counter()
-        V, I = pad_mesh(mesh.vertices, mesh.faces, *self._fit(mesh))
-        _send_geometry(self.mesh, V, I)
-        send_s = time.perf_counter() - start
-        self.last_mesh = mesh
-        return self._record(t, grid_s, mc_s, mesh, send_s)
+        self.wait()
+        self._quiet = True                      # the slider follows, without a second request
+        try:
+            self.slider.value = t
+        finally:
+            self._quiet = False
+        return self._make(t)
+
+    # -- requests from the widget (slider, mode buttons): the latest one wins
+    def request(self, t: float) -> None:
+        """Ask for the mesh at ``t`` without waiting (what a slider move does): see the class docstring."""
+        t = float(t)
+        if not 0.0 <= t <= 1.0:
+            raise ValueError(f"t must lie in [0, 1], got {t}")
+        with self._lock:
+            self.requests += 1
+            self._pending = t
+            self._show_computing(t)
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._work, name="efis-live-view", daemon=True)
+                self._worker.start()
+
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                t, self._pending = self._pending, None
+                if t is None:
+                    self._worker = None
+                    return
+                self.computed += 1
+            try:
+                self._make(t)
+            except BaseException as e:          # shown in the view and raised by wait(), never swallowed
+                with self._lock:
+                    self._error, self._pending, self._worker = e, None, None
+                    self.info.value = f"<b>failed</b> at t = {t:.3f}: {type(e).__name__}: {e}"
+                    self.remove_class("efis-computing")
+                return
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until the view shows the latest request (re-raises an error of the worker)."""
+        with self._lock:
+            worker = self._worker
+        if worker is not None:
+            worker.join(timeout)
+            if worker.is_alive():
+                raise TimeoutError(f"the live view is still meshing after {timeout} s")
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise RuntimeError("the live view failed to re-mesh on a slider request") from e
+
+    def _on_slider(self, change) -> None:
+        if not self._quiet:
+            self.request(change["new"])
 
     def _on_mode(self, change) -> None:
-        self.field = _with_mode(self.base_field, change["new"])
-        self.update(self.slider.value)
+        with self._compute:
+            self.field = _with_mode(self.base_field, change["new"])
+        self.request(self.slider.value)
+
+    # -- the static picture (no kernel)
+    def poster(self) -> bytes:
+        """PNG of the mesh shown now, with the faint source and target (the widget's static fallback)."""
+        t = float(self.slider.value)
+        return _poster_png([self.last_mesh], [f"live view, t = {t:.3f}"], self.bound)
 
 
-def live(field, t: float = 0.5, *, res: int = 96, bound: float = 1.2, mode: str | None = "meanw",
+def live(field, t: float = 0.5, *, res: int | None = None, bound: float = 1.2, mode: str | None = "meanw",
          capacity: tuple[int, int] | None = None, show_shapes: bool = True, height: int = 420,
          menu: bool = True, band: bool = True, num_threads: int | None = None) -> LiveView:
-    """A live view: marching cubes of f(., t) at ``res``^3, redone on every slider move (any t).
+    """A live view: marching cubes of f(., t) at ``res``^3, redone when the slider moves (any t).
 
     Parameters
     ----------
     field : 3D SpaceTimeField (MorphField: the mode can be switched in the view)
     t : float, initial time
-    res : int, grid nodes per axis (64^3: 10-30 ms of marching cubes here, plus the field evaluation)
+    res : int, grid nodes per axis; default :data:`LIVE_RES` of the field's device (64 on a CPU, where a
+        move of the laptop preset's morph takes about half a second, 128 on CUDA)
     bound : float
     mode : "forw" | "backw" | "meanw" | None
     capacity : (vertices, faces), optional; default 1.5 x the largest of the first mesh, source and target
@@ -802,6 +945,12 @@ def live(field, t: float = 0.5, *, res: int = 96, bound: float = 1.2, mode: str 
     """
     return LiveView(field, t=t, res=res, bound=bound, mode=mode, capacity=capacity, show_shapes=show_shapes,
                     height=height, menu=menu, band=band, num_threads=num_threads)
+
+
+def _poster_png(meshes, titles, bound, lines=None, points=None) -> bytes:
+    """A small matplotlib render (PNG bytes) of meshes: the static fallback of the 3D widgets."""
+    fig = show_meshes(meshes, titles, bound=bound, size=4.0, lines=lines, points=points)
+    return figure_png(fig, dpi=80)
 
 
 # ---------------------------------------------------------------------------------------- snapshots
@@ -826,15 +975,19 @@ def save_snapshot(plot, path) -> str:
 
 
 # ---------------------------------------------------------------------------------------- matplotlib
-def _shaded_faces(mesh: trimesh.Trimesh, color, light=(0.4, -0.6, 0.7)):
-    """Triangles (F, 3, 3) and Lambert-shaded RGBA face colours (F, 4) of a mesh."""
+def _shaded_faces(mesh: trimesh.Trimesh, color, light=(0.4, -0.6, 0.7), face_rgba=None):
+    """Triangles (F, 3, 3) and Lambert-shaded RGBA face colours (F, 4) of a mesh (one colour, or
+    ``face_rgba`` (F, 4) per face)."""
     from matplotlib.colors import to_rgba
     tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]                    # (F, 3, 3)
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
     light = np.asarray(light, dtype=np.float64) / np.linalg.norm(light)
     shade = 0.3 + 0.7 * np.clip(n @ light, 0.0, 1.0)                          # (F,)
-    rgba = np.tile(np.asarray(to_rgba(color)), (len(tri), 1))
+    if face_rgba is None:
+        rgba = np.tile(np.asarray(to_rgba(color)), (len(tri), 1))
+    else:
+        rgba = np.array(face_rgba, dtype=np.float64)
     rgba[:, :3] *= shade[:, None]
     return tri, rgba
 
@@ -845,7 +998,8 @@ def _hex(c: int) -> str:
 
 def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None = None, *, bound: float = 1.2,
                 colors=None, view: tuple[float, float] = (20.0, -60.0), size: float = 2.4, lines=None,
-                points=None):
+                points=None, values=None, cmap: str = "viridis", vmax: float | None = None,
+                value_label: str = ""):
     """Matplotlib renders of meshes side by side (flat Lambert shading, painter's order).
 
     Parameters
@@ -858,12 +1012,16 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
     size : inches per panel
     lines : (T, N, 3) paths (e.g. trajectories), drawn in every panel over the mesh, optional
     points : (K, 3) or a list of one (K_i, 3) array per panel, drawn over the mesh, optional
+    values : list of one (V_k,) per-vertex array or None per mesh, optional
+        Colours those meshes by value (a face gets the mean of its vertices) with ``cmap`` over
+        [0, ``vmax``] (default: the largest value), and adds a colour bar labelled ``value_label``.
 
     Returns
     -------
     matplotlib.figure.Figure
     """
     import matplotlib.pyplot as plt
+    from matplotlib.colors import Normalize
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     meshes = list(meshes)
@@ -876,7 +1034,17 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         colors = [colors or _hex(COLORS["morph"])] * len(meshes)
     if len(colors) != len(meshes):
         raise ValueError(f"expected one colour per mesh ({len(meshes)}), got {len(colors)}")
-    fig = plt.figure(figsize=(size * len(meshes), size * 1.05))
+    if values is not None:
+        if len(values) != len(meshes):
+            raise ValueError(f"expected one value array (or None) per mesh ({len(meshes)}), got {len(values)}")
+        values = [None if v is None else np.asarray(v, dtype=np.float64).reshape(-1) for v in values]
+        for k, (m, v) in enumerate(zip(meshes, values)):
+            if v is not None and len(v) != len(m.vertices):
+                raise ValueError(f"values[{k}] must have one value per vertex ({len(m.vertices)}), got {len(v)}")
+        top = max((float(v.max()) for v in values if v is not None and v.size), default=1.0)
+        norm = Normalize(0.0, float(vmax) if vmax is not None else (top if top > 0 else 1.0))
+        colormap = plt.get_cmap(cmap)
+    fig = plt.figure(figsize=(size * len(meshes) + (1.1 if values is not None else 0.0), size * 1.05))
     # one common cube around everything drawn (the box [-bound, bound]^3 leaves the shapes small)
     pts = [np.asarray(m.vertices) for m in meshes if len(m.vertices)]
     if lines is not None:
@@ -889,7 +1057,10 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         # painter's order within the mesh only; lines and points are drawn over it (else mostly hidden)
         ax.computed_zorder = False
         if len(m.faces):
-            tri, rgba = _shaded_faces(m, colors[k])
+            face_rgba = None
+            if values is not None and values[k] is not None:
+                face_rgba = colormap(norm(values[k][np.asarray(m.faces)].mean(axis=1)))     # (F, 4)
+            tri, rgba = _shaded_faces(m, colors[k], face_rgba=face_rgba)
             # edges in the face colour hide the seams that antialiasing draws between triangles
             ax.add_collection3d(Poly3DCollection(tri, facecolors=rgba, edgecolors=rgba, linewidths=0.3, zorder=1))
         if lines is not None:
@@ -905,7 +1076,58 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         ax.view_init(elev=view[0], azim=view[1])
         ax.set_axis_off()
         ax.set_title(titles[k] if titles is not None else "", fontsize=10)
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
+    right = 1.0
+    if values is not None:
+        right = 1.0 - 1.1 / fig.get_figwidth()
+        cax = fig.add_axes([right + 0.05 / fig.get_figwidth(), 0.15, 0.12 / fig.get_figwidth(), 0.65])
+        fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=colormap), cax=cax, label=value_label)
+    fig.subplots_adjust(left=0, right=right, bottom=0, top=0.92, wspace=0)
+    return fig
+
+
+def compare_modes(field, t: float = 0.5, *, res: int = 64, bound: float = 1.2, num_threads: int | None = None,
+                  size: float = 2.6, cmap: str = "magma_r", vmax: float | None = None):
+    """f0 (Eq. 18), f1 (Eq. 19) and their blend (Sec. 5.2) at time t, so that their difference shows.
+
+    Side by side the three meshes look alike (they differ by the training error); here f0's mesh is
+    coloured by the distance of each of its vertices to f1's surface and f1's by the distance to f0's
+    (exact point-to-triangle distances), on one colour scale; the blend, in between, is drawn plain.
+
+    Parameters
+    ----------
+    field : MorphField or MorphResult (anything with ``field(mode)``)
+    t : float in [0, 1]
+    res, bound : marching-cubes grid (nodes per axis) and box
+    num_threads : torch CPU threads while meshing, optional
+    size : inches per panel
+    cmap, vmax : colour map and top of its scale (default: the largest distance)
+
+    Returns
+    -------
+    matplotlib.figure.Figure with ``fig.meshes`` ({mode: Trimesh}) and ``fig.distances``
+    ({"forw": (V0,) distances of f0's vertices to f1's surface, "backw": (V1,) the other way}).
+    """
+    t = float(t)
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"t must be in [0, 1], got {t}")
+    if hasattr(field, "field") and not isinstance(field, _fields.MorphField):
+        fields_by_mode = {m: field.field(m) for m in _fields.MODES}
+    elif isinstance(field, _fields.MorphField):
+        fields_by_mode = {m: _with_mode(field, m) for m in _fields.MODES}
+    else:
+        raise TypeError(f"compare_modes needs a MorphField or a MorphResult, got {type(field).__name__}")
+    meshes = {m: mesh_frames(f, [t], res=res, bound=bound, progress=False, num_threads=num_threads)[0]
+              for m, f in fields_by_mode.items()}
+    f0, f1 = meshes["forw"], meshes["backw"]
+    if not (len(f0.faces) and len(f1.faces)):
+        raise ValueError(f"f0 or f1 has an empty level set at t = {t} on the {res}^3 grid")
+    dist = {"forw": trimesh.proximity.closest_point(f1, f0.vertices)[1],
+            "backw": trimesh.proximity.closest_point(f0, f1.vertices)[1]}
+    fig = show_meshes([f0, f1, meshes["meanw"]],
+                      [f"$f_0$ (Eq. 18), t = {t:g}", f"$f_1$ (Eq. 19), t = {t:g}", f"blend, t = {t:g}"],
+                      bound=bound, size=size, values=[dist["forw"], dist["backw"], None], cmap=cmap, vmax=vmax,
+                      value_label="distance to the other surface")
+    fig.meshes, fig.distances = meshes, dist
     return fig
 
 

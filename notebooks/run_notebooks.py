@@ -17,13 +17,18 @@ What it does, per notebook:
    needs a live kernel; its short text repr, or a note, stays so a reader knows something was there;
    a progress bar's stale "0%" text becomes a note), and per-cell
    execution timestamps;
-4. writes the notebook back in place (or into ``--output-dir``) and prints the wall time and file size.
+4. writes the notebook back in place (or into ``--output-dir``) and prints the wall time and file size;
+5. records that wall time, for the notebook and the preset, in the runtime table of notebooks/README.md
+   (between the ``<!-- runtimes -->`` markers; ``--runtimes PATH`` for another file, ``--no-runtimes`` to
+   leave it alone). A ``--check`` run is timed and recorded too; a failed run records nothing. The
+   notebooks state their runtime by pointing at that table, never by a typed number.
 
 The executor knows nothing about any particular notebook; every notebook of the project uses it.
 """
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import re
 import sys
@@ -36,9 +41,10 @@ from nbclient import NotebookClient
 PRESETS = ("ci", "laptop", "paper")
 WIDGET_VIEW_MIME = "application/vnd.jupyter.widget-view+json"
 WIDGET_STATE_MIME = "application/vnd.jupyter.widget-state+json"
-WIDGET_NOTE = "[interactive widget: run the notebook in Jupyter to use it]"
+WIDGET_NOTE = "live widget: run the notebook to use it"
 PROGRESS_NOTE = "[progress bar: shown live while the notebook runs]"
 _MAX_WIDGET_TEXT = 300  # widget text reprs longer than this are replaced by WIDGET_NOTE
+_ADDRESS = re.compile(r" object at 0x[0-9a-fA-F]+")  # a default repr: a memory address, noise to a reader
 _TQDM_TEXT = re.compile(r"^[^\n|]*?\d+%\|")  # tqdm's text repr at display time: "desc:   0%|..."
 
 
@@ -78,7 +84,7 @@ def strip_widget_state(nb: nbformat.NotebookNode) -> dict:
             text = "".join(text) if isinstance(text, list) else text
             if _TQDM_TEXT.match(text):
                 data["text/plain"] = PROGRESS_NOTE
-            elif not text or len(text) > _MAX_WIDGET_TEXT:
+            elif not text or len(text) > _MAX_WIDGET_TEXT or _ADDRESS.search(text):
                 data["text/plain"] = WIDGET_NOTE
             # keep other rich representations (images, html) that some widgets also provide
             kept.append(out)
@@ -146,6 +152,59 @@ def run_notebook(path: Path, *, preset: str, timeout: int = 1200, output_dir: Pa
     return {"path": str(target), "seconds": seconds, "bytes": n_bytes, "removed": removed}
 
 
+RUNTIMES_BEGIN = "<!-- runtimes: measured by notebooks/run_notebooks.py, which rewrites this table -->"
+RUNTIMES_END = "<!-- runtimes: end -->"
+_RUNTIME_HEADER = ("| notebook | preset | wall time | measured on | date |", "|---|---|---|---|---|")
+DEFAULT_RUNTIMES = Path(__file__).resolve().parent / "README.md"
+
+
+def machine() -> str:
+    """A short description of what ran the notebook: CPU cores, and the GPU when torch sees one."""
+    desc = f"{os.cpu_count()}-core CPU"
+    try:
+        import torch
+        if torch.cuda.is_available():
+            desc += f", {torch.cuda.get_device_name(0)}"
+    except ImportError:  # pragma: no cover - the project always has torch
+        pass
+    return desc
+
+
+def _format_seconds(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.1f} min ({seconds:.0f} s)"
+
+
+def record_runtime(readme: Path, notebook: str, preset: str, seconds: float, *, on: str | None = None,
+                   date: str | None = None) -> str:
+    """Write (or replace) the row of ``notebook`` under ``preset`` in the runtime table of ``readme``.
+
+    The table sits between :data:`RUNTIMES_BEGIN` and :data:`RUNTIMES_END`; rows are kept sorted by
+    notebook, then by preset in the order ci, laptop, paper. Returns the new table's text.
+    """
+    readme = Path(readme)
+    text = readme.read_text()
+    if RUNTIMES_BEGIN not in text or RUNTIMES_END not in text:
+        raise ValueError(f"{readme} has no runtime table: expected the lines {RUNTIMES_BEGIN!r} and "
+                         f"{RUNTIMES_END!r} around it")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    if not seconds >= 0:
+        raise ValueError(f"seconds must be a non-negative number, got {seconds!r}")
+    head, rest = text.split(RUNTIMES_BEGIN, 1)
+    body, tail = rest.split(RUNTIMES_END, 1)
+    rows = {}
+    for line in body.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and line.strip() not in _RUNTIME_HEADER and cells[1] in PRESETS:
+            rows[(cells[0], cells[1])] = cells
+    rows[(notebook, preset)] = [notebook, preset, _format_seconds(seconds), on or machine(),
+                                date or datetime.date.today().isoformat()]
+    order = sorted(rows, key=lambda k: (k[0], PRESETS.index(k[1])))
+    table = "\n".join(_RUNTIME_HEADER + tuple("| " + " | ".join(rows[k]) + " |" for k in order))
+    readme.write_text(f"{head}{RUNTIMES_BEGIN}\n{table}\n{RUNTIMES_END}{tail}")
+    return table
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("notebooks", nargs="+", type=Path, help=".ipynb files to execute")
@@ -155,6 +214,10 @@ def main(argv=None) -> int:
     parser.add_argument("--output-dir", type=Path, default=None, help="write here instead of in place")
     parser.add_argument("--check", action="store_true", help="execute only, write nothing")
     parser.add_argument("--no-progress", action="store_true", help="hide the package's progress bars")
+    parser.add_argument("--runtimes", type=Path, default=DEFAULT_RUNTIMES,
+                        help="markdown file whose runtime table gets the measured wall times (default: "
+                             "notebooks/README.md)")
+    parser.add_argument("--no-runtimes", action="store_true", help="do not record the wall times")
     args = parser.parse_args(argv)
     for nb_path in args.notebooks:
         print(f"[run_notebooks] {nb_path} (preset={args.preset}) ...", flush=True)
@@ -164,6 +227,9 @@ def main(argv=None) -> int:
         action = "checked" if args.check else f"wrote {info['path']}"
         print(f"[run_notebooks] {action}: {info['seconds']:.1f} s, {info['bytes'] / 1e6:.2f} MB; "
               f"stripped {r['widget_outputs']} widget outputs, widget state: {r['state']}", flush=True)
+        if not args.no_runtimes:
+            record_runtime(args.runtimes, Path(nb_path).name, args.preset, info["seconds"])
+            print(f"[run_notebooks] recorded {info['seconds']:.0f} s ({args.preset}) in {args.runtimes}", flush=True)
     return 0
 
 

@@ -212,6 +212,41 @@ def test_scrubber_rebuilds_the_mode_and_advects_trajectories():
     assert np.abs(own.frames[-1] - w.frames[-1]).max() > 1e-3                                     # is not backw
 
 
+def test_scrubber_renders_at_its_display_size_with_a_static_poster():
+    """Frames are rendered at the pixel size they are shown at (no stretching), the slider sits above the
+    picture at its width, and the output carries a PNG of the current frame plus one plain line."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    from efis_nb._poster import STATIC_LINE
+
+    w = viz2d.scrub(_field(), [0.0, 0.5, 1.0], res=17, size=300, progress=False)
+    for png in w.images:
+        assert Image.open(io.BytesIO(png)).size == (300, 300)
+    assert (w.image.width, w.image.height) == ("300", "300") and w.image.layout.max_width == "100%"
+    controls, picture = w.children
+    assert picture is w.image and w.slider in controls.children and controls.layout.width == "300px"
+    bundle = w._repr_mimebundle_()
+    assert bundle["text/plain"] == STATIC_LINE
+    assert base64.b64decode(bundle["image/png"]) == w.images[0]
+    w.show(2)
+    assert base64.b64decode(w._repr_mimebundle_()["image/png"]) == w.images[2]
+    with pytest.raises(ValueError, match="pixels"):
+        viz2d.scrub(_field(), [0.0, 1.0], res=9, size=10, progress=False)
+
+
+def test_motion_profile_works_in_3d():
+    times = np.linspace(0.0, 1.0, 5)
+    start = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    shift = np.array([0.0, 0.0, 2.0])
+    P = start[None] + (times ** 2)[:, None, None] * shift                  # straight lines, speed grows with t
+    np.testing.assert_allclose(viz2d.motion_profile(P), times ** 2, atol=1e-15)
+    with pytest.raises(ValueError, match=r"\(T, N, 2\) or \(T, N, 3\)"):
+        viz2d.motion_profile(np.zeros((3, 2, 4)))
+
+
 def test_filmstrip_has_one_panel_per_time_and_a_colour_bar():
     field = _field()
     times = [0.0, 0.25, 0.5, 0.75, 1.0]

@@ -5,6 +5,7 @@ meshes of efis_nb.meshing / efis_nb.fields, keyed by the right times, and that t
 arrays of constant size, vertices before indices, in one message.
 """
 import math
+import threading
 from pathlib import Path
 
 import matplotlib
@@ -188,15 +189,99 @@ def test_live_view_sends_constant_sizes_vertices_first(field):
     assert (lv.vertex_capacity, lv.face_capacity) == caps
     assert len(sent) == 2 and all(list(m["state"]) == ["vertices", "indices"] for m in sent)
     assert "marching cubes" in lv.info.value
-    # moving the slider re-meshes (the observer), switching the mode re-meshes f1 instead of the blend
-    lv.slider.value = 0.4
-    assert len(sent) == 3 and lv.timings[-1]["t"] == 0.4
+    # update() from code moves the slider to its t, without a second re-meshing
+    assert lv.slider.value == 0.4 and lv.requests == 0 and len(sent) == 2
+    # moving the slider is a request, meshed by a worker thread; switching the mode re-meshes f1
+    lv.slider.value = 0.6
+    lv.wait(60)
+    assert len(sent) == 3 and lv.timings[-1]["t"] == 0.6 and (lv.requests, lv.computed) == (1, 1)
     lv.modes.value = "backw"
+    lv.wait(60)
     assert len(sent) == 4
     backw = fields.MorphField(field.flow, field.g0, field.g1, "backw")
-    np.testing.assert_array_equal(lv.last_mesh.faces, meshing.extract_mesh(backw.at(0.4), res=RES).faces)
+    np.testing.assert_array_equal(lv.last_mesh.faces, meshing.extract_mesh(backw.at(0.6), res=RES).faces)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         lv.update(1.5)
+
+
+def test_live_view_says_computing_and_drops_stale_requests(field):
+    """Slider moves while a mesh is being made replace each other: after a burst only the first and
+    the last are meshed, the view says "computing" until then, and ends at the last request's t."""
+    lv = viz3d.live(field, t=0.2, res=RES, show_shapes=False)
+    assert lv.res == RES and "efis-computing" not in lv._dom_classes
+    started, release = threading.Event(), threading.Event()
+    make = lv._make
+
+    def slow_make(t):                                   # the first mesh waits until the burst is queued
+        started.set()
+        release.wait(30)
+        return make(t)
+
+    lv._make = slow_make
+    burst = np.linspace(0.3, 0.9, 20)
+    lv.slider.value = float(burst[0])
+    assert started.wait(30)                             # the worker is meshing the first request
+    for t in burst[1:]:
+        lv.slider.value = float(t)
+    assert "computing" in lv.info.value and "efis-computing" in lv._dom_classes
+    release.set()
+    lv.wait(60)
+    assert lv.requests == 20 and lv.computed == 2                       # the first one and the last one
+    assert [r["t"] for r in lv.timings[1:]] == [burst[0], burst[-1]]
+    assert "computing" not in lv.info.value and "efis-computing" not in lv._dom_classes
+    assert "18 stale ones dropped" in lv.info.value
+    np.testing.assert_array_equal(lv.last_mesh.faces, meshing.extract_mesh(field.at(burst[-1]), res=RES).faces)
+
+
+def test_live_view_default_resolution_follows_the_device(field):
+    assert viz3d.default_live_res("cpu") == viz3d.LIVE_RES["cpu"] == 64
+    assert viz3d.default_live_res("cuda") == viz3d.LIVE_RES["cuda"]
+
+
+def test_widgets_carry_a_png_poster_and_one_plain_line(field, flow):
+    """Without a kernel (GitHub, nbconvert) a widget's output shows its image/png and text/plain."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    from efis_nb._poster import STATIC_LINE
+
+    sc = viz3d.scrub(field, [0.0, 0.5, 1.0], res=RES, show_shapes=False, progress=False)
+    adv = viz3d.scrub(field, [0.0, 1.0], res=RES, show_field=False, show_shapes=False, progress=False,
+                      advected_mesh=trimesh.creation.icosphere(subdivisions=2, radius=0.5),
+                      trajectories=np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]))
+    lv = viz3d.live(field, t=0.3, res=RES, show_shapes=False)
+    for w in (sc, adv, lv):
+        bundle = w._repr_mimebundle_()
+        assert bundle["text/plain"] == STATIC_LINE and "\n" not in STATIC_LINE
+        assert "application/vnd.jupyter.widget-view+json" in bundle          # the live widget still comes first
+        img = np.asarray(Image.open(io.BytesIO(base64.b64decode(bundle["image/png"]))).convert("RGB"))
+        assert img.shape[0] >= 200 and img.shape[1] >= 200
+        drawn = (np.abs(img.astype(int) - 255).sum(-1) > 60).mean()          # not a blank picture
+        assert 0.02 < drawn < 0.9, drawn
+    # the poster follows the slider: another frame, another picture
+    first = sc._repr_mimebundle_()["image/png"]
+    sc.slider.value = 1.0
+    assert sc.frame_index() == 2 and sc._repr_mimebundle_()["image/png"] != first
+
+
+def test_compare_modes_colours_f0_and_f1_by_their_distance(field):
+    fig = viz3d.compare_modes(field, 0.5, res=RES)
+    f0, f1 = fig.meshes["forw"], fig.meshes["backw"]
+    # the distances are those of the vertices to the other mesh's surface (exact, point to triangle)
+    d = fig.distances["forw"]
+    assert d.shape == (len(f0.vertices),) and (d >= 0).all() and d.max() > 1e-3
+    far = int(np.argmax(d))
+    tri = trimesh.proximity.closest_point(f1, f0.vertices[far:far + 1])[1][0]
+    assert tri == pytest.approx(d[far], rel=1e-9)
+    # no vertex of f1 is closer to f0 than a sampled point of f0 allows (a lower bound can fail)
+    samples = f0.sample(20000, return_index=False)
+    nearest = np.min(np.linalg.norm(f1.vertices[:200, None] - samples[None], axis=-1), axis=1)
+    assert (fig.distances["backw"][:200] <= nearest + 1e-9).all()
+    assert len(fig.axes) == 4                                             # three meshes and a colour bar
+    with pytest.raises(TypeError, match="MorphField"):
+        viz3d.compare_modes(lambda x, t: x[:, 0], 0.5)
 
 
 def test_filmstrip_and_show_meshes_return_figures(field):
