@@ -1086,7 +1086,7 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
 
 
 def compare_modes(field, t: float = 0.5, *, res: int = 64, bound: float = 1.2, num_threads: int | None = None,
-                  size: float = 2.6, cmap: str = "magma_r", vmax: float | None = None):
+                  size: float = 2.6, cmap: str = "magma_r", vmax: float | None = None, progress: bool = False):
     """f0 (Eq. 18), f1 (Eq. 19) and their blend (Sec. 5.2) at time t, so that their difference shows.
 
     Side by side the three meshes look alike (they differ by the training error); here f0's mesh is
@@ -1101,6 +1101,7 @@ def compare_modes(field, t: float = 0.5, *, res: int = 64, bound: float = 1.2, n
     num_threads : torch CPU threads while meshing, optional
     size : inches per panel
     cmap, vmax : colour map and top of its scale (default: the largest distance)
+    progress : bool, a progress bar over the three meshes
 
     Returns
     -------
@@ -1116,8 +1117,10 @@ def compare_modes(field, t: float = 0.5, *, res: int = 64, bound: float = 1.2, n
         fields_by_mode = {m: _with_mode(field, m) for m in _fields.MODES}
     else:
         raise TypeError(f"compare_modes needs a MorphField or a MorphResult, got {type(field).__name__}")
+    bar = tqdm(fields_by_mode.items(), desc=f"meshing f0, f1, blend at t = {t:g}", unit="mesh", leave=False,
+               total=len(fields_by_mode), disable=(not progress) or progress_disabled())
     meshes = {m: mesh_frames(f, [t], res=res, bound=bound, progress=False, num_threads=num_threads)[0]
-              for m, f in fields_by_mode.items()}
+              for m, f in bar}
     f0, f1 = meshes["forw"], meshes["backw"]
     if not (len(f0.faces) and len(f1.faces)):
         raise ValueError(f"f0 or f1 has an empty level set at t = {t} on the {res}^3 grid")

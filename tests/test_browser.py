@@ -1,11 +1,25 @@
 """Notebook 02 in a real browser: JupyterLab + headless Chromium (software WebGL), driven by Playwright.
 
-What only a browser can show: that the k3d views draw a shape, that the time slider (jslinked to
-``plot.time``, no kernel round trip) changes the picture, how long that takes, and that the live view's
-in-place updates (padded arrays, vertices sent before indices) draw the right mesh rather than new
-indices on old vertices. The test starts its own JupyterLab (loopback only, random port and token,
-config/data/runtime/settings in tmp_path) and its own Chromium, runs every cell of a copy of the notebook
-under ``EFIS_PRESET=ci``, checks screenshots with numpy, and stops both by their process ids.
+What only a browser can show, on a 1280 x 800 screen:
+
+* the widgets fit: the 2D scrubber's picture (shown at the size it was rendered, not stretched) and its
+  slider, above it, are both on screen at once, and so are the 3D scrubber's and live view's canvas and
+  slider (a cell appended to the copy of the notebook builds a 2D scrubber: notebook 01 is too long to
+  run here);
+* every widget output carries a static picture (``image/png``) and one plain line, and the notebook as
+  GitHub / nbconvert show it (widget views stripped by the executor) has a picture for every widget;
+* the k3d views draw a shape; the time slider (jslinked to ``plot.time``, no kernel round trip) changes
+  the picture, and slider event -> k3d draw call stays under ``DRAW_CALL_BOUND_MS`` (what the package
+  controls; the software-WebGL compositing after it is reported separately, not bounded);
+* the live view agrees with itself: after ``live.update(0.25)`` its slider reads 0.250; a move shows
+  "computing" until the new mesh arrives, a burst of moves is computed only in part (stale requests
+  dropped) and ends on the last one; the in-place updates (padded arrays, vertices sent before indices)
+  draw the right mesh rather than new indices on old vertices. The time per move is reported (measured
+  in the browser), not bounded: the machine may be shared.
+
+The test starts its own JupyterLab (loopback only, random port and token, config/data/runtime/settings
+in tmp_path) and its own Chromium, runs every cell of a copy of the notebook under ``EFIS_PRESET=ci``,
+checks screenshots with numpy, and stops both by their process ids.
 
 Skipped, with the reason, where /usr/bin/chromium, Playwright or JupyterLab is missing. Never run
 ``playwright install``: Playwright drives Debian's chromium (``apt-get install chromium``).
@@ -15,6 +29,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import secrets
 import signal
 import socket
@@ -36,8 +51,22 @@ NOTEBOOK = REPO / "notebooks" / "02_morphing_3d.ipynb"
 # software WebGL2 (SwiftShader) and a quiet start, as measured in this kind of container
 CHROMIUM_FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--no-first-run", "--use-angle=swiftshader",
-                  "--enable-unsafe-swiftshader", "--window-size=1280,1000", "--hide-scrollbars"]
-RUN_ALL_TIMEOUT_S = 420
+                  "--enable-unsafe-swiftshader", "--window-size=1280,800", "--hide-scrollbars"]
+VIEWPORT = {"width": 1280, "height": 800}
+RUN_ALL_TIMEOUT_S = 480
+# Slider Enter -> k3d's first WebGL draw call (readout -> slider model -> jslink -> plot.time -> k3d), the
+# part of a scrub the package controls: measured 12-22 ms on a quiet machine and up to ~60 ms on a
+# loaded one (see the printed numbers); the bound leaves a wide margin and still fails if scrubbing went
+# through the kernel or re-sent the meshes (hundreds of ms).
+DRAW_CALL_BOUND_MS = 250
+STATIC_LINE = "live widget: run the notebook to scrub"
+# Appended to the copy of the notebook: a 2D scrubber (notebook 01's widget) on an untrained, perturbed flow.
+EXTRA_CELL = """from efis_nb import EFISFlow, viz2d
+from efis_nb.implicit import Circle, Star
+flow_2d = EFISFlow(2, "ci").perturb_(0.05, torch.Generator().manual_seed(0))
+scrubber_2d = viz2d.scrub(fields.MorphField(flow_2d, Circle(0.6), Star(5, 0.8, 0.4)), np.linspace(0, 1, 5),
+                          res=64, progress=False)
+display(scrubber_2d)"""
 
 
 def _requirements():
@@ -254,6 +283,66 @@ JS_WATCH = """(mark) => {
 }"""
 
 
+# Bounding boxes (viewport coordinates) of the first element matching each selector, after scrolling the
+# widget to the top of the notebook's scrolled area.
+JS_RECTS = """([box, sels]) => {
+  const w = document.querySelector(box);
+  if (!w) return null;
+  w.scrollIntoView({block: 'start'});
+  const out = {viewport: [window.innerWidth, window.innerHeight]};
+  for (const s of sels) {
+    const e = w.querySelector(s);
+    if (!e) { out[s] = null; continue; }
+    const r = e.getBoundingClientRect();
+    out[s] = {left: r.left, top: r.top, right: r.right, bottom: r.bottom, width: r.width, height: r.height,
+              natural: e.naturalWidth ? [e.naturalWidth, e.naturalHeight] : null};
+  }
+  return out;
+}"""
+
+# Every output of the notebook, as the front end holds it (the kernel's full mime bundle).
+JS_OUTPUTS = """() => {
+  const cells = window.jupyterapp.shell.currentWidget.content.model.cells;
+  const out = [];
+  for (let i = 0; i < cells.length; i++) {
+    const c = cells.get(i);
+    if (c.type !== 'code') continue;
+    for (let j = 0; j < c.outputs.length; j++) out.push({cell: i, output: c.outputs.get(j).toJSON()});
+  }
+  return out;
+}"""
+
+JS_NOTEBOOK = "() => window.jupyterapp.shell.currentWidget.content.model.toJSON()"
+
+# Watch the live view from the next Enter key press: when its info says "computing", when it stops saying
+# so (the new mesh was sent), and k3d's first draw call after that. performance.now() times.
+JS_WATCH_LIVE = """(mark) => {
+  const canvas = document.querySelector(`[data-efis-canvas="${mark}"]`);
+  const gl = canvas.getContext('webgl2');
+  if (gl && !gl.__efisLiveWrapped) {
+    gl.__efisLiveWrapped = true;
+    for (const fn of ['drawElements', 'drawArrays', 'drawElementsInstanced', 'drawArraysInstanced']) {
+      const orig = gl[fn].bind(gl);
+      gl[fn] = (...args) => { const w = window.__efisLive;
+        if (w && w.tdone !== null && w.tdraw === null) w.tdraw = performance.now(); return orig(...args); };
+    }
+  }
+  const box = document.querySelector('.efis-live');
+  const w = window.__efisLive = {t0: null, tcomputing: null, tdone: null, tdraw: null, texts: []};
+  const info = () => box.querySelector('.widget-html-content') || box;
+  const check = () => {
+    if (w.t0 === null) return;
+    const busy = box.classList.contains('efis-computing') || /computing/.test(info().textContent);
+    if (busy && w.tcomputing === null) w.tcomputing = performance.now();
+    if (!busy && w.tcomputing !== null && w.tdone === null) { w.tdone = performance.now(); w.texts.push(info().textContent); }
+  };
+  new MutationObserver(check).observe(box, {subtree: true, childList: true, characterData: true, attributes: true});
+  const onKey = (e) => { if (e.key === 'Enter' && w.t0 === null) w.t0 = performance.now(); };
+  document.addEventListener('keydown', onKey, true);
+  return true;
+}"""
+
+
 def _set_slider(page, box_selector: str, value: float) -> None:
     """Type a value into an ipywidgets slider's readout and press Enter (what a user can do too)."""
     readout = page.locator(f"{box_selector} .widget-readout").first
@@ -297,6 +386,40 @@ def _run_notebook(page, lab_log: Path) -> float:
     pytest.fail(f"Run All did not finish within {RUN_ALL_TIMEOUT_S} s: {page.evaluate(JS_STATE)}\n{_tail(lab_log)}")
 
 
+def _inside(rect, viewport) -> bool:
+    return (rect is not None and rect["left"] >= 0 and rect["top"] >= 0 and rect["right"] <= viewport[0] + 0.5
+            and rect["bottom"] <= viewport[1] + 0.5 and rect["width"] > 0 and rect["height"] > 0)
+
+
+def _check_fits(page, box: str, picture: str, slider: str) -> dict:
+    """Picture and slider of a widget both inside the viewport at once, the slider above the picture."""
+    rects = page.evaluate(JS_RECTS, [box, [picture, slider]])
+    assert rects is not None, f"no {box} in the page"
+    vp, pic, sl = rects["viewport"], rects[picture], rects[slider]
+    assert vp == [VIEWPORT["width"], VIEWPORT["height"]], vp
+    assert _inside(pic, vp) and _inside(sl, vp), f"{box}: picture {pic} or slider {sl} outside the {vp} viewport"
+    assert sl["bottom"] <= pic["top"] + 1 or sl["top"] >= pic["bottom"] - 1, f"{box}: slider overlaps the picture"
+    return rects
+
+
+def _static_html(nb_json: dict, tmp: Path) -> tuple[str, Path]:
+    """The notebook as a reader without a kernel sees it: widget views stripped by the executor, then HTML."""
+    import importlib.util
+
+    import nbformat
+    from nbconvert import HTMLExporter
+
+    spec = importlib.util.spec_from_file_location("run_notebooks", REPO / "notebooks" / "run_notebooks.py")
+    executor = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(executor)
+    nb = nbformat.from_dict(nb_json)
+    executor.strip_widget_state(nb)
+    html, _ = HTMLExporter().from_notebook_node(nb)
+    path = tmp / "static.html"
+    path.write_text(html)
+    return html, path
+
+
 def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
     _requirements()
     import nbformat
@@ -308,12 +431,14 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
     for cell in nb.cells:                          # a clean copy: the repository's file is never touched
         if cell.cell_type == "code":
             cell.outputs, cell.execution_count = [], None
+    nb.cells.append(nbformat.v4.new_code_cell(EXTRA_CELL))
     nbformat.write(nb, root / NOTEBOOK.name)
 
     port, token = _free_port(), secrets.token_hex(16)
     lab = chromium = None
     page_errors: list[str] = []
     console_errors: list[str] = []
+    report = {}
     try:
         lab = _start_lab(tmp_path, root, port, token)
         _wait_lab(lab, port, token, tmp_path / "lab.log")
@@ -322,15 +447,46 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
             browser = pw.chromium.connect_over_cdp(f"http://127.0.0.1:{cdp_port}")
             try:
                 page = browser.contexts[0].new_page()
+                page.set_viewport_size(VIEWPORT)
                 page.set_default_timeout(60_000)
                 page.on("pageerror", lambda e: page_errors.append(str(e)))
                 page.on("console", lambda m: console_errors.append(m.text) if m.type == "error" else None)
                 page.goto(f"http://127.0.0.1:{port}/lab/tree/{NOTEBOOK.name}?token={token}")
                 run_s = _run_notebook(page, tmp_path / "lab.log")
 
-                # --- the scrubber: a shape is drawn, and the slider changes it without the kernel
+                # --- item 2: every widget output carries a picture and one line; so does the static notebook
+                outputs = page.evaluate(JS_OUTPUTS)
+                ours = [o for o in outputs if o["output"].get("data", {}).get("text/plain") == STATIC_LINE]
+                assert len(ours) >= 4, (f"expected 4 widget outputs of the package with the line {STATIC_LINE!r} "
+                                        f"(two 3D scrubbers, the live view, the 2D scrubber), got {len(ours)}")
+                assert all("image/png" in o["output"]["data"] for o in ours), "a widget output without a PNG poster"
+                html, static_path = _static_html(page.evaluate(JS_NOTEBOOK), tmp_path)
+                assert "object at 0x" not in html and "application/vnd.jupyter.widget-view" not in html
+                # nbconvert shows each widget's PNG (it ranks image/png above the text line)
+                for o in ours:
+                    assert o["output"]["data"]["image/png"][:200] in html, f"cell {o['cell']}: no picture in the HTML"
+                static = page.context.new_page()
+                static.set_viewport_size(VIEWPORT)
+                static.goto(static_path.as_uri())
+                static.locator("img").nth(0).wait_for()
+                _save(tmp_path, {"static_notebook": _png(static.screenshot(full_page=True))})
+                static.close()
+
+                # --- item 1: the 2D scrubber's picture, at its rendered size, and its slider fit the screen
+                page.wait_for_selector(".efis-scrubber-2d img", state="attached")
+                rects = _check_fits(page, ".efis-scrubber-2d", "img", ".widget-hslider")
+                img = rects["img"]
+                assert img["natural"] and abs(img["width"] - img["natural"][0]) <= 1, \
+                    f"the 2D scrubber's picture is stretched: {img['natural']} px shown at {img['width']:.0f} px"
+                assert rects[".widget-hslider"]["bottom"] <= img["top"] + 1, "the slider must sit above the picture"
+                _save(tmp_path, {"scrubber_2d": _png(page.screenshot())})
+                report["2d"] = f"{img['natural'][0]}x{img['natural'][1]} px picture shown at " \
+                               f"{img['width']:.0f}x{img['height']:.0f}, slider {rects['.widget-hslider']['width']:.0f} px wide"
+
+                # --- the 3D scrubber: it fits, draws a shape, and the slider changes it without the kernel
                 page.wait_for_selector(".efis-scrubber canvas", state="attached")
-                page.locator(".efis-scrubber").first.scroll_into_view_if_needed()
+                _check_fits(page, ".efis-scrubber", "canvas", ".widget-hslider")
+                _save(tmp_path, {"scrubber_3d_screen": _png(page.screenshot())})
                 assert page.evaluate(JS_MARK_CANVAS, [".efis-scrubber", "scrub"]) > 10_000
                 s0 = _settle(page, "scrub")
                 blue0 = _morph_pixels(s0).mean()
@@ -353,18 +509,28 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                 change = _changed_share(s0, s1)
                 assert change > 0.2, (f"moving the slider from 0 to 1 did not change the picture ({change:.1%} of "
                                       "the shape's pixels changed)")
+                # --- item 8: what the package controls, slider event -> k3d draw call, bounded
+                assert len(draws) == len(latencies), f"no k3d draw call seen after some moves: {draws}"
+                assert statistics.median(draws) < DRAW_CALL_BOUND_MS, \
+                    f"slider Enter -> k3d draw call took {draws} ms (bound {DRAW_CALL_BOUND_MS} ms)"
 
-                # --- the live view: kernel re-meshing with padded, in-place buffers draws the right mesh
-                page.locator(".efis-live").first.scroll_into_view_if_needed()
+                # --- item 3: the live view agrees with itself
+                page.wait_for_selector(".efis-live canvas", state="attached")
+                _check_fits(page, ".efis-live", "canvas", ".widget-hslider")
+                readout = page.locator(".efis-live .widget-readout").first.text_content().strip()
+                assert readout == "0.250", f"after live.update(0.25) the live view's slider reads {readout!r}"
                 assert page.evaluate(JS_MARK_CANVAS, [".efis-live", "live"]) > 10_000
-                live = {}
+                live, per_move = {}, []
                 for t in (1.0, 0.0, 1.0):
-                    before = _shot(page, "live")
+                    page.evaluate(JS_WATCH_LIVE, "live")
                     _set_slider(page, ".efis-live", t)
-                    deadline = time.monotonic() + 30
-                    while _diff(before, _shot(page, "live")) < 0.5 and time.monotonic() < deadline:
-                        page.wait_for_timeout(200)
-                    page.wait_for_function(f"() => ({JS_STATE})().status === 'idle'", timeout=60_000)
+                    page.wait_for_function("() => window.__efisLive.tdone !== null", timeout=60_000)
+                    page.wait_for_function("() => window.__efisLive.tdraw !== null", timeout=30_000)
+                    w = page.evaluate("window.__efisLive")
+                    assert w["tcomputing"] is not None and w["tcomputing"] <= w["tdone"], w
+                    assert f"t = {t:.3f}" in w["texts"][-1], f"the live view ended at {w['texts'][-1]!r}, not t = {t}"
+                    per_move.append({"computing_ms": w["tcomputing"] - w["t0"], "mesh_ms": w["tdone"] - w["t0"],
+                                     "drawn_ms": w["tdraw"] - w["t0"]})
                     live[t] = _settle(page, "live")
                 # same camera and size as the scrubber: the live picture at t must match the scrubber's at
                 # t far better than the scrubber's pictures at 0 and 1 match each other (a stale or
@@ -374,19 +540,41 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                 assert max(err0, err1) < 0.5 * change, \
                     (f"the live view does not show the mesh of its t: {err1:.1%} (t = 1) and {err0:.1%} (t = 0) of "
                      f"the pixels differ from the scrubber's picture, against {change:.1%} between t = 0 and 1")
+                # a burst of 20 moves: stale requests are dropped, the view ends on the last one
+                burst = [round(0.05 * k, 3) for k in range(1, 21)]
+                start = time.monotonic()
+                for t in burst:
+                    _set_slider(page, ".efis-live", t)
+                typed_s = time.monotonic() - start
+                page.wait_for_function(
+                    f"() => !document.querySelector('.efis-live').classList.contains('efis-computing') && "
+                    f"document.querySelector('.efis-live').textContent.includes('t = {burst[-1]:.3f},')",
+                    timeout=60_000)
+                settled_s = time.monotonic() - start
+                text = page.locator(".efis-live").first.text_content()
+                m = re.search(r"(\d+) of (\d+) slider requests computed \((\d+) stale ones dropped\)", text)
+                assert m, f"the live view does not count its requests: {text!r}"
+                computed, requests, dropped = (int(g) for g in m.groups())
+                assert requests >= 3 + len(burst) and dropped > 0 and computed + dropped == requests, m.group(0)
+                report["burst"] = (f"20 moves typed in {typed_s:.1f} s, last mesh shown {settled_s:.1f} s after the "
+                                   f"first; {m.group(0)}")
             finally:
                 browser.close()
         assert not page_errors, f"page errors: {page_errors}"
         record_property("scrub_latency_ms", latencies)
         record_property("scrub_draw_call_ms", draws)
+        record_property("live_move_ms", per_move)
+        composite = [x - d for x, d in zip(latencies, draws)]
         with capsys.disabled():
-            print(f"\n[browser] Run All {run_s:.0f} s (EFIS_PRESET=ci); scrub latency, slider Enter -> new "
-                  f"picture: {', '.join(f'{x:.0f}' for x in latencies)} ms (median "
-                  f"{statistics.median(latencies):.0f} ms, target < 100 ms), of which Enter -> k3d's draw call: "
-                  f"{', '.join(f'{x:.0f}' for x in draws)} ms (the rest is software-WebGL compositing); "
-                  f"pixels changed 0 -> 1: "
-                  f"{change:.0%}; live vs scrubber: {err0:.0%} (t = 0), {err1:.0%} (t = 1); console errors: "
-                  f"{len(console_errors)}")
+            print(f"\n[browser] Run All {run_s:.0f} s (EFIS_PRESET=ci), viewport {VIEWPORT['width']}x{VIEWPORT['height']}; "
+                  f"2D scrubber: {report['2d']}\n"
+                  f"[browser] scrub, slider Enter -> k3d draw call (asserted median < {DRAW_CALL_BOUND_MS} ms): "
+                  f"{', '.join(f'{x:.0f}' for x in draws)} ms; software-WebGL compositing after it (not bounded): "
+                  f"{', '.join(f'{x:.0f}' for x in composite)} ms; pixels changed 0 -> 1: {change:.0%}\n"
+                  f"[browser] live view at its default resolution, per move (Enter -> 'computing' / mesh sent / drawn): "
+                  + "; ".join(f"{m['computing_ms']:.0f} / {m['mesh_ms']:.0f} / {m['drawn_ms']:.0f} ms" for m in per_move)
+                  + f" (target <= 500 ms; reported, not asserted); live vs scrubber: {err0:.0%} (t = 0), "
+                  f"{err1:.0%} (t = 1); {report['burst']}; console errors: {len(console_errors)}")
     finally:
         _stop(chromium, "chromium")
         _stop(lab, "JupyterLab")
