@@ -20,7 +20,7 @@ def figure_png(fig, dpi: int = 100, *, close: bool = True) -> bytes:
     """PNG bytes of a matplotlib figure, in 256 colours (closed afterwards unless ``close=False``).
 
     A palette of 256 colours looks the same on these pictures (smooth colour maps, shaded meshes) and
-    makes the file about 10x smaller than matplotlib's RGBA PNG (480 x 480 px: 25 kB against 258 kB),
+    makes the file about 10x smaller than matplotlib's RGBA PNG (480 x 480 px: 27 kB against 258 kB),
     which is what a widget's frames cost to send and a committed poster to store.
     """
     import matplotlib.pyplot as plt
@@ -34,7 +34,7 @@ def figure_png(fig, dpi: int = 100, *, close: bool = True) -> bytes:
             plt.close(fig)
     image = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
     out = io.BytesIO()
-    image.quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE).save(out, format="png")
+    image.quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(out, format="png")
     return out.getvalue()
 
 

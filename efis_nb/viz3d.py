@@ -557,11 +557,12 @@ class Scrubber(StaticFallback, _widgets.VBox):
         mesh, with the trajectories and moving points when there are some."""
         k = self.frame_index()
         key = time_key(self.times[k])
+        color = _hex(COLORS["morph"])
         if self.meshes is not None:
             mesh = self.meshes[k]
         elif "advected" in self.keyframes:
             kf = self.keyframes["advected"]
-            mesh = trimesh.Trimesh(kf.vertices[key], kf.indices, process=False)
+            mesh, color = trimesh.Trimesh(kf.vertices[key], kf.indices, process=False), _hex(COLORS["advected"])
         else:
             mesh = trimesh.Trimesh()
         lines = points = None
@@ -570,7 +571,7 @@ class Scrubber(StaticFallback, _widgets.VBox):
             lines = np.stack([pos[time_key(t)] for t in self.times])            # (T, N, 3)
             points = pos[key]
         return _poster_png([mesh], [f"t = {self.times[k]:.3f} (frame {k + 1} of {len(self.times)})"],
-                           self.bound, lines=lines, points=points)
+                           self.bound, lines=lines, points=points, color=color)
 
     def _on_play(self, change) -> None:
         if change["new"]:
@@ -947,9 +948,9 @@ def live(field, t: float = 0.5, *, res: int | None = None, bound: float = 1.2, m
                     height=height, menu=menu, band=band, num_threads=num_threads)
 
 
-def _poster_png(meshes, titles, bound, lines=None, points=None) -> bytes:
+def _poster_png(meshes, titles, bound, lines=None, points=None, color=None) -> bytes:
     """A small matplotlib render (PNG bytes) of meshes: the static fallback of the 3D widgets."""
-    fig = show_meshes(meshes, titles, bound=bound, size=4.0, lines=lines, points=points)
+    fig = show_meshes(meshes, titles, bound=bound, size=4.0, lines=lines, points=points, colors=color)
     return figure_png(fig, dpi=80)
 
 

@@ -412,6 +412,9 @@ def _static_html(nb_json: dict, tmp: Path) -> tuple[str, Path]:
     spec = importlib.util.spec_from_file_location("run_notebooks", REPO / "notebooks" / "run_notebooks.py")
     executor = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(executor)
+    for cell in nb_json["cells"]:                  # the front end's model writes unset fields as null
+        for key in [k for k, v in cell.items() if v is None]:
+            del cell[key]
     nb = nbformat.from_dict(nb_json)
     executor.strip_widget_state(nb)
     html, _ = HTMLExporter().from_notebook_node(nb)
