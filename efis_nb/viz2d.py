@@ -701,7 +701,7 @@ def _reference_curves(g0, g1, res, bound):
 class Scrubber(StaticFallback, widgets.VBox):
     """A time slider over precomputed frames of a 2D space-time field (built by :func:`scrub`).
 
-    Layout: Play, the slider (the full width of the picture) and the time above the picture, which is
+    Layout: Play, the time and the slider (the rest of the picture's width) above the picture, which is
     shown at the size it was rendered (``size`` CSS pixels, shrunk with its aspect kept on a narrower
     screen), so picture and slider fit on one screen together. Without a kernel (GitHub, nbconvert) the
     output shows a PNG of the current frame and one line (:mod:`efis_nb._poster`).
@@ -728,14 +728,14 @@ class Scrubber(StaticFallback, widgets.VBox):
         self.image = widgets.Image(value=images[0], format="png", width=self.size, height=self.size,
                                    layout=widgets.Layout(width=width, max_width="100%", height="auto"))
         self.slider = widgets.IntSlider(value=0, min=0, max=len(times) - 1, step=1, readout=False,
-                                        continuous_update=True, description="frame",
+                                        continuous_update=True, description="",
                                         layout=widgets.Layout(flex="1 1 auto", width="auto"))
         self.play = widgets.Play(value=0, min=0, max=len(times) - 1, step=1, interval=150,
                                  layout=widgets.Layout(flex="0 0 auto", width="auto"))
         widgets.jslink((self.play, "value"), (self.slider, "value"))
         self.label = widgets.Label(value=self._label(0), layout=widgets.Layout(flex="0 0 auto"))
         self.slider.observe(self._on_change, names="value")
-        controls = widgets.HBox([self.play, self.slider, self.label],
+        controls = widgets.HBox([self.play, self.label, self.slider],
                                 layout=widgets.Layout(width=width, max_width="100%"))
         super().__init__([controls, self.image], layout=widgets.Layout(width="auto"))
         self.add_class("efis-scrubber-2d")          # a handle for styling and for tests/test_browser.py
@@ -751,7 +751,7 @@ class Scrubber(StaticFallback, widgets.VBox):
         return self.images[int(self.slider.value)]
 
     def _label(self, k: int) -> str:
-        return f"t = {self.times[k]:.3f}  ({self.mode})"
+        return f"t = {self.times[k]:.3f}"
 
     def _on_change(self, change) -> None:
         self.show(change["new"])
@@ -820,8 +820,8 @@ def scrub(field, times=None, *, res: int = 128, bound: float = 1.2, mode: str | 
     try:
         for k, t in enumerate(times):
             ax.clear()
-            _draw_frame(ax, frames[k], bound, lim, title=f"t = {t:.3f}", ref_curves=refs, traj=traj, k=k,
-                        lm=lm, lm_target=lm_target)
+            _draw_frame(ax, frames[k], bound, lim, title=f"t = {t:.3f}" + (f" ({mode})" if mode else ""),
+                        ref_curves=refs, traj=traj, k=k, lm=lm, lm_target=lm_target)
             images.append(figure_png(fig, dpi, close=False))
     finally:
         plt.close(fig)

@@ -22,8 +22,10 @@ Four views, from most to least interactive
     rounded box send 3.4 MB, and the size grows as res^2. Choose ``res`` and the frame count with that in mind
     (the scrubber says what it sent).
 :class:`LiveView` (:func:`live`)
-    Re-meshes at any t, at a higher resolution, on every slider change, and shows the grid-evaluation and
-    marching-cubes times. k3d 3.2 patches same-sized buffers in place and, when the indices arrive before
+    Re-meshes at any t when the slider moves (64^3 by default on a CPU, :data:`LIVE_RES`), in a worker
+    thread: the view says "computing" until the new mesh is sent, moves made meanwhile replace each other
+    (stale requests are dropped), and it shows the grid-evaluation and marching-cubes times.
+    ``update(t)`` re-meshes from code and moves the slider to t. k3d 3.2 patches same-sized buffers in place and, when the indices arrive before
     the vertices, shows new indices on old vertices; so the arrays are padded to a constant capacity
     (:func:`pad_mesh`: repeated vertex, degenerate triangles) and sent in one state message with the keys
     in the order vertices, indices (tests/test_browser.py checks the picture in a real browser).
@@ -31,6 +33,11 @@ Four views, from most to least interactive
     Static matplotlib renders (what a notebook viewer such as GitHub shows).
 :func:`save_snapshot`
     k3d's self-contained HTML page (all keyframes and a working time control, offline).
+:func:`compare_modes`
+    f0, f1 and the blend at one t, f0 and f1 coloured by their distance to each other.
+
+Without a kernel (GitHub, nbconvert) a widget's output shows a PNG of its current frame and one line,
+"live widget: run the notebook to scrub" (:mod:`efis_nb._poster`).
 """
 from __future__ import annotations
 

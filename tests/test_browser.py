@@ -315,7 +315,8 @@ JS_OUTPUTS = """() => {
 JS_NOTEBOOK = "() => window.jupyterapp.shell.currentWidget.content.model.toJSON()"
 
 # Watch the live view from the next Enter key press: when its info says "computing", when it stops saying
-# so (the new mesh was sent), and k3d's first draw call after that. performance.now() times.
+# so (the kernel sent the new mesh, then the new info), and k3d's first draw call after "computing" (k3d
+# draws on demand: the first draw after the request is the new mesh's). performance.now() times.
 JS_WATCH_LIVE = """(mark) => {
   const canvas = document.querySelector(`[data-efis-canvas="${mark}"]`);
   const gl = canvas.getContext('webgl2');
@@ -324,7 +325,7 @@ JS_WATCH_LIVE = """(mark) => {
     for (const fn of ['drawElements', 'drawArrays', 'drawElementsInstanced', 'drawArraysInstanced']) {
       const orig = gl[fn].bind(gl);
       gl[fn] = (...args) => { const w = window.__efisLive;
-        if (w && w.tdone !== null && w.tdraw === null) w.tdraw = performance.now(); return orig(...args); };
+        if (w && w.tcomputing !== null && w.tdraw === null) w.tdraw = performance.now(); return orig(...args); };
     }
   }
   const box = document.querySelector('.efis-live');
@@ -530,6 +531,7 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                     page.wait_for_function("() => window.__efisLive.tdone !== null", timeout=60_000)
                     page.wait_for_function("() => window.__efisLive.tdraw !== null", timeout=30_000)
                     w = page.evaluate("window.__efisLive")
+                    assert w["tdraw"] <= w["tdone"] + 5000, f"no k3d draw call for the new mesh: {w}"
                     assert w["tcomputing"] is not None and w["tcomputing"] <= w["tdone"], w
                     assert f"t = {t:.3f}" in w["texts"][-1], f"the live view ended at {w['texts'][-1]!r}, not t = {t}"
                     per_move.append({"computing_ms": w["tcomputing"] - w["t0"], "mesh_ms": w["tdone"] - w["t0"],
