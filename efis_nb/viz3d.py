@@ -25,8 +25,8 @@ Four views, from most to least interactive
     Re-meshes at any t when the slider moves (64^3 by default on a CPU, :data:`LIVE_RES`), in a worker
     thread: the view says "computing" until the new mesh is sent, moves made meanwhile replace each other
     (stale requests are dropped), and it shows the grid-evaluation and marching-cubes times.
-    ``update(t)`` re-meshes from code and moves the slider to t. k3d 3.2 patches same-sized buffers in place and, when the indices arrive before
-    the vertices, shows new indices on old vertices; so the arrays are padded to a constant capacity
+    ``update(t)`` re-meshes from code and moves the slider to t. k3d 3.2 patches same-sized buffers in
+    place and, when the indices arrive before the vertices, shows new indices on old vertices; so the arrays are padded to a constant capacity
     (:func:`pad_mesh`: repeated vertex, degenerate triangles) and sent in one state message with the keys
     in the order vertices, indices (tests/test_browser.py checks the picture in a real browser).
 :func:`filmstrip`, :func:`show_meshes`
@@ -726,8 +726,10 @@ def _add_landmarks(plot, landmarks, flow, times, t0, keyframes) -> int:
 
 
 # ---------------------------------------------------------------------------------------- live re-meshing
-#: Grid nodes per axis of the live view by default, per device type: on a CPU 64^3 re-meshes the laptop
-#: preset's morph in about 0.4-0.55 s (2-core CPU, one torch thread, shared machine), 96^3 took 1.0-1.1 s.
+#: Grid nodes per axis of the live view by default, per device type. Measured on a 2-core CPU, one torch
+#: thread: at 64^3 the field of the laptop preset's morph takes 0.4-0.55 s on the grid (96^3: 1.0-1.1 s),
+#: the ci preset's 0.23 s, and in the browser a move of the ci morph showed its new mesh 0.32-0.36 s after
+#: the slider's Enter (tests/test_browser.py, a machine shared with other jobs).
 LIVE_RES = {"cpu": 64, "cuda": 128}
 
 
