@@ -159,7 +159,8 @@ DEFAULT_RUNTIMES = Path(__file__).resolve().parent / "README.md"
 
 
 def machine() -> str:
-    """A short description of what ran the notebook: CPU cores, and the GPU when torch sees one."""
+    """A short description of what ran the notebook: CPU cores, the GPU when torch sees one, and the
+    machine's 5-minute load average at the end of the run (a shared, busy machine runs slower)."""
     desc = f"{os.cpu_count()}-core CPU"
     try:
         import torch
@@ -167,6 +168,8 @@ def machine() -> str:
             desc += f", {torch.cuda.get_device_name(0)}"
     except ImportError:  # pragma: no cover - the project always has torch
         pass
+    if hasattr(os, "getloadavg"):
+        desc += f", load {os.getloadavg()[1]:.1f}"
     return desc
 
 
