@@ -24,10 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from efis_nb._atomic import atomic_write
+from efis_nb.mesh_io import MeshError
 
 __all__ = ["main", "run_morph", "reconstruct_run", "RunFolderError"]
 
-_OUTPUTS = ("checkpoint.pt", "config.yaml", "metrics.json", "sdf_source.pt", "sdf_target.pt")
+_OUTPUTS = ("checkpoint.pt", "config.yaml", "metrics.json", "sdf_source.pt", "sdf_target.pt", "sdf_fit.json",
+            "filmstrip.png")
 
 
 class RunFolderError(RuntimeError):
@@ -50,6 +52,8 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
         rc = rc.with_preset(preset)
     run_dir = Path(out) if out is not None else Path("out") / rc.name
     resolved = rc.resolved()
+    from efis_nb.train import check_shapes
+    check_shapes(*rc.shape_args(), sdf=rc.sdf)    # a pair no flow can morph: refused before any folder or fit
     state = _prepare_run_dir(run_dir, resolved, force)
     ckpt_path = run_dir / "checkpoint.pt"
     if state == "done":
@@ -73,7 +77,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
         print(f"{run_dir}: interrupted; the checkpoint is saved, run the same command to resume")
         raise KeyboardInterrupt
     paths = reconstruct_run(run_dir, write_metrics=True)
-    print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'} and metrics.json")
+    print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
     return run_dir
 
 
@@ -193,11 +197,30 @@ def reconstruct_run(run_dir, *, modes=None, times=None, res: int | None = None, 
             path = mesh_dir / f"{mode}_t{t:.2f}.ply"
             _write_frame(frames[mode][t], path, rc.dim)
             written.append(path)
+    _write_filmstrip(frames, rec, rc.dim, flow, g0, g1, run_dir / "filmstrip.png")
     if write_metrics:
         ckpt = load_checkpoint(ckpt_path)
         metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt)
+        metrics["sdf_fit"] = {"source": s0.fit_report, "target": s1.fit_report}
         _write_json(metrics, run_dir / "metrics.json")
+        if s0.fit_report or s1.fit_report:
+            _write_json(metrics["sdf_fit"], run_dir / "sdf_fit.json")
     return written
+
+
+def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
+    """One PNG of the first reconstruction mode at the reconstruction times (3D: the meshes made)."""
+    import matplotlib.pyplot as plt
+
+    from efis_nb import fields, viz2d, viz3d
+    mode = rec.modes[0]
+    if dim == 3:
+        fig = viz3d.show_meshes([frames[mode][t] for t in rec.times], [f"{mode}, t = {t:.2f}" for t in rec.times],
+                                bound=rec.bound)
+    else:
+        fig = viz2d.filmstrip(fields.MorphField(flow, g0, g1, mode), rec.times, res=rec.res, bound=rec.bound)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
+    plt.close(fig)
 
 
 def _write_frame(frame, path: Path, dim: int) -> None:
@@ -266,12 +289,8 @@ def _distances(frame, shape, dim) -> dict:
 def _topology(frame, dim) -> dict:
     """3D: (components, genus); 2D: (solid regions, holes) from the orientation of closed contours."""
     from efis_nb import metrics
-    if dim == 3:
-        try:
-            comps, genus = metrics.topology_over_time([frame])[0]
-        except ValueError as e:   # open surface (cut by the box): reported, not fatal
-            return {"error": str(e)}
-        return {"components": comps, "genus": genus}
+    if dim == 3:   # per component: {"components": n, "genus": [one per component], "boundary_edges": ...}
+        return metrics.surface_topology(frame)
     solids = holes = 0
     for c in frame:
         c = np.asarray(c)
@@ -362,7 +381,7 @@ def main(argv=None) -> int:
             paths = reconstruct_run(args.run, modes=args.modes, times=args.times, res=args.res, bound=args.bound)
             for p in paths:
                 print(p)
-    except (RunFolderError, FileNotFoundError) as e:
+    except (RunFolderError, FileNotFoundError, MeshError) as e:   # MeshError: unusable mesh, topology mismatch
         print(f"efis-nb: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -3,14 +3,16 @@
 A run config names the two shapes, the presets and any overrides, and how to reconstruct the result::
 
     name: sphere_to_roundedbox          # optional, defaults to the file's stem
-    source: sphere                      # a built-in shape (efis_nb.shapes.names()) or a mesh file path,
-    target: rounded_box                 #   relative to this file's folder
+    source: sphere                      # a built-in shape (efis_nb.shapes.names()), a mesh file path
+    target: rounded_box                 #   (relative to this file's folder), or prepared:NAME, a shape of
+                                        #   data_scripts/prepare.py in data/prepared/NAME (or its folder)
     dim: 3                              # optional: checked against the shapes
     preset: laptop                      # training preset: ci, laptop or paper (efis_nb.train)
     train: {steps: 600, lr: 3.0e-3}     # any TrainConfig field
     flow: {n_layers: 6}                 # any EFISFlow option (FlowConfig field but dim)
     weights: {dirichlet: 1.0e+4}        # any LossWeights field (default: the paper's weights)
-    sdf: {steps: 2000}                  # mesh files only: SIREN fitting options (efis_nb.train.SDF_OPTIONS)
+    sdf: {method: grid, res: 128}       # mesh files only: SDF fitting options (efis_nb.train.SDF_OPTIONS;
+                                        #   method grid (ci, laptop) or siren (paper), repair: watertight...)
     landmarks:                          # optional corresponding points for Eq. (14), K pairs
       source: [[0.0, 0.0, 0.5], ...]    #   K points near S0
       target: [[0.1, 0.0, 0.6], ...]    #   their correspondences near S1
@@ -42,6 +44,7 @@ import numpy as np
 import yaml
 
 from efis_nb._atomic import atomic_write
+from efis_nb.boxes import RECON_BOUND
 from efis_nb.train import SDF_OPTIONS, TRAIN_PRESETS, TrainConfig, _plain, file_sha256, train_config
 
 __all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES"]
@@ -74,7 +77,7 @@ class ReconstructionConfig:
     times: list = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
     res: int = 64
     modes: list = field(default_factory=lambda: list(MODES))
-    bound: float = 1.2
+    bound: float = RECON_BOUND
 
     def __post_init__(self):
         if not isinstance(self.times, (list, tuple)) or not self.times:
@@ -190,6 +193,12 @@ class RunConfig:
             if k == "sign_supervision":
                 if not isinstance(v, bool):
                     raise TypeError(f"{where}: sdf.sign_supervision must be true or false, got {v!r}")
+            elif k in ("method", "repair"):
+                from efis_nb.fitting import SDF_METHODS
+                from efis_nb.mesh_io import REPAIRS
+                valid = SDF_METHODS if k == "method" else (None, *REPAIRS)
+                if v not in valid:
+                    raise ValueError(f"{where}: sdf.{k} must be one of {list(valid)}, got {v!r}")
             elif isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{where}: sdf.{k} must be a number, got {v!r}")
         recon = _mapping(data.get("reconstruction"), f"{where}: reconstruction")
@@ -231,6 +240,9 @@ class RunConfig:
         """Fully resolved plain dict: every TrainConfig field, shapes with path + sha256. Valid input."""
         out = self.to_input_dict()
         out["train"] = self.train.to_dict()
+        if any("path" in s for s in (self.source, self.target)):   # the fitting method the preset picks
+            from efis_nb.fitting import method_for_preset
+            out["sdf"] = {"method": method_for_preset(self.preset), **out["sdf"]}
         return _plain(out)
 
     def landmark_pairs(self, which: str = "train"):
@@ -282,7 +294,7 @@ def _landmarks(value, dim: int, where: str) -> dict | None:
 
 
 def _spec_arg(spec: dict) -> str:
-    return spec["name"] if "name" in spec else spec["path"]
+    return spec["name"] if "name" in spec else spec["prepared"] if "prepared" in spec else spec["path"]
 
 
 def _mapping(value, where: str) -> dict:
@@ -297,34 +309,50 @@ def _mapping(value, where: str) -> dict:
 
 
 def _shape_spec(value, base: Path, where: str) -> dict:
-    """``{"name": builtin}`` or ``{"path": abs, "sha256": hex}`` from a YAML value."""
+    """``{"name": builtin}``, ``{"path": abs, "sha256": hex}`` or ``{"prepared": folder, "sha256": hex of
+    its mesh.ply}`` from a YAML value."""
     from efis_nb import shapes
+    from efis_nb.train import PREPARED_PREFIX, _prepared_folder
     if isinstance(value, dict):
-        unknown = [k for k in value if k not in ("name", "path", "sha256")]
-        if unknown or not (("name" in value) ^ ("path" in value)):
-            raise ValueError(f"{where}: expected a shape name, a mesh path, {{name: ...}} or "
-                             f"{{path: ..., sha256: ...}}, got {value!r}")
+        unknown = [k for k in value if k not in ("name", "path", "prepared", "sha256")]
+        if unknown or sum(k in value for k in ("name", "path", "prepared")) != 1:
+            raise ValueError(f"{where}: expected a shape name, a mesh path, prepared:NAME, {{name: ...}}, "
+                             f"{{path: ..., sha256: ...}} or {{prepared: folder, sha256: ...}}, got {value!r}")
         if "name" in value:
             value = value["name"]
         else:
-            spec = _shape_spec(value["path"], base, where)
+            key = "path" if "path" in value else "prepared"
+            arg = value["path"] if key == "path" else PREPARED_PREFIX + str(value["prepared"])
+            spec = _shape_spec(arg, base, where)
             if "sha256" in value and spec.get("sha256") != value["sha256"]:
-                raise ValueError(f"{where}: mesh file {spec['path']} has changed: sha256 {spec['sha256']}, "
-                                 f"expected {value['sha256']}")
+                raise ValueError(f"{where}: mesh file {spec.get('path', spec.get('prepared'))} has changed: "
+                                 f"sha256 {spec['sha256']}, expected {value['sha256']}")
             return spec
     if not isinstance(value, (str, os.PathLike)):
         raise TypeError(f"{where}: expected a built-in shape name or a mesh file path, got {value!r}")
     value = str(value)
     if value in shapes.names():
         return {"name": value}
+    if value.startswith(PREPARED_PREFIX):
+        name = value[len(PREPARED_PREFIX):]
+        given = Path(name).expanduser()
+        if ("/" in name or os.sep in name) and not given.is_absolute():
+            value = PREPARED_PREFIX + str(base / given)
+        try:
+            folder = _prepared_folder(value)
+        except FileNotFoundError as e:
+            raise FileNotFoundError(f"{where}: {e}") from e
+        return {"prepared": str(folder), "sha256": file_sha256(folder / "mesh.ply")}
     path = Path(value).expanduser()
     path = path if path.is_absolute() else base / path
+    if path.is_dir() and (path / "mesh.ply").is_file():
+        return {"prepared": str(path.resolve()), "sha256": file_sha256(path / "mesh.ply")}
     if path.suffix or "/" in value or os.sep in value:
         if not path.is_file():
             raise FileNotFoundError(f"{where}: mesh file not found: {path}")
         return {"path": str(path.resolve()), "sha256": file_sha256(path)}
     raise ValueError(f"{where}: unknown built-in shape {value!r}; built-in shapes: {shapes.names()} "
-                     "(or give a mesh file path)")
+                     "(or give a mesh file path, or prepared:NAME)")
 
 
 def _spec_dim(spec: dict) -> int:

@@ -32,11 +32,12 @@ import math
 import numpy as np
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 __all__ = [
-    "Box", "Capsule", "Circle", "Cylinder", "Difference", "Glyph", "Implicit", "Intersection",
+    "Box", "Capsule", "Circle", "Cylinder", "Difference", "Glyph", "GridSDF", "Implicit", "Intersection",
     "MeshSDF", "Polygon", "RBFImplicit", "Rotate", "RoundedBox", "Scale", "SirenSDF", "Sphere", "Star",
-    "Torus", "Translate", "Union", "difference", "fit_siren_sdf", "intersection", "load_siren",
+    "Torus", "Translate", "Union", "difference", "exact_sdf", "fit_siren_sdf", "intersection", "load_siren",
     "save_siren", "smooth_difference", "smooth_intersection", "smooth_union", "union",
 ]
 
@@ -678,6 +679,118 @@ class MeshSDF(Implicit):
 
     def extra_repr(self):
         return f"vertices={len(self.mesh.vertices)}, faces={len(self.mesh.faces)}, sign={self.sign!r}"
+
+
+def exact_sdf(mesh, points) -> np.ndarray:
+    """Exact signed distance (N,) of points (N, 3) to a watertight triangle mesh, negative inside.
+
+    point-cloud-utils' ``signed_distance_to_mesh`` (closest point on the triangles, sign from the
+    mesh's orientation); float64, numpy. The mesh must be closed and consistently oriented outwards
+    (:func:`efis_nb.mesh_io.check_mesh`), else the sign has no meaning.
+    """
+    import point_cloud_utils as pcu
+
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
+    f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
+    out = np.empty(len(p))
+    step = 1 << 18
+    for s in range(0, len(p), step):
+        out[s:s + step] = pcu.signed_distance_to_mesh(p[s:s + step], v, f)[0]
+    return out
+
+
+def _bspline_weights(u: torch.Tensor) -> torch.Tensor:
+    """Uniform cubic B-spline weights (..., 4) of the nodes i-1, i, i+1, i+2 at fraction u in [0, 1)."""
+    u2, u3 = u * u, u * u * u
+    return torch.stack([(1 - u) ** 3, 3 * u3 - 6 * u2 + 4, -3 * u3 + 3 * u2 + 3 * u + 1, u3], -1) / 6
+
+
+class GridSDF(Implicit):
+    """A signed distance sampled once on a grid and interpolated by a tricubic B-spline, clipped to a box.
+
+    g(x) = max(s(x), b(x)): s is the interpolating cubic B-spline of the node values (C2, so grad g and
+    its Hessian are continuous and the Neumann loss, Eq. 12, sees smooth normals; it reproduces cubics,
+    error O(h^4) where the distance is smooth); b is the exact SDF of the box [-clip, clip]^3. Where the
+    surface lies inside [-(clip - m), clip - m]^3 with m > 0, the maximum changes nothing inside the box
+    (there |s| <= dist to the box face < |b|) and makes g >= b > 0 outside it, however far: the zero set of
+    g is the surface's, everywhere a flow can pull a point from (f0(x, t) = g0(phi((x, t), -t)), Eq. 18).
+    Not in the paper (its g is a SIREN, kept for the ``paper`` preset, :mod:`efis_nb.siren`): a CPU
+    substitute that costs seconds instead of minutes (BENCHMARKS.md).
+
+    Parameters
+    ----------
+    values : (R, R, R) array of the signed distance at the nodes of the grid over [-bound, bound]^3
+        (node (i, j, k) at -bound + (i, j, k) * 2 bound / (R - 1); x along the first axis).
+    bound : half side of the grid (> clip + 2 cells, so the spline's stencil is inside the grid).
+    clip : half side of the box outside of which g is the box's SDF (positive); None: no clipping.
+
+    Values are differentiable (twice) with respect to x; the node values are a buffer, not parameters.
+    """
+
+    dim = 3
+
+    def __init__(self, values, bound: float, clip: float | None = 1.0):
+        super().__init__()
+        from scipy import ndimage
+
+        v = np.asarray(values, dtype=np.float64)
+        if v.ndim != 3 or len(set(v.shape)) != 1 or v.shape[0] < 8 or not np.isfinite(v).all():
+            raise ValueError(f"GridSDF: expected finite values on a cubic grid (R, R, R), R >= 8, given "
+                             f"shape {v.shape}")
+        self.res, self.bound = int(v.shape[0]), _positive(bound, "bound")
+        h = 2 * self.bound / (self.res - 1)
+        if clip is not None and not 0 < clip < self.bound - 2 * h:
+            raise ValueError(f"GridSDF: clip must lie in (0, bound - 2 cells) = (0, {self.bound - 2 * h:.4g}) "
+                             f"so that the spline is exact inside the box, given {clip}")
+        self.clip = None if clip is None else float(clip)
+        self.register_buffer("values", torch.as_tensor(v))
+        # interpolating spline: coefficients c with sum_k c_k B(i - k) = v_i (Unser's prefilter)
+        coef = ndimage.spline_filter(v, order=3, mode="mirror")
+        self.register_buffer("coef", torch.as_tensor(coef).reshape(-1))
+
+    @classmethod
+    def from_mesh(cls, mesh, res: int = 128, bound: float | None = None, clip: float | None = 1.0,
+                  progress: bool = False) -> GridSDF:
+        """Sample :func:`exact_sdf` of a watertight mesh on a res^3 grid (default bound: clip + 3 cells)."""
+        res = int(res)
+        if res < 8:
+            raise ValueError(f"GridSDF.from_mesh: res must be >= 8, given {res}")
+        if bound is None:
+            c = 1.0 if clip is None else float(clip)
+            bound = c * (res - 1) / (res - 7)          # clip + 3 cells: 2 for the stencil, 1 to spare
+        axis = np.linspace(-bound, bound, res)
+        values = np.empty((res, res, res))
+        for i in tqdm(range(res), desc="exact SDF on the grid", unit="slice", disable=not progress,
+                      leave=False):
+            yz = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+            p = np.column_stack([np.full(len(yz), axis[i]), yz])
+            values[i] = exact_sdf(mesh, p).reshape(res, res)
+        return cls(values, bound, clip)
+
+    def _spline(self, x: torch.Tensor) -> torch.Tensor:
+        R = self.res
+        s = (x + self.bound) * ((R - 1) / (2 * self.bound))           # (N, 3) grid coordinates
+        s = s.clamp(1.0, R - 3.0 - 1e-9)     # keep the stencil i-1..i+2 inside (beyond, the box decides)
+        i = torch.floor(s.detach())
+        w = _bspline_weights(s - i)                                    # (N, 3, 4)
+        idx = i.long()[..., None] + torch.arange(-1, 3, device=x.device)  # (N, 3, 4)
+        flat = (idx[:, 0, :, None, None] * R + idx[:, 1, None, :, None]) * R + idx[:, 2, None, None, :]
+        c = self._buf("coef", x)[flat.reshape(len(x), -1)].reshape(-1, 4, 4, 4)   # (N, 4, 4, 4)
+        return torch.einsum("nabc,na,nb,nc->n", c, w[:, 0], w[:, 1], w[:, 2])
+
+    def _eval(self, x):
+        if len(x) > 65536 and not (torch.is_grad_enabled() and x.requires_grad):
+            return torch.cat([self._eval(x[s:s + 65536]) for s in range(0, len(x), 65536)])
+        out = self._spline(x)
+        if self.clip is not None:
+            q = x.abs() - self.clip                                     # exact SDF of the box
+            box = torch.linalg.vector_norm(q.clamp(min=0), dim=1) + q.max(dim=1).values.clamp(max=0)
+            out = torch.maximum(out, box)
+        return out
+
+    def extra_repr(self):
+        return f"res={self.res}, bound={self.bound:.4g}, clip={self.clip}"
 
 
 # SIREN neural SDFs live in their own module; imported last, since they build on the classes above.

@@ -4,8 +4,10 @@
   any model ``model(x, t0, t)`` (EFIS or a baseline);
 * :func:`chamfer_distance`, :func:`hausdorff_distance` between point sets or meshes (Table 4);
 * :func:`landmark_error`, the mean squared landmark error (Table 3);
-* :func:`volume_over_time`, :func:`topology_over_time`, :func:`assert_topology_constant` for mesh
-  sequences (a flow cannot change topology, Sec. 10; the blend of Sec. 5.2 can).
+* :func:`surface_topology`, the topology of one mesh component by component (components, the genus of
+  each, boundary edges and loops), and :func:`volume_over_time`, :func:`topology_over_time`,
+  :func:`assert_topology_constant` for mesh sequences (a flow cannot change topology, Sec. 10; the
+  blend of Sec. 5.2 can).
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ __all__ = [
     "hausdorff_distance",
     "inversion_error",
     "landmark_error",
+    "surface_topology",
     "topology_over_time",
     "volume_over_time",
 ]
@@ -159,6 +162,47 @@ def volume_over_time(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray:
     return np.asarray(out)
 
 
+def surface_topology(mesh: trimesh.Trimesh) -> dict:
+    """The topology of a triangle mesh, component by component (not a sum).
+
+    Duplicate vertices are merged first (marching cubes may leave them). For each connected component
+    with chi = V - E + F and b boundary loops, genus = (2 - chi - b) / 2 (a closed sphere 0, a torus 1;
+    a disc, cut from a sphere: 0 with one loop).
+
+    Returns
+    -------
+    dict with ``components`` (int), ``genus`` (list, one per component, largest component by faces
+    first), ``faces`` (list, faces per component), ``boundary_edges`` (int; 0 for a closed surface),
+    ``boundary_loops`` (list per component), ``nonmanifold_edges`` (edges of more than two faces) and
+    ``closed`` (no boundary and no non-manifold edge). An empty mesh has 0 components.
+    """
+    _check_mesh(mesh, 0)
+    out = {"components": 0, "genus": [], "faces": [], "boundary_edges": 0, "boundary_loops": [],
+           "nonmanifold_edges": 0, "closed": True}
+    if len(mesh.faces) == 0:
+        return out
+    m = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=True)      # merge duplicates
+    # trimesh's split would fill small holes (repair=True by default): split without repair
+    comps = sorted(m.split(only_watertight=False, repair=False), key=lambda c: len(c.faces), reverse=True)
+    for c in comps:
+        edges = np.sort(c.edges, axis=1)
+        uniq, counts = np.unique(edges, axis=0, return_counts=True)
+        open_edges = uniq[counts == 1]
+        loops = 0
+        if len(open_edges):
+            g = trimesh.graph.connected_components(open_edges, min_len=1)
+            loops = len(g)
+        chi = len(c.vertices) - len(counts) + len(c.faces)
+        out["genus"].append(int((2 - chi - loops) // 2))
+        out["faces"].append(int(len(c.faces)))
+        out["boundary_loops"].append(int(loops))
+        out["boundary_edges"] += int(len(open_edges))
+        out["nonmanifold_edges"] += int((counts > 2).sum())
+    out["components"] = len(comps)
+    out["closed"] = out["boundary_edges"] == 0 and out["nonmanifold_edges"] == 0
+    return out
+
+
 def topology_over_time(meshes: Sequence[trimesh.Trimesh]) -> list[tuple[int, int]]:
     """(components, genus) of each mesh of a sequence.
 
@@ -176,7 +220,7 @@ def topology_over_time(meshes: Sequence[trimesh.Trimesh]) -> list[tuple[int, int
             out.append((0, 0))
             continue
         m = trimesh.Trimesh(vertices=m.vertices, faces=m.faces, process=True)     # merge duplicates
-        comps = m.split(only_watertight=False)
+        comps = m.split(only_watertight=False, repair=False)   # trimesh's default would fill holes
         genus = 0
         for c in comps:
             edges = np.sort(c.edges, axis=1)

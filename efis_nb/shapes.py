@@ -34,6 +34,7 @@ import trimesh
 
 from efis_nb import implicit as imp
 from efis_nb.mesh_io import (
+    MeshError,
     MeshReport,
     Similarity,
     check_mesh,
@@ -48,6 +49,7 @@ __all__ = [
     "MeshReport",
     "Shape",
     "Similarity",
+    "TopologyMismatch",
     "check_mesh",
     "check_pair",
     "editing_handles",
@@ -82,6 +84,9 @@ class Shape:
         Marching-cubes / marching-squares resolution over [-1, 1]^dim the surface was made at; for
         polygons (star, letters), whose exact outline is used, edges are split into pieces of at
         most 2 / resolution. None for the icosphere.
+    fit_report : dict or None
+        Meshes from files and prepared shapes: the report of the fitted g
+        (:func:`efis_nb.fitting.fit_report`: time, surface error, sign accuracy, topology of the zero set).
     """
 
     name: str
@@ -92,6 +97,7 @@ class Shape:
     genus: int = 0
     description: str = ""
     resolution: int | None = None
+    fit_report: dict | None = None
 
 
 # --------------------------------------------------------------------------------- private implicits
@@ -406,33 +412,42 @@ def editing_handles(shape_name: str, kind: str = "twist", angle: float = 90.0) -
 
 # -------------------------------------------------------------------------------- real meshes
 
+class TopologyMismatch(MeshError):
+    """Source and target differ in genus or components: no flow can morph them (Sec. 10)."""
+
+
 def check_pair(a, b) -> tuple:
     """Check two shapes (meshes or :class:`Shape`) for morphing; raise on different topology.
 
-    A flow is a diffeomorphism of space, so source and target must have the same genus and number of
-    components (Sec. 10): otherwise no flow can morph one into the other.
+    A flow is a diffeomorphism of space, so source and target must have the same number of components
+    and the same genus component for component (Sec. 10): otherwise no flow can morph one into the other.
 
     Returns
     -------
     (MeshReport or int, MeshReport or int)
         The reports of :func:`check_mesh` for meshes (3D), or the genus for 2D shapes.
+
+    Raises
+    ------
+    TopologyMismatch (a ValueError) naming both topologies; ValueError for an unusable mesh.
     """
     infos = []
     for who, s in (("source", a), ("target", b)):
         if isinstance(s, Shape) and s.dim == 2:
-            infos.append((s.genus, 1, s.genus))
+            infos.append((s.genus, 1, [s.genus], s.genus))
         else:
             mesh = s.mesh if isinstance(s, Shape) else s
             rep = check_mesh(mesh, name=who)
-            infos.append((rep.genus, rep.n_components, rep))
-    (ga, ca, ra), (gb, cb, rb) = infos
-    if ga != gb:
-        raise ValueError(f"genus mismatch: source has genus {ga}, target has genus {gb}; a flow is a "
-                         f"diffeomorphism and cannot create or close holes, so no flow can morph them "
-                         f"(Sec. 10)")
+            infos.append((rep.genus, rep.n_components, sorted(rep.component_genus), rep))
+    (ga, ca, la, ra), (gb, cb, lb, rb) = infos
     if ca != cb:
-        raise ValueError(f"component mismatch: source has {ca} connected components, target {cb}; no flow "
-                         f"can morph them (Sec. 10)")
+        raise TopologyMismatch(f"component mismatch: source has {ca} connected components, target {cb}; no "
+                               f"flow can morph them (Sec. 10)")
+    if la != lb:
+        what = (f"source has genus {ga}, target has genus {gb}" if ca == 1 else
+                f"source components have genus {la}, target components {lb}")
+        raise TopologyMismatch(f"genus mismatch: {what}; a flow is a diffeomorphism and cannot create or "
+                               f"close holes, so no flow can morph them (Sec. 10)")
     return ra, rb
 
 
@@ -443,13 +458,16 @@ def load_prepared(name, root="data/prepared") -> Shape:
     ----------
     name : str or path-like
         The prepared folder's name under ``root`` (or a path to the folder itself) holding
-        ``mesh.ply`` (normalised into [-1, 1]^3) and ``sdf.pt`` (its fitted SIREN SDF).
+        ``mesh.ply`` (normalised into [-0.9, 0.9]^3) and ``sdf.pt`` (its fitted SDF,
+        :func:`efis_nb.fitting.save_sdf`; a bare SirenSDF file of older versions is read too and
+        clipped to the training box like a new one).
 
     Raises
     ------
     FileNotFoundError
         When the folder or one of its files is missing, with the command that makes them.
     """
+    from efis_nb import fitting
     folder = Path(name) if Path(name).is_dir() else Path(root) / str(name)
     missing = [f for f in ("mesh.ply", "sdf.pt") if not (folder / f).is_file()]
     if missing:
@@ -458,8 +476,9 @@ def load_prepared(name, root="data/prepared") -> Shape:
             f"`python data_scripts/prepare.py mesh YOUR_MESH.ply --name {Path(str(name)).name}`")
     mesh = load_mesh(folder / "mesh.ply")
     report = check_mesh(mesh, name=str(folder / "mesh.ply"))
-    g = imp.load_siren(folder / "sdf.pt")
-    for p in g.parameters():
-        p.requires_grad_(False)
+    try:
+        g, fit = fitting.load_sdf(folder / "sdf.pt")
+    except ValueError:
+        g, fit = fitting._clip(imp.load_siren(folder / "sdf.pt")).eval().requires_grad_(False), None
     return Shape(folder.name, 3, g, mesh=mesh, genus=report.genus,
-                 description=f"prepared mesh from {folder}", resolution=None)
+                 description=f"prepared mesh from {folder}", resolution=None, fit_report=fit)

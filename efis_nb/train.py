@@ -76,6 +76,7 @@ __all__ = [
     "MorphResult",
     "morph",
     "build_morph_trainer",
+    "check_shapes",
     "load_shape",
     "shape_identity",
     "save_checkpoint",
@@ -700,24 +701,51 @@ def _implicit_on(g: nn.Module, device: torch.device) -> nn.Module:
     return copy.deepcopy(g).to(device)
 
 
+PREPARED_PREFIX = "prepared:"
+#: Where ``prepared:NAME`` looks for the folders of ``data_scripts/prepare.py`` (relative to the
+#: working directory; an absolute or relative folder path works too).
+PREPARED_ROOT = "data/prepared"
+
+
+def _prepared_folder(text: str) -> Path | None:
+    """The folder of a prepared shape named ``prepared:NAME`` or given as a folder path, else None."""
+    if text.startswith(PREPARED_PREFIX):
+        name = text[len(PREPARED_PREFIX):]
+        folder = Path(name).expanduser() if os.sep in name or "/" in name else Path(PREPARED_ROOT) / name
+        if not (folder / "mesh.ply").is_file():
+            raise FileNotFoundError(
+                f"no prepared shape {name!r} at {folder} (no mesh.ply); make it with "
+                f"`python data_scripts/prepare.py mesh YOUR_MESH.ply --name {Path(name).name}`")
+        return folder.resolve()
+    path = Path(text).expanduser()
+    if path.is_dir() and (path / "mesh.ply").is_file():
+        return path.resolve()
+    return None
+
+
 def shape_identity(spec) -> dict:
     """A JSON-like identity of a shape for checkpoints and run folders.
 
     ``{"name": ...}`` for a built-in shape, ``{"path": absolute, "sha256": hex}`` for a mesh file,
-    ``{"object": name}`` for a Shape object built in memory (which a checkpoint cannot rebuild).
+    ``{"prepared": folder, "sha256": hex of its mesh.ply}`` for a shape prepared by
+    ``data_scripts/prepare.py`` (``"prepared:NAME"`` or the folder's path), ``{"object": name}`` for a
+    Shape object built in memory (which a checkpoint cannot rebuild).
     """
     from efis_nb import shapes
     if isinstance(spec, (str, os.PathLike)):
         text = os.fspath(spec)
         if text in shapes.names():
             return {"name": text}
+        folder = _prepared_folder(text)
+        if folder is not None:
+            return {"prepared": str(folder), "sha256": file_sha256(folder / "mesh.ply")}
         path = Path(text).expanduser()
         if path.is_file():
             return {"path": str(path.resolve()), "sha256": file_sha256(path)}
         if path.suffix or os.sep in text:
             raise FileNotFoundError(f"mesh file not found: {path}")
-        raise ValueError(f"unknown shape {text!r}: not a built-in shape ({shapes.names()}) "
-                         "and not a mesh file path")
+        raise ValueError(f"unknown shape {text!r}: not a built-in shape ({shapes.names()}), "
+                         "not prepared:NAME and not a mesh file path")
     if not (hasattr(spec, "implicit") and hasattr(spec, "dim")):
         raise TypeError(f"a shape must be a built-in name, a mesh file path or a Shape, got {type(spec).__name__}")
     return {"object": str(getattr(spec, "name", type(spec).__name__))}
@@ -732,47 +760,100 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
-#: Options of :func:`efis_nb.implicit.fit_siren_sdf` that a run may set for mesh files.
-SDF_OPTIONS = ("hidden", "layers", "w0", "steps", "batch", "lr", "tol", "seed", "sign_supervision")
+#: Options of the SDF fitting of mesh files (:data:`efis_nb.fitting.SDF_DEFAULTS`) a run may set.
+SDF_OPTIONS = ("method", "res", "hidden", "layers", "w0", "steps", "batch", "lr", "tol", "seed",
+               "sign_supervision", "check_res", "repair")
 
 
-def load_shape(spec, *, sdf: dict | None = None, sdf_cache=None):
-    """A :class:`efis_nb.shapes.Shape` from a built-in name, a mesh file path or a Shape (returned as is).
+def _source_mesh(ident: dict, options: dict):
+    """The checked mesh of a mesh-file or prepared identity, cleaned (and repaired when asked):
+    ``(mesh, MeshReport, repair info or None)``. Raises ValueError with what to do when unusable."""
+    from efis_nb import mesh_io
+    if "prepared" in ident:
+        path = Path(ident["prepared"]) / "mesh.ply"
+        mesh = mesh_io.load_mesh(path)
+        return mesh, mesh_io.check_mesh(mesh, name=str(path)), None
+    path = Path(ident["path"])
+    mesh = mesh_io.load_mesh(path)
+    repair = None
+    if options.get("repair"):
+        mesh, repair = mesh_io.repair_mesh(mesh, options["repair"])
+    return mesh, mesh_io.check_mesh(mesh, name=str(path)), repair
 
-    A mesh file (PLY, OBJ, OFF, STL; watertight) becomes the paper's g: a SIREN SDF fitted to it
-    (:func:`efis_nb.implicit.fit_siren_sdf`, options ``sdf``, a dict of :data:`SDF_OPTIONS`), which also
-    normalises it (bounding box centred, largest half side 0.9); the Shape's mesh is the normalised
-    mesh. With ``sdf_cache`` (a file path) the fitted SIREN is saved there and reused when present.
+
+def check_shapes(source, target, *, sdf: dict | None = None):
+    """Refuse a pair no flow can morph, before any fitting: :func:`efis_nb.shapes.check_pair` on the
+    (cleaned, repaired when asked) meshes of mesh files, prepared shapes and built-in shapes.
+
+    Raises :class:`efis_nb.shapes.TopologyMismatch` (a ValueError) for different genus or components,
+    ValueError for a mesh that is unusable (open, pinched), FileNotFoundError for a missing file.
+    Returns the two reports of ``check_pair``.
     """
-    from efis_nb import implicit, shapes
+    from efis_nb import shapes
+    items = []
+    for spec in (source, target):
+        ident = shape_identity(spec)
+        if "object" in ident:
+            items.append(spec)
+        elif "name" in ident:
+            items.append(shapes.get(ident["name"]))
+        else:
+            opts = {**(sdf or {})}
+            _check_sdf_options(opts)
+            mesh, _, _ = _source_mesh(ident, opts)
+            items.append(mesh)
+    dims = [getattr(s, "dim", 3) for s in items]
+    if dims[0] != dims[1]:
+        return None   # load_shape's callers report the dimension mismatch
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # check_mesh's warnings were or will be shown when loading
+        return shapes.check_pair(*items)
+
+
+def _check_sdf_options(options: dict) -> None:
+    unknown = sorted(set(options) - set(SDF_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown SDF fitting option(s) {unknown}; valid options: {list(SDF_OPTIONS)}")
+
+
+def load_shape(spec, *, sdf: dict | None = None, preset: str | None = None, sdf_cache=None,
+               cache: bool = True):
+    """A :class:`efis_nb.shapes.Shape` from a built-in name, a mesh file, a prepared shape or a Shape.
+
+    A mesh file (PLY, OBJ, OFF, STL) is cleaned (:func:`efis_nb.mesh_io.clean_mesh`), repaired if
+    ``sdf["repair"]`` asks, checked (watertight, manifold), normalised into [-0.9, 0.9]^3 and given its
+    g by :func:`efis_nb.fitting.cached_fit`: the grid SDF for the ``ci``/``laptop`` presets, the paper's
+    SIREN for ``paper`` (``sdf["method"]`` overrides), fitted once per mesh and options in the cache
+    folder (:func:`efis_nb.fitting.cache_dir`). A prepared shape (``"prepared:NAME"`` or its folder)
+    reuses the SDF that ``data_scripts/prepare.py`` fitted. The Shape's ``fit_report`` is the fit report
+    (with ``cleaning`` and ``repair`` for mesh files).
+
+    Parameters
+    ----------
+    sdf : dict of :data:`SDF_OPTIONS`.  preset : training preset, picks the fitting method.
+    sdf_cache : path, optional; a copy of the fitted SDF file is written there (a run folder's record).
+    cache : reuse / fill the cache folder (default True).
+    """
+    from efis_nb import fitting, mesh_io, shapes
     ident = shape_identity(spec)
     if "object" in ident:
         return spec
     if "name" in ident:
         return shapes.get(ident["name"])
-    # sign supervision by the mesh's own signed distance by default: without it a quickly fitted SIREN
-    # can leave spurious zero sets away from the surface, which the sign loss (Eq. 13) would chase
-    options = {"sign_supervision": True, **(sdf or {})}
-    unknown = sorted(set(options) - set(SDF_OPTIONS))
-    if unknown:
-        raise TypeError(f"unknown SDF fitting option(s) {unknown}; valid options: {list(SDF_OPTIONS)}")
+    if "prepared" in ident:
+        return shapes.load_prepared(ident["prepared"])
+    options = dict(sdf or {})
+    _check_sdf_options(options)
     path = Path(ident["path"])
-    mesh = shapes.load_mesh(path)
-    report = shapes.check_mesh(mesh, name=str(path))
-    if sdf_cache is not None and Path(sdf_cache).is_file():
-        g = implicit.load_siren(sdf_cache)
-    else:
-        g, _ = implicit.fit_siren_sdf(mesh, normalise=True, extent=0.9, progress=not progress_disabled(),
-                                      **options)
-        if sdf_cache is not None:
-            implicit.save_siren(g.cpu(), sdf_cache)
-    g.requires_grad_(False)
-    centre = g.norm_centre.cpu().numpy()
-    scale = float(g.norm_scale)
-    normalised = mesh.copy()
-    normalised.vertices = (np.asarray(mesh.vertices) - centre) / scale
-    return shapes.Shape(name=path.stem, dim=3, implicit=g.eval(), mesh=normalised, genus=report.genus,
-                        description=f"mesh file {path} (SIREN SDF)")
+    mesh, report, repair = _source_mesh(ident, options)
+    normalised, _ = mesh_io.normalise(mesh)
+    g, fit = fitting.cached_fit(normalised, options, preset=preset, progress=not progress_disabled(),
+                                name=str(path))
+    fit.update(cleaning=report.cleaning, repair=repair, mesh=report.summary())
+    if sdf_cache is not None:
+        fitting.save_sdf(g, fit, sdf_cache)
+    return shapes.Shape(name=path.stem, dim=3, implicit=g, mesh=normalised, genus=report.genus,
+                        description=f"mesh file {path} ({fit['method']} SDF)", fit_report=fit)
 
 
 def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
@@ -828,7 +909,9 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
                         **overrides):
     """The :class:`Trainer` that :func:`morph` runs, with its shapes and weights (for custom loops).
 
-    ``sdf`` / ``sdf_cache`` (a pair of paths): SIREN fitting of mesh-file shapes, see :func:`load_shape`.
+    ``sdf`` / ``sdf_cache`` (a pair of paths): SDF fitting of mesh-file shapes, see :func:`load_shape`;
+    the pair is checked first (:func:`check_shapes`), so a genus or component mismatch fails before
+    any fitting.
     Returns ``(trainer, source_shape, target_shape, weights)``; the trainer also carries ``source``,
     ``target``, ``weights`` and the implicits ``g0``, ``g1`` on its device, for callbacks.
     """
@@ -836,8 +919,9 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
 
     ident0, ident1 = shape_identity(source), shape_identity(target)
-    shape0 = load_shape(source, sdf=sdf, sdf_cache=None if sdf_cache is None else sdf_cache[0])
-    shape1 = load_shape(target, sdf=sdf, sdf_cache=None if sdf_cache is None else sdf_cache[1])
+    check_shapes(source, target, sdf=sdf)          # before any fitting: no flow morphs different topology
+    shape0 = load_shape(source, sdf=sdf, preset=preset, sdf_cache=None if sdf_cache is None else sdf_cache[0])
+    shape1 = load_shape(target, sdf=sdf, preset=preset, sdf_cache=None if sdf_cache is None else sdf_cache[1])
     if shape0.dim != shape1.dim:
         raise ValueError(f"source and target must have the same dimension, got {shape0.dim}D "
                          f"({getattr(shape0, 'name', source)}) and {shape1.dim}D ({getattr(shape1, 'name', target)})")
