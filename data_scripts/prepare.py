@@ -4,8 +4,12 @@ Nothing here is needed by the notebooks' built-in shapes; this is for users who 
 or a dataset. Each prepared shape is a folder ``data/prepared/NAME/`` with
 
     mesh.ply      the normalised mesh (binary PLY, opens in MeshLab / Blender)
-    sdf.pt        the fitted SirenSDF (CPU-loadable; efis_nb.implicit.load_siren)
-    report.json   mesh checks (watertight, components, genus), the normalisation, the fit report
+    sdf.pt        the fitted SDF (efis_nb.fitting.save_sdf: the grid SDF, or the paper's SIREN with
+                  --method siren), CPU-loadable, valid in all of R^3 (clipped to the training box)
+    report.json   mesh checks (watertight, components, genus), cleaning and repair, the normalisation,
+                  the fit report (time, surface error, sign accuracy, topology of the zero set)
+
+A run config uses it as ``source: prepared:NAME`` (or the folder's path), reusing the fitted SDF.
 
 which ``efis_nb.shapes.load_prepared(NAME)`` turns back into a Shape, and notebook 02 picks up.
 
@@ -30,35 +34,53 @@ from pathlib import Path
 
 import numpy as np
 
-from efis_nb import shapes
+from efis_nb import fitting, mesh_io, shapes
 from efis_nb._atomic import atomic_write
-from efis_nb.implicit import fit_siren_sdf, save_siren
 from efis_nb.meshing import export_ply
 
 DEFAULT_OUT = Path("data/prepared")
 
 
-def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, steps=3000, tol=1e-3, seed=0,
-                hidden=128, layers=6, w0=60.0, progress=True):
-    """Check a (normalised) mesh, fit its SIREN SDF and write the prepared folder. Returns its path.
+def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, method="grid", res=128, steps=3000,
+                tol=1e-3, seed=0, hidden=128, layers=6, w0=60.0, check_res=128, progress=True, repair=None):
+    """Check a (normalised) mesh, fit its SDF and write the prepared folder. Returns its path.
 
-    The fit is sign-supervised by the mesh's own signed distance (efis_nb.implicit.MeshSDF), so the
-    SDF is negative inside away from the surface too, which the interior/exterior loss (Eq. 13) needs.
+    The fit is :func:`efis_nb.fitting.cached_fit` (the cache is reused across runs): ``method="grid"``
+    samples the exact SDF on a res^3 grid (seconds), ``"siren"`` fits the paper's SIREN, sign-supervised
+    by the exact SDF, so the SDF is negative inside away from the surface too, which the
+    interior/exterior loss (Eq. 13) needs. ``repair`` is what was done to the mesh before (recorded).
     """
     report = shapes.check_mesh(mesh, name=name)
-    sdf, fit = fit_siren_sdf(mesh, steps=steps, tol=tol, seed=seed, hidden=hidden, layers=layers, w0=w0,
-                             progress=progress, normalise=False, sign_supervision=True)
+    options = {"method": method, "res": res, "steps": steps, "tol": tol, "seed": seed, "hidden": hidden,
+               "layers": layers, "w0": w0, "check_res": check_res}
+    sdf, fit = fitting.cached_fit(mesh, options, progress=progress, name=name)
     folder = Path(out) / name
     folder.mkdir(parents=True, exist_ok=True)
     export_ply(mesh, folder / "mesh.ply")
-    save_siren(sdf, folder / "sdf.pt")
-    info = dict(name=name, check=dict(vars(report)), fit={k: _plain(v) for k, v in fit.items()})
+    fitting.save_sdf(sdf, fit, folder / "sdf.pt")
+    info = dict(name=name, check=dict(vars(report)), fit={k: _plain(v) for k, v in fit.items()}, repair=repair)
     if transform is not None:
         info["normalisation"] = dict(scale=float(transform.scale),
                                      translation=np.asarray(transform.translation).tolist())
     atomic_write(folder / "report.json", lambda f: f.write(json.dumps(info, indent=2, default=_plain)),
                  binary=False)
     return folder
+
+
+def _fit_args(args) -> dict:
+    return dict(method=args.method, res=args.res, steps=args.steps, seed=args.seed, hidden=args.hidden,
+                layers=args.layers, check_res=args.check_res)
+
+
+def _load(path, repair):
+    """Load (cleaned) and, when asked, repair a mesh: ``(mesh, repair info or None)``."""
+    mesh = shapes.load_mesh(path)
+    if repair:
+        mesh, info = mesh_io.repair_mesh(mesh, repair)
+        print(f"repaired {path} ({repair}): Hausdorff {info['hausdorff']:.3g}, Chamfer {info['chamfer']:.3g} "
+              f"from the original (bounding-box diagonal {info['bbox_diagonal']:.3g})")
+        return mesh, info
+    return mesh, None
 
 
 def _plain(v):
@@ -70,17 +92,18 @@ def _plain(v):
 
 
 def cmd_mesh(args):
-    a = shapes.load_mesh(args.input)
+    repair = getattr(args, "repair", None)
+    a, ra = _load(args.input, repair)
     if args.pair:
-        b = shapes.load_mesh(args.pair)
+        b, rb = _load(args.pair, repair)
         shapes.check_pair(a, b)                     # genus mismatch: no flow can morph them (Sec. 10)
         a, b, ta, tb = shapes.normalise_pair(a, b, align_feet=args.align_feet)
-        out = [prepare_one(a, args.name, args.out, transform=ta, steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers),
-               prepare_one(b, args.pair_name or args.name + "_pair", args.out, transform=tb,
-                           steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers)]
+        out = [prepare_one(a, args.name, args.out, transform=ta, repair=ra, **_fit_args(args)),
+               prepare_one(b, args.pair_name or args.name + "_pair", args.out, transform=tb, repair=rb,
+                           **_fit_args(args))]
     else:
         a, ta = shapes.normalise(a)
-        out = [prepare_one(a, args.name, args.out, transform=ta, steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers)]
+        out = [prepare_one(a, args.name, args.out, transform=ta, repair=ra, **_fit_args(args))]
     for p in out:
         print(f"prepared {p}")
 
@@ -100,7 +123,7 @@ def cmd_faust(args):
         shapes.check_pair(src, dst)
         a, b, ta, tb = shapes.normalise_pair(src, dst, align_feet=True)
         for mesh, name, T in ((a, f"faust_{src_id:03d}_{i:03d}_src", ta), (b, f"faust_{src_id:03d}_{i:03d}_dst", tb)):
-            print(f"prepared {prepare_one(mesh, name, args.out, transform=T, steps=args.steps, seed=args.seed, hidden=args.hidden, layers=args.layers)}")
+            print(f"prepared {prepare_one(mesh, name, args.out, transform=T, **_fit_args(args))}")
 
 
 def cmd_fetch(args):
@@ -118,6 +141,11 @@ def main(argv=None):
 
     def common(p):
         p.add_argument("--out", default=str(DEFAULT_OUT), help="folder of prepared shapes")
+        p.add_argument("--method", choices=fitting.SDF_METHODS, default="grid",
+                       help="grid: exact SDF on a grid, tricubic (seconds; default); siren: the paper's SIREN")
+        p.add_argument("--res", type=int, default=128, help="grid SDF nodes per axis")
+        p.add_argument("--check-res", type=int, default=128,
+                       help="marching-cubes resolution of the fit's topology check over [-1.2, 1.2]^3")
         p.add_argument("--steps", type=int, default=3000, help="SIREN fitting steps (early stop at tol)")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--hidden", type=int, default=128, help="SIREN width (paper: 128)")
@@ -129,6 +157,8 @@ def main(argv=None):
     p.add_argument("--pair")
     p.add_argument("--pair-name")
     p.add_argument("--align-feet", action="store_true")
+    p.add_argument("--repair", choices=mesh_io.REPAIRS,
+                   help="repair an open mesh first (off by default; the distance moved is reported)")
     common(p)
     p.set_defaults(fn=cmd_mesh)
 

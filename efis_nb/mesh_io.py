@@ -188,8 +188,8 @@ def repair_mesh(mesh: trimesh.Trimesh, method: str = "fill_holes", *, resolution
         holes; it leaves other defects alone), then consistent winding and outward normals.
         ``"watertight"``: point-cloud-utils' ``make_mesh_watertight`` (the watertight manifold of Huang
         et al. 2018: an octree of the surface at ``resolution`` leaves, its outer boundary projected back
-        onto the mesh); it closes any hole and merges overlapping bodies, and moves the surface
-        by about a leaf.
+        onto the mesh); it closes any mesh and merges overlapping bodies, moves the surface by about a
+        leaf, and wraps an open sheet into a thin closed shell (whose genus can differ: check it).
     resolution : int
         Octree leaves of ``"watertight"`` (more: closer, slower).
     n_samples, seed : the Chamfer / Hausdorff between repaired and original are measured on samples.
@@ -199,7 +199,8 @@ def repair_mesh(mesh: trimesh.Trimesh, method: str = "fill_holes", *, resolution
     mesh : trimesh.Trimesh
         The repaired copy (cleaned), ``mesh.metadata["repair"]`` the dict below.
     info : dict
-        ``method``, ``watertight`` (after repair), ``faces_before``, ``faces_after``, ``chamfer`` and
+        ``method``, ``watertight`` (after repair), ``split_vertices`` (pinched vertices given one copy per
+        fan of faces, so that the result is a 2-manifold), ``faces_before``, ``faces_after``, ``chamfer`` and
         ``hausdorff`` from the repaired surface to the original (:func:`efis_nb.metrics.chamfer_distance`:
         mean squared nearest distances, both ways summed; Hausdorff: the largest nearest distance), and
         ``bbox_diagonal`` of the original to read them against.
@@ -222,7 +223,9 @@ def repair_mesh(mesh: trimesh.Trimesh, method: str = "fill_holes", *, resolution
         out = trimesh.Trimesh(vertices=v, faces=f, process=False)
         trimesh.repair.fix_normals(out)
     out, _ = clean_mesh(out)
-    info = {"method": method, "watertight": bool(out.is_watertight), "faces_before": int(len(mesh.faces)),
+    out, split = _split_pinched(out)     # its output can touch itself at a vertex: give each fan its own
+    info = {"method": method, "watertight": bool(out.is_watertight), "split_vertices": split,
+            "faces_before": int(len(mesh.faces)),
             "faces_after": int(len(out.faces)),
             "chamfer": metrics.chamfer_distance(out, mesh, n_samples=n_samples, seed=seed),
             "hausdorff": metrics.hausdorff_distance(out, mesh, n_samples=n_samples, seed=seed),
@@ -336,11 +339,12 @@ def check_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> MeshReport:
                       None if cleaning is None else dict(cleaning))
 
 
-def _pinched_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """Indices of vertices whose incident faces form more than one fan (edge-connected around it).
+def _fans(faces: np.ndarray):
+    """Label the fans around each vertex: ``(corner_vertex (3F,), corner_fan (3F,), fan_vertex (K,))``.
 
-    Around vertex v each face (v, a, b) links the neighbours a and b; the faces form one fan iff
-    this link graph on v's neighbours is connected. Nodes are the pairs (v, neighbour).
+    Around vertex v each face (v, a, b) links the neighbours a and b; the faces around v form one fan
+    iff this link graph on v's neighbours is connected. Nodes are the pairs (v, neighbour); corner k
+    of the stacked corners (face k % F, its vertex k // F) gets the label of its fan.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -353,11 +357,35 @@ def _pinched_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     n = len(corner)
     graph = coo_matrix((np.ones(n), (inv[:n], inv[n:])), shape=(len(uniq), len(uniq)))
     _, lab = connected_components(graph, directed=False)
-    fans = np.zeros(n_vertices, dtype=np.int64)
-    comp_vertex = np.zeros(lab.max() + 1, dtype=np.int64)
-    comp_vertex[lab] = uniq[:, 0]
-    np.add.at(fans, comp_vertex, 1)
-    return np.flatnonzero(fans > 1)
+    fan_vertex = np.zeros(lab.max() + 1, dtype=np.int64)
+    fan_vertex[lab] = uniq[:, 0]
+    return corner[:, 0], lab[inv[:n]], fan_vertex
+
+
+def _pinched_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Indices of vertices whose incident faces form more than one fan (see :func:`_fans`)."""
+    _, _, fan_vertex = _fans(faces)
+    counts = np.bincount(fan_vertex, minlength=n_vertices)
+    return np.flatnonzero(counts > 1)
+
+
+def _split_pinched(mesh: trimesh.Trimesh):
+    """Give each fan of a pinched vertex its own copy of the vertex (same position): the surface is
+    then a 2-manifold, touching itself at a point without sharing it. Returns (mesh, vertices split)."""
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    cv, cf, fan_vertex = _fans(f)
+    counts = np.bincount(fan_vertex, minlength=len(mesh.vertices))
+    if not (counts > 1).any():
+        return mesh, 0
+    order = np.argsort(fan_vertex, kind="stable")
+    first = np.ones(len(fan_vertex), dtype=bool)
+    first[order[1:]] = fan_vertex[order[1:]] != fan_vertex[order[:-1]]   # the first fan keeps the vertex
+    new_index = np.where(first, fan_vertex, 0)
+    extra = np.flatnonzero(~first)
+    new_index[extra] = len(mesh.vertices) + np.arange(len(extra))
+    v = np.vstack([np.asarray(mesh.vertices), np.asarray(mesh.vertices)[fan_vertex[extra]]])
+    faces = new_index[cf].reshape(3, -1).T
+    return trimesh.Trimesh(vertices=v, faces=faces, process=False), int(len(extra))
 
 
 def _check_trimesh(mesh, name) -> None:

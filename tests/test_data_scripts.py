@@ -14,18 +14,23 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "data_scripts"))
 import prepare  # noqa: E402
 
-SMALL = ["--steps", "300", "--hidden", "32", "--layers", "2"]
+SMALL = ["--res", "32", "--check-res", "40"]
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
 
 
 def test_prepare_mesh_writes_a_loadable_shape(tmp_path, monkeypatch):
     src = tmp_path / "ball.ply"
     trimesh.creation.icosphere(subdivisions=2, radius=3.0).apply_translation([5, 0, 0]).export(src)
     out = tmp_path / "prepared"
-    monkeypatch.setattr(prepare, "fit_siren_sdf", _small_fit(prepare.fit_siren_sdf))
     prepare.main(["mesh", str(src), "--name", "ball", "--out", str(out), *SMALL])
     folder = out / "ball"
     report = json.loads((folder / "report.json").read_text())
     assert report["check"]["watertight"] and report["check"]["genus"] == 0
+    assert report["fit"]["method"] == "grid" and report["fit"]["topology_ok"] and report["repair"] is None
     shape = shapes.load_prepared("ball", root=out)
     v = torch.as_tensor(shape.mesh.vertices, dtype=torch.float32)
     assert v.abs().max() <= 1.0                       # normalised into the paper's box
@@ -33,14 +38,26 @@ def test_prepare_mesh_writes_a_loadable_shape(tmp_path, monkeypatch):
     with torch.no_grad():
         assert shape.implicit(v).abs().mean() < 0.05   # the fitted SDF vanishes on the mesh
         assert shape.implicit(torch.zeros(1, 3)) < 0    # inside is negative
+    assert shape.fit_report["surface_error"] == report["fit"]["surface_error"]
 
+
+def test_prepare_repairs_on_request_only(tmp_path):
+    s = trimesh.creation.icosphere(subdivisions=3, radius=2.0)
+    src = tmp_path / "holed.ply"
+    trimesh.Trimesh(s.vertices, s.faces[1:], process=False).export(src)
+    out = tmp_path / "prepared"
+    with pytest.raises(ValueError, match="not watertight"):
+        prepare.main(["mesh", str(src), "--name", "holed", "--out", str(out), *SMALL])
+    prepare.main(["mesh", str(src), "--name", "holed", "--out", str(out), "--repair", "fill_holes", *SMALL])
+    report = json.loads((out / "holed" / "report.json").read_text())
+    assert report["repair"]["method"] == "fill_holes" and report["repair"]["watertight"]
+    assert report["repair"]["hausdorff"] < 0.2
 
 def test_prepare_faust_pairs_on_figure_stand_ins(tmp_path, monkeypatch):
     reg = tmp_path / "FAUST" / "training" / "registrations"
     reg.mkdir(parents=True)
     for i, pose in ((80, "figure_rest"), (81, "figure_walk")):
         shapes.get(pose, res=48).mesh.export(reg / f"tr_reg_{i:03d}.ply")
-    monkeypatch.setattr(prepare, "fit_siren_sdf", _small_fit(prepare.fit_siren_sdf))
     out = tmp_path / "prepared"
     prepare.main(["faust", str(tmp_path / "FAUST"), "--ids", "80", "81", "--out", str(out), *SMALL])
     a = shapes.load_prepared("faust_080_081_src", root=out)
@@ -62,11 +79,3 @@ def test_cli_help_runs():
     r = subprocess.run([sys.executable, str(ROOT / "data_scripts" / "prepare.py"), "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "faust" in r.stdout
-
-
-def _small_fit(fit):
-    """The real fitting routine with a low SIREN frequency and a loose tolerance, to stay fast here."""
-    def wrapped(mesh, **kw):
-        kw.update(w0=15.0, batch=256, lr=1e-3, tol=5e-3, pool=4000, progress=False)
-        return fit(mesh, **kw)
-    return wrapped

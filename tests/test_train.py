@@ -329,23 +329,29 @@ def test_morph_rejects_unknown_options():
         morph("circel", "disc", preset="ci", steps=1)
 
 
-def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path):
+def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path, monkeypatch):
     import trimesh
 
-    from efis_nb.implicit import SirenSDF
+    from efis_nb.implicit import GridSDF, SirenSDF
     from efis_nb.train import load_shape, shape_identity
+    monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
     path = tmp_path / "box.ply"
     trimesh.creation.box(extents=(2.0, 1.0, 1.0)).apply_translation((3.0, 0.0, 0.0)).export(path)
-    cache = tmp_path / "sdf.pt"
-    shape = load_shape(path, sdf={"steps": 5, "hidden": 16, "layers": 2, "batch": 256}, sdf_cache=cache)
-    assert shape.dim == 3 and shape.name == "box" and isinstance(shape.implicit, SirenSDF)
+    record = tmp_path / "sdf.pt"
+    opts = {"method": "siren", "steps": 5, "hidden": 16, "layers": 2, "batch": 256, "check_res": 24}
+    with pytest.warns(UserWarning, match="surface error"):            # 5 steps: far from tol, and it says so
+        shape = load_shape(path, sdf=opts, sdf_cache=record)
+    assert shape.dim == 3 and shape.name == "box" and isinstance(shape.implicit.parts[0], SirenSDF)
     v = np.asarray(shape.mesh.vertices)
     assert np.allclose(v.max(0), [0.9, 0.45, 0.45], atol=1e-6)
     assert np.allclose(v.min(0), [-0.9, -0.45, -0.45], atol=1e-6)
-    assert not any(p.requires_grad for p in shape.implicit.parameters()) and cache.is_file()
-    again = load_shape(path, sdf_cache=cache)                     # reused, not refitted
+    assert not any(p.requires_grad for p in shape.implicit.parameters()) and record.is_file()
+    assert shape.fit_report["steps"] == 5 and not shape.fit_report["cached"]
+    again = load_shape(path, sdf=opts)                                # reused from the cache, not refitted
+    assert again.fit_report["cached"]
     x = torch.rand(20, 3) - 0.5
     assert torch.equal(again.implicit(x), shape.implicit(x))
+    assert isinstance(load_shape(path, sdf={"res": 24, "check_res": 24}, preset="ci").implicit, GridSDF)
     ident = shape_identity(path)
     assert ident["path"] == str(path.resolve()) and len(ident["sha256"]) == 64
     with pytest.raises(FileNotFoundError, match="mesh file not found: .*nope.ply"):
