@@ -1,16 +1,20 @@
-# A morph with a shape from a mesh file (PLY, OBJ, OFF or STL; watertight). Relative paths are taken
-# from this file's folder. The mesh is centred and scaled (largest half side 0.9) and its SDF g is a
-# SIREN fitted to it (the paper's g0/g1, efis_nb.implicit.fit_siren_sdf), cached in the run folder.
-#
-# This example needs configs/meshes/blob.ply, which the package can write itself:
-#   mkdir -p configs/meshes && python -c "from efis_nb import shapes; shapes.get('blob').mesh.export('configs/meshes/blob.ply')"
+# A morph with a shape from a mesh file (PLY, OBJ, OFF or STL). Relative paths are taken from this
+# file's folder. configs/meshes/blob.ply ships with the repo; the package made it itself:
+#   python -c "from efis_nb import shapes; shapes.get('blob', res=40).mesh.export('configs/meshes/blob.ply')"
+# The mesh is cleaned (vertices merged by position), checked (closed, manifold, its genus), centred and
+# scaled into [-0.9, 0.9]^3, and given its SDF g: with the ci and laptop presets the exact signed
+# distance sampled on a 128^3 grid (tricubic; about 10-20 s here), with the paper preset the paper's
+# SIREN (minutes on a GPU, much longer on a CPU). The fit is cached by mesh and options outside the run
+# folder (EFIS_CACHE, else the user cache folder), so a rerun or --force does not refit; its report
+# (time, surface error, sign accuracy, topology of the zero set over [-1.2, 1.2]^3) is in
+# RUN/sdf_fit.json and metrics.json. See README.md, "Your own meshes".
 name: sphere_to_mesh_file
 source: sphere
 target: meshes/blob.ply
 preset: laptop
-# SIREN fitting options (efis_nb.train.SDF_OPTIONS); these took about 2.5 min of CPU here. The paper's
-# SIREN (hidden 128, layers 6, w0 60, 3000 steps) is more faithful and much slower on a CPU.
-sdf: {steps: 1500, hidden: 64, layers: 4, w0: 30, sign_supervision: true}
+# Fitting options (efis_nb.train.SDF_OPTIONS), all optional: method (grid | siren), res (grid),
+# steps / hidden / layers / w0 (siren), repair (fill_holes | watertight: off unless asked).
+sdf: {res: 128}
 reconstruction:
   times: [0, 0.5, 1]
   res: 64

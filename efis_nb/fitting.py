@@ -111,7 +111,7 @@ def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: 
     Returns
     -------
     (g, report) : the implicit (valid in all of R^3, see the module docstring) and the dict of
-    :func:`fit_report` plus ``method``, ``time_s`` (fitting), ``steps`` (SIREN steps; 0 for the grid),
+    :func:`fit_report` plus ``method``, ``time_s`` (fitting), ``check_time_s`` (the report), ``steps`` (SIREN steps; 0 for the grid),
     ``res`` (grid), ``converged`` and ``tol``.
     """
     opts = _options(options, preset)
@@ -129,8 +129,11 @@ def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: 
         extra = {"steps": rep["steps"], "siren": {k: opts[k] for k in _SIREN_KEYS}}
     fit_time = time.perf_counter() - t0
     g = g.eval().requires_grad_(False)
-    report = {"method": opts["method"], "time_s": fit_time, **extra,
-              **fit_report(g, mesh, check_res=int(opts["check_res"]), seed=int(opts["seed"]), name=name)}
+    t1 = time.perf_counter()
+    check = fit_report(g, mesh, check_res=int(opts["check_res"]), seed=int(opts["seed"]), name=name,
+                       progress=progress)
+    report = {"method": opts["method"], "time_s": fit_time, "check_time_s": time.perf_counter() - t1, **extra,
+              **check}
     report["tol"] = float(opts["tol"])
     report["converged"] = report["surface_error"] <= report["tol"]
     if not report["converged"]:
@@ -143,7 +146,7 @@ def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: 
 
 def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, n_surface: int = 20_000,
                n_volume: int = 100_000, bound: float = boxes.RECON_BOUND, seed: int = 0,
-               name: str = "mesh") -> dict:
+               name: str = "mesh", progress: bool = False) -> dict:
     """Check a fitted implicit g against its (normalised, watertight) mesh.
 
     Returns
@@ -176,7 +179,7 @@ def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, n_su
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         zero = extract_mesh(g, res=int(check_res), bound=bound, dtype=torch.float64, device="cpu",
-                            progress=False, allow_empty=True)
+                            progress=None if progress else False, allow_empty=True)
     zs = surface_topology(zero)
     rep = check_mesh(mesh, name=name)
     want = {"components": rep.n_components, "genus": sorted(rep.component_genus)}

@@ -290,3 +290,23 @@ def test_the_boxes_are_defined_once_and_agree():
     n, _ = mesh_io.normalise(trimesh.creation.box(extents=(4.0, 2.0, 1.0)))
     assert np.abs(n.vertices).max() == pytest.approx(boxes.EXTENT)
     assert json.dumps(fitting.SDF_DEFAULTS)      # plain options (they go into cache keys and YAML)
+
+
+def test_shipped_mesh_file_example_runs(tmp_path, capsys):
+    """configs/mesh_file_example.yaml as shipped (ci preset): fit report, topology, filmstrip, no refit."""
+    from pathlib import Path
+
+    from efis_nb.__main__ import main
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "mesh_file_example.yaml"
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--preset", "ci", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    fit = m["sdf_fit"]["target"]
+    assert m["sdf_fit"]["source"] is None and fit["method"] == "grid" and fit["topology_ok"]
+    assert fit["surface_error"] < 1e-3 and fit["zero_set"]["genus"] == [0] and not fit["cached"]
+    assert json.loads((out / "sdf_fit.json").read_text())["target"]["surface_error"] == fit["surface_error"]
+    assert m["topology"]["forw"][0] == {"t": 0.0, **metrics.surface_topology(
+        trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False))}
+    assert m["topology"]["forw"][0]["genus"] == [0] and (out / "filmstrip.png").stat().st_size > 1000
+    assert main(["morph", str(cfg), "--preset", "ci", "--out", str(out), "--force"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["sdf_fit"]["target"]["cached"]   # --force: no refit
