@@ -303,10 +303,14 @@ def test_shipped_mesh_file_example_runs(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     fit = m["sdf_fit"]["target"]
     assert m["sdf_fit"]["source"] is None and fit["method"] == "grid" and fit["topology_ok"]
-    assert fit["surface_error"] < 1e-3 and fit["zero_set"]["genus"] == [0] and not fit["cached"]
+    assert fit["surface_error"] < 1e-3 and fit["zero_set"]["genus"] == [0]
+    (cached,) = (tmp_path / "cache" / "sdf").glob("*.pt")             # fitted once, outside the run folder
+    assert fit["cache"] == str(cached) and not str(cached).startswith(str(out))
+    stamp = cached.stat().st_mtime_ns
     assert json.loads((out / "sdf_fit.json").read_text())["target"]["surface_error"] == fit["surface_error"]
     assert m["topology"]["forw"][0] == {"t": 0.0, **metrics.surface_topology(
         trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False))}
     assert m["topology"]["forw"][0]["genus"] == [0] and (out / "filmstrip.png").stat().st_size > 1000
     assert main(["morph", str(cfg), "--preset", "ci", "--out", str(out), "--force"]) == 0
-    assert json.loads((out / "metrics.json").read_text())["sdf_fit"]["target"]["cached"]   # --force: no refit
+    again = json.loads((out / "metrics.json").read_text())["sdf_fit"]["target"]
+    assert again["cached"] and again["time_s"] == fit["time_s"] and cached.stat().st_mtime_ns == stamp  # no refit
