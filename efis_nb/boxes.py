@@ -7,8 +7,9 @@ The three boxes nest, and the implicits of real meshes are built to agree with t
 * ``TRAIN_BOUND`` = 1.0: the training box, where volume samples are drawn (the interior/exterior
   loss, Eq. 13, and the regularisers); it is also the box a fitted implicit of a mesh is *valid* in:
   :class:`efis_nb.implicit.GridSDF` and the clipped SIREN of :mod:`efis_nb.fitting` are the mesh's
-  signed distance inside it and the box's own SDF, > 0, outside it, so their zero set is the mesh's
-  in all of R^d, wherever the flow pulls a point from (f0(x, t) = g0(phi((x, t), -t)), Eq. 18);
+  signed distance inside it and at least the box's own SDF, > 0, outside it, so their zero set is
+  the mesh's in all of R^d, wherever the flow pulls a point from (f0(x, t) = g0(phi((x, t), -t)),
+  Eq. 18);
 * ``RECON_BOUND`` = 1.2: the default reconstruction bound (the authors' grid), a margin around the
   training box, so that a zero set that reaches the edge of the reconstruction grid has really been
   carried out of the training box by the flow (enlarge the bound), not left there by the implicit.

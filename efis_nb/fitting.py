@@ -9,7 +9,7 @@ Two methods, one report:
   6 x 128, w0 = 60, sign-supervised by the exact SDF over the training box).
 
 Both are made valid in all of R^3 the same way: outside the training box [-1, 1]^3
-(:data:`efis_nb.boxes.TRAIN_BOUND`) g is the box's SDF, > 0, so no spurious zero level can lie there
+(:data:`efis_nb.boxes.TRAIN_BOUND`) g is at least the box's SDF, > 0, so no spurious zero level can lie there
 and the flow cannot carry one into view (f0(x, t) = g0(phi((x, t), -t)) reads g0 wherever phi lands).
 The SIREN is clipped by an intersection with that box: inside, where the mesh lies in [-0.9, 0.9]^3,
 the SDF of the box is below the SIREN's (|g| <= distance to the box face), so nothing changes there.
@@ -178,7 +178,7 @@ def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, n_su
     agree = np.sign(gq) == np.sign(dq)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        zero = extract_mesh(g, res=int(check_res), bound=bound, dtype=torch.float64, device="cpu",
+        zero = extract_mesh(g, res=int(check_res), bound=bound, dtype=torch.float32, device="cpu",
                             progress=None if progress else False, allow_empty=True)
     zs = surface_topology(zero)
     rep = check_mesh(mesh, name=name)

@@ -723,7 +723,7 @@ class GridSDF(Implicit):
     values : (R, R, R) array of the signed distance at the nodes of the grid over [-bound, bound]^3
         (node (i, j, k) at -bound + (i, j, k) * 2 bound / (R - 1); x along the first axis).
     bound : half side of the grid (> clip + 2 cells, so the spline's stencil is inside the grid).
-    clip : half side of the box outside of which g is the box's SDF (positive); None: no clipping.
+    clip : half side of the box outside of which g >= the box's SDF > 0; None: no clipping.
 
     Values are differentiable (twice) with respect to x; the node values are a buffer, not parameters.
     """
@@ -768,6 +768,16 @@ class GridSDF(Implicit):
             values[i] = exact_sdf(mesh, p).reshape(res, res)
         return cls(values, bound, clip)
 
+    def _coef_as(self, x: torch.Tensor) -> torch.Tensor:
+        """The coefficients in the dtype/device of x, cast once (a grid of 128^3 is 2M numbers)."""
+        c = self.coef
+        if c.dtype == x.dtype and c.device == x.device:
+            return c
+        key = (c.data_ptr(), x.dtype, x.device)
+        if getattr(self, "_cast_key", None) != key:
+            self._cast, self._cast_key = c.to(dtype=x.dtype, device=x.device), key
+        return self._cast
+
     def _spline(self, x: torch.Tensor) -> torch.Tensor:
         R = self.res
         s = (x + self.bound) * ((R - 1) / (2 * self.bound))           # (N, 3) grid coordinates
@@ -776,7 +786,7 @@ class GridSDF(Implicit):
         w = _bspline_weights(s - i)                                    # (N, 3, 4)
         idx = i.long()[..., None] + torch.arange(-1, 3, device=x.device)  # (N, 3, 4)
         flat = (idx[:, 0, :, None, None] * R + idx[:, 1, None, :, None]) * R + idx[:, 2, None, None, :]
-        c = self._buf("coef", x)[flat.reshape(len(x), -1)].reshape(-1, 4, 4, 4)   # (N, 4, 4, 4)
+        c = self._coef_as(x)[flat.reshape(len(x), -1)].reshape(-1, 4, 4, 4)   # (N, 4, 4, 4)
         return torch.einsum("nabc,na,nb,nc->n", c, w[:, 0], w[:, 1], w[:, 2])
 
     def _eval(self, x):

@@ -149,7 +149,7 @@ def test_grid_sdf_interpolates_and_reproduces_cubics():
 
 def test_grid_sdf_of_a_mesh_and_its_clipping():
     mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.6)
-    g = imp.GridSDF.from_mesh(mesh, res=64)
+    g = imp.GridSDF.from_mesh(mesh, res=48)
     assert g.clip == boxes.TRAIN_BOUND
     gen = torch.Generator().manual_seed(1)
     x = (torch.rand(3000, 3, generator=gen, dtype=torch.float64) * 2 - 1) * 0.95
