@@ -4,8 +4,9 @@
 # The mesh is cleaned (vertices merged by position), checked (closed, manifold, its genus), centred and
 # scaled into [-0.9, 0.9]^3, and given its SDF g: with the ci and laptop presets the exact signed
 # distance sampled on a grid and interpolated tricubically (96^3 here, 128^3 by default; seconds),
-# with the paper preset the paper's SIREN (minutes on a GPU, much longer on a CPU). The fit is cached by mesh and options outside the run
-# folder (EFIS_CACHE, else the user cache folder), so a rerun or --force does not refit; its report
+# with the paper preset the paper's SIREN (minutes on a GPU, much longer on a CPU). The fit is cached
+# by mesh and options outside the run folder (EFIS_CACHE, else the user cache folder), so a rerun or
+# --force does not refit; its report
 # (time, surface error, sign accuracy, topology of the zero set over [-1.2, 1.2]^3) is in
 # RUN/sdf_fit.json and metrics.json. See README.md, "Your own meshes".
 name: sphere_to_mesh_file
