@@ -45,7 +45,8 @@ MANIFEST = "manifest.json"
 LOCK = ".efis_nb.lock"
 _MANIFEST_FORMAT = "efis_nb.run"
 #: The files a morph run writes besides meshes/ (claimed in the manifest before they are written).
-_OUTPUTS = ("config.yaml", "checkpoint.pt", "sdf_source.pt", "sdf_target.pt", "metrics.json")
+_OUTPUTS = ("config.yaml", "checkpoint.pt", "sdf_source.pt", "sdf_target.pt", "metrics.json", "sdf_fit.json",
+            "filmstrip.png")
 _NAME = re.compile(r"\w[\w .+-]*")
 
 
@@ -458,6 +459,8 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     resolved = rc.resolved()
     check_grid(rc.reconstruction.res, rc.dim, allow_large_grid)
     _precheck_shapes(rc)
+    from efis_nb.train import check_shapes
+    check_shapes(*rc.shape_args(), sdf=rc.sdf)    # a pair no flow can morph: refused before any folder or fit
     with RunFolder(run_dir) as run:
         try:
             state = run.prepare(resolved, force)
@@ -471,7 +474,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
         if state == "remesh":
             print(f"{run_dir}: this run is complete but its meshes or metrics are missing; meshing it again")
             paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
-            print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'} and metrics.json")
+            print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
             return run_dir
         ckpt_path = run.path / "checkpoint.pt"
         try:
@@ -506,7 +509,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
                   "run the same command to resume")
             raise RunInterrupted(f"{run_dir}: {how}", 143 if by_term else 130)
         paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
-        print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'} and metrics.json")
+        print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
     return run_dir
 
 
@@ -580,11 +583,30 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
             path = run.claim(f"meshes/{mode}_t{t:.2f}.ply")
             _write_frame(frames[mode][t], path, rc.dim)
             written.append(path)
+    _write_filmstrip(frames, rec, rc.dim, flow, g0, g1, run.claim("filmstrip.png"))
     if write_metrics:
         ckpt = load_checkpoint(ckpt_path)
         metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt)
+        metrics["sdf_fit"] = {"source": s0.fit_report, "target": s1.fit_report}
         _write_json(metrics, run.claim("metrics.json"))
+        if s0.fit_report or s1.fit_report:
+            _write_json(metrics["sdf_fit"], run.claim("sdf_fit.json"))
     return written
+
+
+def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
+    """One PNG of the first reconstruction mode at the reconstruction times (3D: the meshes made)."""
+    import matplotlib.pyplot as plt
+
+    from efis_nb import fields, viz2d, viz3d
+    mode = rec.modes[0]
+    if dim == 3:
+        fig = viz3d.show_meshes([frames[mode][t] for t in rec.times], [f"{mode}, t = {t:.2f}" for t in rec.times],
+                                bound=rec.bound)
+    else:
+        fig = viz2d.filmstrip(fields.MorphField(flow, g0, g1, mode), rec.times, res=rec.res, bound=rec.bound)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
+    plt.close(fig)
 
 
 def _write_frame(frame, path: Path, dim: int) -> None:
@@ -652,14 +674,10 @@ def _distances(frame, shape, dim) -> dict:
 
 
 def _topology(frame, dim) -> dict:
-    """3D: (components, genus); 2D: (solid regions, holes) from the orientation of closed contours."""
+    """3D: components with the genus of each; 2D: (solid regions, holes) from the orientation of closed contours."""
     from efis_nb import metrics
-    if dim == 3:
-        try:
-            comps, genus = metrics.topology_over_time([frame])[0]
-        except ValueError as e:   # open surface (cut by the box): reported, not fatal
-            return {"error": str(e)}
-        return {"components": comps, "genus": genus}
+    if dim == 3:   # per component: {"components": n, "genus": [one per component], "boundary_edges": ...}
+        return metrics.surface_topology(frame)
     solids = holes = 0
     for c in frame:
         c = np.asarray(c)
