@@ -19,9 +19,11 @@ dependencies:
   - pooch>=1.7
   - ipywidgets>=8.0
   - k3d>=2.16
+  - pillow>=9.0
   - jupyterlab>=4.0
   - ipykernel>=6.0
   - pytest>=7.4
   - nbval>=0.11
   - playwright>=1.40
+  - nbconvert>=7.0
   - pip
