@@ -232,10 +232,11 @@ def load_sdf(path):
     if p["kind"] == "grid":
         g = GridSDF(p["values"].double().numpy(), p["bound"], p["clip"])
     else:
-        from efis_nb.siren import SirenSDF
+        from efis_nb.siren import SirenSDF, _checked_state
+        state = _checked_state(p, path)      # sizes checked against the weights before allocating
         s = SirenSDF(p["dim"], p["hidden"], p["layers"], p["w0"], centre=p["centre"], scale=p["scale"])
-        s = s.to(dtype=p["state_dict"]["linears.0.weight"].dtype)
-        s.load_state_dict(p["state_dict"])
+        s = s.to(dtype=state["linears.0.weight"].dtype)
+        s.load_state_dict(state)
         g = _clip(s)
     return g.eval().requires_grad_(False), json.loads(p["report"])
 

@@ -131,6 +131,10 @@ def load_mesh(path, process: bool | None = None, clean: bool = True) -> trimesh.
         raise ValueError(f"could not read {path!r} as a {ext} mesh: {type(err).__name__}: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{path!r} holds no triangles (an empty mesh or a point cloud)")
+    bad = int((~np.isfinite(np.asarray(mesh.vertices))).any(axis=1).sum())
+    if bad:
+        raise ValueError(f"{path!r}: {bad} of {len(mesh.vertices)} vertices have NaN/inf coordinates; "
+                         "expected finite numbers (fix or remove them in a mesh editor)")
     if clean:
         mesh, _ = clean_mesh(mesh)
     return mesh
@@ -154,6 +158,9 @@ def clean_mesh(mesh: trimesh.Trimesh, digits: int = 9):
     _check_trimesh(mesh, "mesh")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
+    if not np.isfinite(v).all():
+        raise ValueError(f"clean_mesh: the mesh has NaN/inf vertex coordinates "
+                         f"({int((~np.isfinite(v)).any(axis=1).sum())} of {len(v)} vertices)")
     diag = float(np.linalg.norm(np.ptp(v, axis=0))) or 1.0
     key = np.round(v / (diag * 10.0 ** -digits)).astype(np.int64)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)

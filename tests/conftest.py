@@ -2,10 +2,13 @@
 
 One torch thread: the tests use small tensors, for which thread start-up costs more than it saves (and
 on a shared 2-core machine two threads per process make tiny ops 10-25x slower). Progress bars off.
+Fitted SDFs of mesh files are cached in a temporary folder, never in the user's cache (EFIS_CACHE).
 """
 import os
+import tempfile
 
 import torch
 
 torch.set_num_threads(1)
 os.environ.setdefault("EFIS_PROGRESS", "0")
+os.environ.setdefault("EFIS_CACHE", tempfile.mkdtemp(prefix="efis_nb_test_cache_"))

@@ -147,7 +147,9 @@ def test_two_runs_on_one_folder_one_is_locked_out(tmp_path):
 # ---------------------------------------------------------------------------------------- divergence
 def test_divergence_saves_best_weights_and_a_rerun_does_not_repeat_it(tmp_path, capsys):
     bad = {**TINY, "train": {**TINY["train"], "lr": 0.5, "explosion_factor": 1.0001, "guard_warmup": 1,
-                             "max_rollbacks": 0}}
+                             "max_rollbacks": 0,
+                             "best_improvement": 0.0}}   # plain best rule: best weights from step 0 (the
+    # authors' rule keeps none before step 4, and this run diverges at step 1)
     cfg = write(tmp_path / "tiny.yaml", bad)
     out = tmp_path / "run"
     assert main(["morph", str(cfg), "--out", str(out)]) == 2
@@ -193,8 +195,8 @@ def _evil_files(tmp_path: Path, marker: Path) -> dict[str, Path]:
 
 
 def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
-    from efis_nb import implicit, shapes, siren
-    from efis_nb.train import Trainer, load_shape, train_config
+    from efis_nb import fitting, implicit, shapes, siren
+    from efis_nb.train import Trainer, train_config
 
     marker = tmp_path / "PWNED"
     evil = _evil_files(tmp_path, marker)
@@ -215,10 +217,8 @@ def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
         (prepared / "sdf.pt").write_bytes(p.read_bytes())
         with pytest.raises(ValueError):
             shapes.load_prepared(prepared)
-        mesh = tmp_path / "ball.ply"
-        trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(mesh)
         with pytest.raises(ValueError):
-            load_shape(str(mesh), sdf_cache=p)
+            fitting.load_sdf(p)                      # the fit cache's (and a run's sdf_*.pt) loader
     for load in (load_run_config, read_yaml):
         with pytest.raises((ValueError, yaml.YAMLError)):
             load(evil["yaml"])

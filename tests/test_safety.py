@@ -21,7 +21,7 @@ def _flow_checkpoint(tmp_path, **flow_kw):
         x = torch.rand(8, 2, generator=generator, dtype=torch.float64)
         v = model(x, 0.0, 0.5).pow(2).mean()
         return v, {}
-    trainer = Trainer(flow, loss_fn, train_config("ci", steps=2, dtype="float64"))
+    trainer = Trainer(flow, loss_fn, train_config("ci", steps=6, dtype="float64"))   # best weights from step 4 (Schedule)
     trainer.fit()
     return save_checkpoint(tmp_path / "c.pt", trainer)
 
