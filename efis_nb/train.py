@@ -546,7 +546,11 @@ class Trainer:
         if self.meta and ckpt["meta"] and _plain(self.meta) != _plain(ckpt["meta"]):
             raise ValueError(f"cannot resume {path}: it was written for a different task "
                              f"(checkpoint meta {ckpt['meta']!r}, trainer meta {self.meta!r})")
-        self.model.load_state_dict(ckpt["model_state"])
+        try:
+            self.model.load_state_dict(ckpt["model_state"])
+        except (RuntimeError, TypeError, AttributeError) as e:   # crafted or damaged weights
+            raise ValueError(f"cannot resume {path}: its weights do not fit the model "
+                             f"({' '.join(str(e).split())[:300]})") from e
         guard = ckpt["guard"]
         self.lr = guard["lr"]
         self.optimizer = self._make_optimizer(self.lr)

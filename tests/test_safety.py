@@ -96,6 +96,11 @@ def test_crafted_flow_checkpoint_sizes_are_refused_before_allocating(tmp_path):
     torch.save(dict(ckpt, flow_config={**ckpt["flow_config"], "w0": float("nan")}), tmp_path / "nan.pt")
     with pytest.raises(ValueError, match="invalid flow_config"):
         load_flow(tmp_path / "nan.pt")
+    torch.save(dict(ckpt, model_state={k: v[..., :1] for k, v in ckpt["model_state"].items()}), tmp_path / "cut.pt")
+    trainer = Trainer(EFISFlow(dim=2, preset="ci").double(), lambda m, s, g: (m.layers[0].w_in.sum(), {}),
+                      train_config("ci", steps=2, dtype="float64"))
+    with pytest.raises(ValueError, match="cannot resume .* its weights do not fit the model"):
+        trainer.resume(tmp_path / "cut.pt")
     flow = load_flow(path)   # the genuine file still loads, with its weights
     for k, v in flow.state_dict().items():
         assert torch.equal(v, ckpt["best_state"][k])
