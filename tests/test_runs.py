@@ -275,11 +275,19 @@ def test_force_deletes_only_our_files_never_through_links(tmp_path, capsys):
     assert main(["morph", str(cfg), "--out", str(out)]) == 0
     manifest = json.loads((out / runs.MANIFEST).read_text())["files"]
     assert {"config.yaml", "checkpoint.pt", "metrics.json", "meshes/", "meshes/forw_t0.00.ply"} <= set(manifest)
+    # a crafted manifest cannot point outside the folder
+    victims = [tmp_path / "victim.txt", tmp_path / "victim2.txt"]
+    for v in victims:
+        v.write_text("keep me")
+    data = json.loads((out / runs.MANIFEST).read_text())
+    data["files"] += ["../victim.txt", str(victims[1]), "meshes/../../victim.txt"]
+    (out / runs.MANIFEST).write_text(json.dumps(data))
     # a user's files beside ours and inside our meshes/: kept by --force
     (out / "notes.txt").write_text("mine")
     (out / "meshes" / "mine.ply").write_text("mine too")
     assert main(["morph", str(cfg), "--out", str(out), "--force"]) == 0
     assert (out / "notes.txt").read_text() == "mine" and (out / "meshes" / "mine.ply").read_text() == "mine too"
+    assert all(v.read_text() == "keep me" for v in victims)
     assert (out / "meshes" / "forw_t1.00.ply").is_file()
     # meshes/ replaced by a link to a folder elsewhere that holds files named like ours: never followed
     elsewhere = tmp_path / "elsewhere"
