@@ -65,4 +65,4 @@ def test_the_near_surface_samples_are_detached():
     g_fixed = torch.autograd.grad(isometry_loss(flow, pts.detach(), ts), params)
     g_moving = torch.autograd.grad(isometry_loss(flow, pts, ts), params)
     norm = lambda gs: sum(float(g.pow(2).sum()) for g in gs) ** 0.5               # noqa: E731
-    assert norm([a - c for a, c in zip(g_fixed, g_moving)]) > 0.05 * norm(g_moving)
+    assert norm([a - c for a, c in zip(g_fixed, g_moving)]) > 0.5 * norm(g_moving)      # measured: 0.99
