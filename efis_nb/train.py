@@ -13,8 +13,11 @@ Two levels of API:
   morphing losses of Sec. 5 (Eq. 11-17) in one call and returns a :class:`MorphResult`.
 
 Optimisation follows the authors' implementation (see the ``paper`` preset): Adam with L2 weight decay,
-a global gradient-norm clip, one fresh batch per step, the best-loss weights kept and, at 80 % of the
-steps, a restart from the best weights with Adam re-created at a tenth of the learning rate.
+a global gradient-norm clip, one fresh batch per step, and their schedule (:class:`Schedule`, in every
+preset): best weights kept on a 2.5 % improvement, a restart from the best weights at a tenth of the
+learning rate at 80 % of the steps or once the best loss is below 1, a reload of the best at half the
+learning rate when the loss exceeds 20 times the best, and an early stop once the weighted Dirichlet and
+time terms are below 0.01 and 0.1.
 
 Guard. A step is rejected when the loss is not finite, when the gradient norm is not finite, or when
 the loss exceeds ``explosion_factor`` times the median of the last ``guard_window`` accepted losses.
