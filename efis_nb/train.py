@@ -77,6 +77,7 @@ __all__ = [
     "morph",
     "build_morph_trainer",
     "check_shapes",
+    "TopologyWarning",
     "load_shape",
     "shape_identity",
     "save_checkpoint",
@@ -781,16 +782,21 @@ def _source_mesh(ident: dict, options: dict):
     return mesh, mesh_io.check_mesh(mesh, name=str(path)), repair
 
 
-def check_shapes(source, target, *, sdf: dict | None = None):
+def check_shapes(source, target, *, sdf: dict | None = None, topology: str = "refuse"):
     """Refuse a pair no flow can morph, before any fitting: :func:`efis_nb.shapes.check_pair` on the
     (cleaned, repaired when asked) meshes of mesh files, prepared shapes and built-in shapes.
 
-    Raises :class:`efis_nb.shapes.TopologyMismatch` (a ValueError) for different genus or components,
-    ValueError for a mesh that is unusable (open, pinched), FileNotFoundError for a missing file.
-    Returns the two reports of ``check_pair``.
+    ``topology``: ``"refuse"`` raises :class:`efis_nb.shapes.TopologyMismatch` (a ValueError) for
+    different genus or components; ``"warn"`` warns instead (:class:`TopologyWarning`), for teaching
+    what a flow cannot do; ``"auto"`` refuses when a mesh file or prepared shape is involved (a fit
+    would follow) and warns for built-in and in-memory shapes. Raises ValueError for a mesh that is
+    unusable (open, pinched), FileNotFoundError for a missing file. Returns the two reports of
+    ``check_pair`` (None after a warning).
     """
     from efis_nb import shapes
-    items = []
+    if topology not in ("refuse", "warn", "auto"):
+        raise ValueError(f"topology: expected 'refuse', 'warn' or 'auto', given {topology!r}")
+    items, meshes = [], False
     for spec in (source, target):
         ident = shape_identity(spec)
         if "object" in ident:
@@ -802,12 +808,24 @@ def check_shapes(source, target, *, sdf: dict | None = None):
             _check_sdf_options(opts)
             mesh, _, _ = _source_mesh(ident, opts)
             items.append(mesh)
+            meshes = True
     dims = [getattr(s, "dim", 3) for s in items]
     if dims[0] != dims[1]:
         return None   # load_shape's callers report the dimension mismatch
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # check_mesh's warnings were or will be shown when loading
-        return shapes.check_pair(*items)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # check_mesh's warnings were or will be shown when loading
+            return shapes.check_pair(*items)
+    except shapes.TopologyMismatch as e:
+        if topology == "refuse" or (topology == "auto" and meshes):
+            raise
+        warnings.warn(f"{e}; training anyway (topology={topology!r}): expect the morph to fail",
+                      TopologyWarning, stacklevel=3)
+        return None
+
+
+class TopologyWarning(UserWarning):
+    """Source and target differ in topology, and training was asked to go on (to show it fails)."""
 
 
 def _check_sdf_options(options: dict) -> None:
@@ -858,7 +876,7 @@ def load_shape(spec, *, sdf: dict | None = None, preset: str | None = None, sdf_
 
 def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
           landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None, resume: bool = False,
-          sdf: dict | None = None, **overrides) -> MorphResult:
+          sdf: dict | None = None, topology: str = "auto", **overrides) -> MorphResult:
     """Train a flow that morphs ``source`` (S0, g0) into ``target`` (S1, g1): the losses of Sec. 5.
 
     Parameters
@@ -878,7 +896,11 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
         Checkpoint file written during and after training; with ``resume=True`` and an existing file the
         run continues from it.
     sdf : dict, optional
-        SIREN fitting options for mesh-file shapes (see :func:`load_shape`).
+        SDF fitting options for mesh-file shapes (see :func:`load_shape`).
+    topology : str
+        What a pair of different genus or components does (:func:`check_shapes`): ``"auto"`` (default)
+        refuses it when a mesh file or prepared shape is involved, before any fitting, and warns for
+        built-in shapes (notebook 01 trains one to show that no flow can do it); ``"refuse"``, ``"warn"``.
     **overrides
         Any :class:`TrainConfig` field (``steps=``, ``lr=``, ``batch_size=``, ``time_budget_s=``...).
 
@@ -893,7 +915,8 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
     """
     trainer, shape0, shape1, w = build_morph_trainer(source, target, preset, flow=flow, weights=weights,
                                                      landmarks=landmarks, callbacks=callbacks,
-                                                     checkpoint=checkpoint, sdf=sdf, **overrides)
+                                                     checkpoint=checkpoint, sdf=sdf, topology=topology,
+                                                     **overrides)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         trainer.resume(checkpoint)
     res = trainer.fit()
@@ -906,12 +929,12 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
 def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
                         landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None,
                         config: TrainConfig | None = None, sdf: dict | None = None, sdf_cache=None,
-                        **overrides):
+                        topology: str = "auto", **overrides):
     """The :class:`Trainer` that :func:`morph` runs, with its shapes and weights (for custom loops).
 
     ``sdf`` / ``sdf_cache`` (a pair of paths): SDF fitting of mesh-file shapes, see :func:`load_shape`;
-    the pair is checked first (:func:`check_shapes`), so a genus or component mismatch fails before
-    any fitting.
+    the pair is checked first (:func:`check_shapes` with ``topology``, default ``"auto"``: a mismatch
+    involving a mesh file is refused before any fitting, one of built-in shapes is a warning).
     Returns ``(trainer, source_shape, target_shape, weights)``; the trainer also carries ``source``,
     ``target``, ``weights`` and the implicits ``g0``, ``g1`` on its device, for callbacks.
     """
@@ -919,7 +942,7 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
 
     ident0, ident1 = shape_identity(source), shape_identity(target)
-    check_shapes(source, target, sdf=sdf)          # before any fitting: no flow morphs different topology
+    check_shapes(source, target, sdf=sdf, topology=topology)   # before any fitting (Sec. 10)
     shape0 = load_shape(source, sdf=sdf, preset=preset, sdf_cache=None if sdf_cache is None else sdf_cache[0])
     shape1 = load_shape(target, sdf=sdf, preset=preset, sdf_cache=None if sdf_cache is None else sdf_cache[1])
     if shape0.dim != shape1.dim:

@@ -314,3 +314,25 @@ def test_shipped_mesh_file_example_runs(tmp_path, capsys):
     assert main(["morph", str(cfg), "--preset", "ci", "--out", str(out), "--force"]) == 0
     again = json.loads((out / "metrics.json").read_text())["sdf_fit"]["target"]
     assert again["cached"] and again["time_s"] == fit["time_s"] and cached.stat().st_mtime_ns == stamp  # no refit
+
+
+def test_builtin_mismatch_warns_in_the_library_and_is_refused_by_a_run(tmp_path, capsys):
+    import yaml
+
+    from efis_nb.__main__ import main
+    from efis_nb.train import TopologyWarning, check_shapes, morph
+    with pytest.raises(shapes.TopologyMismatch, match="genus mismatch"):
+        check_shapes("sphere", "torus")                                  # default: refuse
+    with pytest.warns(TopologyWarning, match="genus mismatch.*training anyway"):
+        assert check_shapes("sphere", "torus", topology="warn") is None
+    with pytest.warns(TopologyWarning, match="source has genus 0, target has genus 1"):
+        res = morph("disc", "annulus", preset="ci", steps=2)           # notebook 01 shows this failing
+    assert res.stop_reason == "completed"
+    with pytest.raises(shapes.TopologyMismatch):
+        morph("disc", "annulus", preset="ci", steps=2, topology="refuse")
+    with pytest.raises(ValueError, match="topology: expected"):
+        check_shapes("sphere", "torus", topology="maybe")
+    cfg = tmp_path / "st.yaml"
+    cfg.write_text(yaml.safe_dump({"source": "sphere", "target": "torus", "preset": "ci"}))
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "run")]) == 2    # a run refuses any mismatch
+    assert capsys.readouterr().err.startswith("efis-nb: error: genus mismatch") and not (tmp_path / "run").exists()
