@@ -10,6 +10,7 @@ dependencies:
   - numpy>=1.24
   - scipy>=1.10
   - trimesh>=4.0
+  - point_cloud_utils>=0.30
   - rtree>=1.0
   - scikit-image>=0.21
   - matplotlib>=3.7

@@ -12,7 +12,7 @@ else:  # pragma: no cover
 
 ROOT = Path(__file__).resolve().parents[1]
 # PyPI name -> conda-forge name, where they differ.
-CONDA_NAME = {"torch": "pytorch"}
+CONDA_NAME = {"torch": "pytorch", "point-cloud-utils": "point_cloud_utils"}
 
 
 def _split(req):
