@@ -5,7 +5,10 @@
     ``out/<name>``): ``config.yaml`` (the resolved config), ``checkpoint.pt``, ``meshes/<mode>_t<t>.ply``
     (3D: triangle meshes; 2D: the contours as PLY vertices + edges) and ``metrics.json`` (Chamfer and
     Hausdorff at t = 1 of the forward field against the target and at t = 0 of the backward field
-    against the source, topology over t, E_inv / E_group, landmark errors, training time, final losses).
+    against the source, topology over t per component, E_inv / E_group, landmark errors, training time,
+    final losses, the SDF fit reports of mesh shapes), ``filmstrip.png`` (the first mode at the
+    reconstruction times) and, for mesh shapes, ``sdf_fit.json``. A pair of different topology is
+    refused before the folder is made.
     A RUN_DIR that holds a different run is an error (``--force`` overwrites it); the same run is
     resumed from its checkpoint, or reported as done (``--force`` trains it again from scratch).
 
@@ -287,7 +290,8 @@ def _distances(frame, shape, dim) -> dict:
 
 
 def _topology(frame, dim) -> dict:
-    """3D: (components, genus); 2D: (solid regions, holes) from the orientation of closed contours."""
+    """3D: :func:`efis_nb.metrics.surface_topology` (components, genus of each, boundary edges);
+    2D: (solid regions, holes) from the orientation of closed contours."""
     from efis_nb import metrics
     if dim == 3:   # per component: {"components": n, "genus": [one per component], "boundary_edges": ...}
         return metrics.surface_topology(frame)
