@@ -6,9 +6,11 @@
     ``out/<name>``): ``config.yaml`` (the resolved config), ``checkpoint.pt`` (also written every minute
     of training, on Ctrl-C and on SIGTERM), ``meshes/<mode>_t<t>.ply`` (3D: triangle meshes; 2D: the
     contours as PLY vertices + edges), ``metrics.json`` (Chamfer and Hausdorff at t = 1 of the forward
-    field against the target and at t = 0 of the backward field against the source, topology over t,
-    E_inv / E_group, landmark errors, training time, final losses) and ``manifest.json`` (what the run
-    wrote: the only files ``--force`` ever deletes). A RUN_DIR that holds a different run is an error
+    field against the target and at t = 0 of the backward field against the source, topology over t per
+    component, E_inv / E_group, landmark errors, training time, final losses, the SDF fit reports of mesh
+    shapes), ``filmstrip.png`` (the first mode at the reconstruction times), for mesh shapes
+    ``sdf_fit.json``, and ``manifest.json`` (what the run wrote: the only files ``--force`` ever
+    deletes). A pair of different topology is refused before the folder is made. A RUN_DIR that holds a different run is an error
     (``--force`` overwrites it); the same run is resumed from its checkpoint, or reported as done
     (``--force`` trains it again from scratch). See :mod:`efis_nb.runs`.
 
