@@ -56,7 +56,7 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 from . import metrics
 from .coupling import TimeCoupling
-from .flow import EFISFlow, FlowInputs, make_config
+from .flow import EFISFlow, FlowInputs, coupling_layers, make_config
 
 __all__ = [
     "IResNetFlow",
@@ -692,9 +692,7 @@ class NeuralConjugateFlow(_Backbone):
         self.config = make_config(dim, preset, **overrides)
         self.preset = preset
         c = self.config
-        fan_in = c.dim + 1 if c.siren_init == "authors" else None
-        self.layers = nn.ModuleList(TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
-                                    for kept in c.resolved_masks())
+        self.layers = coupling_layers(c)                  # H: the couplings of EFIS, evaluated at t = 0
         self.M = nn.Parameter(torch.zeros(c.dim, c.dim))
         self.b = nn.Parameter(torch.zeros(c.dim))
 

@@ -170,6 +170,14 @@ class FlowInputs(nn.Module):
         return t
 
 
+
+def coupling_layers(c: FlowConfig) -> nn.ModuleList:
+    """The coupling layers psi = L_K o ... o L_1 of a :class:`FlowConfig` (Eq. 7-8), one per kept block I
+    of ``c.resolved_masks()``, with the SIREN first-layer bound that ``c.siren_init`` names."""
+    fan_in = c.dim + 1 if c.siren_init == "authors" else None
+    return nn.ModuleList(TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
+                         for kept in c.resolved_masks())
+
 class EFISFlow(FlowInputs):
     """Explicit flow phi((x, t0), t) = (psi_{t0+t}(psi_{t0}^{-1}(x)), t0 + t), Eq. (4).
 
@@ -200,11 +208,7 @@ class EFISFlow(FlowInputs):
         super().__init__()
         self.config = make_config(dim, preset, **overrides)
         self.preset = preset
-        c = self.config
-        fan_in = c.dim + 1 if c.siren_init == "authors" else None
-        self.layers = nn.ModuleList(
-            TimeCoupling(c.dim, kept, c.width, c.depth, c.w0, c.s_max, first_fan_in=fan_in)
-            for kept in c.resolved_masks())
+        self.layers = coupling_layers(self.config)
 
     @classmethod
     def from_config(cls, config: FlowConfig | dict) -> "EFISFlow":
