@@ -1,0 +1,239 @@
+"""Thin-shell editing energies (Sec. 8, App. C, adapted from NFGP, Yang et al. 2021, Sec. 5.3).
+
+Only the source surface S = {g = 0} is given. A flow phi deforms it; the edited surface at time t is
+S~_t = {g~_t = 0} with
+
+    D_t(x) = phi((x, t), -t)                 the map from the edited volume back to the source volume
+    g~_t(x) = g(D_t(x))                      the implicit of the edited surface (App. C; t = 1 in the paper)
+    n(x) = grad g~(x) / |grad g~(x)|,  P(x) = I_d - n n^T     projection onto the tangent plane of S~
+
+and the energies, per point x on S~ (Frobenius norms of (d, d) matrices):
+
+    bending     (Eq. A7)   || P (H_g~(x) - J_D(x)^T H_g(D(x)) J_D(x)) P ||_F^2
+    stretching  (Eq. A8)   || P (I_d - J_D(x)^T J_D(x)) P ||_F^2
+
+Conventions and choices (each one against the equations)
+--------------------------------------------------------
+* J_D is the ordinary Jacobian, [J_D]_ij = d D_i / d x_j, shape (N, d, d). App. C writes
+  [J_D]_ij = d_i D_j, the transpose; with that reading J_D^T H_g J_D would not be the chain-rule term of
+  H_{g o D} = J_D^T H_g(D) J_D + sum_k d_k g(D) H_{D_k}, which is what Eq. (A7) compares with. The
+  authors' code (src/nfgp_utils.py, ``jacobian_nfgp``) uses the ordinary Jacobian, and so do we. The
+  chain rule also shows that bending is || P (sum_k d_k g(D) H_{D_k}) P ||_F^2: it vanishes for every
+  affine D, stretching for every rigid D (the tests check both).
+* The integrals of App. C are over S~; as Eq. (A9) says, they are computed over y in S through the
+  change of variables x = D^{-1}(y) = phi((y, 0), t) (``points="advected"``, the default), with
+  the weight
+
+      w(x) = |det(J_D(x) P(x) + n_g(D(x)) n(x)^T)|^(-2)                          Eq. (A9)
+
+  as the paper states it (``weighting="paper"``: the energy is w * L). The matrix in the determinant
+  maps the tangent plane of S~ at x onto that of S at D(x) and n(x) to n_g(D(x)); its |det| is the
+  area ratio dA_S / dA_S~, so the exact change of variables of a surface integral has the power -1,
+  not -2: that is ``weighting="area"``, a named deviation for who wants the integral of App. C exactly.
+  The authors' code (src/losses/loss_edition.py) evaluates at the rest-surface samples y themselves at
+  a random time t (x = y, not D^{-1}(y): ``points="rest"``) and puts w inside the square,
+  ((w * M))^2 = w^2 L (``weighting="authors"``). We follow the paper by default (the issue asks for it,
+  and only a measurement on a trained edit could justify the authors' variant); both of theirs are
+  options. ``weighting="none"`` leaves w out.
+* Normals are normalised without an epsilon (the authors add 1e-6 to |grad|): |grad g~| vanishes only
+  where the implicit is degenerate, never on a valid surface.
+* Derivatives: J_D comes from the flow's own forward-mode Jacobians, J_D(x) = J_psi_0(z) J_psi_t^{-1}(x)
+  with z = psi_t^{-1}(x) (``EFISFlow.psi_inv_derivatives``, ``psi_derivatives``); the second
+  derivatives of D are forward over forward: d Jacobian-vector products (``torch.func.jvp``) of that
+  Jacobian, one per axis e_i, for all points at once (points are independent), H_D (N, d, d, d). Then
+
+      grad g~ = J_D^T grad g(D),    H_g~ = J_D^T H_g(D) J_D + sum_k d_k g(D) H_{D_k}      (chain rule)
+
+  so no reverse pass goes through the flow twice. grad g and H_g are d + 1 reverse passes through g
+  alone (see :func:`_grad_hessian` for why not forward-over-reverse there). Everything stays
+  differentiable w.r.t. the flow's parameters (training back-propagates through it); the tests compare
+  every quantity with plain autograd per point in float64.
+
+The flow argument needs only the part of the EFISFlow API used here: ``flow(x, t0, t)``,
+``flow.psi_inv_derivatives(y, t)``, ``flow.psi_derivatives(x, t, with_dt=False)`` and ``flow.dim``.
+g is any callable (N, d) -> (N,) that torch.func can differentiate (every efis_nb.implicit function).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch.func import jvp
+
+__all__ = ["EditGeometry", "WEIGHTINGS", "bending", "change_of_variables_weight", "edit_geometry",
+           "editing_energies", "stretching"]
+
+#: How the change-of-variables weight w of Eq. (A9) enters the per-point energy L (see module docstring).
+WEIGHTINGS = ("paper", "area", "authors", "none")
+POINTS = ("advected", "rest")
+
+
+@dataclass
+class EditGeometry:
+    """Every quantity of App. C at N points x of the edited surface, dimension d.
+
+    Attributes
+    ----------
+    x : (N, d)          points where the energies are evaluated (x = D^{-1}(y) = phi((y, 0), t) by default)
+    t : float           the time of the edit (D = D_t)
+    D : (N, d)          D(x) = phi((x, t), -t)
+    J_D : (N, d, d)     [J_D]_ij = d D_i / d x_j
+    grad_g : (N, d)     grad g at D(x)
+    H_g : (N, d, d)     Hessian of g at D(x)
+    grad_gt : (N, d)    grad g~(x) = J_D^T grad g(D(x))
+    H_gt : (N, d, d)    Hessian of g~ = g o D at x
+    n : (N, d)          n(x) = grad g~ / |grad g~|  (normal of the edited surface)
+    n_g : (N, d)        n_g(D(x)) = grad g / |grad g| at D(x)  (normal of the source surface)
+    P : (N, d, d)       I_d - n n^T
+    """
+
+    x: torch.Tensor
+    t: float
+    D: torch.Tensor
+    J_D: torch.Tensor
+    grad_g: torch.Tensor
+    H_g: torch.Tensor
+    grad_gt: torch.Tensor
+    H_gt: torch.Tensor
+    n: torch.Tensor
+    n_g: torch.Tensor
+    P: torch.Tensor
+
+
+def _check(flow, g, y, t):
+    dim = getattr(flow, "dim", None)
+    if not isinstance(dim, int) or not callable(flow):
+        raise TypeError(f"flow must be an EFISFlow (or a callable with the same API and an int .dim), "
+                        f"given {type(flow).__name__}")
+    if not callable(g):
+        raise TypeError(f"g must be an implicit function (N, {dim}) -> (N,), given {type(g).__name__}")
+    if not isinstance(y, torch.Tensor) or y.dim() != 2 or y.shape[1] != dim:
+        got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
+        raise ValueError(f"y must be a tensor of points of shape (N, {dim}) for this {dim}D flow, given {got}")
+    if not y.is_floating_point():
+        raise TypeError(f"y must be a floating-point tensor, given dtype {y.dtype}")
+    if isinstance(t, torch.Tensor):
+        if t.numel() != 1:
+            raise ValueError(f"t must be one time (a float), given a tensor of shape {tuple(t.shape)}")
+        t = t.item()
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not torch.isfinite(torch.tensor(float(t))):
+        raise ValueError(f"t must be a finite float (the edit time; 1.0 in App. C), given {t!r}")
+    return float(t)
+
+
+def _grad_hessian(g, p: torch.Tensor):
+    """grad g (N, d) and Hessian H_g (N, d, d) at p, by reverse over reverse, kept differentiable.
+
+    Not forward-over-reverse: a ``torch.func.jvp`` of the gradient of an SDF made with
+    ``torch.linalg.vector_norm`` (Sphere, Capsule, ...) breaks a later backward pass to the flow's
+    parameters in torch 2.13 (its backward modifies a saved tensor in place). g is cheap next to the
+    flow, so d reverse passes cost little; the flow's second derivatives are forward mode (see above).
+    """
+    if not p.requires_grad:
+        p = p.detach().requires_grad_(True)
+    gp = g(p)
+    if not isinstance(gp, torch.Tensor) or gp.shape != p.shape[:1]:
+        got = tuple(gp.shape) if isinstance(gp, torch.Tensor) else type(gp).__name__
+        raise ValueError(f"g must map points (N, d) to values (N,), given (N={p.shape[0]}) -> {got}")
+    gg = torch.autograd.grad(gp.sum(), p, create_graph=True)[0]
+    rows = [torch.autograd.grad(gg[:, i].sum(), p, create_graph=True)[0] for i in range(p.shape[1])]
+    return gg, torch.stack(rows, dim=1)
+
+
+def edit_geometry(flow, g, y: torch.Tensor, t: float = 1.0, points: str = "advected") -> EditGeometry:
+    """D, J_D, the gradients and Hessians of g and g~, n and P of App. C at the points of the edit.
+
+    Parameters
+    ----------
+    flow : EFISFlow     the editing flow phi
+    g : callable        implicit of the source surface S, (N, d) -> (N,)
+    y : (N, d)          samples on S
+    t : float           edit time (App. C: t = 1; intermediate times for a smooth transition, Fig. 21)
+    points : str        ``"advected"`` (default, Eq. A9): x = D^{-1}(y) = phi((y, 0), t), a point of S~_t;
+                        ``"rest"`` (the authors' code): x = y.
+    """
+    t = _check(flow, g, y, t)
+    if points not in POINTS:
+        raise ValueError(f"points must be one of {POINTS}, given {points!r}")
+    x = flow(y, 0.0, t) if points == "advected" else y
+
+    def jacobian_D(q):                                  # (N, d) -> J_D(q) (N, d, d), aux D(q) (N, d)
+        z, _, J_inv = flow.psi_inv_derivatives(q, t)    # z = psi_t^{-1}(q), J_inv = d psi_t^{-1}/dq
+        Dq, _, J_psi, _ = flow.psi_derivatives(z, 0.0, with_dt=False)   # D(q) = psi_0(z): t0 + t = 0
+        return J_psi @ J_inv, Dq                        # chain rule
+
+    with torch.enable_grad():
+        d = x.shape[1]
+        dJ = []                                         # dJ[i][n, k, j] = d_i d_j D_k (x_n)
+        for i in range(d):
+            e = torch.zeros_like(x)
+            e[:, i] = 1.0
+            J_D, col, D = jvp(jacobian_D, (x,), (e,), has_aux=True)
+            dJ.append(col)
+        H_D = torch.stack(dJ, dim=-1)                   # (N, d, d, d): H_D[n, k] = Hessian of D_k
+        grad_g, H_g = _grad_hessian(g, D)
+        grad_gt = (J_D.transpose(1, 2) @ grad_g[..., None])[..., 0]              # J_D^T grad g(D)
+        H_gt = J_D.transpose(1, 2) @ H_g @ J_D + (grad_g[:, :, None, None] * H_D).sum(1)   # chain rule
+    n = grad_gt / grad_gt.norm(dim=1, keepdim=True)
+    n_g = grad_g / grad_g.norm(dim=1, keepdim=True)
+    eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+    P = eye - n[:, :, None] * n[:, None, :]
+    return EditGeometry(x=x, t=t, D=D, J_D=J_D, grad_g=grad_g, H_g=H_g, grad_gt=grad_gt, H_gt=H_gt,
+                        n=n, n_g=n_g, P=P)
+
+
+def _sq_frobenius(M: torch.Tensor) -> torch.Tensor:
+    return (M ** 2).sum(dim=(1, 2))
+
+
+def bending(geom: EditGeometry) -> torch.Tensor:
+    """|| P (H_g~ - J_D^T H_g(D(x)) J_D) P ||_F^2 per point, Eq. (A7): (N,), unweighted."""
+    P, J = geom.P, geom.J_D
+    return _sq_frobenius(P @ (geom.H_gt - J.transpose(1, 2) @ geom.H_g @ J) @ P)
+
+
+def stretching(geom: EditGeometry) -> torch.Tensor:
+    """|| P (I_d - J_D^T J_D) P ||_F^2 per point, Eq. (A8): (N,), unweighted."""
+    P, J = geom.P, geom.J_D
+    eye = torch.eye(J.shape[1], dtype=J.dtype, device=J.device)
+    return _sq_frobenius(P @ (eye - J.transpose(1, 2) @ J) @ P)
+
+
+def change_of_variables_weight(geom: EditGeometry, weighting: str = "paper") -> torch.Tensor:
+    """The factor multiplying the per-point energy L in Eq. (A9), (N,).
+
+    With M = J_D P + n_g(D(x)) n(x)^T (so |det M| = dA_S / dA_S~):
+    ``"paper"``: w = |det M|^-2 as App. C states it; ``"area"``: |det M|^-1, the exact change of
+    variables of a surface integral; ``"authors"``: w^2 = |det M|^-4, what multiplies L when w is put
+    inside the square as in the authors' code; ``"none"``: 1.
+    """
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, given {weighting!r}")
+    if weighting == "none":
+        return torch.ones_like(geom.x[:, 0])
+    M = geom.J_D @ geom.P + geom.n_g[:, :, None] * geom.n[:, None, :]
+    power = {"paper": 2.0, "area": 1.0, "authors": 4.0}[weighting]
+    return torch.linalg.det(M).abs() ** (-power)
+
+
+def editing_energies(flow, g, y: torch.Tensor, t: float = 1.0, weighting: str = "paper",
+                     points: str = "advected") -> dict:
+    """Bending (Eq. A7) and stretching (Eq. A8) of the edit at time t, over samples y of S (Eq. A9).
+
+    Parameters: see :func:`edit_geometry` (``flow``, ``g``, ``y`` (N, d), ``t``, ``points``) and
+    :func:`change_of_variables_weight` (``weighting``).
+
+    Returns
+    -------
+    dict with ``bending`` (N,) and ``stretching`` (N,): w(x) * L(x) per point; ``w`` (N,); the means
+    ``bending_mean``, ``stretching_mean`` (0-d, differentiable w.r.t. the flow's parameters: the
+    Monte-Carlo estimates of the integrals of App. C up to the area of S); and ``geometry``
+    (:class:`EditGeometry`).
+    """
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, given {weighting!r}")
+    geom = edit_geometry(flow, g, y, t, points)
+    w = change_of_variables_weight(geom, weighting)
+    b, s = w * bending(geom), w * stretching(geom)
+    return {"bending": b, "stretching": s, "w": w, "bending_mean": b.mean(), "stretching_mean": s.mean(),
+            "geometry": geom}
