@@ -51,7 +51,7 @@ Conventions and choices (each one against the equations)
 
 The flow argument needs only the part of the EFISFlow API used here: ``flow(x, t0, t)``,
 ``flow.psi_inv_derivatives(y, t)``, ``flow.psi_derivatives(x, t, with_dt=False)`` and ``flow.dim``.
-g is any callable (N, d) -> (N,) that torch.func can differentiate (every efis_nb.implicit function).
+g is any callable (N, d) -> (N,) that autograd can differentiate twice (every efis_nb.implicit function).
 """
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ class EditGeometry:
     Attributes
     ----------
     x : (N, d)          points where the energies are evaluated (x = D^{-1}(y) = phi((y, 0), t) by default)
-    t : float           the time of the edit (D = D_t)
+    t : float | (N, 1)  the time of the edit (D = D_t), one for all points or one per point
     D : (N, d)          D(x) = phi((x, t), -t)
     J_D : (N, d, d)     [J_D]_ij = d D_i / d x_j
     grad_g : (N, d)     grad g at D(x)
@@ -88,7 +88,7 @@ class EditGeometry:
     """
 
     x: torch.Tensor
-    t: float
+    t: float | torch.Tensor
     D: torch.Tensor
     J_D: torch.Tensor
     grad_g: torch.Tensor
@@ -112,9 +112,15 @@ def _check(flow, g, y, t):
         raise ValueError(f"y must be a tensor of points of shape (N, {dim}) for this {dim}D flow, given {got}")
     if not y.is_floating_point():
         raise TypeError(f"y must be a floating-point tensor, given dtype {y.dtype}")
+    if isinstance(t, torch.Tensor) and t.numel() != 1:
+        n = y.shape[0]
+        if t.shape not in ((n,), (n, 1)):
+            raise ValueError(f"t must be one time (a float) or one time per point, shape ({n},) or ({n}, 1), "
+                             f"given a tensor of shape {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise ValueError("t contains NaN or infinite values")
+        return t.reshape(n, 1).to(y)
     if isinstance(t, torch.Tensor):
-        if t.numel() != 1:
-            raise ValueError(f"t must be one time (a float), given a tensor of shape {tuple(t.shape)}")
         t = t.item()
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not torch.isfinite(torch.tensor(float(t))):
         raise ValueError(f"t must be a finite float (the edit time; 1.0 in App. C), given {t!r}")
@@ -148,7 +154,8 @@ def edit_geometry(flow, g, y: torch.Tensor, t: float = 1.0, points: str = "advec
     flow : EFISFlow     the editing flow phi
     g : callable        implicit of the source surface S, (N, d) -> (N,)
     y : (N, d)          samples on S
-    t : float           edit time (App. C: t = 1; intermediate times for a smooth transition, Fig. 21)
+    t : float | (N,)    edit time (App. C: t = 1; intermediate times for a smooth transition, Fig. 21),
+                        one for all points or one per point (the authors draw t ~ U(0, 1) per point)
     points : str        ``"advected"`` (default, Eq. A9): x = D^{-1}(y) = phi((y, 0), t), a point of S~_t;
                         ``"rest"`` (the authors' code): x = y.
     """

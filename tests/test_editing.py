@@ -232,6 +232,19 @@ def test_points_rest_evaluates_at_the_samples():
     assert torch.allclose(geom.D, flow(y, 0.7, -0.7), atol=1e-12, rtol=0)
 
 
+def test_one_time_per_point_is_each_time_alone():
+    dim, g, sample = CASES["3d"]
+    flow, y = _flow(dim), sample(6)
+    t = torch.linspace(0.1, 1.0, 6, dtype=DT)
+    e = editing.editing_energies(flow, g, y, t)
+    for k in (0, 3, 5):
+        ek = editing.editing_energies(flow, g, y[k:k + 1], float(t[k]))
+        for key in ("bending", "stretching", "w"):
+            assert torch.allclose(e[key][k], ek[key][0], rtol=1e-10, atol=1e-14)
+    e_rest = editing.editing_energies(flow, g, y, t[:, None], points="rest")
+    assert torch.allclose(e_rest["geometry"].D, flow(y, t, -t), atol=1e-12, rtol=0)
+
+
 def test_shapes_and_dtype():
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim), sample(7)
@@ -258,7 +271,7 @@ def test_bad_inputs_say_what_was_expected():
         editing.editing_energies(flow, g, y.tolist())
     with pytest.raises(ValueError, match="finite float"):
         editing.editing_energies(flow, g, y, float("nan"))
-    with pytest.raises(ValueError, match="one time"):
+    with pytest.raises(ValueError, match=r"one time per point, shape \(4,\) or \(4, 1\).*given .*\(3,\)"):
         editing.editing_energies(flow, g, y, torch.ones(3))
     with pytest.raises(ValueError, match=r"weighting must be one of .*'paper'.*given 'nfgp'"):
         editing.editing_energies(flow, g, y, weighting="nfgp")
