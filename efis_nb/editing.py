@@ -38,16 +38,16 @@ Conventions and choices (each one against the equations)
 * Normals are normalised without an epsilon (the authors add 1e-6 to |grad|): |grad g~| vanishes only
   where the implicit is degenerate, never on a valid surface.
 * Derivatives: J_D comes from the flow's own forward-mode Jacobians, J_D(x) = J_psi_0(z) J_psi_t^{-1}(x)
-  with z = psi_t^{-1}(x) (``EFISFlow.psi_inv_derivatives``, ``psi_derivatives``); the second
-  derivatives of D are forward over forward: d Jacobian-vector products (``torch.func.jvp``) of that
-  Jacobian, one per axis e_i, for all points at once (points are independent), H_D (N, d, d, d). Then
-
-      grad g~ = J_D^T grad g(D),    H_g~ = J_D^T H_g(D) J_D + sum_k d_k g(D) H_{D_k}      (chain rule)
-
-  so no reverse pass goes through the flow twice. grad g and H_g are d + 1 reverse passes through g
-  alone (see :func:`_grad_hessian` for why not forward-over-reverse there). Everything stays
-  differentiable w.r.t. the flow's parameters (training back-propagates through it); the tests compare
-  every quantity with plain autograd per point in float64.
+  with z = psi_t^{-1}(x) (``EFISFlow.psi_inv_derivatives``, ``psi_derivatives``), so that
+  grad g~ = J_D^T grad g(D(x)) needs no reverse pass through the flow; H_g~ is then d reverse passes
+  through that gradient (reverse over forward), for all points at once (points are independent), and
+  grad g, H_g are d + 1 reverse passes through g alone (:func:`_grad_hessian`). Forward over forward
+  (``torch.func.jvp`` of the forward-mode J_D along each e_i, then H_g~ by the chain rule) was the first
+  version: it was 1.6x SLOWER than plain double autograd (192 vs 125 ms, laptop preset, 1000 points,
+  float32, this 2-core CPU under load), against 82 ms for this one: torch.func's per-op overhead on the
+  tangent-carrying couplings outweighs what forward mode saves. Everything stays differentiable w.r.t.
+  the flow's parameters (training back-propagates through it); the tests compare every quantity with
+  plain autograd per point in float64. benchmarks/bench_editing.py times it against double autograd.
 
 The flow argument needs only the part of the EFISFlow API used here: ``flow(x, t0, t)``,
 ``flow.psi_inv_derivatives(y, t)``, ``flow.psi_derivatives(x, t, with_dt=False)`` and ``flow.dim``.
@@ -58,7 +58,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch.func import jvp
 
 __all__ = ["EditGeometry", "WEIGHTINGS", "bending", "change_of_variables_weight", "edit_geometry",
            "editing_energies", "stretching"]
@@ -133,7 +132,7 @@ def _grad_hessian(g, p: torch.Tensor):
     Not forward-over-reverse: a ``torch.func.jvp`` of the gradient of an SDF made with
     ``torch.linalg.vector_norm`` (Sphere, Capsule, ...) breaks a later backward pass to the flow's
     parameters in torch 2.13 (its backward modifies a saved tensor in place). g is cheap next to the
-    flow, so d reverse passes cost little; the flow's second derivatives are forward mode (see above).
+    flow, so d + 1 reverse passes cost little.
     """
     if not p.requires_grad:
         p = p.detach().requires_grad_(True)
@@ -141,9 +140,17 @@ def _grad_hessian(g, p: torch.Tensor):
     if not isinstance(gp, torch.Tensor) or gp.shape != p.shape[:1]:
         got = tuple(gp.shape) if isinstance(gp, torch.Tensor) else type(gp).__name__
         raise ValueError(f"g must map points (N, d) to values (N,), given (N={p.shape[0]}) -> {got}")
-    gg = torch.autograd.grad(gp.sum(), p, create_graph=True)[0]
-    rows = [torch.autograd.grad(gg[:, i].sum(), p, create_graph=True)[0] for i in range(p.shape[1])]
-    return gg, torch.stack(rows, dim=1)
+    gg = _jacobian_rows(gp[:, None], p)[:, 0]
+    return gg, _jacobian_rows(gg, p)
+
+
+def _jacobian_rows(out: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
+    """d out_i / d inp per point, (N, m, d), by m reverse passes (points independent), graph kept."""
+    if not out.requires_grad:                           # out does not depend on inp at all
+        return out.new_zeros(out.shape[0], out.shape[1], inp.shape[1])
+    rows = [torch.autograd.grad(out[:, i].sum(), inp, create_graph=True, allow_unused=True,
+                                materialize_grads=True)[0] for i in range(out.shape[1])]
+    return torch.stack(rows, dim=1)
 
 
 def edit_geometry(flow, g, y: torch.Tensor, t: float = 1.0, points: str = "advected") -> EditGeometry:
@@ -164,23 +171,15 @@ def edit_geometry(flow, g, y: torch.Tensor, t: float = 1.0, points: str = "advec
         raise ValueError(f"points must be one of {POINTS}, given {points!r}")
     x = flow(y, 0.0, t) if points == "advected" else y
 
-    def jacobian_D(q):                                  # (N, d) -> J_D(q) (N, d, d), aux D(q) (N, d)
-        z, _, J_inv = flow.psi_inv_derivatives(q, t)    # z = psi_t^{-1}(q), J_inv = d psi_t^{-1}/dq
-        Dq, _, J_psi, _ = flow.psi_derivatives(z, 0.0, with_dt=False)   # D(q) = psi_0(z): t0 + t = 0
-        return J_psi @ J_inv, Dq                        # chain rule
-
     with torch.enable_grad():
-        d = x.shape[1]
-        dJ = []                                         # dJ[i][n, k, j] = d_i d_j D_k (x_n)
-        for i in range(d):
-            e = torch.zeros_like(x)
-            e[:, i] = 1.0
-            J_D, col, D = jvp(jacobian_D, (x,), (e,), has_aux=True)
-            dJ.append(col)
-        H_D = torch.stack(dJ, dim=-1)                   # (N, d, d, d): H_D[n, k] = Hessian of D_k
+        if not x.requires_grad:                         # e.g. under torch.no_grad(), or a flow without parameters
+            x = x.detach().requires_grad_(True)
+        z, _, J_inv = flow.psi_inv_derivatives(x, t)    # z = psi_t^{-1}(x), J_inv = d psi_t^{-1}/dx (forward mode)
+        D, _, J_psi, _ = flow.psi_derivatives(z, 0.0, with_dt=False)   # D(x) = psi_0(z): t0 + t = t - t = 0
+        J_D = J_psi @ J_inv                             # (N, d, d), chain rule
         grad_g, H_g = _grad_hessian(g, D)
-        grad_gt = (J_D.transpose(1, 2) @ grad_g[..., None])[..., 0]              # J_D^T grad g(D)
-        H_gt = J_D.transpose(1, 2) @ H_g @ J_D + (grad_g[:, :, None, None] * H_D).sum(1)   # chain rule
+        grad_gt = (J_D.transpose(1, 2) @ grad_g[..., None])[..., 0]          # grad g~ = J_D^T grad g(D)
+        H_gt = _jacobian_rows(grad_gt, x)                                     # d reverse passes
     n = grad_gt / grad_gt.norm(dim=1, keepdim=True)
     n_g = grad_g / grad_g.norm(dim=1, keepdim=True)
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
