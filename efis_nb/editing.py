@@ -170,8 +170,9 @@ def edit_geometry(flow, g, y: torch.Tensor, t: float = 1.0, points: str = "advec
     if points not in POINTS:
         raise ValueError(f"points must be one of {POINTS}, given {points!r}")
     x = flow(y, 0.0, t) if points == "advected" else y
+    grad_on = torch.is_grad_enabled()
 
-    with torch.enable_grad():
+    with torch.enable_grad():                           # the derivatives need autograd even under no_grad
         if not x.requires_grad:                         # e.g. under torch.no_grad(), or a flow without parameters
             x = x.detach().requires_grad_(True)
         z, _, J_inv = flow.psi_inv_derivatives(x, t)    # z = psi_t^{-1}(x), J_inv = d psi_t^{-1}/dx (forward mode)
@@ -184,8 +185,10 @@ def edit_geometry(flow, g, y: torch.Tensor, t: float = 1.0, points: str = "advec
     n_g = grad_g / grad_g.norm(dim=1, keepdim=True)
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
     P = eye - n[:, :, None] * n[:, None, :]
-    return EditGeometry(x=x, t=t, D=D, J_D=J_D, grad_g=grad_g, H_g=H_g, grad_gt=grad_gt, H_gt=H_gt,
-                        n=n, n_g=n_g, P=P)
+    fields = dict(x=x, D=D, J_D=J_D, grad_g=grad_g, H_g=H_g, grad_gt=grad_gt, H_gt=H_gt, n=n, n_g=n_g, P=P)
+    if not grad_on:                                     # under no_grad: keep no graph
+        fields = {k: v.detach() for k, v in fields.items()}
+    return EditGeometry(t=t, **fields)
 
 
 def _sq_frobenius(M: torch.Tensor) -> torch.Tensor:

@@ -260,6 +260,7 @@ def test_shapes_and_dtype():
     with torch.no_grad():                               # derivatives are still taken under no_grad
         e2 = editing.editing_energies(flow, g, y)
     assert torch.allclose(e2["bending"], e["bending"].detach(), rtol=1e-12)
+    assert not e2["bending"].requires_grad and not e2["geometry"].H_gt.requires_grad
 
 
 def test_bad_inputs_say_what_was_expected():
