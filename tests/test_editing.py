@@ -286,3 +286,31 @@ def test_bad_inputs_say_what_was_expected():
         editing.editing_energies(flow, lambda p: p, y)
     with pytest.raises(TypeError, match="floating-point"):
         editing.editing_energies(flow, g, torch.zeros(4, 3, dtype=torch.long))
+
+
+def test_benchmark_naive_version_and_script(tmp_path):
+    """benchmarks/bench_editing.py's double-autograd version computes the same energies (else its timings
+    mean nothing), and the script runs end to end on a tiny size (no timing is asserted)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        from bench_editing import naive_energies
+    finally:
+        sys.path.remove(str(bench))
+    dim, g, sample = CASES["3d"]
+    flow, y = _flow(dim, seed=2), sample(8)
+    e = editing.editing_energies(flow, g, y, 1.0)
+    b, s = naive_energies(flow, g, y, 1.0)
+    assert e["bending_mean"] > 1e-4 and torch.allclose(e["bending_mean"], b, rtol=1e-9)
+    assert torch.allclose(e["stretching_mean"], s, rtol=1e-10)
+    env = {**os.environ, "EFIS_BENCH_RESULTS": str(tmp_path)}
+    subprocess.run([sys.executable, "bench_editing.py", "--n", "16", "--preset", "ci", "--repeats", "1",
+                    "--no-memory"], cwd=bench, env=env, check=True, capture_output=True, timeout=600)
+    out = json.loads((tmp_path / "editing_ci_n16.json").read_text())
+    assert set(out["rows"]) == {"energies", "step"} and out["rows"]["step"]["speedup_vs_naive_per_turn"] > 0
