@@ -49,6 +49,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_train_step.py
 	$(BIN)/python benchmarks/bench_morph_quality.py
 	$(BIN)/python benchmarks/bench_sdf_fit.py --siren-steps 100
+	$(BIN)/python benchmarks/bench_editing.py
 
 # Re-execute the notebooks in place with the laptop preset and strip widget state (what is committed).
 notebooks: $(STAMP)
