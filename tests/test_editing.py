@@ -89,26 +89,19 @@ def test_derivatives_match_plain_autograd_per_point(case, t):
     assert editing.bending(geom).max() > 1e-4 and editing.stretching(geom).max() > 1e-4
 
 
-def _reference_energies(flow, g, y, t):
-    """Bending + stretching means (weighting "paper") by double autograd through the whole batch."""
-    x = flow(y, 0.0, t)
-    D = flow(x, t, -t)
-    d = y.shape[1]
-    J = torch.stack([torch.autograd.grad(D[:, k].sum(), x, create_graph=True)[0] for k in range(d)], 1)
-    gt = g(D)
-    ggt = torch.autograd.grad(gt.sum(), x, create_graph=True)[0]
-    H_gt = torch.stack([torch.autograd.grad(ggt[:, i].sum(), x, create_graph=True)[0] for i in range(d)], 1)
-    gg = torch.autograd.grad(gt.sum(), D, create_graph=True)[0]
-    H_g = torch.stack([torch.autograd.grad(gg[:, i].sum(), D, create_graph=True)[0] for i in range(d)], 1)
-    n = ggt / ggt.norm(dim=1, keepdim=True)
-    ng = gg / gg.norm(dim=1, keepdim=True)
-    eye = torch.eye(d, dtype=DT)
-    P = eye - n[:, :, None] * n[:, None, :]
-    Jt = J.transpose(1, 2)
-    w = torch.linalg.det(J @ P + ng[:, :, None] * n[:, None, :]).abs() ** -2
-    bend = ((P @ (H_gt - Jt @ H_g @ J) @ P) ** 2).sum((1, 2))
-    stretch = ((P @ (eye - Jt @ J) @ P) ** 2).sum((1, 2))
-    return (w * bend).mean(), (w * stretch).mean()
+def _naive_energies():
+    """benchmarks/bench_editing.py's plain double-autograd version (one copy of it, also the benchmark's
+    baseline): bending + stretching means, weighting "paper", through the whole batch."""
+    import sys
+    from pathlib import Path
+
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    sys.path.insert(0, bench)
+    try:
+        from bench_editing import naive_energies
+    finally:
+        sys.path.remove(bench)
+    return naive_energies
 
 
 def test_parameter_gradients_match_double_autograd():
@@ -117,7 +110,7 @@ def test_parameter_gradients_match_double_autograd():
     y = sample(5)
     params = [p for p in flow.parameters() if p.requires_grad]
     e = editing.editing_energies(flow, g, y, 1.0)
-    ref_b, ref_s = _reference_energies(flow, g, y, 1.0)
+    ref_b, ref_s = _naive_energies()(flow, g, y, 1.0)
     assert torch.allclose(e["bending_mean"], ref_b, rtol=1e-8) and torch.allclose(e["stretching_mean"], ref_s,
                                                                                     rtol=1e-9)
     loss, ref = e["bending_mean"] + 10 * e["stretching_mean"], ref_b + 10 * ref_s
@@ -298,11 +291,7 @@ def test_benchmark_naive_version_and_script(tmp_path):
     from pathlib import Path
 
     bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    sys.path.insert(0, str(bench))
-    try:
-        from bench_editing import naive_energies
-    finally:
-        sys.path.remove(str(bench))
+    naive_energies = _naive_energies()
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim, seed=2), sample(8)
     e = editing.editing_energies(flow, g, y, 1.0)
