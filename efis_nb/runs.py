@@ -426,16 +426,6 @@ def _differences(old, new) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------------- morph
-def _precheck_shapes(rc) -> None:
-    """Read and check mesh-file shapes before any folder is made (unreadable, NaN, not watertight)."""
-    from efis_nb import shapes
-    for which, spec in (("source", rc.source), ("target", rc.target)):
-        if "path" in spec:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")   # warnings are repeated when the shape is loaded
-                shapes.check_mesh(shapes.load_mesh(spec["path"]), name=f"{which} mesh {spec['path']}")
-
-
 def run_morph(config, out=None, *, preset: str | None = None, force: bool = False,
               allow_large_grid: bool = False) -> Path:
     """Train (or resume) the run of ``config`` (a YAML path or a RunConfig) into ``out``.
@@ -458,9 +448,10 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     run_dir = Path(out) if out is not None else Path("out") / name
     resolved = rc.resolved()
     check_grid(rc.reconstruction.res, rc.dim, allow_large_grid)
-    _precheck_shapes(rc)
     from efis_nb.train import check_shapes
-    check_shapes(*rc.shape_args(), sdf=rc.sdf)    # a pair no flow can morph: refused before any folder or fit
+    # before any folder or fit: unreadable, NaN, open or pinched meshes (after the config's opt-in repair),
+    # and a pair no flow can morph
+    check_shapes(*rc.shape_args(), sdf=rc.sdf)
     with RunFolder(run_dir) as run:
         try:
             state = run.prepare(resolved, force)

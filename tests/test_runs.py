@@ -371,6 +371,25 @@ def test_refused_meshes_are_one_line_and_leave_no_folder(tmp_path, capsys, mesh,
         main(["morph", str(cfg), "--out", str(tmp_path / "run"), "--debug"])   # the traceback on demand
 
 
+def test_opt_in_repair_reaches_the_cli_checks(tmp_path, monkeypatch, capsys):
+    """A mesh with a hole and ``sdf: {repair: fill_holes}`` is repaired before it is checked, not refused
+    as not watertight by an earlier check of the raw file."""
+    import efis_nb.train
+
+    def stop(*args, **kwargs):
+        raise ValueError("stop here: the shapes passed their checks")
+    monkeypatch.setattr(efis_nb.train, "build_morph_trainer", stop)
+    path = _open_box(tmp_path / "holed.ply")
+    base = {**TINY, "source": "sphere", "target": path.name, "reconstruction": {"res": 16}}
+    cfg = write(tmp_path / "m.yaml", base)
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    assert "is not watertight" in capsys.readouterr().err
+    cfg = write(tmp_path / "m.yaml", {**base, "sdf": {"repair": "fill_holes"}})
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    assert "stop here: the shapes passed their checks" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_run_failing_before_training_leaves_nothing(tmp_path, monkeypatch, capsys):
     import efis_nb.train
 
