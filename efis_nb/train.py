@@ -406,11 +406,7 @@ class Schedule:
                 and rec["total"] > cfg.reload_factor * trainer.best_loss):
             if trainer.best_state is None:
                 return f"loss {rec['total']:.4g} exploded at step {trainer.step} before any best weights"
-            old = trainer.lr
-            trainer.model.load_state_dict(trainer.best_state)
-            trainer.lr = old * cfg.reload_lr_factor
-            trainer.optimizer = trainer._make_optimizer(trainer.lr)
-            trainer._snapshot = trainer._take_snapshot()
+            old = trainer._reload_best(cfg.reload_lr_factor)
             trainer._event("reload", f"step {trainer.step}: loss {rec['total']:.4g} > {cfg.reload_factor:g} x the "
                                      f"best {trainer.best_loss:.4g}; reloaded the best weights (step "
                                      f"{trainer.best_step}) and restarted Adam at lr {old:.3g} -> {trainer.lr:.3g}")
@@ -787,14 +783,21 @@ class Trainer:
         self._event("rollback", msg)
         warnings.warn(msg, TrainingWarning, stacklevel=4)
 
-    def _restart(self) -> None:
-        """The authors' schedule: reload the best weights and re-create Adam at lr * restart_lr_factor."""
+    def _reload_best(self, lr_factor: float) -> float:
+        """Reload the best weights (if any), re-create Adam at lr * lr_factor, take a fresh rollback
+        snapshot; returns the old lr. Shared by the restart and the schedule's explosion reload."""
+        old = self.lr
         if self.best_state is not None:
             self.model.load_state_dict(self.best_state)
-        self.optimizer = self._make_optimizer(self.lr * self.config.restart_lr_factor)
-        self.lr = self.lr * self.config.restart_lr_factor
-        self.restarted = True
+        self.lr = old * lr_factor
+        self.optimizer = self._make_optimizer(self.lr)
         self._snapshot = self._take_snapshot()
+        return old
+
+    def _restart(self) -> None:
+        """The authors' schedule: reload the best weights and re-create Adam at lr * restart_lr_factor."""
+        self._reload_best(self.config.restart_lr_factor)
+        self.restarted = True
         self._event("restart", f"step {self.step}: reloaded the best weights (step {self.best_step}, total "
                                f"loss {self.best_loss:.4g}) and restarted Adam at lr {self.lr:.3g}")
 
