@@ -11,6 +11,7 @@ dependencies:
   - scipy>=1.10
   - trimesh>=4.0
   - point_cloud_utils>=0.30
+  - libigl>=2.5
   - rtree>=1.0
   - scikit-image>=0.21
   - matplotlib>=3.7
