@@ -6,7 +6,7 @@ ones a notebook needs most; everything else is reached through its module (``efi
 """
 __version__ = "0.1.0"
 
-from . import (baselines, editing, fields, figure, implicit, losses, meshing, metrics, sampling, shapes,
+from . import (baselines, edit, editing, fields, figure, implicit, losses, meshing, metrics, sampling, shapes,
                train)
 from .device import default_device, env_preset, short_warnings
 from .fields import MorphField, advect, compose_pairwise, trajectories
@@ -18,7 +18,7 @@ short_warnings()                 # the package's warnings print as one line, wit
 
 __all__ = [
     "EFISFlow", "FlowConfig", "LossWeights", "MorphField", "Trainer", "__version__", "advect",
-    "baselines", "compose_pairwise", "default_device", "editing", "env_preset", "fields", "figure",
+    "baselines", "compose_pairwise", "default_device", "edit", "editing", "env_preset", "fields", "figure",
     "implicit",
     "load_checkpoint", "load_flow", "losses", "meshing", "metrics", "morph", "sampling", "shapes",
     "train", "train_config", "trajectories",

@@ -1,0 +1,198 @@
+"""The editing entry point (Sec. 8): handle loss both ways, rigid-motion invariance, a tiny edit that
+converges (ci preset), seeds and resume, the batch and the configuration's errors."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from efis_nb import edit as E
+from efis_nb import implicit, shapes
+from efis_nb.flow import EFISFlow
+from test_editing import _torus_points
+
+DT = torch.float64
+
+
+def _flow(seed=0, scale=0.05):
+    flow = EFISFlow(dim=3, preset="ci", n_layers=4, width=16).to(DT)
+    return flow.perturb_(scale, torch.Generator().manual_seed(seed))
+
+
+def _batch(y, x0, x1, t=1.0, n_time=16):
+    gen = torch.Generator().manual_seed(3)
+    xr = torch.rand(n_time, 3, generator=gen, dtype=DT) * 2 - 1
+    tr = torch.rand(n_time, generator=gen, dtype=DT)
+    return E.EditBatch(y=y, t=t, xr=xr, tr=tr, x0=x0, x1=x1)
+
+
+def test_handle_loss_is_eq14_both_ways():
+    flow = _flow()
+    gen = torch.Generator().manual_seed(1)
+    x0 = torch.rand(5, 3, generator=gen, dtype=DT) - 0.5
+    x1 = x0 + 0.2 * torch.randn(5, 3, generator=gen, dtype=DT)
+    cfg = E.EditConfig(bending=0, stretching=0, time_weight=0)
+    total, terms = E.edit_losses(flow, implicit.Torus(0.5, 0.2), _batch(_torus_points(4), x0, x1), cfg)
+    assert set(terms) == {"handles"}
+    with torch.no_grad():
+        fw = ((flow(x0, 0.0, 1.0) - x1) ** 2).mean()
+        bw = ((flow(x1, 1.0, -1.0) - x0) ** 2).mean()
+    assert fw > 1e-4 and bw > 1e-4 and abs(float(fw - bw)) > 1e-6          # two different directions
+    assert torch.allclose(terms["handles"], fw + bw, rtol=1e-12, atol=0)
+    assert torch.allclose(total, 1e4 * (fw + bw), rtol=1e-12, atol=0)
+    # targets the flow reaches exactly: zero both ways (the backward way by the inverse phi((., 1), -1))
+    _, exact = E.edit_losses(flow, implicit.Torus(0.5, 0.2),
+                             _batch(_torus_points(4), x0, flow(x0, 0.0, 1.0).detach()), cfg)
+    assert exact["handles"] < 1e-24
+    # the gradient reaches the parameters through both directions
+    grads = torch.autograd.grad(terms["handles"], list(flow.parameters()), allow_unused=True)
+    assert sum(float(g.abs().sum()) for g in grads if g is not None) > 1e-6
+
+
+class _Affine(torch.nn.Module):
+    """psi_t(x) = expm(t G) x + t b, per-point times allowed: the API editing and the time term need."""
+
+    def __init__(self, G, b):
+        super().__init__()
+        self.G, self.b, self.dim = G, torch.as_tensor(b, dtype=DT), G.shape[0]
+
+    def _A(self, t, n):
+        t = torch.as_tensor(t, dtype=DT).reshape(-1, 1, 1).expand(n, 1, 1)
+        return torch.linalg.matrix_exp(t * self.G), t[:, :, 0]
+
+    def _psi(self, x, t):
+        A, t = self._A(t, x.shape[0])
+        return (A @ x[..., None])[..., 0] + t * self.b
+
+    def _psi_inv(self, y, t):
+        A, t = self._A(t, y.shape[0])
+        return torch.linalg.solve(A, (y - t * self.b)[..., None])[..., 0]
+
+    def forward(self, x, t0, t):
+        return self._psi(self._psi_inv(x, t0), torch.as_tensor(t0, dtype=DT) + torch.as_tensor(t, dtype=DT))
+
+    def psi_derivatives(self, x, t, with_dt=True):
+        return self._psi(x, t), x.new_zeros(x.shape[0]), self._A(t, x.shape[0])[0], None
+
+    def psi_inv_derivatives(self, y, t):
+        return self._psi_inv(y, t), y.new_zeros(y.shape[0]), torch.linalg.inv(self._A(t, y.shape[0])[0])
+
+    def dpsi_dt(self, x, t):                       # d/dt (expm(t G) x + t b) = G expm(t G) x + b
+        A, _ = self._A(t, x.shape[0])
+        return (self.G @ A @ x[..., None])[..., 0] + self.b
+
+
+def _rigid():
+    G = torch.zeros(3, 3, dtype=DT)
+    G[0, 1], G[1, 0], G[1, 2], G[2, 1] = 1.3, -1.3, 0.7, -0.7            # skew: rotations
+    return _Affine(G, [0.3, -0.2, 0.1])
+
+
+@pytest.mark.parametrize("energy_times", E.ENERGY_TIMES)
+@pytest.mark.parametrize("weighting,points", [("paper", "advected"), ("authors", "rest"), ("area", "advected")])
+def test_a_rigid_edit_costs_nothing_but_time(energy_times, weighting, points):
+    """Handles moved by a rigid motion, reached by that motion: handles, bending, stretching all zero."""
+    flow = _rigid()
+    y = _torus_points(64)
+    x0 = _torus_points(6, seed=5)
+    x1 = flow(x0, 0.0, 1.0)
+    t = torch.rand(64, generator=torch.Generator().manual_seed(2), dtype=DT) if energy_times == "all" else 1.0
+    cfg = E.EditConfig(energy_times=energy_times, weighting=weighting, points=points)
+    total, terms = E.edit_losses(flow, implicit.Torus(0.5, 0.2), _batch(y, x0, x1, t), cfg)
+    assert (x1 - x0).norm(dim=1).min() > 0.1                            # the handles really move
+    assert terms["handles"] < 1e-24 and terms["bending"] < 1e-20 and terms["stretching"] < 1e-20
+    assert terms["time"] > 0.1                                          # moving costs time energy (Eq. 17)
+    assert torch.allclose(total, 10.0 * terms["time"], rtol=1e-9)      # lambda_T = 10 (paper)
+    # a non-isometric edit of the same handles pays for stretching
+    stretchy = _Affine(torch.diag(torch.tensor([0.3, 0.2, -0.25], dtype=DT)), [0.1] * 3)   # expm: a scaling
+    _, t2 = E.edit_losses(stretchy, implicit.Torus(0.5, 0.2), _batch(y, x0, stretchy(x0, 0.0, 1.0), t), cfg)
+    assert t2["stretching"] > 1e-3 and t2["handles"] < 1e-24
+
+
+def test_entries_reduction_is_frobenius_over_d_squared():
+    flow = _flow()
+    y = _torus_points(16)
+    b = _batch(y, y[:3], y[:3] + 0.1)
+    _, te = E.edit_losses(flow, implicit.Torus(0.5, 0.2), b, E.EditConfig(reduction="entries"))
+    _, tf = E.edit_losses(flow, implicit.Torus(0.5, 0.2), b, E.EditConfig(reduction="frobenius"))
+    for key in ("bending", "stretching"):
+        assert tf[key] > 1e-8 and torch.allclose(9 * te[key], tf[key], rtol=1e-12)
+
+
+def test_edit_field_is_g_at_t0_and_carries_s_at_t1():
+    flow = _flow(scale=0.08)
+    g = implicit.Torus(0.5, 0.2)
+    field = E.EditField(flow, g)
+    x = torch.rand(32, 3, generator=torch.Generator().manual_seed(0), dtype=DT) * 2 - 1
+    assert torch.equal(field(x, 0.0), g(x))
+    y = _torus_points(32)
+    x1 = flow(y, 0.0, 1.0)
+    assert (x1 - y).norm(dim=1).max() > 1e-2
+    assert field.at(1.0)(x1).abs().max() < 1e-10                        # S advected lies on S~_1
+
+
+def test_sample_edit_batch_counts_and_ranges():
+    shape = shapes.get("bar")
+    h = shapes.editing_handles("bar", "twist", 90)
+    b = E.sample_edit_batch(shape, h["handles"], h["targets"], 1000, generator=torch.Generator().manual_seed(0),
+                            device="cpu")
+    assert b.y.shape == (250, 3) and b.xr.shape == (500, 3) and b.tr.shape == (500,)
+    assert b.t.shape == (250,) and 0 <= float(b.t.min()) and float(b.t.max()) <= 1
+    assert float(b.xr.abs().max()) <= 1.0 and b.x0.shape == (18, 3)
+    assert shape.implicit(b.y.double()).abs().max() < 1e-3                # on S
+    final = E.sample_edit_batch(shape, h["handles"], h["targets"], 40, E.EditConfig(energy_times="final"))
+    assert final.t == 1.0 and final.y.shape == (10, 3)
+
+
+def test_tiny_edit_converges_ci():
+    """The ci preset's bar twist (90 degrees): handles, which move by up to 0.087, reached both ways to
+    below 5e-3 (the identity flow, where training starts, misses them by up to 0.087)."""
+    h = shapes.editing_handles("bar", "twist", 90)
+    r = E.edit("bar", h, preset="ci", device="cpu")
+    err = r.handle_errors()
+    moved = np.linalg.norm(h["targets"] - h["handles"], axis=1)
+    assert moved.max() > 0.08
+    assert err["forward"].max() < 5e-3 and err["backward"].max() < 5e-3, err
+    last = r.history[-1]
+    assert {"handles", "bending", "stretching", "time"} <= set(last)
+    assert all(math.isfinite(last[k]) for k in ("bending", "stretching", "time"))
+    assert r.trainer.meta["task"] == "edit"
+
+
+def test_seeds_reproduce_and_resume_is_exact(tmp_path):
+    h = shapes.editing_handles("bar", "bend", 60)
+    kw = dict(preset="ci", steps=6, batch_size=80, restart_at=None, device="cpu")
+    a = E.edit("bar", h, **kw)
+    b = E.edit("bar", h, **kw)
+    c = E.edit("bar", h, **{**kw, "seed": 1})
+    sa, sb, sc = (r.trainer.model.state_dict() for r in (a, b, c))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert any(not torch.equal(sa[k], sc[k]) for k in sa)
+    ckpt = tmp_path / "edit.pt"
+    E.edit("bar", h, checkpoint=ckpt, **{**kw, "steps": 3})
+    d = E.edit("bar", h, checkpoint=ckpt, resume=True, **kw)
+    assert d.trainer.step == 6
+    sd = d.trainer.model.state_dict()
+    assert all(torch.equal(sa[k], sd[k]) for k in sa)
+    with pytest.raises(ValueError, match="different task"):
+        E.edit("bar", shapes.editing_handles("bar", "twist", 90), checkpoint=ckpt, resume=True, **kw)
+
+
+def test_errors_say_what_was_expected():
+    assert E.EditConfig(time_weight="authors").lambda_T == 1.0 and E.EditConfig().lambda_T == 10.0
+    with pytest.raises(ValueError, match="time_weight"):
+        E.EditConfig(time_weight="fast")
+    with pytest.raises(ValueError, match="energy_times"):
+        E.EditConfig(energy_times="middle")
+    with pytest.raises(ValueError, match="handles must be > 0"):
+        E.EditConfig(handles=0)
+    with pytest.raises(TypeError, match="unknown EditConfig"):
+        E.edit("bar", np.zeros((2, 3)), np.zeros((2, 3)), config={"bend": 1.0})
+    with pytest.raises(ValueError, match="targets must have"):
+        E.edit("bar", np.zeros((2, 3)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="targets are missing"):
+        E.edit("bar", np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="unknown edit preset"):
+        E.edit_config("huge")
