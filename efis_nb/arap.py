@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-__all__ = ["ArapResult", "arap_deform", "arap_sequence", "nearest_vertices"]
+__all__ = ["ArapResult", "arap_deform", "arap_sequence", "edge_strain", "nearest_vertices"]
 
 ENERGIES = ("spokes_and_rims", "spokes", "elements")
 
@@ -181,3 +181,19 @@ def nearest_vertices(mesh: trimesh.Trimesh, points) -> np.ndarray:
         raise ValueError(f"{len(idx) - len(np.unique(idx))} handle points share a nearest vertex: "
                          "use a finer mesh or fewer handles")
     return idx
+
+
+def edge_strain(rest: trimesh.Trimesh, deformed) -> np.ndarray:
+    """Relative length change |l' / l - 1| of every edge of ``rest`` under a deformation, (E,) float64.
+
+    ``deformed``: a mesh with the same faces (vertex i corresponds to vertex i: an ARAP result, or the
+    mesh advected by a flow) or its (V, 3) vertex positions. A discrete stretching measure that both
+    ARAP and EFIS results can be compared on: 0 for a rigid motion, |s - 1| for a scaling by s.
+    """
+    V = np.asarray(rest.vertices, dtype=np.float64)
+    U = np.asarray(deformed.vertices if isinstance(deformed, trimesh.Trimesh) else deformed, dtype=np.float64)
+    if U.shape != V.shape:
+        raise ValueError(f"the deformed vertices must have the rest mesh's shape {V.shape}, got {U.shape}")
+    e = rest.edges_unique
+    length = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+    return np.abs(np.linalg.norm(U[e[:, 0]] - U[e[:, 1]], axis=1) / length - 1.0)

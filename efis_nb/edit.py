@@ -77,7 +77,7 @@ from efis_nb.fields import SpaceTimeField, f0
 from efis_nb.losses import landmark_loss, time_loss
 from efis_nb.train import AUTHORS_SCHEDULE, Trainer, TrainConfig, _check_known, shape_identity
 
-__all__ = ["EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "TIME_WEIGHTS",
+__all__ = ["AffineFlow", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "TIME_WEIGHTS",
            "build_edit_trainer", "edit", "edit_config", "edit_losses", "handle_errors", "sample_edit_batch"]
 
 #: lambda_T of the time term (Eq. 17) in an edit: the paper's Sec. 8 value and the authors' configs'.
@@ -342,6 +342,72 @@ def handle_errors(flow, handles, targets) -> dict:
         fw = (flow(x0, 0.0, 1.0) - x1).norm(dim=1)
         bw = (flow(x1, 1.0, -1.0) - x0).norm(dim=1)
     return {"forward": fw.double().cpu().numpy(), "backward": bw.double().cpu().numpy()}
+
+
+# ---------------------------------------------------------------------------------------------- exact flows
+class AffineFlow(nn.Module):
+    """An exact affine flow psi_t(x) = expm(t G) x + t b, with the API :mod:`efis_nb.editing` and the time
+    term use (``flow(x, t0, t)``, ``psi_derivatives``, ``psi_inv_derivatives``, ``dpsi_dt``, ``dim``).
+
+    phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)) is then x -> expm(t G) x + (affine part): a rigid motion
+    for every t when G is skew-symmetric (:meth:`rigid`), a non-isometric one otherwise (e.g.
+    :meth:`scaling`). For checking the energies on motions with known answers (notebook 05, tests).
+    Times: floats or one per point, (N,) or (N, 1). float64.
+    """
+
+    def __init__(self, G, b):
+        super().__init__()
+        G = torch.as_tensor(G, dtype=torch.float64)
+        b = torch.as_tensor(b, dtype=torch.float64)
+        if G.dim() != 2 or G.shape[0] != G.shape[1] or b.shape != G.shape[:1]:
+            raise ValueError(f"G must be (d, d) and b (d,), given {tuple(G.shape)} and {tuple(b.shape)}")
+        self.register_buffer("G", G)
+        self.register_buffer("b", b)
+        self.dim = G.shape[0]
+
+    @classmethod
+    def rigid(cls, axis=(0.0, 0.0, 1.0), degrees: float = 90.0, translation=(0.0, 0.0, 0.0)) -> AffineFlow:
+        """A rotation by ``degrees`` about ``axis`` (through the origin) and a translation, at t = 1 (3D)."""
+        k = torch.as_tensor(axis, dtype=torch.float64)
+        k = k / k.norm() * math.radians(degrees)
+        G = torch.zeros(3, 3, dtype=torch.float64)
+        G[0, 1], G[0, 2], G[1, 2] = -k[2], k[1], -k[0]
+        return cls(G - G.T, translation)
+
+    @classmethod
+    def scaling(cls, factors=(1.4, 1.2, 1.3)) -> AffineFlow:
+        """x -> diag(factors) x at t = 1 (an anisotropic scaling: it stretches, it does not bend)."""
+        f = torch.as_tensor(factors, dtype=torch.float64)
+        return cls(torch.diag(f.log()), torch.zeros_like(f))
+
+    def _A(self, t, n):
+        t = torch.as_tensor(t, dtype=self.G.dtype, device=self.G.device).reshape(-1, 1, 1).expand(n, 1, 1)
+        return torch.linalg.matrix_exp(t * self.G), t[:, :, 0]
+
+    def _psi(self, x, t):
+        A, t = self._A(t, x.shape[0])
+        return (A @ x[..., None])[..., 0] + t * self.b
+
+    def _psi_inv(self, y, t):
+        A, t = self._A(t, y.shape[0])
+        return torch.linalg.solve(A, (y - t * self.b)[..., None])[..., 0]
+
+    def forward(self, x, t0, t):
+        t0 = torch.as_tensor(t0, dtype=x.dtype, device=x.device)
+        return self._psi(self._psi_inv(x, t0), t0 + torch.as_tensor(t, dtype=x.dtype, device=x.device))
+
+    def psi_derivatives(self, x, t, with_dt=True):
+        A, _ = self._A(t, x.shape[0])
+        return self._psi(x, t), x.new_zeros(x.shape[0]), A, (self.dpsi_dt(x, t) if with_dt else None)
+
+    def psi_inv_derivatives(self, y, t):
+        A, _ = self._A(t, y.shape[0])
+        return self._psi_inv(y, t), y.new_zeros(y.shape[0]), torch.linalg.inv(A)
+
+    def dpsi_dt(self, x, t):
+        """d/dt (expm(t G) x + t b) = G expm(t G) x + b, (N, d)."""
+        A, _ = self._A(t, x.shape[0])
+        return (self.G @ A @ x[..., None])[..., 0] + self.b
 
 
 # ---------------------------------------------------------------------------------------------- entry point

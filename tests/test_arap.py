@@ -61,3 +61,13 @@ def test_bad_inputs_say_what_was_expected(bar):
         arap.nearest_vertices(m, np.zeros((2, 3)))
     with pytest.raises(ValueError, match="energy"):
         arap.arap_deform(m, idx, targets, energy="bogus")
+
+
+def test_edge_strain_zero_for_rigid_and_s_minus_one_for_a_scaling(bar):
+    m, idx, targets = bar
+    assert arap.edge_strain(m, _rigid(np.asarray(m.vertices))).max() < 1e-12
+    assert np.allclose(arap.edge_strain(m, 1.3 * np.asarray(m.vertices)), 0.3, atol=1e-12)
+    r = arap.arap_deform(m, idx, targets, max_iter=10)
+    assert arap.edge_strain(m, r.mesh).max() > 1e-3
+    with pytest.raises(ValueError, match="rest mesh's shape"):
+        arap.edge_strain(m, np.zeros((3, 3)))

@@ -51,43 +51,24 @@ def test_handle_loss_is_eq14_both_ways():
     assert sum(float(g.abs().sum()) for g in grads if g is not None) > 1e-6
 
 
-class _Affine(torch.nn.Module):
-    """psi_t(x) = expm(t G) x + t b, per-point times allowed: the API editing and the time term need."""
-
-    def __init__(self, G, b):
-        super().__init__()
-        self.G, self.b, self.dim = G, torch.as_tensor(b, dtype=DT), G.shape[0]
-
-    def _A(self, t, n):
-        t = torch.as_tensor(t, dtype=DT).reshape(-1, 1, 1).expand(n, 1, 1)
-        return torch.linalg.matrix_exp(t * self.G), t[:, :, 0]
-
-    def _psi(self, x, t):
-        A, t = self._A(t, x.shape[0])
-        return (A @ x[..., None])[..., 0] + t * self.b
-
-    def _psi_inv(self, y, t):
-        A, t = self._A(t, y.shape[0])
-        return torch.linalg.solve(A, (y - t * self.b)[..., None])[..., 0]
-
-    def forward(self, x, t0, t):
-        return self._psi(self._psi_inv(x, t0), torch.as_tensor(t0, dtype=DT) + torch.as_tensor(t, dtype=DT))
-
-    def psi_derivatives(self, x, t, with_dt=True):
-        return self._psi(x, t), x.new_zeros(x.shape[0]), self._A(t, x.shape[0])[0], None
-
-    def psi_inv_derivatives(self, y, t):
-        return self._psi_inv(y, t), y.new_zeros(y.shape[0]), torch.linalg.inv(self._A(t, y.shape[0])[0])
-
-    def dpsi_dt(self, x, t):                       # d/dt (expm(t G) x + t b) = G expm(t G) x + b
-        A, _ = self._A(t, x.shape[0])
-        return (self.G @ A @ x[..., None])[..., 0] + self.b
-
-
 def _rigid():
-    G = torch.zeros(3, 3, dtype=DT)
-    G[0, 1], G[1, 0], G[1, 2], G[2, 1] = 1.3, -1.3, 0.7, -0.7            # skew: rotations
-    return _Affine(G, [0.3, -0.2, 0.1])
+    return E.AffineFlow.rigid(axis=(0.3, -0.5, 1.0), degrees=80.0, translation=(0.3, -0.2, 0.1))
+
+
+def test_affine_flow_is_a_flow_with_exact_derivatives():
+    flow = E.AffineFlow.rigid(axis=(1.0, 2.0, -0.5), degrees=70.0, translation=(0.2, 0.0, -0.1))
+    x = _torus_points(8)
+    assert torch.allclose(flow(flow(x, 0.0, 0.4), 0.4, 0.5), flow(x, 0.0, 0.9), atol=1e-13)
+    assert torch.allclose(flow(flow(x, 0.0, 1.0), 1.0, -1.0), x, atol=1e-13)
+    y1 = flow(x, 0.0, 1.0)
+    assert torch.allclose((y1[:1] - y1[1:]).norm(dim=1), (x[:1] - x[1:]).norm(dim=1), atol=1e-13)   # rigid
+    t = torch.linspace(0.1, 0.9, 8, dtype=DT)
+    J = torch.func.vmap(torch.func.jacrev(lambda p, s: flow._psi(p[None], s)[0]))(x, t)
+    dt = torch.func.vmap(torch.func.jacrev(lambda p, s: flow._psi(p[None], s)[0], argnums=1))(x, t)
+    _, _, J2, dt2 = flow.psi_derivatives(x, t)
+    assert torch.allclose(J, J2, atol=1e-12) and torch.allclose(dt, dt2, atol=1e-12)
+    s = E.AffineFlow.scaling((1.4, 1.2, 1.3))
+    assert torch.allclose(s(x, 0.0, 1.0), x * torch.tensor([1.4, 1.2, 1.3], dtype=DT), atol=1e-13)
 
 
 @pytest.mark.parametrize("energy_times", E.ENERGY_TIMES)
@@ -106,7 +87,7 @@ def test_a_rigid_edit_costs_nothing_but_time(energy_times, weighting, points):
     assert terms["time"] > 0.1                                          # moving costs time energy (Eq. 17)
     assert torch.allclose(total, 10.0 * terms["time"], rtol=1e-9)      # lambda_T = 10 (paper)
     # a non-isometric edit of the same handles pays for stretching
-    stretchy = _Affine(torch.diag(torch.tensor([0.3, 0.2, -0.25], dtype=DT)), [0.1] * 3)   # expm: a scaling
+    stretchy = E.AffineFlow.scaling((1.4, 1.2, 0.8))
     _, t2 = E.edit_losses(stretchy, implicit.Torus(0.5, 0.2), _batch(y, x0, stretchy(x0, 0.0, 1.0), t), cfg)
     assert t2["stretching"] > 1e-3 and t2["handles"] < 1e-24
 
