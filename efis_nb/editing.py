@@ -32,9 +32,26 @@ Conventions and choices (each one against the equations)
   not -2: that is ``weighting="area"``, a named deviation for who wants the integral of App. C exactly.
   The authors' code (src/losses/loss_edition.py) evaluates at the rest-surface samples y themselves at
   a random time t (x = y, not D^{-1}(y): ``points="rest"``) and puts w inside the square,
-  ((w * M))^2 = w^2 L (``weighting="authors"``). We follow the paper by default (the issue asks for it,
-  and only a measurement on a trained edit could justify the authors' variant); both of theirs are
+  ((w * M))^2 = w^2 L (``weighting="authors"``). We follow the paper by default; both of theirs are
   options. ``weighting="none"`` leaves w out.
+
+  Measured on trained edits (:func:`efis_nb.edit.edit`, bar, 90 degrees, ci preset, one seed; evaluated
+  on 4000 fresh samples of S at t = 1 with the exact area weight, ``weighting="area"``, whatever the
+  training used; max handle error of both directions):
+
+  ====================================  ======================  ======================
+  training variant                      twist: stretch / error  bend: stretch / error
+  ====================================  ======================  ======================
+  paper: w L at D^{-1}(y) (default)     0.0820 / 1.7e-3         0.0957 / 1.8e-3
+  authors: w^2 L at the rest samples    0.0819 / 1.7e-3         0.1001 / 2.4e-3
+  w^2 L at D^{-1}(y)                    0.0863 / 2.1e-3         0.0954 / 3.0e-3
+  w L at the rest samples               0.0818 / 2.3e-3         0.0983 / 2.5e-3
+  handles only (no energies)            0.1198 / 2.4e-3         0.1898 / 1.7e-3
+  ====================================  ======================  ======================
+
+  The four placements are within 5 % of each other in stretching (the energies halve it against the
+  handles-only flow either way); the authors' pair is not better on the twist and 5 % worse in
+  stretching, 30 % worse in handle error on the bend, so the paper's stays the default.
 * Normals are normalised without an epsilon (the authors add 1e-6 to |grad|): |grad g~| vanishes only
   where the implicit is degenerate, never on a valid surface.
 * Derivatives: J_D comes from the flow's own forward-mode Jacobians, J_D(x) = J_psi_0(z) J_psi_t^{-1}(x)
