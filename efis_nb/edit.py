@@ -90,12 +90,13 @@ REDUCTIONS = ("entries", "frobenius")
 #: ``laptop``: flow preset "laptop" (6 layers, 2 x 64), batch 1000 (250 energy samples, 500 time points),
 #: 200 steps at lr 1e-3: the bar's 90-degree twist reached its handles to 1.4e-3 in 300 steps (87 s on
 #: the shared 2-core CPU at load 3.8), 200 keep notebook 05 within its budget. ``ci``: flow preset "ci",
-#: batch 400, 150 steps (20 s; handles reached to 1.7e-3).
+#: batch 400, 100 steps (the bar's bend and twist reached their handles to 3.3e-3 and 2.1e-3; 150 steps
+#: gave 1.7e-3 in 20 s on a quiet machine).
 EDIT_PRESETS: dict[str, dict] = {
     "paper": dict(AUTHORS_SCHEDULE, steps=45001, batch_size=3000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
                   flow_preset="paper", callback_every=500, checkpoint_every=1000),
     "laptop": dict(AUTHORS_SCHEDULE, steps=200, batch_size=1000, lr=1e-3, flow_preset="laptop", num_threads=1),
-    "ci": dict(AUTHORS_SCHEDULE, steps=150, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25,
+    "ci": dict(AUTHORS_SCHEDULE, steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25,
                num_threads=1),
 }
 
