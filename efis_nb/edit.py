@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,8 +78,16 @@ from efis_nb.fields import SpaceTimeField, f0
 from efis_nb.losses import landmark_loss, time_loss
 from efis_nb.train import AUTHORS_SCHEDULE, Trainer, TrainConfig, _check_known, shape_identity
 
-__all__ = ["AffineFlow", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "TIME_WEIGHTS",
+__all__ = ["AffineFlow", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "EditWarning", "TIME_WEIGHTS",
            "build_edit_trainer", "edit", "edit_config", "edit_losses", "handle_errors", "sample_edit_batch"]
+
+#: |g(x0)| above which a handle is reported as off the surface (an :class:`EditWarning`).
+HANDLE_OFF_SURFACE = 0.02
+
+
+class EditWarning(UserWarning):
+    """Something in an edit's input looks unintended (handles off the surface)."""
+
 
 #: lambda_T of the time term (Eq. 17) in an edit: the paper's Sec. 8 value and the authors' configs'.
 TIME_WEIGHTS = {"paper": 10.0, "authors": 1.0}
@@ -336,9 +345,10 @@ class EditResult:
 
 def handle_errors(flow, handles, targets) -> dict:
     """``{"forward": |phi((x0, 0), 1) - x1|, "backward": |phi((x1, 1), -1) - x0|}``, (K,) float64 arrays."""
-    p = next(flow.parameters())
+    ref = next(iter(list(flow.parameters()) + list(flow.buffers())), None)
+    dtype, device = (ref.dtype, ref.device) if ref is not None else (torch.float32, torch.device("cpu"))
     a, b = _handle_pairs(handles, targets, flow.dim)
-    x0, x1 = (torch.as_tensor(v, dtype=p.dtype, device=p.device) for v in (a, b))
+    x0, x1 = (torch.as_tensor(v, dtype=dtype, device=device) for v in (a, b))
     with torch.no_grad():
         fw = (flow(x0, 0.0, 1.0) - x1).norm(dim=1)
         bw = (flow(x1, 1.0, -1.0) - x0).norm(dim=1)
@@ -412,12 +422,12 @@ class AffineFlow(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- entry point
-def _load_shape(spec):
+def _load_shape(spec, preset):
     from efis_nb import shapes
     from efis_nb.train import load_shape
     if isinstance(spec, str) and spec in shapes.names():
         return shapes.get(spec)
-    return load_shape(spec)
+    return load_shape(spec, preset=preset)          # a mesh file: its SDF fitted (and cached) per preset
 
 
 def build_edit_trainer(shape, handles, targets=None, preset: str = "laptop", *, config=None,
@@ -430,10 +440,17 @@ def build_edit_trainer(shape, handles, targets=None, preset: str = "laptop", *, 
     from efis_nb.train import _DTYPES, _implicit_on
 
     ident = shape_identity(shape)
-    src = _load_shape(shape)
+    src = _load_shape(shape, preset)
     a, b = _handle_pairs(handles, targets, src.dim)
     cfg_e = _edit_config(config)
     cfg = edit_config(preset, **overrides) if train is None else train.replace(**overrides)
+    with torch.no_grad():
+        off = float(src.implicit(torch.as_tensor(a, dtype=torch.float64)).abs().max())
+    if off > HANDLE_OFF_SURFACE:
+        warnings.warn(f"the handles are not on S (max |g(x0)| = {off:.3g} > {HANDLE_OFF_SURFACE:g}); Sec. 8 puts "
+                      "them on the surface. A mesh file is normalised into [-0.9, 0.9]^3 when loaded: give the "
+                      "handles in those coordinates (load it with efis_nb.train.load_shape and use shape.mesh)",
+                      EditWarning, stacklevel=3)
     with torch.random.fork_rng(devices=[]):   # the SIREN initialisation, reproducible from the seed
         torch.manual_seed(cfg.seed)
         model = EFISFlow(dim=src.dim, preset=cfg.flow_preset, **(flow or {}))
@@ -459,7 +476,9 @@ def edit(shape, handles, targets=None, preset: str = "laptop", *, config=None, f
     Parameters
     ----------
     shape : str or Shape
-        A built-in shape name (e.g. ``"bar"``, ``"tube"``), a mesh file or a Shape (with its implicit g).
+        A built-in shape name (e.g. ``"bar"``, ``"tube"``), a mesh file (normalised into [-0.9, 0.9]^3 and
+        given a fitted SDF, as in :func:`efis_nb.train.load_shape`: handles are in those coordinates) or a
+        Shape (with its implicit g). Handles off the surface (|g(x0)| > 0.02) give an :class:`EditWarning`.
     handles, targets : (K, d) arrays, or ``handles`` a dict ``{"handles", "targets"}`` (NFGP format, as
         :func:`efis_nb.shapes.editing_handles` returns) and ``targets`` None.
     preset : ``"paper"``, ``"laptop"`` (default) or ``"ci"`` (:data:`EDIT_PRESETS`).

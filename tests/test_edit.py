@@ -175,5 +175,7 @@ def test_errors_say_what_was_expected():
         E.edit("bar", np.zeros((2, 3)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="targets are missing"):
         E.edit("bar", np.zeros((2, 3)))
+    with pytest.warns(E.EditWarning, match="not on S"):
+        E.build_edit_trainer("bar", np.zeros((2, 3)), np.ones((2, 3)), "ci")
     with pytest.raises(ValueError, match="unknown edit preset"):
         E.edit_config("huge")
