@@ -22,6 +22,7 @@ All fields here are ``torch.nn.Module`` s holding the flow(s) and implicits, so
 from __future__ import annotations
 
 import contextlib
+import math
 import numbers
 import warnings
 from collections.abc import Callable, Sequence
@@ -38,15 +39,19 @@ from efis_nb.flow import EFISFlow
 __all__ = [
     "FieldAtTime",
     "MorphField",
+    "PairwiseField",
     "PairwiseMorph",
     "SpaceTimeField",
     "advect",
     "blend",
+    "canonical_alpha",
+    "canonical_correspondences",
     "compose_pairwise",
     "f0",
     "f1",
     "mesh_sequence",
     "trajectories",
+    "transitivity_error",
 ]
 
 MODES = ("forw", "backw", "meanw")
@@ -292,76 +297,206 @@ def trajectories(points, flow, times: Sequence[float], t0: float = 0.0):
 
 # ---------------------------------------------------------------------------------------- pairwise-to-any
 class PairwiseMorph(nn.Module):
-    """Pairwise-to-any composition (Sec. 7): chi_{1->2}(x, t) = phi_1(phi_2((x, 1), -t), t).
+    """Pairwise-to-any composition (Sec. 7): chi_{1->2}(x, t) = phi_1(alpha phi_2((x, 1), -t), t).
 
     ``flow_1`` maps a canonical shape S0 (t = 0) onto S1 (t = 1), ``flow_2`` maps S0 onto S2. In
     space-time, phi_2((x, 1), -t) is a point at time 1 - t, and phi_1 carries it on by t, to time 1:
 
-        chi(x, t) = psi1_1(psi1_{1-t}^{-1}(psi2_{1-t}(psi2_1^{-1}(x))))
+        chi(x, t) = psi1_1(psi1_{1-t}^{-1}(alpha psi2_{1-t}(psi2_1^{-1}(x))))
 
-    chi(., 0) = id, chi(., 1) = phi_1((., 0), 1) o phi_2((., 1), -1) maps S2 onto S1. The morph field is
-    F(x, t) = g1(chi(x, t)) (:meth:`field`): S1 at t = 0, S2 at t = 1, and at time t the shape
-    phi_2((S1_{1-t}, 1 - t), t), S1_s being the shape of the morph S0 -> S1 at time s.
+    chi(., 0) = id, chi(., 1) = phi_1((., 0), 1) o alpha o phi_2((., 1), -1) maps S2 onto S1 (it *pulls
+    back*: the morph field is g1 o chi, :meth:`field`). The point-carrying map is its inverse,
+    :meth:`inverse` / :meth:`carry`: ``chi.carry(y, 1)`` takes points y of S1 to their correspondents
+    on S2, and composing through one canonical shape makes these maps transitive,
+    carry_{B->C}(carry_{A->B}(x, 1), 1) = carry_{A->C}(x, 1) up to round-off (phi_B and its inverse
+    cancel), a property no set of directly trained pairwise morphs has (:func:`transitivity_error`). In
+    the space-time reading it holds at every t, not only at t = 1; with ``restart=True`` only at t = 1.
 
     chi is not a flow (the group law fails: the two flows do not commute) but chi(., t) is invertible
-    for every t (:meth:`inverse`), so the intermediate shapes are well defined and trajectories
-    chi^{-1}(x1, t) of points x1 of S1 never cross.
+    for every t, so the intermediate shapes are well defined and trajectories chi^{-1}(x1, t) of points
+    x1 of S1 never cross.
 
     Time bookkeeping. Read in space-time as above, the inverse of chi_{1->2}(., t) is chi_{2->1}(., t).
     The paper remarks that they differ; that holds for ``restart=True``, where phi_1 restarts at time 0:
-    chi(x, t) = phi_1((phi_2((x, 1), -t), 0), t). Both variants agree at t = 0 and t = 1 and, for
-    time-independent psi, everywhere.
+    chi(x, t) = phi_1((alpha phi_2((x, 1), -t), 0), t). Both variants agree at t = 0 and t = 1 and, for
+    time-independent psi, everywhere. The authors' ``reconstruct.py`` feeds phi_2's space-time output
+    (x', 1 - t) to phi_1, i.e. the default ``restart=False``.
+
+    Volume scale alpha. The authors' training rescales the larger of S0 and S_i to equal volume
+    (:func:`efis_nb.train.equalise_volumes`, their ``util.scale_volume``), so the canonical shape of
+    flow_1 may be a scaled copy of flow_2's. ``alpha`` maps flow_2's canonical frame into flow_1's
+    (:func:`canonical_alpha` computes it from the two runs' recorded scales): their ``reconstruct.py``
+    multiplies phi_2's output by alpha before phi_1 (forw) and divides by alpha before phi_2 again
+    (backw), exactly as here. Two deliberate differences, both named: (i) there alpha multiplies the
+    whole space-time output of phi_2, time included (harmless only at alpha = 1); here alpha scales
+    space only; (ii) for a pair of runs their script evaluates alpha as ``scale_volume`` of the
+    canonical with itself, which is always 1, and rescales one SDF *in place* as a side effect; here
+    alpha is an explicit argument (default 1.0, their effective value) and nothing is modified.
 
     Parameters
     ----------
     flow_1, flow_2 : EFISFlow (same dim)
-    restart : bool, see above (default False: the space-time reading).
+    restart : bool, see above (default False: the space-time reading, the authors').
+    alpha : float > 0, the scale from flow_2's canonical frame to flow_1's (default 1.0).
     """
 
-    def __init__(self, flow_1, flow_2, restart: bool = False):
+    def __init__(self, flow_1, flow_2, restart: bool = False, alpha: float = 1.0):
         super().__init__()
         if flow_1.dim != flow_2.dim:
             raise ValueError(f"flow_1 is {flow_1.dim}D but flow_2 is {flow_2.dim}D")
+        if isinstance(alpha, bool) or not isinstance(alpha, numbers.Real) or not (math.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"alpha must be a positive finite number (a volume scale), got {alpha!r}")
         self.flow_1, self.flow_2, self.restart, self.dim = flow_1, flow_2, bool(restart), flow_1.dim
+        self.alpha = float(alpha)
+
+    def _scale(self, x, a):
+        return x if a == 1.0 else x * a
 
     def forward(self, x: torch.Tensor, t) -> torch.Tensor:
         """chi_{1->2}(x, t): x (N, d), t scalar or (N,) -> (N, d) (pulls x at time t back onto S1's frame)."""
         t = _times(t, x)
-        y = _phi(self.flow_2, x, 1.0, -t)                           # phi_2((x, 1), -t): time 1 - t
+        y = self._scale(_phi(self.flow_2, x, 1.0, -t), self.alpha)   # alpha phi_2((x, 1), -t): time 1 - t
         return _phi(self.flow_1, y, 0.0 if self.restart else 1.0 - t, t)
 
     def inverse(self, y: torch.Tensor, t) -> torch.Tensor:
         """chi_{1->2}(., t)^{-1}(y): carries points y of S1 to the shape at time t; (N, d) -> (N, d)."""
         t = _times(t, y)
-        w = _phi(self.flow_1, y, t if self.restart else 1.0, -t)  # undo phi_1
-        return _phi(self.flow_2, w, 1.0 - t, t)                     # undo phi_2((., 1), -t)
+        w = self._scale(_phi(self.flow_1, y, t if self.restart else 1.0, -t), 1.0 / self.alpha)  # undo phi_1
+        return _phi(self.flow_2, w, 1.0 - t, t)                                                  # undo phi_2
 
-    def field(self, g1) -> SpaceTimeField:
-        """F(x, t) = g1(chi_{1->2}(x, t)): a :class:`SpaceTimeField`, S1 at t = 0, S2 at t = 1."""
-        return _PulledBackField(self, g1)
+    def carry(self, y: torch.Tensor, t) -> torch.Tensor:
+        """Points y of S1 carried to time t of the morph (S2 at t = 1): the same as :meth:`inverse`."""
+        return self.inverse(y, t)
+
+    def backward_map(self, x: torch.Tensor, t) -> torch.Tensor:
+        """B(x, t) with backw = g2 o B: x at time t pulled onto S2's frame; (N, d) -> (N, d).
+
+        B(x, t) = chi^{-1}(chi(x, t), 1), exactly B(., 1) = id up to round-off. In the space-time reading
+        the group law of phi_1 shortens it to the authors' formula (one phi_1 pass)
+        B(x, t) = phi_2((phi_1((alpha y, 1 - t), t - 1) / alpha, 0), 1), y = phi_2((x, 1), -t).
+        """
+        t = _times(t, x)
+        if self.restart:
+            return self.inverse(self(x, t), 1.0)
+        y = self._scale(_phi(self.flow_2, x, 1.0, -t), self.alpha)
+        w = self._scale(_phi(self.flow_1, y, 1.0 - t, t - 1.0), 1.0 / self.alpha)   # canonical, time 0
+        return _phi(self.flow_2, w, 0.0, 1.0)
+
+    def field(self, g1, g2=None, mode: str = "forw") -> PairwiseField:
+        """The morph S1 (t = 0) -> S2 (t = 1) as a :class:`SpaceTimeField` (see :class:`PairwiseField`)."""
+        return PairwiseField(self, g1, g2, mode=mode)
 
     def extra_repr(self) -> str:
-        return f"restart={self.restart}"
+        return f"restart={self.restart}, alpha={self.alpha:g}"
 
 
-class _PulledBackField(SpaceTimeField):
-    def __init__(self, chi: PairwiseMorph, g):
-        super().__init__()
-        if getattr(g, "dim", chi.dim) != chi.dim:
-            raise ValueError(f"the implicit is {g.dim}D but the flows are {chi.dim}D")
-        self.chi, self.g, self.dim = chi, g, chi.dim
+class PairwiseField(SpaceTimeField):
+    """The space-time field of a composed morph S1 -> S2 (Sec. 7), modes as :class:`MorphField`'s.
 
-    def forward(self, x, t):
-        return self.g(self.chi(x, t))
+    ``forw``:  F(x, t) = g1(chi(x, t)), exactly g1 at t = 0 (the authors' ``forw`` of a pairwise pair);
+    ``backw``: B(x, t) = g2(phi_2(phi_1(phi_2((x, 1), -t), t - 1), 1)) (:meth:`PairwiseMorph.backward_map`),
+    g2 at t = 1 up to round-off;
+    ``meanw``: (1 - t) F + t B, g1 at t = 0 and g2 at t = 1.
 
-
-def compose_pairwise(flow_1, flow_2, *, restart: bool = False) -> PairwiseMorph:
-    """chi_{1->2}(x, t) = phi_1(phi_2((x, 1), -t), t) (Sec. 7) from flows S0 -> S1 and S0 -> S2.
-
-    N flows from one canonical shape give all N (N + 1) / 2 morphs. See :class:`PairwiseMorph`
-    (``chi(x, t)``, ``chi.inverse(y, t)``, ``chi.field(g1)``).
+    ``forw`` needs only g1; ``backw`` and ``meanw`` need g2. Default mode ``forw`` (the field
+    ``compose_pairwise(...).field(g1)`` always gave); the collection notebook uses ``meanw`` for rendering.
     """
-    return PairwiseMorph(flow_1, flow_2, restart=restart)
+
+    def __init__(self, chi: PairwiseMorph, g1, g2=None, mode: str = "forw"):
+        super().__init__()
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode != "forw" and g2 is None:
+            raise ValueError(f"mode {mode!r} needs g2, the implicit of S2 (the end of the morph)")
+        gs = []
+        for name, g in (("g1", g1), ("g2", g2)):
+            if g is None:
+                gs.append(None)
+                continue
+            if not callable(g):
+                raise TypeError(f"{name} must be a callable implicit x (N, d) -> (N,), got {type(g).__name__}")
+            if getattr(g, "dim", chi.dim) != chi.dim:
+                raise ValueError(f"{name} is {g.dim}D but the flows are {chi.dim}D")
+            gs.append(g if isinstance(g, nn.Module) else _CheckedImplicit(g, name, chi.dim))
+        self.chi, self.g1, self.g2, self.mode, self.dim = chi, gs[0], gs[1], mode, chi.dim
+
+    def forward(self, x: torch.Tensor, t) -> torch.Tensor:
+        """F(x, t) of the chosen mode: x (N, d), t scalar or (N,) -> (N,)."""
+        _warn_outside(t)
+        if self.mode == "forw":
+            return self.g1(self.chi(x, t))
+        if self.mode == "backw":
+            return self.g2(self.chi.backward_map(x, t))
+        t = _times(t, x)
+        if isinstance(t, float) and t in (0.0, 1.0):
+            return self.g1(self.chi(x, t)) if t == 0.0 else self.g2(self.chi.backward_map(x, t))
+        return blend(self.g1(self.chi(x, t)), self.g2(self.chi.backward_map(x, t)), t)
+
+    def extra_repr(self) -> str:
+        return f"mode={self.mode!r}"
+
+
+def compose_pairwise(flow_1, flow_2, *, restart: bool = False, alpha: float = 1.0) -> PairwiseMorph:
+    """chi_{1->2}(x, t) = phi_1(alpha phi_2((x, 1), -t), t) (Sec. 7) from flows S0 -> S1 and S0 -> S2.
+
+    N flows from one canonical shape give the morphs of all N (N - 1) / 2 pairs (the paper counts
+    N (N + 1) / 2 with the N flows to the canonical). See :class:`PairwiseMorph` (``chi(x, t)``,
+    ``chi.carry(y, t)``, ``chi.field(g1, g2, mode)``).
+    """
+    return PairwiseMorph(flow_1, flow_2, restart=restart, alpha=alpha)
+
+
+def canonical_alpha(scale_1: dict | None, scale_2: dict | None) -> float:
+    """alpha of :class:`PairwiseMorph` from the volume scales two runs recorded before training.
+
+    ``scale_k`` is a run's ``{"alpha": a_k, "scaled": 0 or 1}`` (``trainer.meta["volume_scale"]``,
+    :func:`efis_nb.train.equalise_volumes`; None when the volumes were not equalised). When run k
+    rescaled its source, the canonical S0, its canonical frame is a_k S0, otherwise S0 itself (its target
+    was rescaled instead: use that run's scaled target implicit). alpha = c_1 / c_2 maps flow_2's frame
+    c_2 S0 onto flow_1's c_1 S0.
+    """
+    def frame(s, k):
+        if s is None:
+            return 1.0
+        if not isinstance(s, dict) or "alpha" not in s or s.get("scaled") not in (0, 1):
+            raise ValueError(f"scale_{k} must be a run's volume_scale {{'alpha': a, 'scaled': 0 or 1}} or None, "
+                             f"got {s!r}")
+        return float(s["alpha"]) if s["scaled"] == 0 else 1.0
+    return frame(scale_1, 1) / frame(scale_2, 2)
+
+
+def canonical_correspondences(mesh0, flows: Sequence, t: float = 1.0) -> list:
+    """The canonical mesh advected by each flow (Fig. 17): vertex i of every result is the same point.
+
+    ``flows[k]`` maps the canonical shape S0 (t = 0) onto S_k; advecting S0's mesh to t = 1 gives a mesh of
+    every S_k with S0's faces and vertex order, so vertex i on S_a and vertex i on S_b correspond (for any
+    pair, with no further training). Equivalently the carried points of
+    ``compose_pairwise(flows[a], flows[b]).carry(mesh_a.vertices, 1)`` are mesh_b's vertices, to round-off.
+
+    Parameters
+    ----------
+    mesh0 : trimesh.Trimesh (3D) or (V, d) array of canonical points
+    flows : sequence of EFISFlow
+    t : float, the time to advect to (1: the shapes S_k)
+
+    Returns
+    -------
+    list, one per flow: a Trimesh with mesh0's faces (or an ndarray of points).
+    """
+    if not len(flows):
+        raise ValueError("canonical_correspondences: give at least one flow")
+    return [advect(mesh0, flow, float(t), 0.0) for flow in flows]
+
+
+def transitivity_error(carry_ab: Callable, carry_bc: Callable, carry_ac: Callable, x) -> torch.Tensor:
+    """Per-point | carry_bc(carry_ab(x)) - carry_ac(x) |, (N,): zero for maps composed through one canonical.
+
+    ``carry_xy`` are point maps S_x -> S_y: ``lambda p: chi_xy.carry(p, 1)`` for composed morphs, or
+    ``lambda p: flow_xy(p, 0, 1)`` for directly trained ones (whose error is their training error).
+    """
+    x = torch.as_tensor(x) if not isinstance(x, torch.Tensor) else x
+    with torch.no_grad():
+        return (carry_bc(carry_ab(x)) - carry_ac(x)).norm(dim=-1)
 
 
 # ---------------------------------------------------------------------------------------- meshing over time

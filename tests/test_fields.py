@@ -195,3 +195,134 @@ def test_blend_with_shared_inverse_equals_the_two_fields():
         ref = blend(field.f0(x, t), field.f1(x, t), t)
         assert torch.allclose(field(x, t), ref, rtol=0, atol=1e-12)
     assert (field.f0(x, 0.3) - field.f1(x, 0.3)).abs().max() > 1e-3   # the two fields differ: non-trivial
+
+
+# ---------------------------------------------------------------------------------------- pairwise fields (Sec. 7)
+from efis_nb.fields import (  # noqa: E402
+    PairwiseField,
+    canonical_alpha,
+    canonical_correspondences,
+    transitivity_error,
+)
+
+G2 = Sphere(0.45, centre=(-0.1, 0.05, 0.0))
+
+
+def test_pairwise_modes_forw_backw_meanw():
+    f_1, f_2 = flow3(seed=1, scale=0.3), flow3(seed=2, scale=0.3)
+    chi, x = compose_pairwise(f_1, f_2), points(60) * 0.8
+    forw, backw, meanw = (chi.field(G1, G2, mode=m) for m in ("forw", "backw", "meanw"))
+    assert isinstance(meanw, PairwiseField) and chi.field(G1).mode == "forw"
+    assert torch.equal(forw(x, 0.0), G1(x))                                  # S1 exactly at t = 0
+    assert torch.allclose(backw(x, 1.0), G2(x), rtol=0, atol=1e-12)          # S2 at t = 1 (round-off)
+    assert torch.equal(meanw(x, 0.0), G1(x))
+    assert torch.allclose(meanw(x, 1.0), G2(x), rtol=0, atol=1e-12)
+    for t in (0.3, 0.7):
+        # backw = g2(phi_2(phi_1(phi_2((x, 1), -t), t - 1), 1)), written out with the flows' own calls
+        y = f_2(x, 1.0, -t)
+        ref = G2(f_2(f_1(y, 1.0 - t, t - 1.0), 0.0, 1.0))
+        assert torch.allclose(backw(x, t), ref, rtol=0, atol=1e-13)
+        # = g2(chi^{-1}(chi(x, t), 1)): carry to S1's frame, then S1 -> S2
+        assert torch.allclose(backw(x, t), G2(chi.carry(chi(x, t), 1.0)), rtol=0, atol=1e-9)
+        assert torch.allclose(meanw(x, t), (1 - t) * forw(x, t) + t * backw(x, t), rtol=0, atol=1e-14)
+        assert (forw(x, t) - backw(x, t)).abs().max() > 1e-3                # non-trivial: they differ
+    tt = torch.linspace(0, 1, 60, dtype=D)                                   # per-point times, ends exact
+    v = meanw(x, tt)
+    assert torch.equal(v[0:1], G1(x[0:1])) and torch.allclose(v[-1:], G2(x[-1:]), rtol=0, atol=1e-12)
+    # restart variant: backw by the composite chi^{-1}(chi(x, t), 1) is still g2 at t = 1
+    r = compose_pairwise(f_1, f_2, restart=True).field(G1, G2, mode="backw")
+    assert torch.allclose(r(x, 1.0), G2(x), rtol=0, atol=1e-11)
+    with pytest.raises(ValueError, match="needs g2"):
+        chi.field(G1, mode="meanw")
+    with pytest.raises(ValueError, match="mode"):
+        chi.field(G1, G2, mode="both")
+
+
+class _ScaledFlow(torch.nn.Module):
+    """c flow(x / c): the same flow in a world scaled by c (so its canonical frame is c S0)."""
+
+    def __init__(self, flow, c):
+        super().__init__()
+        self.flow, self.c, self.dim = flow, c, flow.dim
+
+    def forward(self, x, t0, t):
+        return self.c * self.flow(x / self.c, t0, t)
+
+
+def test_pairwise_alpha_maps_one_canonical_frame_into_the_other():
+    f_1, f_2, c = flow3(seed=3, scale=0.3), flow3(seed=4, scale=0.3), 1.3
+    x = points(40) * 0.8
+    base = compose_pairwise(f_1, f_2)
+    scaled = compose_pairwise(f_1, _ScaledFlow(f_2, c), alpha=1 / c)      # flow_2 lives in c times the frame
+    for t in (0.4, 1.0):
+        assert torch.allclose(scaled(x, t), base(x / c, t), rtol=0, atol=1e-12)
+        assert torch.allclose(scaled.carry(x, t), c * base.carry(x, t), rtol=0, atol=1e-12)
+        assert torch.allclose(scaled.inverse(scaled(x, t), t), x, rtol=0, atol=1e-10)
+    assert (compose_pairwise(f_1, _ScaledFlow(f_2, c))(x, 0.4) - base(x / c, 0.4)).abs().max() > 1e-2
+    # alpha from the runs' recorded scales: a canonical rescaled by a_k puts run k in frame a_k S0
+    assert canonical_alpha({"alpha": 0.8, "scaled": 0}, {"alpha": 0.9, "scaled": 1}) == pytest.approx(0.8)
+    assert canonical_alpha(None, {"alpha": 0.5, "scaled": 0}) == pytest.approx(2.0)
+    assert canonical_alpha(None, None) == 1.0
+    with pytest.raises(ValueError, match="volume_scale"):
+        canonical_alpha({"alpha": 0.8}, None)
+    with pytest.raises(ValueError, match="alpha"):
+        compose_pairwise(f_1, f_2, alpha=0.0)
+
+
+def test_transitivity_through_one_canonical_in_float64():
+    """carry_{B->C}(carry_{A->B}(x, 1), 1) = carry_{A->C}(x, 1) up to round-off (Sec. 7)."""
+    fa, fb, fc = (flow3(seed=s, scale=0.1) for s in (5, 6, 7))   # maps move points by up to ~0.7
+    x = points(200) * 0.8
+    ab, bc, ac = compose_pairwise(fa, fb), compose_pairwise(fb, fc), compose_pairwise(fa, fc)
+    err = transitivity_error(lambda p: ab.carry(p, 1.0), lambda p: bc.carry(p, 1.0),
+                             lambda p: ac.carry(p, 1.0), x)
+    assert err.max() < 1e-12
+    # the same in the pull-back direction: chi_{A->B} o chi_{B->C} = chi_{A->C} at t = 1
+    assert torch.allclose(ab(bc(x, 1.0), 1.0), ac(x, 1.0), rtol=0, atol=1e-12)
+    # the check is sensitive: the maps move points by O(0.1), and the wrong order of composition fails
+    assert (ac.carry(x, 1.0) - x).norm(dim=-1).max() > 1e-2
+    assert (bc(ab(x, 1.0), 1.0) - ac(x, 1.0)).norm(dim=-1).max() > 1e-3
+    # a third, unrelated flow in place of phi_B on one side breaks it: the canonical must be shared
+    bc_other = compose_pairwise(flow3(seed=8, scale=0.1), fc)
+    assert transitivity_error(lambda p: ab.carry(p, 1.0), lambda p: bc_other.carry(p, 1.0),
+                              lambda p: ac.carry(p, 1.0), x).max() > 1e-3
+    # in the space-time reading this holds at every t (phi_B((., 1 - t), t) and its inverse cancel);
+    # restarting phi_1 at time 0 (restart=True) keeps it only at t = 1
+    assert (bc.carry(ab.carry(x, 0.5), 0.5) - ac.carry(x, 0.5)).norm(dim=-1).max() < 1e-12
+    rab, rbc, rac = (compose_pairwise(p, q, restart=True) for p, q in ((fa, fb), (fb, fc), (fa, fc)))
+    assert (rbc.carry(rab.carry(x, 1.0), 1.0) - rac.carry(x, 1.0)).norm(dim=-1).max() < 1e-12
+    assert (rbc.carry(rab.carry(x, 0.5), 0.5) - rac.carry(x, 0.5)).norm(dim=-1).max() > 1e-3
+
+
+def test_canonical_correspondences_are_the_pairwise_carry():
+    """Vertex i of the canonical mesh advected by flow_a and by flow_b: chi_{a->b}.carry maps one onto the other."""
+    from efis_nb.shapes import get
+    mesh0 = get("figure_t_pose", res=48).mesh
+    fa, fb = flow3(seed=9, scale=0.3), flow3(seed=10, scale=0.3)
+    ma, mb = canonical_correspondences(mesh0, [fa.double(), fb.double()])
+    assert np.array_equal(ma.faces, mesh0.faces) and len(mb.vertices) == len(mesh0.vertices)
+    carried = compose_pairwise(fa, fb).carry(torch.as_tensor(ma.vertices), 1.0).detach().numpy()
+    assert np.abs(carried - mb.vertices).max() < 1e-10
+    assert np.abs(ma.vertices - mb.vertices).max() > 1e-2                     # the two shapes differ
+    with pytest.raises(ValueError, match="at least one"):
+        canonical_correspondences(mesh0, [])
+
+
+@pytest.mark.filterwarnings("ignore:pose .* fold over")
+def test_correspondences_between_two_poses_through_a_posed_canonical():
+    """Figs. 16-17 in small: T-pose canonical, 1% landmarks, flows to two poses (exact correspondences)."""
+    from efis_nb.shapes import get
+    from efis_nb.train import morph
+
+    c, a, b = (get(f"figure_{p}", res=48) for p in ("t_pose", "walk", "wave"))
+    idx = np.random.default_rng(0).choice(len(c.mesh.vertices), len(c.mesh.vertices) // 100, replace=False)
+    flows = [morph(c, s, preset="ci", landmarks=(c.mesh.vertices[idx], s.mesh.vertices[idx])).flow for s in (a, b)]
+    ma, mb = canonical_correspondences(c.mesh, flows)
+    exact = np.linalg.norm(a.mesh.vertices - b.mesh.vertices, axis=1).mean()   # how far vertex i moves A -> B
+    # vertex i of the advected canonical lands near vertex i of each pose, and A -> B through the canonical
+    # carries pose A's vertex i near pose B's vertex i: far better than the poses' own displacement
+    for m, s in ((ma, a), (mb, b)):
+        assert np.linalg.norm(m.vertices - s.mesh.vertices, axis=1).mean() < 0.25 * exact
+    with torch.no_grad():
+        ab = compose_pairwise(*flows).carry(torch.as_tensor(a.mesh.vertices, dtype=torch.float32), 1.0).numpy()
+    assert np.linalg.norm(ab - b.mesh.vertices, axis=1).mean() < 0.25 * exact
