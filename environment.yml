@@ -21,6 +21,7 @@ dependencies:
   - ipywidgets>=8.0
   - k3d>=2.16
   - pillow>=9.0
+  - distributed>=2024.1
   - jupyterlab>=4.0
   - ipykernel>=6.0
   - pytest>=7.4

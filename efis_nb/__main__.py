@@ -16,6 +16,14 @@
 
 ``python -m efis_nb reconstruct RUN_DIR [--modes forw backw meanw] [--times 0 0.5 1] [--res 64]``
     Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section).
+    Given a collection's ``index.json`` (or its folder), meshes every done flow of the collection.
+
+``python -m efis_nb collection CONFIG.yaml [--out DIR] [--scheduler tcp://host:8786] [--workers N] [--preset ...]``
+    Train every canonical -> shape flow of a collection config (Sec. 7) as Dask tasks, each an ordinary
+    run folder ``DIR/<canonical>_to_<shape>`` (default DIR: ``out/<name>``), on an embedded LocalCluster
+    (``--workers``, default one per core, or one per GPU) or on a running scheduler; writes
+    ``DIR/index.json``. Exits 2 with one line when a shape was refused or failed (the others complete).
+    See :mod:`efis_nb.collection`.
 
 Expected errors (bad config, bad folder, unreadable mesh, damaged checkpoint, divergence...) print one
 line ``efis-nb: error: ...`` and exit with status 2; ``--debug`` shows their traceback. Ctrl-C exits 130
@@ -54,6 +62,14 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--times", nargs="+", type=float)
     r.add_argument("--res", type=int)
     r.add_argument("--bound", type=float)
+    c = sub.add_parser("collection", parents=[common],
+                       help="train the flows canonical -> shape of a collection config on Dask (Sec. 7)")
+    c.add_argument("config", help="YAML collection config (see configs/collections/genus0.yaml, efis_nb.collection)")
+    c.add_argument("--out", help="collection folder (default: out/<name>)")
+    c.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://host:8786 "
+                                       "(default: an embedded LocalCluster)")
+    c.add_argument("--workers", type=int, help="LocalCluster workers (default: one per core, or one per GPU)")
+    c.add_argument("--preset", choices=("ci", "laptop", "paper"), help="override the config's training preset")
     return p
 
 
@@ -70,6 +86,20 @@ def main(argv=None) -> int:
         if args.command == "morph":
             run_morph(args.config, args.out, preset=args.preset, force=args.force,
                       allow_large_grid=args.allow_large_grid)
+        elif args.command == "collection":
+            from efis_nb.collection import run_collection
+            if args.workers is not None and args.workers < 1:
+                raise ValueError(f"--workers must be at least 1, got {args.workers}")
+            index = run_collection(args.config, args.out, scheduler=args.scheduler, workers=args.workers,
+                                   preset=args.preset)
+            if index["failed"]:
+                raise RunError(f"{len(index['failed'])} of {len(index['tasks'])} flows did not complete: "
+                               f"{', '.join(index['failed'])} (their errors are in the index)")
+        elif _is_collection(args.run):
+            from efis_nb.collection import reconstruct_collection
+            for p in reconstruct_collection(args.run, modes=args.modes, times=args.times, res=args.res,
+                                            bound=args.bound, allow_large_grid=args.allow_large_grid):
+                print(p)
         else:
             paths = reconstruct_run(args.run, modes=args.modes, times=args.times, res=args.res, bound=args.bound,
                                     allow_large_grid=args.allow_large_grid)
@@ -86,6 +116,17 @@ def main(argv=None) -> int:
         print(f"efis-nb: error: {message}", file=sys.stderr)
         return 2
     return 0
+
+
+def _is_collection(path) -> bool:
+    """A collection's index.json, or a folder holding one that is not itself a run folder."""
+    from pathlib import Path
+
+    from efis_nb.collection import INDEX
+    from efis_nb.runs import MANIFEST
+    p = Path(path)
+    return (p.is_file() and p.suffix == ".json") or (p.is_dir() and (p / INDEX).is_file()
+                                                     and not (p / MANIFEST).is_file())
 
 
 if __name__ == "__main__":

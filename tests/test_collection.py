@@ -1,0 +1,114 @@
+"""Collections on Dask distributed: independent run folders, a refused shape, a killed worker resumed."""
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+import torch
+import yaml
+
+from efis_nb import collection
+from efis_nb.__main__ import main
+
+distributed = pytest.importorskip("distributed")
+
+CFG = {
+    "name": "tiny",
+    "canonical": "sphere",
+    "shapes": ["rounded_box", "torus", "blob"],      # torus: genus 1, refused against the sphere
+    "preset": "ci",
+    # checkpoints every 4 steps, so the killed task has one to resume from
+    "train": {"steps": 24, "checkpoint_every": 4},
+    "reconstruction": {"times": [0.0, 1.0], "res": 16, "modes": ["forw", "backw"]},
+}
+
+
+def _kill_when_checkpointed(client, run_dir, name, done: dict):
+    """Kill (SIGKILL) the worker processing task ``name`` once its run folder has a checkpoint."""
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and "pid" not in done:
+        if (run_dir / "checkpoint.pt").is_file():
+            for addr, keys in client.processing().items():
+                if any(name in str(k) for k in keys):
+                    pid = client.run(os.getpid, workers=[addr])[addr]
+                    os.kill(pid, signal.SIGKILL)
+                    done["pid"] = pid
+                    return
+        time.sleep(0.05)
+
+
+def test_collection_on_a_local_cluster_with_a_bad_shape_and_a_killed_worker(tmp_path, capsys):
+    cfg_file = tmp_path / "tiny.yaml"
+    cfg_file.write_text(yaml.safe_dump(CFG))
+    out = tmp_path / "out"
+    cluster = collection.local_cluster(2)
+    client = distributed.Client(cluster)
+    killed = {}
+    try:
+        killer = threading.Thread(target=_kill_when_checkpointed,
+                                  args=(client, out / "sphere_to_blob", "sphere_to_blob", killed), daemon=True)
+        killer.start()
+        index = collection.run_collection(cfg_file, out, client=client, progress=False)
+        killer.join(timeout=5)
+    finally:
+        client.close()
+        cluster.close()
+    tasks = {t["target"]: t for t in index["tasks"]}
+    assert [t["target"] for t in index["tasks"]] == CFG["shapes"]
+    # the bad shape is refused cleanly: no run folder, a message that says why, the others went on
+    assert tasks["torus"]["state"] == "refused" and "genus" in tasks["torus"]["error"]
+    assert tasks["torus"]["run"] is None and not (out / "sphere_to_torus").exists()
+    assert index["failed"] == ["sphere_to_torus"]
+    # the killed worker's task was rescheduled and resumed from its checkpoint in another process
+    assert "pid" in killed, "the test did not manage to kill the worker mid-task"
+    blob = tasks["blob"]
+    assert blob["state"] == "done" and blob["resumed_from_step"] is not None and blob["resumed_from_step"] > 0
+    assert blob["worker_pid"] != killed["pid"]
+    for name in ("rounded_box", "blob"):
+        t = tasks[name]
+        assert t["state"] == "done" and t["metrics"]["steps"] == CFG["train"]["steps"]
+        assert (out / t["run"] / "checkpoint.pt").is_file() and (out / t["run"] / "metrics.json").is_file()
+    # the index on disk is the one returned, and it loads
+    on_disk = json.loads((out / collection.INDEX).read_text())
+    assert on_disk["tasks"] == json.loads(json.dumps(index["tasks"], default=str))
+    col = collection.load_collection(out)
+    assert col.names == ["rounded_box", "blob"]
+    field = col.field("rounded_box", "blob", mode="meanw")
+    x = torch.rand(20, 3) * 2 - 1
+    assert torch.equal(field(x, 0.0), col.shape("rounded_box").implicit(x))   # S_a exactly at t = 0
+    with pytest.raises(ValueError, match="not trained"):
+        col.flow("torus")
+    assert "2 of 3 flows done" in capsys.readouterr().out
+    # reconstruct reads the index: every done flow re-meshed
+    assert main(["reconstruct", str(out / collection.INDEX), "--times", "0.5", "--modes", "forw", "--res", "12"]) == 0
+    assert (out / "sphere_to_blob" / "meshes" / "forw_t0.50.ply").is_file()
+
+
+def test_collection_config_errors_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"canonical": "sphere", "shapes": "blob"}))
+    assert main(["collection", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("efis-nb: error: ") and "shapes must be a non-empty list" in err and err.count("\n") == 1
+    bad.write_text(yaml.safe_dump({"canonical": "sphere", "shapes": ["blob"], "colour": 1}))
+    assert main(["collection", str(bad)]) == 2
+    assert "unknown key(s) ['colour']" in capsys.readouterr().err
+    assert main(["collection", str(tmp_path / "missing.yaml")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["collection", str(bad), "--workers", "0"]) == 2
+    # a shape whose run config is invalid (unknown name) is refused when the tasks are built, not fatal
+    cc = collection.load_collection_config({"canonical": "sphere", "shapes": ["blob", "no_such_shape"]})
+    assert list(cc.tasks) == ["sphere_to_blob"] and "no_such_shape" in cc.refused["sphere_to_no_such_shape"]
+    with pytest.raises(ValueError, match="same run folder name"):
+        collection.load_collection_config({"canonical": "sphere", "shapes": ["blob", "blob"]})
+
+
+def test_shipped_collection_configs_validate():
+    from pathlib import Path
+    files = sorted((Path(__file__).resolve().parents[1] / "configs" / "collections").glob("*.yaml"))
+    assert files
+    for f in files:
+        cc = collection.load_collection_config(f)
+        assert cc.tasks and not cc.refused, (f, cc.refused)
