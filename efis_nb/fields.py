@@ -41,6 +41,7 @@ __all__ = [
     "MorphField",
     "PairwiseField",
     "PairwiseMorph",
+    "ReversedFlow",
     "SpaceTimeField",
     "advect",
     "blend",
@@ -49,6 +50,7 @@ __all__ = [
     "compose_pairwise",
     "f0",
     "f1",
+    "isometry_energy",
     "mesh_sequence",
     "trajectories",
     "transitivity_error",
@@ -486,6 +488,45 @@ def canonical_correspondences(mesh0, flows: Sequence, t: float = 1.0) -> list:
     if not len(flows):
         raise ValueError("canonical_correspondences: give at least one flow")
     return [advect(mesh0, flow, float(t), 0.0) for flow in flows]
+
+
+class ReversedFlow(nn.Module):
+    """The flow S1 -> S0 read as a flow S0' = S1 -> S1' = S0: phi'((x, t0), t) = phi((x, 1 - t0), -t).
+
+    psi'_t = psi_{1-t}, so the group law and exact inverse hold as for ``flow``. With it, a flow trained
+    from S_a to S_c serves as a flow *from* S_c, so S_c can be the canonical shape of a composition
+    (:func:`compose_pairwise`) without training anything new.
+    """
+
+    def __init__(self, flow):
+        super().__init__()
+        self.flow, self.dim = flow, flow.dim
+
+    def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
+        """phi'((x, t0), t) = phi((x, 1 - t0), -t): x (N, d) -> (N, d)."""
+        t0 = 1.0 - t0 if isinstance(t0, numbers.Real) else 1.0 - torch.as_tensor(t0, dtype=x.dtype, device=x.device)
+        t = -t if isinstance(t, numbers.Real) else -torch.as_tensor(t, dtype=x.dtype, device=x.device)
+        return self.flow(x, t0, t)
+
+
+def isometry_energy(carry: Callable, x, times: Sequence[float]) -> np.ndarray:
+    """Mean ||J^T J - I||_F^2 over points x of the map x -> carry(x, t), J = d carry / dx (d x d), per time.
+
+    The isometry energy of Eq. (15) measured on any point map (a flow from t = 0, ``lambda p, t: flow(p, 0,
+    t)``, or a composed morph, ``chi.carry``): 0 for a rigid motion. J by autograd, one backward pass per
+    output coordinate (points are independent). Returns (T,) floats.
+    """
+    x = torch.as_tensor(x) if not isinstance(x, torch.Tensor) else x
+    out = []
+    for t in times:
+        xi = x.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            y = carry(xi, float(t))
+            J = torch.stack([torch.autograd.grad(y[:, k].sum(), xi, retain_graph=k < y.shape[1] - 1)[0]
+                             for k in range(y.shape[1])], dim=1)                      # (N, d_out, d_in)
+        eye = torch.eye(J.shape[-1], dtype=J.dtype, device=J.device)
+        out.append(float(((J.transpose(1, 2) @ J - eye) ** 2).sum(dim=(1, 2)).mean()))
+    return np.asarray(out)
 
 
 def transitivity_error(carry_ab: Callable, carry_bc: Callable, carry_ac: Callable, x) -> torch.Tensor:

@@ -326,3 +326,24 @@ def test_correspondences_between_two_poses_through_a_posed_canonical():
     with torch.no_grad():
         ab = compose_pairwise(*flows).carry(torch.as_tensor(a.mesh.vertices, dtype=torch.float32), 1.0).numpy()
     assert np.linalg.norm(ab - b.mesh.vertices, axis=1).mean() < 0.25 * exact
+
+
+def test_reversed_flow_and_isometry_energy():
+    from efis_nb.fields import ReversedFlow, isometry_energy
+    f, x = flow3(seed=11, scale=0.3), points(30) * 0.8
+    r = ReversedFlow(f)
+    for t0, t in ((0.0, 1.0), (0.3, 0.4), (1.0, -0.7)):
+        assert torch.allclose(r(x, t0, t), f(x, 1 - t0, -t), rtol=0, atol=0)
+    assert torch.allclose(r(r(x, 0.0, 1.0), 1.0, -1.0), x, rtol=0, atol=1e-12)       # its own inverse
+    # a reversed flow as the canonical: S_c -> S_a read from S_c, so chi goes S_a -> S_c -> S_b
+    fa, fb = flow3(seed=12, scale=0.1), flow3(seed=13, scale=0.1)                     # S_a -> S_c, S_b -> S_c
+    chi = compose_pairwise(ReversedFlow(fa), ReversedFlow(fb))
+    assert torch.allclose(chi.carry(x, 1.0), fb(fa(x, 0.0, 1.0), 1.0, -1.0), rtol=0, atol=1e-12)
+    # isometry energy: 0 for a rotation, 3 (s^2 - 1)^2 for a uniform scaling by s, > 0 for a real flow
+    R = torch.linalg.qr(torch.randn(3, 3, dtype=D, generator=torch.Generator().manual_seed(0)))[0]
+    e_rot = isometry_energy(lambda p, t: p @ R.T * 1.0 + t, x, [0.0, 0.5])
+    assert np.allclose(e_rot, 0.0, atol=1e-24)
+    e_s = isometry_energy(lambda p, t: (1 + t) * p, x, [0.0, 0.5, 1.0])
+    assert np.allclose(e_s, [3 * ((1 + t) ** 2 - 1) ** 2 for t in (0.0, 0.5, 1.0)], rtol=1e-12, atol=1e-24)
+    e_f = isometry_energy(lambda p, t: f(p, 0.0, t), x, [0.0, 1.0])
+    assert e_f[0] < 1e-20 and e_f[1] > 1e-3
