@@ -1,6 +1,6 @@
 """A collection of N flows canonical -> shape: Dask LocalCluster tasks against one run after the other.
 
-The same N run configs (sphere -> rounded_box, blob, bar, tube by default: laptop-size built-in genus-0
+The same N run configs (sphere -> rounded_box, blob, bar, figure_rest by default: laptop-size built-in genus-0
 shapes; the collection config's reconstruction) are trained twice into fresh temporary folders:
 
 * ``sequential``: :func:`efis_nb.runs.run_morph` of each task in this process, one after the other
@@ -26,7 +26,7 @@ from pathlib import Path
 from _common import machine_info, save
 
 ROOT = Path(__file__).resolve().parents[1]
-SHAPES = ["rounded_box", "blob", "bar", "tube"]
+SHAPES = ["rounded_box", "blob", "bar", "figure_rest"]
 
 
 def main() -> None:

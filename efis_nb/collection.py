@@ -216,7 +216,7 @@ def local_cluster(workers: int | None = None, *, threads_per_task: int = 1):
             1, (os.cpu_count() or 1) // max(1, threads_per_task))
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}")
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                         env={"OMP_NUM_THREADS": str(threads_per_task), "MKL_NUM_THREADS": str(threads_per_task)})
 
 
