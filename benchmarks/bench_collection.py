@@ -47,6 +47,7 @@ def main() -> None:
             "train": {} if args.steps is None else {"steps": args.steps},
             "reconstruction": {"times": [0.0, 0.5, 1.0], "res": 48, "modes": ["forw", "backw"]}}
     cc = load_collection_config(data)
+    load = {"start": os.getloadavg()}
     tmp = Path(tempfile.mkdtemp(prefix="efis_bench_collection_"))
     try:
         torch.set_num_threads(1)
@@ -54,6 +55,7 @@ def main() -> None:
         for name, run in cc.tasks.items():
             run_morph(RunConfig.from_dict(run, where=name), tmp / "seq" / name)
         t_seq = time.perf_counter() - t
+        load["after_sequential"] = os.getloadavg()
 
         t = time.perf_counter()
         cluster = local_cluster(args.workers)
@@ -63,16 +65,17 @@ def main() -> None:
         index = run_collection(data, tmp / "par", workers=args.workers, progress=False)
         t_par = time.perf_counter() - t
         assert not index["failed"], index["failed"]
+        load["after_cluster"] = os.getloadavg()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     result = {"machine": machine_info(), "n": args.n, "workers": args.workers, "preset": args.preset,
               "steps": cc.tasks[next(iter(cc.tasks))].get("train", {}).get("steps"),
               "sequential_s": t_seq, "local_cluster_s": t_par, "cluster_startup_s": t_start,
-              "ratio_sequential_over_cluster": t_seq / t_par}
+              "ratio_sequential_over_cluster": t_seq / t_par, "load_average_1_5_15min": load}
     save("collection", result)
     print(f"| N | workers | sequential | LocalCluster (start-up) | sequential / LocalCluster |\n|---|---|---|---|---|\n"
           f"| {args.n} | {args.workers} | {t_seq:.1f} s | {t_par:.1f} s ({t_start:.1f} s) | "
-          f"{t_seq / t_par:.2f}x |")
+          f"{t_seq / t_par:.2f}x |\nload averages (1, 5, 15 min): {load}")
 
 
 if __name__ == "__main__":

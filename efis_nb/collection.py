@@ -25,7 +25,9 @@ out/<name>/index.json`` read it.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import os
 import time
@@ -142,6 +144,7 @@ def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | No
     entry = {"name": task, "source": run["source"], "target": run["target"], "run": out_path.name,
              "state": "failed", "error": None, "resumed_from_step": None, "worker_pid": os.getpid()}
     t0 = time.perf_counter()
+    log = io.StringIO()
     try:
         ckpt_path = out_path / "checkpoint.pt"
         if ckpt_path.is_file():
@@ -150,7 +153,8 @@ def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | No
             except ValueError:
                 pass
         rc = RunConfig.from_dict(run, base_dir=base_dir, where=f"shape {run['target']!r}")
-        run_morph(rc, out_path)
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):   # returned, not printed
+            run_morph(rc, out_path)
         entry["state"] = "done"
     except (RunError, ValueError, TypeError, OSError) as e:   # the shape's problem: reported, not retried
         # refused: nothing was trained (the pair or a file was refused before any folder); failed: later
@@ -161,6 +165,11 @@ def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | No
     except Exception as e:                                     # a bug: reported with its type
         entry["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
     entry["wall_s"] = time.perf_counter() - t0
+    # the worker's absolute paths are its own: messages name the run folder relative to the collection
+    here = str(out_path.parent) + os.sep
+    entry["log"] = log.getvalue().replace(here, "")[-4000:]
+    if entry["error"]:
+        entry["error"] = entry["error"].replace(here, "")
     entry.update(_run_summary(out_path))
     return entry
 
@@ -302,7 +311,9 @@ def run_collection(config, out=None, *, scheduler: str | None = None, workers: i
     index = write_index()
     for t in order:
         e = entries[t]
-        print(f"{cc.name}: {t}: {e['state']}" + (f" ({e['error']})" if e["error"] else ""))
+        summary = [ln for ln in (e.get("log") or "").splitlines() if " steps in " in ln or "complete" in ln]
+        detail = e["error"] or (summary[-1].split(": ", 1)[-1] if summary else "")
+        print(f"{cc.name}: {t}: {e['state']}" + (f" ({detail})" if detail else ""))
     print(f"{cc.name}: {len(order) - len(index['failed'])} of {len(order)} flows done; index {root / INDEX}")
     return index
 

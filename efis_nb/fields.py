@@ -6,6 +6,8 @@ phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x))        the flow, ``flow(x, t0, t)
 f0(x, t) = g0(phi((x, t), -t))                        S0 carried forward to time t       (Eq. 18)
 f1(x, t) = g1(phi((x, t), 1 - t))                     S1 carried backward to time t      (Eq. 19)
 f(x, t)  = (1 - t) f0(x, t) + t f1(x, t)              the blend used for rendering (Sec. 5.2)
+chi_{1->2}(x, t) = phi_1(phi_2((x, 1), -t), t)         pairwise-to-any through a canonical S0 (Sec. 7),
+                                                      fields g1 o chi (forw), backw, meanw: PairwiseField
 
 The intermediate shape at time t is the zero level set of f(., t). f0 and f1 agree when the Dirichlet
 constraints hold exactly (App. B); the blend hides the training error at t = 0 and t = 1, but no flow
