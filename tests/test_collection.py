@@ -14,6 +14,14 @@ from efis_nb.__main__ import main
 
 distributed = pytest.importorskip("distributed")
 
+
+@pytest.fixture(autouse=True)
+def _keep_global_rng():
+    """Loading flows initialises networks from torch's global RNG: leave it as it was for later modules
+    (some tests build unseeded flows, so their weights depend on what ran before)."""
+    with torch.random.fork_rng(devices=[]):
+        yield
+
 CFG = {
     "name": "tiny",
     "canonical": "sphere",
@@ -76,7 +84,7 @@ def test_collection_on_a_local_cluster_with_a_bad_shape_and_a_killed_worker(tmp_
     col = collection.load_collection(out)
     assert col.names == ["rounded_box", "blob"]
     field = col.field("rounded_box", "blob", mode="meanw")
-    x = torch.rand(20, 3) * 2 - 1
+    x = torch.rand(20, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
     assert torch.equal(field(x, 0.0), col.shape("rounded_box").implicit(x))   # S_a exactly at t = 0
     with pytest.raises(ValueError, match="not trained"):
         col.flow("torus")
