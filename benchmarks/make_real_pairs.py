@@ -10,7 +10,10 @@ alecjacobson/common-3d-test-models; no third-party mesh ships with this repo):
 * ``ring.obj``: a genus-1 ring of varying radius, thickness and height (marching cubes of an SDF on a
   72^3 grid, 13k faces), to morph into the built-in torus;
 * ``twist.yaml``, ``fat.yaml``, ``ring.yaml``: laptop-preset runs, the forward field meshed at 11 times
-  at res 64 (the metrics add the backward field at t = 0).
+  at res 64 (the metrics add the backward field at t = 0), its topology in metrics.json taken at res 253
+  in a narrow band with every extra small piece sampled 8x finer (``reconstruction.topology_refine: 2``,
+  :func:`efis_nb.metrics.field_topology`): cheburashka's ears are 0.019 thick after normalisation, half
+  a cell of res 64, and marching cubes at res 64 sees them at lone nodes.
 
     python benchmarks/make_real_pairs.py MESH OUT_DIR
     python -m efis_nb morph OUT_DIR/twist.yaml --out OUT_DIR/twist      # and fat.yaml, ring.yaml
@@ -63,7 +66,7 @@ def ring(res: int = 72) -> trimesh.Trimesh:
 
 def config(name, source, target):
     return {"name": name, "source": source, "target": target, "preset": "laptop",
-            "reconstruction": {"times": TIMES, "res": 64, "modes": ["forw"]}}
+            "reconstruction": {"times": TIMES, "res": 64, "modes": ["forw"], "topology_refine": 2}}
 
 
 def main():

@@ -23,6 +23,8 @@ A run config names the two shapes, the presets and any overrides, and how to rec
       res: 64
       modes: [forw, backw, meanw]
       bound: 1.2
+      topology_refine: 0                #   3D: narrow-band halvings of the grid for metrics.json's
+                                        #   topology (2: res 64 -> 253; efis_nb.metrics.field_topology)
 
 Validation is strict: unknown keys are errors naming the key and the valid ones, a missing mesh file
 is an error naming the path, wrong types are errors. :meth:`RunConfig.resolved` gives the fully resolved
@@ -72,12 +74,18 @@ _Loader.add_implicit_resolver(
 
 @dataclass
 class ReconstructionConfig:
-    """What to mesh after training: ``modes`` x ``times`` on a ``res``^d grid over [-bound, bound]^d."""
+    """What to mesh after training: ``modes`` x ``times`` on a ``res``^d grid over [-bound, bound]^d.
+
+    ``topology_refine`` (3D): the topology in metrics.json is that of the zero set meshed at res
+    (res - 1) 2^topology_refine + 1 in a narrow band (:func:`efis_nb.metrics.field_topology`), so that
+    parts thinner than a cell of ``res`` are not reported as topology changes; 0: at ``res``.
+    """
 
     times: list = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
     res: int = 64
     modes: list = field(default_factory=lambda: list(MODES))
     bound: float = RECON_BOUND
+    topology_refine: int = 0
 
     def __post_init__(self):
         if not isinstance(self.times, (list, tuple)) or not self.times:
@@ -103,6 +111,9 @@ class ReconstructionConfig:
                 or not math.isfinite(self.bound)):
             raise TypeError(f"reconstruction.bound must be a positive finite number, got {self.bound!r}")
         self.bound = float(self.bound)
+        if (isinstance(self.topology_refine, bool) or not isinstance(self.topology_refine, int)
+                or not 0 <= self.topology_refine <= 3):
+            raise TypeError(f"reconstruction.topology_refine must be an int in 0..3, got {self.topology_refine!r}")
 
 
 @dataclass

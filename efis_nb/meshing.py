@@ -42,6 +42,7 @@ __all__ = [
     "extract_contours",
     "extract_mesh",
     "grid_coordinates",
+    "refine_grid",
 ]
 
 Field = Callable[[torch.Tensor], torch.Tensor]
@@ -158,6 +159,137 @@ def evaluate_grid(
     grid = out.reshape((res,) * dim)
     _check_finite(grid, res, bound)
     return grid
+
+
+def refine_grid(field: Field, grid, bound: float = 1.2, levels: int = 1, *, band: float = 3.0,
+                level: float = 0.0, chunk: int = 65536, device=None, dtype=None, progress: bool | None = None):
+    """A finer grid of ``field`` evaluated only near the ``level`` set (a narrow band), from a coarse grid.
+
+    Each of ``levels`` halvings of the grid spacing h keeps the nodes of the previous grid and evaluates
+    ``field`` at the new nodes of the *band cells* only: the cells whose 8 corners change sign or have
+    |f - level| < ``band`` * h at some corner. Every other node gets the trilinear interpolation of its
+    coarse cell's corners, which has the sign of those corners. So a grid of res R becomes one of res
+    (R - 1) 2^levels + 1 over the same box, at the cost of the band (about 10% of the cells of a real
+    mesh's frame at band 3) instead of the whole finer grid, and marching cubes of the result is the mesh
+    the full finer grid would give wherever the assumption below holds.
+
+    What it can miss (stated, not hidden): a zero-level piece inside a cell that is not in the band. By
+    the distance from any point of a cell to its nearest corner (<= sqrt(3) h / 2) that needs the field
+    to change faster than ``2 band / sqrt(3)`` per unit length (3.46 at band 3; an SDF has slope 1, an
+    SDF pulled back by a flow has the flow's local stretch). The largest slope seen between neighbouring
+    evaluated nodes is returned (``stats["max_slope"]``); a warning says when it exceeds that bound.
+
+    Parameters
+    ----------
+    field : callable x (N, 3) -> (N,), as for :func:`evaluate_grid`
+    grid : (R, R, R) ndarray, the field at :func:`evaluate_grid`'s nodes over [-bound, bound]^3
+    bound, levels, band, level : the box, the number of halvings (>= 1), the band width in cells, the iso-value
+    chunk, device, dtype, progress : as for :func:`evaluate_grid` (progress: a bar over the band's chunks)
+
+    Returns
+    -------
+    fine : ((R - 1) 2^levels + 1,)^3 ndarray, same dtype as ``grid``
+    stats : dict with ``res``, ``evaluated`` (field evaluations per level), ``band_cells`` (fraction of
+        each level's cells refined) and ``max_slope``
+    """
+    grid = np.asarray(grid)
+    if grid.ndim != 3 or len(set(grid.shape)) != 1 or grid.shape[0] < 2:
+        raise ValueError(f"refine_grid: expected a cubic 3D grid (R, R, R), got shape {grid.shape}")
+    if isinstance(levels, bool) or int(levels) != levels or int(levels) < 1:
+        raise ValueError(f"refine_grid: levels must be an integer >= 1, got {levels!r}")
+    if not band > 0:
+        raise ValueError(f"refine_grid: band must be a positive number of cells, got {band!r}")
+    bound = _check_bound(bound)
+    _check_finite(grid, grid.shape[0], bound)
+    device, dtype = _resolve_device_dtype(field, device, dtype)
+    G = grid.astype(np.float64 if dtype == torch.float64 else np.float32)
+    exact = np.ones(G.shape, dtype=bool)
+    stats = {"evaluated": [], "band_cells": [], "max_slope": _max_slope(G, exact, 2.0 * bound / (G.shape[0] - 1))}
+    for _ in range(int(levels)):
+        R = G.shape[0]
+        h = 2.0 * bound / (R - 1)
+        cells = _band_cells(G, level, band * h)
+        Rf = 2 * (R - 1) + 1
+        G, exact = _upsample2(G), _upsample2_exact(exact)
+        todo = np.zeros(G.shape, dtype=bool)
+        for a in range(3):   # the 27 nodes of each band cell at the finer level
+            for b in range(3):
+                for c in range(3):
+                    todo[a:a + 2 * (R - 1):2, b:b + 2 * (R - 1):2, c:c + 2 * (R - 1):2] |= cells
+        todo &= ~exact
+        flat = np.flatnonzero(todo)
+        axis = torch.as_tensor(grid_coordinates(Rf, bound), dtype=dtype, device=device)
+        starts = range(0, len(flat), chunk)
+        bar = tqdm(starts, desc=f"band {Rf}", unit="chunk", leave=False,
+                   disable=(not (len(starts) > 16 if progress is None else progress)) or progress_disabled())
+        values = np.empty(len(flat), dtype=G.dtype)
+        with torch.no_grad():
+            for start in bar:
+                i, j, k = np.unravel_index(flat[start:start + chunk], G.shape)
+                x = torch.stack([axis[torch.as_tensor(i, device=device)], axis[torch.as_tensor(j, device=device)],
+                                 axis[torch.as_tensor(k, device=device)]], dim=1)
+                v = field(x)
+                if v.dim() == 2 and v.shape[1] == 1:
+                    v = v[:, 0]
+                if v.shape != (len(i),):
+                    raise ValueError(f"field must map x of shape ({len(i)}, 3) to ({len(i)},) values, got "
+                                     f"shape {tuple(v.shape)}")
+                values[start:start + len(i)] = v.detach().to("cpu", torch.float64 if dtype == torch.float64
+                                                             else torch.float32).numpy()
+        G.reshape(-1)[flat] = values
+        exact.reshape(-1)[flat] = True
+        stats["evaluated"].append(int(len(flat)))
+        stats["band_cells"].append(float(cells.mean()))
+        stats["max_slope"] = max(stats["max_slope"], _max_slope(G, exact, 2.0 * bound / (Rf - 1)))
+    _check_finite(G, G.shape[0], bound)
+    stats["res"] = int(G.shape[0])
+    if stats["max_slope"] > 2.0 * band / np.sqrt(3.0):
+        warnings.warn(f"refine_grid: the field's slope reaches {stats['max_slope']:.3g} between neighbouring "
+                      f"nodes, above {2.0 * band / np.sqrt(3.0):.3g} = 2 band / sqrt(3), the slope up to which "
+                      f"the band (band = {band:g} cells) provably holds every zero-level piece: raise band",
+                      stacklevel=2)
+    return G, stats
+
+
+def _band_cells(G: np.ndarray, level: float, width: float) -> np.ndarray:
+    """(R-1)^3 mask of the cells whose corners change sign or come within ``width`` of ``level``."""
+    n = G.shape[0] - 1
+    corners = [G[a:a + n, b:b + n, c:c + n] for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    near = np.zeros((n, n, n), dtype=bool)
+    below, above = np.zeros_like(near), np.zeros_like(near)
+    for v in corners:
+        near |= np.abs(v - level) < width
+        below |= v < level
+        above |= v >= level
+    return near | (below & above)
+
+
+def _upsample2(G: np.ndarray) -> np.ndarray:
+    """Trilinear interpolation at the nodes of the grid of half the spacing (old nodes kept exactly)."""
+    for axis in range(3):
+        G = np.moveaxis(G, axis, 0)
+        out = np.empty((2 * G.shape[0] - 1, *G.shape[1:]), dtype=G.dtype)
+        out[0::2] = G
+        out[1::2] = 0.5 * (G[:-1] + G[1:])
+        G = np.moveaxis(out, 0, axis)
+    return np.ascontiguousarray(G)
+
+
+def _upsample2_exact(E: np.ndarray) -> np.ndarray:
+    out = np.zeros(tuple(2 * n - 1 for n in E.shape), dtype=bool)
+    out[0::2, 0::2, 0::2] = E
+    return out
+
+
+def _max_slope(G: np.ndarray, exact: np.ndarray, h: float) -> float:
+    """Largest |f(a) - f(b)| / h over neighbouring nodes a, b that were both evaluated."""
+    top = 0.0
+    for axis in range(3):
+        d = np.abs(np.diff(G, axis=axis))
+        both = np.logical_and(np.delete(exact, -1, axis=axis), np.delete(exact, 0, axis=axis))
+        if both.any():
+            top = max(top, float(d[both].max()) / h)
+    return top
 
 
 def extract_mesh(

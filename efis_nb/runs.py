@@ -449,8 +449,8 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     resolved = rc.resolved()
     check_grid(rc.reconstruction.res, rc.dim, allow_large_grid)
     from efis_nb.train import check_shapes
-    # before any folder or fit: unreadable, NaN, open or pinched meshes (after the config's opt-in repair),
-    # and a pair no flow can morph
+    # before any folder or fit, and only here (training is told not to check again): unreadable, NaN,
+    # open or pinched meshes (after the config's opt-in repair), and a pair no flow can morph
     check_shapes(*rc.shape_args(), sdf=rc.sdf)
     with RunFolder(run_dir) as run:
         try:
@@ -476,7 +476,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
             trainer, _, _, _ = build_morph_trainer(
                 source, target, rc.preset, flow=rc.flow, weights=rc.weights, config=rc.train,
                 landmarks=rc.landmark_pairs("train"), checkpoint=ckpt_path, sdf=rc.sdf,
-                sdf_cache=(run.path / "sdf_source.pt", run.path / "sdf_target.pt"))
+                sdf_cache=(run.path / "sdf_source.pt", run.path / "sdf_target.pt"), topology=None)
             if state == "resume":
                 trainer.resume(ckpt_path)
         except BaseException:
@@ -547,17 +547,16 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     from efis_nb.checkpoint import load_checkpoint, load_flow
     from efis_nb.config import MODES
     from efis_nb.device import default_device
-    from efis_nb.train import load_shape
 
     run_dir, ckpt_path = run.path, run.path / "checkpoint.pt"
     device = torch.device(rc.train.device) if rc.train.device else default_device()
     flow = load_flow(ckpt_path, map_location=device).eval()
     source, target = rc.shape_args()
-    s0 = load_shape(source, sdf=rc.sdf, sdf_cache=run_dir / "sdf_source.pt")
-    s1 = load_shape(target, sdf=rc.sdf, sdf_cache=run_dir / "sdf_target.pt")
+    s0 = _run_shape(source, rc.sdf, run_dir / "sdf_source.pt")
+    s1 = _run_shape(target, rc.sdf, run_dir / "sdf_target.pt")
     g0, g1 = s0.implicit.to(device), s1.implicit.to(device)
     run.claim("meshes", folder=True)
-    written, frames = [], {}
+    written, frames, topology = [], {}, {}
     metric_times = sorted(set(rec.times) | {0.0, 1.0}) if write_metrics else rec.times
     for mode in MODES:
         wanted = mode in rec.modes
@@ -566,8 +565,13 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
         field = fields.MorphField(flow, g0, g1, mode)
         ts = metric_times if wanted else [1.0 if mode == "forw" else 0.0]
         with torch.no_grad():
-            seq = fields.mesh_sequence(field, ts, res=rec.res, bound=rec.bound, allow_empty=True)
-        frames[mode] = dict(zip(ts, seq))
+            if rc.dim == 3:
+                frames[mode], topo = _mesh_frames(field, ts, rec, check=write_metrics and wanted)
+                if topo:
+                    topology[mode] = topo
+            else:
+                seq = fields.mesh_sequence(field, ts, res=rec.res, bound=rec.bound, allow_empty=True)
+                frames[mode] = dict(zip(ts, seq))
         if not wanted:
             continue
         for t in rec.times:
@@ -577,12 +581,54 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     _write_filmstrip(frames, rec, rc.dim, flow, g0, g1, run.claim("filmstrip.png"))
     if write_metrics:
         ckpt = load_checkpoint(ckpt_path)
-        metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt)
+        metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology)
         metrics["sdf_fit"] = {"source": s0.fit_report, "target": s1.fit_report}
         _write_json(metrics, run.claim("metrics.json"))
         if s0.fit_report or s1.fit_report:
             _write_json(metrics["sdf_fit"], run.claim("sdf_fit.json"))
     return written
+
+
+def _run_shape(spec, sdf: dict, sdf_file: Path):
+    """The Shape a run trained on: built-in and prepared shapes as they are; a mesh file's mesh (cleaned,
+    repaired as the config says, normalised) with the run's own fitted g from ``sdf_file`` (never refitted,
+    whatever the fit cache holds)."""
+    from efis_nb import fitting, mesh_io, shapes
+    from efis_nb.train import _source_mesh, load_shape, shape_identity
+    ident = shape_identity(spec)
+    if "path" not in ident:
+        return load_shape(spec, sdf=sdf)
+    if not sdf_file.is_file():
+        raise RunFolderError(f"{sdf_file} is missing: the run's fitted SDF of {ident['path']} (written when it "
+                             "trained); without it the meshes would not be of the implicit the flow was trained "
+                             "on. Train the run again (--force)")
+    g, fit = fitting.load_sdf(sdf_file)
+    mesh, report, _ = _source_mesh(ident, dict(sdf or {}))
+    normalised, _ = mesh_io.normalise(mesh)
+    path = Path(ident["path"])
+    return shapes.Shape(name=path.stem, dim=3, implicit=g, mesh=normalised, genus=report.genus,
+                        description=f"mesh file {path} ({fit['method']} SDF of the run)", fit_report=fit)
+
+
+def _mesh_frames(field, times, rec, check: bool):
+    """3D frames of ``field`` at ``times`` (marching cubes at ``rec.res``) and, with ``check``, the topology
+    of each (:func:`efis_nb.metrics.field_topology` from the same grid, refined ``rec.topology_refine``
+    times in a narrow band, small pieces checked 8x finer)."""
+    from tqdm.auto import tqdm
+
+    from efis_nb import meshing, metrics
+    from efis_nb.device import progress_disabled
+    frames, topology = {}, {}
+    for t in tqdm(list(times), desc="meshing" + (" + topology" if check else ""), unit="frame", leave=False,
+                  disable=progress_disabled()):
+        at = field.at(float(t))
+        grid = meshing.evaluate_grid(at, rec.res, rec.bound, progress=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")       # an empty frame is reported in metrics.json
+            frames[t] = meshing.extract_mesh(grid, bound=rec.bound, allow_empty=True)
+        if check:
+            topology[t] = metrics.field_topology(at, grid, bound=rec.bound, refine=rec.topology_refine)
+    return frames, topology
 
 
 def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
@@ -699,7 +745,7 @@ def _landmark_metrics(rc, flow) -> dict | None:
     return out
 
 
-def _metrics(rc, rec, flow, s0, s1, frames, ckpt) -> dict:
+def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
     from efis_nb import metrics
     history = ckpt["history"]
     last = history[-1] if history else {}
@@ -714,8 +760,9 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt) -> dict:
         "chamfer_definition": "metrics.chamfer_distance: mean squared nearest distance, both ways summed",
         "forw_t1_vs_target": _distances(frames["forw"][1.0], s1, rc.dim),
         "backw_t0_vs_source": _distances(frames["backw"][0.0], s0, rc.dim),
-        "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times},
+        "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times,
+                           "topology_refine": rec.topology_refine},
         "landmarks": _landmark_metrics(rc, flow),
-        "topology": {mode: [{"t": t, **_topology(fr, rc.dim)} for t, fr in sorted(frames[mode].items())]
-                     for mode in rec.modes},
+        "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or _topology(fr, rc.dim))}
+                            for t, fr in sorted(frames[mode].items())] for mode in rec.modes},
     }

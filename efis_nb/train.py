@@ -1165,12 +1165,14 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
 def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
                         landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None,
                         config: TrainConfig | None = None, sdf: dict | None = None, sdf_cache=None,
-                        topology: str = "auto", **overrides):
+                        topology: str | None = "auto", **overrides):
     """The :class:`Trainer` that :func:`morph` runs, with its shapes and weights (for custom loops).
 
     ``sdf`` / ``sdf_cache`` (a pair of paths): SDF fitting of mesh-file shapes, see :func:`load_shape`;
     the pair is checked first (:func:`check_shapes` with ``topology``, default ``"auto"``: a mismatch
-    involving a mesh file is refused before any fitting, one of built-in shapes is a warning).
+    involving a mesh file is refused before any fitting, one of built-in shapes is a warning;
+    ``None``: not checked here, the caller has run ``check_shapes``, as ``runs.run_morph`` does before
+    it makes the run folder).
     Returns ``(trainer, source_shape, target_shape, weights)``; the trainer also carries ``source``,
     ``target``, ``weights`` and the implicits ``g0``, ``g1`` on its device, for callbacks.
     """
@@ -1178,7 +1180,8 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
 
     ident0, ident1 = shape_identity(source), shape_identity(target)
-    check_shapes(source, target, sdf=sdf, topology=topology)   # before any fitting (Sec. 10)
+    if topology is not None:
+        check_shapes(source, target, sdf=sdf, topology=topology)   # before any fitting (Sec. 10)
     shape0 = load_shape(source, sdf=sdf, preset=preset, sdf_cache=None if sdf_cache is None else sdf_cache[0])
     shape1 = load_shape(target, sdf=sdf, preset=preset, sdf_cache=None if sdf_cache is None else sdf_cache[1])
     if shape0.dim != shape1.dim:

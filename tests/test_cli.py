@@ -72,7 +72,7 @@ def test_config_values_and_float_parsing(tmp_path):
     ({"source": "circle", "target": "disc", "weights": {"dirichlett": 1}}, ValueError,
      r"weights: unknown key\(s\) \['dirichlett'\]; valid keys: \['dirichlet'"),
     ({"source": "circle", "target": "disc", "reconstruction": {"resolution": 3}}, ValueError,
-     r"reconstruction: unknown key\(s\) \['resolution'\]; valid keys: \['times', 'res', 'modes', 'bound'\]"),
+     r"reconstruction: unknown key\(s\) \['resolution'\]; valid keys: \['times', 'res', 'modes', 'bound', 'topology_refine'\]"),
     ({"source": "circle", "target": "disc", "train": {"steps": "10"}}, TypeError,
      r"TrainConfig.steps must be int, got '10'"),
     ({"source": "circle", "target": "disc", "reconstruction": {"res": "high"}}, TypeError,

@@ -241,3 +241,72 @@ def test_export_ply_bad_inputs(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         meshing.export_ply(mesh, tmp_path / "ok.ply")
+
+
+# ------------------------------------------------------------------------------------------ narrow band
+
+
+def wavy_sphere(seed=0):
+    """|x| - 0.6 plus a random smooth perturbation (slope below 2), float64."""
+    g = torch.Generator().manual_seed(seed)
+    w = 4.0 * torch.randn(6, 3, generator=g, dtype=torch.float64)
+    b = torch.rand(6, generator=g, dtype=torch.float64) * 6.28
+    a = 0.02 * torch.randn(6, generator=g, dtype=torch.float64)
+    return lambda x: torch.linalg.vector_norm(x, dim=1) - 0.6 + torch.sin(x @ w.T + b) @ a
+
+
+def test_refine_grid_meshes_as_the_full_finer_grid():
+    f, b = wavy_sphere(), 1.2
+    coarse = meshing.evaluate_grid(f, 17, b, dtype=torch.float64, device="cpu")
+    fine, stats = meshing.refine_grid(f, coarse, b, 2, dtype=torch.float64, device="cpu")
+    full = meshing.evaluate_grid(f, 65, b, dtype=torch.float64, device="cpu")
+    assert fine.shape == full.shape == (65,) * 3 and stats["res"] == 65
+    assert np.array_equal(fine[::4, ::4, ::4], coarse)                 # the coarse nodes are kept exactly
+    assert np.array_equal(np.sign(fine), np.sign(full))                # interpolated far nodes keep the sign
+    near = np.abs(full) < 0.1
+    assert np.array_equal(fine[near], full[near])                      # evaluated, not interpolated, near 0
+    assert sum(stats["evaluated"]) < 0.5 * 65 ** 3 and 1.0 < stats["max_slope"] < 2.0
+    a, c = meshing.extract_mesh(fine, bound=b), meshing.extract_mesh(full, bound=b)
+    assert np.array_equal(a.faces, c.faces) and np.array_equal(a.vertices, c.vertices)
+
+
+def test_refine_grid_warns_when_the_field_is_too_steep_for_its_band():
+    f = lambda x: 10.0 * (torch.linalg.vector_norm(x, dim=1) - 0.5)   # noqa: E731
+    coarse = meshing.evaluate_grid(f, 9, 1.2, dtype=torch.float64, device="cpu")
+    with pytest.warns(UserWarning, match="slope reaches .* raise band"):
+        meshing.refine_grid(f, coarse, 1.2, 1, band=1.0, dtype=torch.float64, device="cpu")
+    with pytest.raises(ValueError, match="levels must be an integer >= 1"):
+        meshing.refine_grid(f, coarse, 1.2, 0)
+
+
+def hair_and_speck():
+    """A sphere (radius 0.45) with a hair of radius 0.3 h along (2, 1, 0) that the res-33 grid over
+    [-1.2, 1.2]^3 (h = 0.075) sees at lone nodes only, and a separate speck of radius 0.3 h on a node."""
+    h = 0.075
+    d = torch.tensor([2.0, 1.0, 0.0], dtype=torch.float64) / 5 ** 0.5
+    n = torch.tensor([0.6, 0.0, 0.0], dtype=torch.float64)            # a node on the hair's axis
+    a, e = n - 0.4 * d, n + 0.02 * d
+    q = torch.tensor([-0.6, 0.6, 0.6], dtype=torch.float64)           # a node, far from the sphere
+
+    def f(x):
+        x = x.double()
+        s = torch.clamp((x - a) @ d, 0.0, float((e - a) @ d))
+        hair = torch.linalg.vector_norm(x - a - s[:, None] * d, dim=1) - 0.3 * h
+        speck = torch.linalg.vector_norm(x - q, dim=1) - 0.3 * h
+        return torch.minimum(torch.minimum(torch.linalg.vector_norm(x, dim=1) - 0.45, hair), speck)
+    return f
+
+
+def test_field_topology_joins_a_thin_feature_and_keeps_a_real_piece():
+    from efis_nb import metrics
+    f = hair_and_speck()
+    t = metrics.field_topology(f, res=33)
+    assert t["res"] == 33 and t["components"] == 3 and t["faces"][1:] == [8, 8]   # two lone-node pieces
+    assert t["pieces_checked"] == 2 and len(t["pieces_joined"]) == 1
+    (j,) = t["pieces_joined"]
+    assert j["inside"] and j["faces"] == 8 and np.allclose(j["at"], [0.6, 0.0, 0.0], atol=0.05)   # the hair's
+    assert t["components_checked"] == 2 and t["genus_checked"] == [0, 0]      # the speck is a real piece
+    none = metrics.field_topology(f, res=33, verify=0)
+    assert none["pieces_checked"] == 0 and none["components_checked"] == 3
+    fine = metrics.field_topology(f, res=33, refine=1)
+    assert fine["res"] == 65 and fine["band"]["evaluated"][0] < 65 ** 3 / 4

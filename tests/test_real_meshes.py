@@ -308,8 +308,10 @@ def test_shipped_mesh_file_example_runs(tmp_path, capsys):
     assert fit["cache"] == str(cached) and not str(cached).startswith(str(out))
     stamp = cached.stat().st_mtime_ns
     assert json.loads((out / "sdf_fit.json").read_text())["target"]["surface_error"] == fit["surface_error"]
-    assert m["topology"]["forw"][0] == {"t": 0.0, **metrics.surface_topology(
-        trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False))}
+    first = m["topology"]["forw"][0]
+    mesh_topo = metrics.surface_topology(trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False))
+    assert first["t"] == 0.0 and {k: first[k] for k in mesh_topo} == mesh_topo      # topology_refine 0: at res
+    assert first["res"] == m["reconstruction"]["res"] and first["components_checked"] == 1
     assert m["topology"]["forw"][0]["genus"] == [0] and (out / "filmstrip.png").stat().st_size > 1000
     assert main(["morph", str(cfg), "--preset", "ci", "--out", str(out), "--force"]) == 0
     again = json.loads((out / "metrics.json").read_text())["sdf_fit"]["target"]

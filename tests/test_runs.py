@@ -492,3 +492,42 @@ def test_prepare_fetch_without_sha256_prints_the_hash_to_pin(tmp_path, monkeypat
     assert got["known_hash"] == f"sha256:{digest}" and "--sha256" not in capsys.readouterr().err
     with pytest.raises(ValueError, match="must be a single file name"):
         prepare.main(["fetch", "https://example.invalid/ball.ply", "--name", "../x"])
+
+
+def test_a_mesh_run_checks_its_pair_once_and_reconstruct_never_refits(tmp_path, monkeypatch, capsys):
+    """`morph` checks the pair once, before the run folder exists; `reconstruct` meshes with the run's own
+    sdf_*.pt even after the fit cache was cleared, and rewrites nothing of it."""
+    import shutil
+
+    import efis_nb.fitting
+    import efis_nb.shapes
+    monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("EFIS_PROGRESS", "0")
+    trimesh.creation.box(extents=(1.2, 0.9, 0.7)).export(tmp_path / "box.ply")
+    calls, check_pair = [], efis_nb.shapes.check_pair
+
+    def counted(*args, **kwargs):
+        calls.append(Path.cwd())
+        return check_pair(*args, **kwargs)
+    monkeypatch.setattr(efis_nb.shapes, "check_pair", counted)
+    cfg = write(tmp_path / "m.yaml", {**TINY, "source": "sphere", "target": "box.ply",
+                                      "train": {**TINY["train"], "steps": 4}, "sdf": {"res": 40, "check_res": 32}})
+    run_dir = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(run_dir)]) == 0
+    assert len(calls) == 1                                           # once, before the folder was made
+    sdf = run_dir / "sdf_target.pt"
+    saved, stamp = sdf.read_bytes(), sdf.stat().st_mtime_ns
+    before = trimesh.load(run_dir / "meshes" / "forw_t1.00.ply", process=False)
+    shutil.rmtree(tmp_path / "cache")
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("reconstruct refitted the SDF")
+    monkeypatch.setattr(efis_nb.fitting, "fit_mesh_sdf", no_fit)
+    assert main(["reconstruct", str(run_dir)]) == 0
+    assert sdf.read_bytes() == saved and sdf.stat().st_mtime_ns == stamp and not (tmp_path / "cache").exists()
+    after = trimesh.load(run_dir / "meshes" / "forw_t1.00.ply", process=False)
+    assert np.array_equal(after.vertices, before.vertices)           # the same implicit as the run's own
+    sdf.unlink()
+    assert main(["reconstruct", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("efis-nb: error: ") and "sdf_target.pt is missing: the run's fitted SDF" in err
