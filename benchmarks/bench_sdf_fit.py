@@ -14,11 +14,12 @@ Per option: fitting time, surface error (mean |g| on 20k surface samples, normal
 components / genus over that box against the mesh's. Writes benchmarks/results/sdf_fit.json and prints
 a markdown table.
 
-    python benchmarks/bench_sdf_fit.py [MESH] [--siren-steps N] [--only grid]
+    python benchmarks/bench_sdf_fit.py [MESH] [--siren-steps N] [--only grid]     # --only grid-128: one option
 """
 from __future__ import annotations
 
 import argparse
+import os
 import warnings
 
 import torch
@@ -43,7 +44,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("mesh", nargs="?", help="mesh file (default: the built-in figure, res 128)")
     ap.add_argument("--siren-steps", type=int, default=300)
-    ap.add_argument("--only", choices=("grid", "siren"))
+    ap.add_argument("--only", help="options whose name starts with this (grid, siren, grid-128...)")
     args = ap.parse_args()
     torch.set_num_threads(max(1, torch.get_num_threads()))
     if args.mesh:
@@ -61,14 +62,16 @@ def main():
             _, rep = fitting.fit_mesh_sdf(mesh, opts, progress=True, name=key)
         rep["warnings"] = [str(w.message) for w in caught if issubclass(w.category, fitting.FitWarning)]
         rows[key] = rep
-    payload = dict(machine=machine_info(), mesh=name, faces=len(mesh.faces), results=rows)
+    load = os.getloadavg()
+    payload = dict(machine=machine_info(), mesh=name, faces=len(mesh.faces), results=rows, load_average=load)
     path = save("sdf_fit", payload)
-    print(f"mesh: {name}, {len(mesh.faces)} faces\n")
-    print("| option | fit time (s) | steps | surface error | normal error | sign accuracy | zero set (components, genus) | mesh |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"mesh: {name}, {len(mesh.faces)} faces; load average at the end {load[0]:.1f} / {load[1]:.1f} / "
+          f"{load[2]:.1f} (1 / 5 / 15 min)\n")
+    print("| option | fit time (s) | check (s) | steps | surface error | normal error | sign accuracy | zero set (components, genus) | mesh |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for key, r in rows.items():
         zs = r["zero_set"]
-        print(f"| {key} | {r['time_s']:.1f} | {r['steps'] or '-'} | {r['surface_error']:.2e} | {r['normal_error']:.2e} "
+        print(f"| {key} | {r['time_s']:.1f} | {r['check_time_s']:.1f} | {r['steps'] or '-'} | {r['surface_error']:.2e} | {r['normal_error']:.2e} "
               f"| {r['sign_accuracy']:.5f} | {zs['components']}, {zs['genus']}{'' if zs['closed'] else ' (open)'} "
               f"| {r['mesh_topology']['components']}, {r['mesh_topology']['genus']} |")
     print(f"written to {path}")

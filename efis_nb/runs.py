@@ -532,7 +532,8 @@ def reconstruct_run(run_dir, *, modes=None, times=None, res: int | None = None, 
     rec = ReconstructionConfig(times=list(times) if times is not None else rec.times,
                                res=res if res is not None else rec.res,
                                modes=list(modes) if modes is not None else rec.modes,
-                               bound=bound if bound is not None else rec.bound)
+                               bound=bound if bound is not None else rec.bound,
+                               topology_refine=rec.topology_refine)
     check_grid(rec.res, rc.dim, allow_large_grid, where="res")
     if _run is not None:
         return _reconstruct(_run, rc, rec, write_metrics)

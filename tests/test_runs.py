@@ -511,10 +511,13 @@ def test_a_mesh_run_checks_its_pair_once_and_reconstruct_never_refits(tmp_path, 
         return check_pair(*args, **kwargs)
     monkeypatch.setattr(efis_nb.shapes, "check_pair", counted)
     cfg = write(tmp_path / "m.yaml", {**TINY, "source": "sphere", "target": "box.ply",
-                                      "train": {**TINY["train"], "steps": 4}, "sdf": {"res": 40, "check_res": 32}})
+                                      "train": {**TINY["train"], "steps": 4}, "sdf": {"res": 40, "check_res": 32},
+                                      "reconstruction": {**TINY["reconstruction"], "topology_refine": 1}})
     run_dir = tmp_path / "run"
     assert main(["morph", str(cfg), "--out", str(run_dir)]) == 0
     assert len(calls) == 1                                           # once, before the folder was made
+    topo = json.loads((run_dir / "metrics.json").read_text())["topology"]["forw"]
+    assert [f["res"] for f in topo] == [31, 31] and all(f["components_checked"] == 1 for f in topo)
     sdf = run_dir / "sdf_target.pt"
     saved, stamp = sdf.read_bytes(), sdf.stat().st_mtime_ns
     before = trimesh.load(run_dir / "meshes" / "forw_t1.00.ply", process=False)
