@@ -10,7 +10,8 @@ A run folder ``RUN`` (``--out``, default ``out/<config name>``) holds
 * ``config.yaml``     the resolved run config (:meth:`efis_nb.config.RunConfig.resolved`);
 * ``checkpoint.pt``   the training state, written every ``train.checkpoint_every_s`` seconds (and every
   ``train.checkpoint_every`` steps when set), at the end, on Ctrl-C, on SIGTERM and on divergence;
-* ``sdf_source.pt`` / ``sdf_target.pt``  fitted SIREN SDFs of mesh-file shapes (reused on resume);
+* ``sdf_source.pt`` / ``sdf_target.pt``  the fitted SDFs (grid or SIREN) of mesh-file shapes, the run's
+  own record: ``reconstruct`` meshes with them and never refits, whatever the fit cache holds;
 * ``meshes/<mode>_t<t>.ply`` and ``metrics.json`` after training (see :func:`reconstruct_run`);
 * ``.efis_nb.lock``   while a process works in the folder: an exclusive lock (``fcntl.flock``) and that
   process's pid. A second process gets :class:`RunLocked` ("locked by pid N"); the lock of a process
