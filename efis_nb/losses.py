@@ -17,6 +17,9 @@ key             Eq.    integrand                                                
 ``neumann``     (12)   1 - |cos(n_x, grad_x g1(phi((x,0),1)))|  ; the same from S1   mean + mean  x0 ; x1
 ``sign``        (13)   BCE(sigma(g1(phi((x,0),1))), sigma(g0(x))) ; the same back    one mean     xu0 ; xu1
 ``landmarks``   (14)   (phi((a,0),1) - b)_k^2  ;  (phi((b,1),-1) - a)_k^2            mean + mean  pairs
+``keyframes``   (14')  (phi((x_i,t_i),t_j-t_i) - x_j)_k^2, both ways, pairs i < j     mean per pair  keyframes
+``bending``     (A7)   w |P (H_g~ - J_D^T H_g J_D) P|_F^2 from S0 ; the same from S1  mean + mean  x0 ; x1
+``stretching``  (A8)   w |P (I - J_D^T J_D) P|_F^2 from S0 ; the same from S1          mean + mean  x0 ; x1
 ``iso``         (15)   ((J_psi_t J_psi_t^T - I)_ij)^2                                mean + mean  (xr,tr) ; adv
 ``vol``         (16)   (log det J_psi_t(x))^2                                        mean         (xr,tr)
 ``time``        (17)   |d psi_t(x) / dt|^2                                           mean         (xr,tr)
@@ -41,6 +44,31 @@ Where the authors' code decides and we follow it (the paper is silent or differs
 * the landmark term: their morphing landmark loss crashes (it names undefined variables), so we take
   the reduction it was written with, a mean over coordinates of both directions, weighted by lambda_lm
   (theirs reuses lambda_D = 1e4, the same value).
+
+Bending-stretching as morphing regularisers (Table 3, "Bend.-Stretch." columns)
+--------------------------------------------------------------------------------
+The paper's Table 3 also morphs with the thin-shell energies of App. C (:mod:`efis_nb.editing`) in place
+of the isometry term; the authors' released code has no such morphing branch, so this is our reading.
+Weights ``bending`` and ``stretching`` (0 by default: the default objective is unchanged). From S0: the
+samples x0 carried to their time ts0, x = phi((x0, 0), ts0), with D = phi((x, ts0), -ts0) and g = g0
+(exactly :func:`efis_nb.editing.editing_energies` with ``points="advected"``); from S1 the same with the
+time reversed, x = phi((x1, 1), ts1 - 1), D = phi((x, ts1), 1 - ts1) back to S1 and g = g1 (a time-reversed
+view of the flow, :class:`_TimeReversed`, which editing.py evaluates unchanged). Each side is a mean over
+its points (the first ``bend_stretch_points`` of each, the energies cost d + 1 reverse passes through g
+and d through the flow's forward-mode gradient), with the change-of-variables weight of Eq. (A9)
+(``bend_stretch_weighting``, default the paper's). Editing weights of the paper: bending 0.1, stretching 10.
+
+Keyframes (a generalisation of Eq. 14 to a sequence, Table 4)
+--------------------------------------------------------------
+With K tracked points x_i at F keyframe times t_1 < ... < t_F, the term is
+
+    L_kf = 1/P sum_{i<j} [ mean_k (phi((x_i, t_i), t_j - t_i) - x_j)_k^2 + mean_k (phi((x_j, t_j), t_i - t_j) - x_i)_k^2 ]
+
+with P = F (F - 1) / 2 pairs and the means over the K x d coordinates, as in the landmark term: for two
+keyframes at t = 0 and 1 it *is* Eq. (14) as reduced here (tests check it). The second (backward) half is
+what Eq. (14) has and the issue's one-way sum leaves out; ``both_ways=False`` in :func:`keyframe_loss`
+gives the one-way sum. By the group law every pair (i, j) constrains the same psi's, so the term needs
+psi_{t_i}^{-1} once per keyframe and psi_{t_j} once per ordered pair.
 
 Deliberate deviations, each with its reason
 -------------------------------------------
@@ -74,6 +102,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -82,8 +111,10 @@ __all__ = [
     "LossWeights",
     "MorphBatch",
     "advected_surface_points",
+    "bend_stretch_terms",
     "dirichlet_loss",
     "isometry_loss",
+    "keyframe_loss",
     "landmark_loss",
     "morph_losses",
     "neumann_loss",
@@ -116,6 +147,12 @@ class LossWeights:
     vol : float         lambda_vol, volume, Eq. (16). Paper: 1.
     time : float        lambda_T, time regularisation, Eq. (17). Paper: 1e1.
     landmarks : float   lambda_lm, Eq. (14). Paper: 1e4 (only used when the batch has landmarks).
+    keyframes : float   weight of the keyframe term (Eq. 14 over a sequence, see the module docstring):
+                        lambda_lm's 1e4 by default (only used when the batch has keyframes).
+    bending : float     bending energy (App. C, Eq. A7) as a morphing regulariser; 0 (off) by default.
+                        Paper's editing weight: 0.1 (Table 3's "Bend.-Stretch." columns).
+    stretching : float  stretching energy (Eq. A8) as a morphing regulariser; 0 (off) by default.
+                        Paper's editing weight: 10.
     """
 
     dirichlet: float = 1e4
@@ -125,6 +162,9 @@ class LossWeights:
     vol: float = 1.0
     time: float = 1e1
     landmarks: float = 1e4
+    keyframes: float = 1e4
+    bending: float = 0.0
+    stretching: float = 0.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -158,6 +198,9 @@ class MorphBatch:
     ts1 : (N1,) or None  the same for the S1 samples: phi((x1, 1), ts1 - 1) at time ts1.
     landmarks : (x0_lm, x1_lm) or None
                        K corresponding pairs, each (K, d): x0_lm on S0, x1_lm on S1 (Eq. 14).
+    keyframes : (times, points) or None
+                       K points tracked over F keyframes: times (F,) distinct, points (F, K, d), where
+                       points[i] are the positions at times[i] (the keyframe term, Table 4).
 
     Times may also be given as (N, 1); they are stored as (N,).
     """
@@ -173,6 +216,7 @@ class MorphBatch:
     ts0: torch.Tensor | None = None
     ts1: torch.Tensor | None = None
     landmarks: tuple[torch.Tensor, torch.Tensor] | None = None
+    keyframes: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def __post_init__(self):
         if not isinstance(self.x0, torch.Tensor) or self.x0.ndim != 2:
@@ -205,6 +249,8 @@ class MorphBatch:
                 raise ValueError(f"landmark pairs must match: x0_lm has shape {tuple(a.shape)}, "
                                  f"x1_lm {tuple(b.shape)}")
             self.landmarks = (a, b)
+        if self.keyframes is not None:
+            self.keyframes = _check_keyframes("MorphBatch.keyframes", self.keyframes, d, ref)
 
     @property
     def dim(self) -> int:
@@ -215,14 +261,15 @@ class MorphBatch:
         def mv(t):
             return None if t is None else t.to(device=device, dtype=dtype)
         lm = None if self.landmarks is None else (mv(self.landmarks[0]), mv(self.landmarks[1]))
-        return MorphBatch(*(mv(getattr(self, f)) for f in _TENSOR_FIELDS), landmarks=lm)
+        kf = None if self.keyframes is None else (mv(self.keyframes[0]), mv(self.keyframes[1]))
+        return MorphBatch(*(mv(getattr(self, f)) for f in _TENSOR_FIELDS), landmarks=lm, keyframes=kf)
 
 
 _TENSOR_FIELDS = ("x0", "n0", "x1", "n1", "xu0", "xu1", "xr", "tr", "ts0", "ts1")
 
 
 def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Generator | None = None,
-                       landmarks=None, bound: float = 1.0, reg_bound: float = 1.0,
+                       landmarks=None, keyframes=None, bound: float = 1.0, reg_bound: float = 1.0,
                        fractions=(0.45, 0.45), dtype: torch.dtype = torch.float32,
                        device=None) -> MorphBatch:
     """Draw a :class:`MorphBatch` of ``n`` points in all, split as the authors' data set does.
@@ -248,6 +295,8 @@ def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Ge
         place, for a stream of batches); with neither, seed 0.
     landmarks : (x0_lm, x1_lm), optional
         (K, d) arrays or tensors of corresponding points, included as they are in every batch.
+    keyframes : (times, points), optional
+        (F,) keyframe times and (F, K, d) tracked positions, included as they are in every batch.
     bound : float
         Half-width of the interior/exterior box (authors and paper: 1).
     reg_bound : float
@@ -295,7 +344,14 @@ def sample_morph_batch(shape0, shape1, n: int, *, seed=None, generator: torch.Ge
         a, b = landmarks
         lm = (torch.as_tensor(a).to(device=x0.device, dtype=dtype),
               torch.as_tensor(b).to(device=x0.device, dtype=dtype))
-    return MorphBatch(x0, n0, x1, n1, xu0, xu1, xr, tr, m, 1.0 - m, lm)
+    kf = None
+    if keyframes is not None:
+        if not isinstance(keyframes, (tuple, list)) or len(keyframes) != 2:
+            raise ValueError("keyframes must be a pair (times (F,), points (F, K, d)), got "
+                             f"{type(keyframes).__name__}")
+        kf = tuple(torch.as_tensor(np.asarray(v, dtype=np.float64) if not isinstance(v, torch.Tensor) else v)
+                   .to(device=x0.device, dtype=dtype) for v in keyframes)
+    return MorphBatch(x0, n0, x1, n1, xu0, xu1, xr, tr, m, 1.0 - m, lm, kf)
 
 
 def advected_surface_points(flow, batch: MorphBatch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -411,6 +467,39 @@ def landmark_loss(flow, x0_lm: torch.Tensor, x1_lm: torch.Tensor) -> torch.Tenso
     return _landmarks(flow(x0_lm, 0.0, 1.0), flow(x1_lm, 1.0, -1.0), x0_lm, x1_lm)
 
 
+def keyframe_loss(flow, times, points, *, both_ways: bool = True) -> torch.Tensor:
+    """Keyframe loss, Eq. (14) over a sequence (Table 4): for keyframes t_1 < ... < t_F of K tracked points,
+
+    1/P sum_{i<j} [ mean (phi((x_i, t_i), t_j - t_i) - x_j)^2 + mean (phi((x_j, t_j), t_i - t_j) - x_i)^2 ]
+
+    over the K x d coordinates, P = F (F - 1) / 2 (see the module docstring). Two keyframes at t = 0 and 1
+    give :func:`landmark_loss` exactly.
+
+    Evaluated in two batched calls: z_i = psi_{t_i}^{-1}(x_i) for every keyframe (F K points), then
+    psi_{t_j}(z_i) for every ordered pair i != j (F (F - 1) K points): phi((x, t_i), t_j - t_i) =
+    psi_{t_j}(psi_{t_i}^{-1}(x)) (Eq. 4).
+
+    Parameters
+    ----------
+    flow : EFISFlow (or any flow with ``psi`` and ``psi_inv`` taking per-point times)
+    times : (F,) tensor or sequence of floats, distinct, F >= 2
+    points : (F, K, d) tensor, points[i] the positions at times[i]
+    both_ways : bool
+        True (default): both directions of every pair, as Eq. (14). False: only i -> j for i < j (the
+        one-way sum), still divided by P.
+
+    Returns
+    -------
+    0-d tensor
+    """
+    if not isinstance(points, torch.Tensor):
+        raise TypeError(f"points must be a (F, K, d) tensor, got {type(points).__name__}")
+    if not isinstance(times, torch.Tensor):
+        times = torch.as_tensor(np.asarray(times, dtype=np.float64), dtype=points.dtype, device=points.device)
+    times, points = _check_keyframes("keyframes", (times, points), flow.dim, points)
+    return _keyframes(flow, times, points, both_ways)
+
+
 def isometry_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
     """Isometry regularisation, Eq. (15): mean over points and d x d entries of (J^T J - I)^2, J = J_psi_t(x).
 
@@ -462,7 +551,8 @@ def time_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------------------- all terms, shared passes
 def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: LossWeights | None = None, *,
-                 orientation_agnostic: bool = True, sharpness: float = SIGN_SHARPNESS, sign_kl: bool = False
+                 orientation_agnostic: bool = True, sharpness: float = SIGN_SHARPNESS, sign_kl: bool = False,
+                 bend_stretch_points: int | None = None, bend_stretch_weighting: str = "paper"
                  ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The morphing loss sum_k lambda_k L_k (Sec. 5, 5.1) with the network passes shared.
 
@@ -486,6 +576,12 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
     sign_kl : bool
         Report the sign term as a KL divergence (its BCE minus the targets' entropy): same gradient,
         floor 0 instead of a batch-dependent entropy; see :func:`sign_loss` (``kl``).
+    bend_stretch_points : int, optional
+        The bending and stretching terms (when weighted) use the first this many surface samples of
+        each shape (default: all of them); they need the batch's times ts0, ts1.
+    bend_stretch_weighting : str
+        The change-of-variables weight of Eq. (A9), one of :data:`efis_nb.editing.WEIGHTINGS` (default
+        ``"paper"``).
 
     Returns
     -------
@@ -504,14 +600,25 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
         raise ValueError(f"batch points are {batch.dim}D but the flow is {flow.dim}D")
     on = {k: v > 0 for k, v in w.as_dict().items()}
     on["landmarks"] = on["landmarks"] and batch.landmarks is not None
+    on["keyframes"] = on["keyframes"] and batch.keyframes is not None
     if not any(on.values()):
-        raise ValueError("every loss weight is zero (or only landmarks are weighted and the batch has none): "
-                         "nothing to compute")
+        raise ValueError("every loss weight is zero (or only landmarks / keyframes are weighted and the batch "
+                         "has none): nothing to compute")
+    shell = {k: on.pop(k) for k in ("keyframes", "bending", "stretching")}
     outer_grad = torch.is_grad_enabled()
-    if hasattr(flow, "psi_inv_derivatives"):
-        terms = _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl, outer_grad)
-    else:
-        terms = _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl, outer_grad)
+    terms = {}
+    if any(on.values()):
+        if hasattr(flow, "psi_inv_derivatives"):
+            terms = _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl, outer_grad)
+        else:
+            terms = _per_way_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_kl,
+                                   outer_grad)
+    if shell["keyframes"]:
+        terms["keyframes"] = _keyframes(flow, *batch.keyframes, True)
+    if shell["bending"] or shell["stretching"]:
+        terms.update(bend_stretch_terms(flow, g0, g1, batch, n_points=bend_stretch_points,
+                                        weighting=bend_stretch_weighting,
+                                        which=tuple(k for k in ("bending", "stretching") if shell[k])))
 
     wd = w.as_dict()
     terms = {k: terms[k] for k in wd if k in terms}                                   # canonical order
@@ -646,6 +753,72 @@ def _fused_terms(flow, g0, g1, batch, on, orientation_agnostic, sharpness, sign_
     return terms
 
 
+class _TimeReversed:
+    """The flow with time reversed, phi_rev((x, t0), t) = phi((x, 1 - t0), -t), so psi_rev_t = psi_{1-t}.
+
+    Only the part of the API that :mod:`efis_nb.editing` uses: with it, D_rev = phi_rev((x, t), -t) =
+    phi((x, 1 - t), t) carries a point back to S1 at time 1, which makes the App. C energies from S1's side
+    the editing energies of the reversed flow. Spatial Jacobians are those of psi_{1-t} (no d/dt).
+    """
+
+    def __init__(self, flow):
+        self.flow, self.dim = flow, flow.dim
+
+    def __call__(self, x, t0, t):
+        return self.flow(x, _one_minus(t0), _neg(t))
+
+    def psi_inv_derivatives(self, y, t):
+        return self.flow.psi_inv_derivatives(y, _one_minus(t))
+
+    def psi_derivatives(self, x, t, with_dt: bool = True):
+        if with_dt:
+            raise ValueError("_TimeReversed gives spatial derivatives only (with_dt=False)")
+        return self.flow.psi_derivatives(x, _one_minus(t), with_dt=False)
+
+
+def _one_minus(t):
+    return 1.0 - t
+
+
+def _neg(t):
+    return -t
+
+
+def bend_stretch_terms(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, *, n_points: int | None = None,
+                       weighting: str = "paper", which=("bending", "stretching")) -> dict[str, torch.Tensor]:
+    """Bending (Eq. A7) and stretching (Eq. A8) of App. C as morphing regularisers (module docstring).
+
+    From S0: :func:`efis_nb.editing.editing_energies` (flow, g0) at the samples x0 and their times ts0
+    (``points="advected"``: x = phi((x0, 0), ts0)); from S1: the same for the time-reversed flow, g1, the
+    samples x1 and times 1 - ts1. Each side's mean over its points, summed ("mean + mean").
+
+    Parameters
+    ----------
+    flow : EFISFlow;  g0, g1 : implicits (twice differentiable);  batch : MorphBatch with ts0, ts1
+    n_points : int, optional   the first this many samples of each shape (default: all)
+    weighting : str            Eq. (A9)'s weight, :data:`efis_nb.editing.WEIGHTINGS`
+    which : tuple              the terms to return, among ``"bending"``, ``"stretching"``
+
+    Returns
+    -------
+    dict name -> 0-d tensor
+    """
+    from efis_nb import editing
+    if batch.ts0 is None:
+        raise ValueError("the bending and stretching terms need the batch's surface times ts0, ts1 "
+                         "(sample_morph_batch draws them)")
+    if n_points is not None and (isinstance(n_points, bool) or int(n_points) != n_points or n_points < 1):
+        raise ValueError(f"n_points must be a positive int or None, got {n_points!r}")
+    k = slice(None) if n_points is None else slice(0, int(n_points))
+    out = {name: 0.0 for name in which}
+    for f, g, y, t in ((flow, g0, batch.x0[k], batch.ts0[k]), (_TimeReversed(flow), g1, batch.x1[k],
+                                                               1.0 - batch.ts1[k])):
+        e = editing.editing_energies(f, g, y, t, weighting=weighting, points="advected")
+        for name in which:
+            out[name] = out[name] + e[f"{name}_mean"]
+    return out
+
+
 def _regularisers(flow, batch, adv, on) -> dict[str, torch.Tensor]:
     """Eq. (15)-(17) from one forward-mode call at [xr @ tr; adv] (adv: detached (points, times) or None).
 
@@ -753,6 +926,18 @@ def _landmarks(y0: torch.Tensor, y1: torch.Tensor, a: torch.Tensor, b: torch.Ten
     return (y0 - b).pow(2).mean() + (y1 - a).pow(2).mean()          # means over the K x d coordinates
 
 
+def _keyframes(flow, times: torch.Tensor, points: torch.Tensor, both_ways: bool) -> torch.Tensor:
+    """See :func:`keyframe_loss`; times (F,), points (F, K, d), checked."""
+    F_, K, d = points.shape
+    z = flow.psi_inv(points.reshape(F_ * K, d), times.repeat_interleave(K))[0].reshape(F_, K, d)
+    i, j = torch.triu_indices(F_, F_, 1, device=points.device)             # the P pairs i < j
+    if both_ways:
+        i, j = torch.cat([i, j]), torch.cat([j, i])
+    y = flow.psi(z[i].reshape(-1, d), times[j].repeat_interleave(K))[0]    # psi_{t_j}(psi_{t_i}^{-1}(x_i))
+    n_pairs = F_ * (F_ - 1) / 2
+    return (y - points[j].reshape(-1, d)).pow(2).mean() * (len(i) / n_pairs)
+
+
 def _isometry(J: torch.Tensor) -> torch.Tensor:
     d = J.shape[-1]
     JtJ = J.transpose(-1, -2) @ J                                                      # (N, d, d)
@@ -796,6 +981,27 @@ def _check_points(name: str, x, d: int, ref: torch.Tensor) -> None:
         raise TypeError(f"{name} is {x.dtype} on {x.device} but MorphBatch.x0 is {ref.dtype} on {ref.device}")
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _check_keyframes(name: str, kf, d: int, ref: torch.Tensor):
+    if not isinstance(kf, (tuple, list)) or len(kf) != 2:
+        raise ValueError(f"{name} must be a pair (times (F,), points (F, K, d)), got {type(kf).__name__}")
+    times, points = kf
+    if not isinstance(points, torch.Tensor) or points.ndim != 3 or points.shape[2] != d:
+        got = tuple(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__
+        raise ValueError(f"{name}: points must be a (F, K, {d}) tensor, got {got}")
+    F_ = points.shape[0]
+    if F_ < 2 or points.shape[1] < 1:
+        raise ValueError(f"{name}: need at least 2 keyframes of at least 1 point, got points of shape "
+                         f"{tuple(points.shape)}")
+    times = _check_times(f"{name} times", times, F_, ref)
+    if points.dtype != ref.dtype or points.device != ref.device:
+        raise TypeError(f"{name}: points are {points.dtype} on {points.device}, expected {ref.dtype} on {ref.device}")
+    if not torch.isfinite(points).all():
+        raise ValueError(f"{name}: points contain NaN or infinite values")
+    if torch.unique(times).numel() != F_:
+        raise ValueError(f"{name}: keyframe times must be distinct, got {times.tolist()}")
+    return times, points
 
 
 def _check_times(name: str, t, n: int, ref: torch.Tensor) -> torch.Tensor:

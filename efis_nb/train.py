@@ -138,6 +138,12 @@ class TrainConfig:
     regulariser_bound : float   half-width B of the box [-B, B]^d of the random-time points where the
                                 regularisers (Eq. 15-17) are evaluated (:func:`efis_nb.losses.sample_morph_batch`).
                                 Paper text: 1; the authors' configs: 3 for most shapes (1 for armadillo-blob).
+    bend_stretch_points : int | None  surface samples of each shape at which the bending and stretching
+                                regularisers are evaluated when their weights are positive (App. C energies
+                                as morphing regularisers, :func:`efis_nb.losses.bend_stretch_terms`); None: all.
+                                Default 128: they cost d + 1 reverse passes through g and d through the flow.
+    bend_stretch_weighting : str  the change-of-variables weight of Eq. (A9) for them
+                                (:data:`efis_nb.editing.WEIGHTINGS`; default "paper").
     equalise_volumes : bool     before a morph, rescale the larger shape about the origin until both
                                 insides have the same volume (:func:`equalise_volumes`; the authors always do
                                 it for morphing, ``util.scale_volume``).
@@ -180,6 +186,8 @@ class TrainConfig:
     stop_time: float | None = None
     min_lr: float | None = None
     regulariser_bound: float = 1.0
+    bend_stretch_points: int | None = 128
+    bend_stretch_weighting: str = "paper"
     equalise_volumes: bool = False
     seed: int = 0
     flow_preset: str = "laptop"
@@ -224,6 +232,12 @@ class TrainConfig:
         if self.guard_warmup < 0 or self.max_rollbacks < 0:
             raise ValueError("TrainConfig.guard_warmup and max_rollbacks must be >= 0, got "
                              f"{self.guard_warmup} and {self.max_rollbacks}")
+        if self.bend_stretch_points is not None and self.bend_stretch_points < 1:
+            raise ValueError(f"TrainConfig.bend_stretch_points must be >= 1 or None, got {self.bend_stretch_points}")
+        from efis_nb.editing import WEIGHTINGS
+        if self.bend_stretch_weighting not in WEIGHTINGS:
+            raise ValueError(f"TrainConfig.bend_stretch_weighting must be one of {list(WEIGHTINGS)}, "
+                             f"got {self.bend_stretch_weighting!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"TrainConfig.dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
         from efis_nb.flow import PRESETS as _FLOW_PRESETS
@@ -1111,7 +1125,7 @@ def equalise_volumes(shape0, shape1, *, res: int | None = None, tol: float = 1e-
 
 
 def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
-          landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None, resume: bool = False,
+          landmarks=None, keyframes=None, callbacks: Sequence[Callback] = (), checkpoint=None, resume: bool = False,
           sdf: dict | None = None, topology: str = "auto", **overrides) -> MorphResult:
     """Train a flow that morphs ``source`` (S0, g0) into ``target`` (S1, g1): the losses of Sec. 5.
 
@@ -1127,6 +1141,9 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
         Loss weights (default: the paper's, :class:`efis_nb.losses.LossWeights`).
     landmarks : optional
         Landmark pairs for Eq. (14), handed to :func:`efis_nb.losses.sample_morph_batch`.
+    keyframes : (times (F,), points (F, K, d)), optional
+        Points tracked over keyframe times in [0, 1] for the keyframe term (Eq. 14 over a sequence,
+        :func:`efis_nb.losses.keyframe_loss`, weight ``weights.keyframes``), in every batch.
     callbacks : sequence of ``fn(step, trainer)``
     checkpoint : path, optional
         Checkpoint file written during and after training; with ``resume=True`` and an existing file the
@@ -1150,7 +1167,8 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
     >>> f = result.field("meanw")                                     # doctest: +SKIP
     """
     trainer, shape0, shape1, w = build_morph_trainer(source, target, preset, flow=flow, weights=weights,
-                                                     landmarks=landmarks, callbacks=callbacks,
+                                                     landmarks=landmarks, keyframes=keyframes,
+                                                     callbacks=callbacks,
                                                      checkpoint=checkpoint, sdf=sdf, topology=topology,
                                                      **overrides)
     if resume and checkpoint is not None and Path(checkpoint).exists():
@@ -1163,7 +1181,7 @@ def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, w
 
 
 def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,
-                        landmarks=None, callbacks: Sequence[Callback] = (), checkpoint=None,
+                        landmarks=None, keyframes=None, callbacks: Sequence[Callback] = (), checkpoint=None,
                         config: TrainConfig | None = None, sdf: dict | None = None, sdf_cache=None,
                         topology: str = "auto", **overrides):
     """The :class:`Trainer` that :func:`morph` runs, with its shapes and weights (for custom loops).
@@ -1193,6 +1211,9 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
             lm = [np.asarray(a, dtype=float) for a in landmarks]
             lm[which] = lm[which] * alpha
             landmarks = tuple(lm)
+        if keyframes is not None and alpha != 1.0:
+            raise ValueError("keyframes with equalise_volumes: the in-between keyframes have no single scale; "
+                             "train with equalise_volumes=False")
     if weights is None:
         w = LossWeights()
     elif isinstance(weights, dict):
@@ -1211,15 +1232,17 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     def loss_fn(model, step, generator):
         # drawn on the CPU from the trainer's generator (so the same on every device), then moved
         batch = sample_morph_batch(shape0, shape1, cfg.batch_size, generator=generator, landmarks=landmarks,
-                                   reg_bound=cfg.regulariser_bound, dtype=dtype, device=trainer_device)
+                                   keyframes=keyframes, reg_bound=cfg.regulariser_bound, dtype=dtype,
+                                   device=trainer_device)
         # sign term reported as a KL divergence: the same gradient as the paper's BCE (Eq. 13), but its
         # floor is 0 instead of the batch's target entropy (0.39 nats x weight 1e2 for the demo shapes),
         # which would otherwise drown the other terms in the total that best-weights tracking and the guard compare
-        return morph_losses(model, g0, g1, batch, w, sign_kl=True)
+        return morph_losses(model, g0, g1, batch, w, sign_kl=True, bend_stretch_points=cfg.bend_stretch_points,
+                            bend_stretch_weighting=cfg.bend_stretch_weighting)
 
     meta = {"task": "morph", "source": ident0, "target": ident1,
             "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),
-            "landmarks": landmarks is not None}
+            "landmarks": landmarks is not None, "keyframes": keyframes is not None}
     if volume_scale is not None:
         meta["volume_scale"] = volume_scale
     trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, checkpoint_path=checkpoint, meta=meta)

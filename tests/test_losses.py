@@ -12,7 +12,9 @@ from efis_nb.losses import (
     LossWeights,
     MorphBatch,
     dirichlet_loss,
+    bend_stretch_terms,
     isometry_loss,
+    keyframe_loss,
     landmark_loss,
     morph_losses,
     neumann_loss,
@@ -296,7 +298,8 @@ def test_batch_validation_and_weights():
     with pytest.raises(ValueError, match="iso"):
         LossWeights(iso=-1.0)
     assert LossWeights().as_dict() == {"dirichlet": 1e4, "neumann": 1e2, "sign": 1e2, "iso": 1e1, "vol": 1.0,
-                                       "time": 1e1, "landmarks": 1e4}
+                                       "time": 1e1, "landmarks": 1e4, "keyframes": 1e4, "bending": 0.0,
+                                       "stretching": 0.0}
     b32 = b.to(dtype=torch.float32)
     assert b32.x0.dtype == torch.float32 and b32.landmarks[1].dtype == torch.float32
     with pytest.raises(ValueError, match="2D"):
@@ -327,3 +330,124 @@ def test_sample_morph_batch_split_and_determinism():
     assert not torch.equal(first.x0, second.x0)
     with pytest.raises(ValueError, match=">= 10"):
         sample_morph_batch(m0, m1, 5)
+
+
+# ------------------------------------------------------------------ keyframes (Eq. 14 over a sequence)
+def _keyframe_case(F=4, K=7, seed=3):
+    flow = perturbed_flow(seed=2, scale=0.1)
+    g = torch.Generator().manual_seed(seed)
+    times = torch.sort(torch.rand(F, generator=g, dtype=D)).values
+    pts = 0.6 * (2 * torch.rand(F, K, 3, generator=g, dtype=D) - 1)
+    return flow, times, pts
+
+
+def test_keyframe_loss_with_two_keyframes_is_eq14():
+    flow, _, pts = _keyframe_case(F=2)
+    kf = keyframe_loss(flow, [0.0, 1.0], pts)
+    lm = landmark_loss(flow, pts[0], pts[1])
+    assert lm > 1e-3
+    assert torch.allclose(kf, lm, rtol=1e-12, atol=0)
+
+
+def test_keyframe_loss_matches_pairwise_sum():
+    flow, times, pts = _keyframe_case(F=4)
+    F_ = len(times)
+    pairs = [(i, j) for i in range(F_) for j in range(i + 1, F_)]
+    both = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean()
+               + ((flow(pts[j], times[j], times[i] - times[j]) - pts[i]) ** 2).mean() for i, j in pairs)
+    one = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean() for i, j in pairs)
+    assert torch.allclose(keyframe_loss(flow, times, pts), both / len(pairs), rtol=1e-10, atol=0)
+    assert torch.allclose(keyframe_loss(flow, times, pts, both_ways=False), one / len(pairs), rtol=1e-10, atol=0)
+
+
+def test_keyframe_loss_zero_on_the_flows_own_trajectories():
+    flow, times, pts = _keyframe_case(F=5)
+    with torch.no_grad():
+        track = torch.stack([flow(pts[0], times[0], t - times[0]) for t in times])   # phi((x, t_0), t - t_0)
+    assert float(keyframe_loss(flow, times, track).detach()) < 1e-24          # the group law, in float64
+    moved = track.clone()
+    moved[2] += 0.01
+    value = keyframe_loss(flow, times, moved)
+    assert value > 1e-6
+    value.backward()
+    assert sum(float(p.grad.abs().sum()) for p in flow.parameters() if p.grad is not None) > 0
+
+
+def test_keyframe_loss_validation():
+    flow, times, pts = _keyframe_case(F=3)
+    with pytest.raises(ValueError, match="distinct"):
+        keyframe_loss(flow, [0.0, 0.5, 0.5], pts)
+    with pytest.raises(ValueError, match="at least 2"):
+        keyframe_loss(flow, [0.0], pts[:1])
+    with pytest.raises(ValueError, match=r"\(F, K, 3\)"):
+        keyframe_loss(flow, times, pts[..., :2])
+    with pytest.raises(ValueError, match="shape"):
+        keyframe_loss(flow, times[:2], pts)
+
+
+def test_morph_losses_keyframe_term():
+    flow, g0, g1, b = shifted_case()
+    _, times, pts = _keyframe_case(F=3)
+    kb = MorphBatch(b.x0, b.n0, b.x1, b.n1, b.xu0, b.xu1, b.xr, b.tr, b.ts0, b.ts1, b.landmarks, (times, pts))
+    total, terms = morph_losses(flow, g0, g1, kb)
+    total0, terms0 = morph_losses(flow, g0, g1, b)
+    assert set(terms) == set(terms0) | {"keyframes"}
+    assert torch.allclose(terms["keyframes"], keyframe_loss(flow, times, pts), rtol=1e-12)
+    assert torch.allclose(total, total0 + 1e4 * terms["keyframes"], rtol=1e-10)
+    only = LossWeights(0, 0, 0, 0, 0, 0, 0, keyframes=2.0)
+    total_k, terms_k = morph_losses(flow, g0, g1, kb, only)
+    assert set(terms_k) == {"keyframes"} and torch.allclose(total_k, 2.0 * terms["keyframes"])
+    assert kb.to(dtype=torch.float32).keyframes[1].dtype == torch.float32
+
+
+# ------------------------------------------------------------------ bending / stretching as regularisers
+def _bend_case():
+    flow = perturbed_flow(seed=4, scale=0.08)
+    g0, g1 = Sphere(R).to(D), Sphere(R, centre=SHIFT).to(D)
+    return flow, g0, g1, make_batch(centre1=SHIFT, seed=5)
+
+
+def test_bend_stretch_off_by_default_and_on_by_weight():
+    flow, g0, g1, b = _bend_case()
+    _, terms = morph_losses(flow, g0, g1, b)
+    assert "bending" not in terms and "stretching" not in terms
+    w = LossWeights(bending=0.1, stretching=10.0)
+    total, terms_bs = morph_losses(flow, g0, g1, b, w, bend_stretch_points=16)
+    expect = bend_stretch_terms(flow, g0, g1, b, n_points=16)
+    for k in ("bending", "stretching"):
+        assert terms_bs[k] > 1e-8
+        assert torch.allclose(terms_bs[k], expect[k], rtol=1e-10)
+    assert torch.allclose(total, sum(w.as_dict()[k] * v for k, v in terms_bs.items()), rtol=1e-10)
+    total.backward()
+    assert sum(float(p.grad.abs().sum()) for p in flow.parameters() if p.grad is not None) > 0
+
+
+def test_bend_stretch_zero_for_the_identity_flow():
+    flow = identity_flow()
+    g0, g1 = Sphere(R).to(D), Sphere(R, centre=SHIFT).to(D)
+    out = bend_stretch_terms(flow, g0, g1, make_batch(centre1=SHIFT), n_points=12)
+    assert float(out["bending"]) < 1e-20 and float(out["stretching"]) < 1e-20
+
+
+def test_bend_stretch_sides_match_editing_and_a_direct_stretching():
+    """S0's side is editing_energies as it is; S1's side, through the time-reversed flow, equals the
+    stretching of D(x) = phi((x, t), 1 - t) at x = phi((x1, 1), t - 1) computed here by plain autograd."""
+    from efis_nb import editing
+    flow, g0, g1, b = _bend_case()
+    n = 6
+    both = bend_stretch_terms(flow, g0, g1, b, n_points=n, weighting="none")
+    e0 = editing.editing_energies(flow, g0, b.x0[:n], b.ts0[:n], weighting="none")
+    direct = []
+    for y, t in zip(b.x1[:n], b.ts1[:n]):
+        x = flow(y[None], 1.0, t - 1.0)[0].detach()
+        D_fn = lambda p: flow(p[None], t, 1.0 - t)[0]                                   # back to S1 at time 1
+        J = torch.autograd.functional.jacobian(D_fn, x)                                 # (3, 3)
+        grad_gt = torch.autograd.functional.jacobian(lambda p: g1(D_fn(p)[None])[0], x)
+        nrm = grad_gt / grad_gt.norm()
+        P = torch.eye(3, dtype=D) - torch.outer(nrm, nrm)
+        direct.append(((P @ (torch.eye(3, dtype=D) - J.T @ J) @ P) ** 2).sum())
+    s1 = torch.stack(direct).mean()
+    assert s1 > 1e-6
+    assert torch.allclose(both["stretching"], e0["stretching_mean"] + s1, rtol=1e-8)
+    with pytest.raises(ValueError, match="n_points"):
+        bend_stretch_terms(flow, g0, g1, b, n_points=0)

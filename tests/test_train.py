@@ -426,3 +426,37 @@ def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path, monke
         load_shape(tmp_path / "nope.ply")
     with pytest.raises(TypeError, match=r"unknown SDF fitting option\(s\) \['epochs'\]"):
         load_shape(path, sdf={"epochs": 3})
+
+
+def test_morph_with_keyframes_fits_them():
+    """Keyframes (Eq. 14 over a sequence) in training: a circle turned over time, 3 keyframes of 6 points."""
+    import math as _math
+    ang = torch.linspace(0, 2 * _math.pi, 7, dtype=torch.float64)[:-1]
+    base = 0.5 * torch.stack([torch.cos(ang), torch.sin(ang)], 1)
+    times = [0.0, 0.5, 1.0]
+    pts = torch.stack([base @ torch.tensor([[_math.cos(a), _math.sin(a)], [-_math.sin(a), _math.cos(a)]],
+                                           dtype=torch.float64) for a in (0.0, 0.3, 0.6)])
+    # the identity already meets the authors' early stop and restart tests on a circle -> circle pair
+    kw = dict(preset="ci", steps=60, batch_size=160, lr=3e-3, restart_at=None, restart_below=None,
+              stop_dirichlet=None, seed=0)
+    result = morph("circle", "circle", keyframes=(times, pts), **kw)
+    h = history_arrays(result.history)
+    assert "keyframes" in h and "landmarks" not in h
+    assert h["keyframes"][-5:].mean() < 0.3 * h["keyframes"][:5].mean()
+    from efis_nb.losses import keyframe_loss
+    with torch.no_grad():
+        fitted = float(keyframe_loss(result.flow.double(), times, pts))
+        untrained = float(keyframe_loss(EFISFlow(dim=2, preset="ci").double(), times, pts))   # the identity
+    assert fitted < 0.3 * untrained, (fitted, untrained)
+
+
+def test_morph_with_bend_stretch_regularisers_trains():
+    from efis_nb.losses import LossWeights
+    w = LossWeights(iso=0.0, bending=0.1, stretching=10.0)
+    result = morph("circle", "disc", preset="ci", steps=4, batch_size=120, bend_stretch_points=8,
+                   weights=w, restart_at=None)
+    h = history_arrays(result.history)
+    assert "bending" in h and "stretching" in h and "iso" not in h
+    assert np.isfinite(h["bending"]).all() and np.isfinite(h["stretching"]).all()
+    with pytest.raises(ValueError, match="bend_stretch_weighting"):
+        morph("circle", "disc", preset="ci", steps=1, bend_stretch_weighting="nope")
