@@ -18,6 +18,10 @@ A run config names the two shapes, the presets and any overrides, and how to rec
       target: [[0.1, 0.0, 0.6], ...]    #   their correspondences near S1
       held_out: 1                       #   the last pairs are not trained on: metrics.json reports
                                         #   their error (Table 3) besides the trained pairs' (default 0)
+    landmarks:                          # or, for shapes whose meshes correspond vertex by vertex (the
+      vertices: fps                     #   figure's poses, FAUST registrations): a share of the vertices
+      fraction: 0.01                    #   as pairs (fps, first or random: sampling.select_landmarks),
+      seed: 0                           #   every other vertex held out (Table 3's protocol)
     reconstruction:                     # what the CLI meshes after training
       times: [0, 0.25, 0.5, 0.75, 1]
       res: 64
@@ -121,7 +125,8 @@ class RunConfig:
     weights : dict             LossWeights overrides.
     sdf : dict                 SIREN fitting options for mesh-file shapes.
     reconstruction : ReconstructionConfig
-    landmarks : dict | None    ``{"source": K x d list, "target": K x d list, "held_out": int}``.
+    landmarks : dict | None    ``{"source": K x d list, "target": K x d list, "held_out": int}``, or
+                               ``{"vertices": method, "fraction": float, "seed": int}`` (vertex pairs).
     path : Path | None         the YAML file it was read from.
     """
 
@@ -233,7 +238,9 @@ class RunConfig:
                "preset": self.preset, "train": dict(self.train_overrides), "flow": dict(self.flow),
                "weights": dict(self.weights), "sdf": dict(self.sdf),
                "reconstruction": dataclasses.asdict(self.reconstruction)}
-        if self.landmarks is not None:
+        if self.landmarks is not None and "vertices" in self.landmarks:
+            out["landmarks"] = dict(self.landmarks)
+        elif self.landmarks is not None:
             out["landmarks"] = {k: (list(map(list, v)) if k != "held_out" else v) for k, v in self.landmarks.items()}
         return out
 
@@ -253,10 +260,29 @@ class RunConfig:
             raise ValueError(f"which must be 'train' or 'held_out', got {which!r}")
         if self.landmarks is None:
             return None
+        if "vertices" in self.landmarks:
+            return self._vertex_pairs(which)
         a, b = np.asarray(self.landmarks["source"], float), np.asarray(self.landmarks["target"], float)
         k = len(a) - self.landmarks["held_out"]
         sl = slice(0, k) if which == "train" else slice(k, None)
         return (a[sl], b[sl]) if len(a[sl]) else None
+
+    def _vertex_pairs(self, which: str):
+        """Vertex-index landmarks: the ``fraction`` of S0's vertices chosen by the method are trained on,
+        the others held out; pairs are the same vertex of both (normalised) meshes."""
+        from efis_nb import correspondence
+        from efis_nb.train import load_shape
+        source, target = self.shape_args()
+        s0 = load_shape(source, sdf=self.sdf, preset=self.preset)
+        s1 = load_shape(target, sdf=self.sdf, preset=self.preset)
+        lm = self.landmarks
+        try:
+            tr, held = correspondence.split_vertices(s0, lm["fraction"], method=lm["vertices"], seed=lm["seed"])
+            idx = tr if which == "train" else held
+            return correspondence.vertex_pairs(s0, s1, idx) if len(idx) else None
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"landmarks: vertices: {e} (vertex landmarks need two meshes whose vertices "
+                             f"correspond one to one, e.g. two poses of the figure)") from e
 
     def shape_args(self) -> tuple[str, str]:
         """``(source, target)`` as accepted by :func:`efis_nb.train.morph` (names or mesh paths)."""
@@ -268,6 +294,23 @@ def _landmarks(value, dim: int, where: str) -> dict | None:
     if value is None:
         return None
     value = _mapping(value, where)
+    if "vertices" in value:
+        from efis_nb.sampling import LANDMARK_METHODS
+        unknown = [k for k in value if k not in ("vertices", "fraction", "seed")]
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown} for vertex landmarks; valid keys: "
+                             "['vertices', 'fraction', 'seed']")
+        if value["vertices"] not in LANDMARK_METHODS:
+            raise ValueError(f"{where}: vertices must be one of {list(LANDMARK_METHODS)} (how the landmark "
+                             f"vertices are chosen), got {value['vertices']!r}")
+        frac = value.get("fraction", 0.01)
+        if isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 < frac < 1:
+            raise ValueError(f"{where}: fraction must be a number in (0, 1) (share of the vertices trained on), "
+                             f"got {frac!r}")
+        seed = value.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise TypeError(f"{where}: seed must be an int, got {seed!r}")
+        return {"vertices": value["vertices"], "fraction": float(frac), "seed": seed}
     unknown = [k for k in value if k not in ("source", "target", "held_out")]
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: ['source', 'target', 'held_out']")

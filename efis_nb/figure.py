@@ -22,7 +22,7 @@ from efis_nb import shapes as _shapes
 from efis_nb.sampling import project_to_surface
 from efis_nb.shapes import Shape, _mesh_of, _rotation
 
-__all__ = ["POSES", "Figure", "figure_pose", "figure_sequence", "interpolate_pose"]
+__all__ = ["POSES", "Figure", "figure_extremities", "figure_path", "figure_pose", "figure_sequence", "interpolate_pose", "path_pose"]
 
 # Bones of the rest pose (an A-pose, y up, facing +z; "_l" is the +x side). Each bone: parent, joint
 # (pivot, rest coordinates), capsules (a, b, radius), and an end point (landmark). Every joint is a
@@ -95,6 +95,8 @@ POSES: dict[str, dict[str, float]] = {
     "walk": {"hip_l": 25.0, "hip_r": -20.0, "knee_l": 5.0, "knee_r": 30.0, "shoulder_l_fwd": -20.0,
              "shoulder_r_fwd": 25.0, "elbow_l": 10.0, "elbow_r": 30.0},
     "wave": {"shoulder_r": 70.0, "elbow_r": 60.0, "shoulder_l": 10.0, "neck": 10.0, "root": 30.0},
+    "turned": {"root": 180.0},      # the rest pose turned about the vertical axis (Fig. 9)
+    "step_up": {"shoulder_l": 60.0, "elbow_l": 45.0, "hip_r": 30.0, "knee_r": 40.0, "neck": -10.0},
 }
 
 
@@ -270,6 +272,22 @@ class Figure:
                      mesh=mesh, genus=0, description=f"articulated figure, angles {theta}",
                      resolution=self.res)
 
+    def extremities(self) -> dict[str, int]:
+        """Rest-mesh vertex indices at the tips of the hands, feet and head (a handful of landmarks, Fig. 9).
+
+        For each of the bones ``forearm_l/r`` (hands), ``shin_l/r`` (feet) and ``head``: the vertex nearest
+        to the bone's end point pushed outwards along the bone by its end capsule's radius.
+        """
+        self._ensure_rest()
+        v = np.asarray(self._rest_mesh.vertices)
+        out = {}
+        for label, bone in (("hand_l", "forearm_l"), ("hand_r", "forearm_r"), ("foot_l", "shin_l"),
+                            ("foot_r", "shin_r"), ("head", "head")):
+            a, b, r = self._bones[bone]["caps"][-1]
+            tip = b + r * (b - a) / np.linalg.norm(b - a)
+            out[label] = int(np.argmin(((v - tip) ** 2).sum(1)))
+        return out
+
     # -- helpers
     @staticmethod
     def _angles(angles) -> dict[str, float]:
@@ -331,6 +349,11 @@ def _figure(res: int) -> Figure:
     return Figure(res=res)
 
 
+def figure_extremities(res: int | None = None) -> dict[str, int]:
+    """:meth:`Figure.extremities` of the default figure (cached per process) at ``res``."""
+    return _figure(128 if res is None else int(res)).extremities()
+
+
 def figure_pose(angles="rest", res: int | None = None) -> Shape:
     """The default :class:`Figure` (cached per process) at a pose name of :data:`POSES` or angles."""
     return _figure(128 if res is None else int(res)).pose(angles)
@@ -346,6 +369,31 @@ def interpolate_pose(a, b, t: float) -> dict[str, float]:
 def figure_sequence(a, b, times, res: int | None = None) -> list[Shape]:
     """Posed figures at interpolated angles for each t in ``times``: a ground-truth morph over time."""
     return [figure_pose(interpolate_pose(a, b, t), res=res) for t in times]
+
+
+def path_pose(poses, t: float, knots=None) -> dict[str, float]:
+    """Joint angles at time t of a piecewise-linear path through ``poses`` (names or angle dicts).
+
+    ``knots``: the times of the poses, increasing from 0 to 1 (default: evenly spaced). Between two
+    knots the angles are interpolated linearly (:func:`interpolate_pose`).
+    """
+    poses = list(poses)
+    if len(poses) < 2:
+        raise ValueError(f"a path needs at least 2 poses, got {len(poses)}")
+    knots = np.linspace(0.0, 1.0, len(poses)) if knots is None else np.asarray(knots, dtype=float)
+    if knots.shape != (len(poses),) or np.any(np.diff(knots) <= 0) or knots[0] != 0.0 or knots[-1] != 1.0:
+        raise ValueError(f"knots must increase from 0 to 1, one per pose ({len(poses)}), got {knots.tolist()}")
+    t = float(t)
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"t must be in [0, 1], got {t}")
+    i = min(int(np.searchsorted(knots, t, side="right")) - 1, len(poses) - 2)
+    return interpolate_pose(poses[i], poses[i + 1], (t - knots[i]) / (knots[i + 1] - knots[i]))
+
+
+def figure_path(poses, times, res: int | None = None, knots=None) -> list[Shape]:
+    """Posed figures along a path through several poses (:func:`path_pose`), one per t in ``times``:
+    an animated sequence with exact per-vertex correspondences (the stand-in for the Bear, Table 4)."""
+    return [figure_pose(path_pose(poses, t, knots), res=res) for t in times]
 
 
 def _named_pose(pose: str, res: int | None) -> Shape:

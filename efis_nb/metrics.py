@@ -24,6 +24,8 @@ __all__ = [
     "group_error",
     "hausdorff_distance",
     "inversion_error",
+    "correspondence_error",
+    "sequence_distances",
     "landmark_error",
     "surface_topology",
     "topology_over_time",
@@ -144,6 +146,56 @@ def landmark_error(pred, target, *, reduce: bool = True):
         raise ValueError(f"pred and target must have the same shape, got {p.shape} and {q.shape}")
     err = ((p - q) ** 2).sum(-1)
     return float(err.mean()) if reduce else err
+
+
+def correspondence_error(pred, target) -> dict:
+    """Squared correspondence error over many points (Table 3): mean and deviation of |pred_k - target_k|^2.
+
+    The paper's Table 3 reports the "average mean square error and deviation between target landmarks and
+    advected landmarks" on the correspondences not used in training; we read it as the mean and the
+    standard deviation over the points of the squared distance (:func:`landmark_error` per point).
+
+    Parameters
+    ----------
+    pred, target : (K, d) arrays or tensors (e.g. the held-out vertices of S0 advected to t = 1, and the
+        same vertices of S1)
+
+    Returns
+    -------
+    dict with ``mean``, ``std``, ``max`` (of the squared errors), ``rms`` (sqrt of the mean, a length)
+    and ``n`` (K)
+    """
+    err = landmark_error(pred, target, reduce=False)
+    if not len(err):
+        raise ValueError("correspondence_error: no points given")
+    return {"mean": float(err.mean()), "std": float(err.std()), "max": float(err.max()),
+            "rms": float(np.sqrt(err.mean())), "n": int(len(err))}
+
+
+def sequence_distances(pred_meshes: Sequence, gt_meshes: Sequence, *, n_samples: int = 10000,
+                       seed: int = 0) -> dict:
+    """Chamfer and Hausdorff distances frame by frame (Table 4): "average deviation to the ground truth".
+
+    Parameters
+    ----------
+    pred_meshes, gt_meshes : sequences of equal length of trimesh.Trimesh (or (N, d) point arrays)
+    n_samples : surface samples per mesh (:func:`chamfer_distance`)
+
+    Returns
+    -------
+    dict with ``chamfer`` and ``hausdorff`` ((T,) arrays), their means over the frames ``chamfer_mean``,
+    ``hausdorff_mean``, and the paper's units ``chamfer_x1e3`` = 1e3 * chamfer_mean and
+    ``hausdorff_x1e2`` = 1e2 * hausdorff_mean.
+    """
+    if len(pred_meshes) != len(gt_meshes) or not len(pred_meshes):
+        raise ValueError(f"sequence_distances: expected two non-empty sequences of the same length, got "
+                         f"{len(pred_meshes)} and {len(gt_meshes)}")
+    ch = np.array([chamfer_distance(a, b, n_samples=n_samples, seed=seed + i)
+                   for i, (a, b) in enumerate(zip(pred_meshes, gt_meshes))])
+    hd = np.array([hausdorff_distance(a, b, n_samples=n_samples, seed=seed + i)
+                   for i, (a, b) in enumerate(zip(pred_meshes, gt_meshes))])
+    return {"chamfer": ch, "hausdorff": hd, "chamfer_mean": float(ch.mean()), "hausdorff_mean": float(hd.mean()),
+            "chamfer_x1e3": float(1e3 * ch.mean()), "hausdorff_x1e2": float(1e2 * hd.mean())}
 
 
 # ---------------------------------------------------------------------------------------- sequences

@@ -18,6 +18,8 @@ import trimesh
 from efis_nb.device import default_device
 
 __all__ = [
+    "LANDMARK_METHODS",
+    "farthest_point_order",
     "project_to_surface",
     "sample_surface",
     "sample_times",
@@ -137,41 +139,95 @@ def sample_times(n: int, seed=0, *, dtype: torch.dtype = torch.float32, device=N
     return t.to(device=default_device() if device is None else device, dtype=dtype)
 
 
-def select_landmarks(n_vertices_or_mesh, fraction: float, seed=0, *, device=None):
+#: How :func:`select_landmarks` picks the trained vertices.
+LANDMARK_METHODS = ("random", "first", "fps")
+
+
+def select_landmarks(n_vertices_or_mesh, fraction: float, seed=0, *, method: str = "random", device=None):
     """Split vertex indices into landmarks for training (Eq. 14) and held-out ones for evaluation.
 
     The paper uses 1% of the vertices as landmarks for FAUST (Sec. 6.2, Table 3) and measures the
-    error on correspondences not used in training.
+    error on the correspondences not used in training.
+
+    Methods
+    -------
+    ``"random"`` (default): a random subset (``seed``).
+    ``"first"``: the first entries of the correspondence list, as the authors do (their ``read_corres``
+    keeps ``c[:int(fraction * V)]`` of the FAUST ``.vts`` list, whose order spreads over the body). Here the
+    list is the vertex order: for a marching-cubes mesh (the built-in figure) that order sweeps the grid,
+    so the first entries are all at one end of the shape: faithful, but a poor choice for such meshes.
+    ``"fps"``: farthest-point sampling over the vertex positions (needs a mesh): starting from a vertex
+    chosen by ``seed``, each next landmark is the vertex farthest from those taken. Evenly spread and
+    nested (a smaller share is a prefix of a larger one's sampling order), which a sweep over the share
+    (Fig. 10) wants.
 
     Parameters
     ----------
     n_vertices_or_mesh : int or trimesh.Trimesh
-        Number of vertices V (or a mesh, whose vertex count is used).
+        Number of vertices V (or a mesh, whose vertex count is used; ``"fps"`` needs the mesh).
     fraction : float in [0, 1]
         Share of the vertices used as landmarks: ``round(fraction * V)``, at least 1 when
-        ``fraction > 0``.
+        ``fraction > 0`` (the authors floor it; with 1% of a few thousand vertices the two differ by one).
     seed : int or torch.Generator
+    method : str, one of :data:`LANDMARK_METHODS`
 
     Returns
     -------
     train_idx : (K,) int64 tensor, sorted
     heldout_idx : (V - K,) int64 tensor, sorted, disjoint from ``train_idx``
     """
-    if isinstance(n_vertices_or_mesh, trimesh.Trimesh):
-        n_vertices = len(n_vertices_or_mesh.vertices)
+    if method not in LANDMARK_METHODS:
+        raise ValueError(f"method must be one of {list(LANDMARK_METHODS)}, got {method!r}")
+    mesh = n_vertices_or_mesh if isinstance(n_vertices_or_mesh, trimesh.Trimesh) else None
+    if mesh is not None:
+        n_vertices = len(mesh.vertices)
     else:
         n_vertices = _check_count(n_vertices_or_mesh, "n_vertices")
+        if method == "fps":
+            raise ValueError("method='fps' needs the mesh (its vertex positions), got a vertex count")
     fraction = float(fraction)
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must lie in [0, 1], got {fraction}")
     k = round(fraction * n_vertices)
     if fraction > 0 and n_vertices > 0:
         k = max(k, 1)
-    perm = torch.randperm(n_vertices, generator=_generator(seed))
+    if method == "random":
+        order = torch.randperm(n_vertices, generator=_generator(seed))
+    elif method == "first":
+        order = torch.arange(n_vertices)
+    else:
+        start = int(torch.randint(n_vertices, (1,), generator=_generator(seed))) if n_vertices else 0
+        order = torch.as_tensor(farthest_point_order(np.asarray(mesh.vertices), k, start=start), dtype=torch.long)
+        rest = torch.ones(n_vertices, dtype=torch.bool)
+        rest[order] = False
+        order = torch.cat([order, torch.nonzero(rest)[:, 0]])
     device = default_device() if device is None else torch.device(device)
-    train = torch.sort(perm[:k]).values
-    held = torch.sort(perm[k:]).values
+    train = torch.sort(order[:k]).values
+    held = torch.sort(order[k:]).values
     return train.to(device), held.to(device)
+
+
+def farthest_point_order(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
+    """The first ``k`` indices of a farthest-point sampling of ``points`` (V, d), from ``start``: (k,) int.
+
+    Each next index maximises the distance to the nearest of those already taken (ties: the lowest index).
+    """
+    x = np.asarray(points, dtype=np.float64)
+    if x.ndim != 2 or not len(x):
+        raise ValueError(f"points must be a non-empty (V, d) array, got shape {x.shape}")
+    k = int(k)
+    if not 0 <= k <= len(x):
+        raise ValueError(f"k must be in [0, {len(x)}], got {k}")
+    out = np.empty(k, dtype=np.int64)
+    if k == 0:
+        return out
+    dist = np.full(len(x), np.inf)
+    idx = int(start)
+    for i in range(k):
+        out[i] = idx
+        dist = np.minimum(dist, ((x - x[idx]) ** 2).sum(1))
+        idx = int(np.argmax(dist))
+    return out
 
 
 def project_to_surface(g, x: torch.Tensor, steps: int = 5, eps: float = 1e-12,

@@ -1,0 +1,297 @@
+"""Landmarks and correspondences on shapes with per-vertex ground truth (Sec. 6.2, Tables 3 and 4).
+
+Shapes here come with meshes of the *same connectivity*, vertex i of one being the same point of the
+body as vertex i of the other (the articulated figure of :mod:`efis_nb.figure`, FAUST's registrations).
+Then a subset of the vertices can be given to training as landmarks (Eq. 14) and the rest held out to
+measure how well the flow carries S0's points to their counterparts on S1 (Table 3), and an animated
+sequence can be supervised at a few keyframes and measured on the others (Table 4).
+
+* :func:`split_vertices`: trained / held-out vertex indices (farthest-point sampling by default, or the
+  authors' "first entries of the correspondence list", or random).
+* :func:`held_out_error`: the squared error of the advected held-out vertices (mean and deviation).
+* :func:`morph_pair` and :func:`table3`: one morph per column of Table 3 (isometry or bending-stretching
+  regulariser, with or without 1% landmarks) for each pair, errors on the held-out vertices.
+* :func:`keyframe_split`, :func:`sequence_supervision`, :func:`sequence_experiment`: the Table 4 protocol
+  (K tracked vertices every few frames; Chamfer and Hausdorff on the frames not supervised) for EFIS
+  with the keyframe loss, EFIS on the two end poses only, and ARAP in-betweens (:mod:`efis_nb.arap`).
+
+The paper's numbers (:data:`PAPER_TABLE3`, :data:`PAPER_TABLE4`) are for FAUST and the DeformingThings4D
+bear, with units the paper does not state: only the ordering of the methods compares with ours.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from efis_nb import metrics, sampling
+
+__all__ = ["PAPER_TABLE3", "PAPER_TABLE4", "TABLE3_COLUMNS", "PairRun", "format_table3", "format_table4",
+           "held_out_error", "keyframe_split", "morph_pair", "sequence_experiment", "sequence_supervision",
+           "split_vertices", "table3", "vertex_pairs"]
+
+#: Table 3 of the paper (FAUST 1 -> k, held-out correspondences): (mean, deviation) per column.
+PAPER_TABLE3: dict[str, dict[str, tuple[float, float]]] = {
+    f"faust 1-{k}": dict(zip(("isometry", "isometry + landmarks", "bend-stretch", "bend-stretch + landmarks",
+                              "INSD"), vals))
+    for k, vals in {
+        2: ((0.89, 1.43), (0.27, 0.31), (1.82, 4.19), (0.22, 0.25), (1.40, 3.58)),
+        3: ((1.84, 5.25), (0.34, 0.53), (0.50, 0.77), (0.21, 0.26), (18.44, 42.37)),
+        4: ((24.19, 52.35), (0.86, 1.77), (63.33, 126.14), (1.00, 2.40), (4.99, 12.34)),
+        5: ((0.44, 1.15), (0.19, 0.22), (0.19, 0.20), (0.18, 0.19), (0.78, 1.87)),
+        6: ((51.65, 112.03), (1.35, 2.49), (52.62, 113.30), (1.38, 2.06), (3.53, 23.36)),
+        7: ((79.68, 87.53), (0.33, 0.53), (82.86, 98.23), (0.20, 0.28), (3.98, 12.90)),
+        8: ((11.38, 28.74), (0.42, 1.13), (59.70, 126.50), (0.34, 1.00), (23.95, 87.83)),
+        9: ((58.48, 116.00), (0.44, 0.97), (57.28, 115.54), (1.27, 2.76), (80.33, 146.4)),
+    }.items()}
+
+#: Table 4 of the paper (running bear, 100 vertices every 5 frames): Chamfer x1e3, Hausdorff x1e2.
+PAPER_TABLE4: dict[str, tuple[float, float]] = {
+    "EFIS": (4.34, 6.03), "ARAP": (7.29, 13.72), "NISE": (37.0, 23.0), "ADADIV": (63.0, 33.0),
+    "LipMLP": (73.0, 35.0), "INSD": (51.0, 32.0)}
+
+#: The columns of Table 3: loss-weight overrides (of :class:`efis_nb.losses.LossWeights`) and whether
+#: landmarks are trained on. "Bend.-Stretch." replaces the isometry term (Eq. 15) by the App. C energies
+#: with the paper's editing weights (bending 0.1, stretching 10); our reading of the table, whose
+#: morphing variant the authors' released code does not have.
+TABLE3_COLUMNS: dict[str, dict] = {
+    "isometry": {"weights": {}, "landmarks": False},
+    "isometry + landmarks": {"weights": {}, "landmarks": True},
+    "bend-stretch": {"weights": {"iso": 0.0, "bending": 0.1, "stretching": 10.0}, "landmarks": False},
+    "bend-stretch + landmarks": {"weights": {"iso": 0.0, "bending": 0.1, "stretching": 10.0}, "landmarks": True},
+}
+
+
+# ----------------------------------------------------------------------------------------- splits
+def _mesh_of(shape_or_mesh) -> trimesh.Trimesh:
+    mesh = shape_or_mesh if isinstance(shape_or_mesh, trimesh.Trimesh) else getattr(shape_or_mesh, "mesh", None)
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TypeError(f"expected a trimesh.Trimesh or a Shape with a mesh, got {type(shape_or_mesh).__name__}")
+    return mesh
+
+
+def split_vertices(shape_or_mesh, fraction: float, *, method: str = "fps", seed: int = 0):
+    """Trained and held-out vertex indices, numpy (K,) and (V - K,), sorted and disjoint.
+
+    ``method`` (:data:`efis_nb.sampling.LANDMARK_METHODS`): ``"fps"`` (default here: evenly spread and
+    nested across shares), ``"first"`` (the authors: the first entries of the correspondence list) or
+    ``"random"``; see :func:`efis_nb.sampling.select_landmarks`. ``fraction = 0`` trains on none.
+    """
+    mesh = _mesh_of(shape_or_mesh)
+    tr, held = sampling.select_landmarks(mesh, fraction, seed, method=method, device="cpu")
+    return tr.numpy(), held.numpy()
+
+
+def vertex_pairs(shape0, shape1, idx) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (K, 3) of the vertices ``idx`` on S0 and on S1 (meshes with the same vertex order)."""
+    m0, m1 = _mesh_of(shape0), _mesh_of(shape1)
+    if len(m0.vertices) != len(m1.vertices):
+        raise ValueError(f"the meshes must correspond vertex by vertex, got {len(m0.vertices)} and "
+                         f"{len(m1.vertices)} vertices")
+    idx = np.asarray(idx, dtype=np.int64)
+    return np.asarray(m0.vertices)[idx], np.asarray(m1.vertices)[idx]
+
+
+def held_out_error(flow, shape0, shape1, idx, *, both_ways: bool = False) -> dict:
+    """Squared error of S0's vertices ``idx`` advected to t = 1 against S1's (Table 3), or both ways.
+
+    Returns :func:`efis_nb.metrics.correspondence_error` of phi((a, 0), 1) against b (``mean``, ``std``...);
+    with ``both_ways`` also ``backward``: phi((b, 1), -1) against a.
+    """
+    from efis_nb import fields
+    a, b = vertex_pairs(shape0, shape1, idx)
+    out = metrics.correspondence_error(fields.advect(a, flow, 1.0, 0.0), b)
+    if both_ways:
+        out["backward"] = metrics.correspondence_error(fields.advect(b, flow, 0.0, 1.0), a)
+    return out
+
+
+# ----------------------------------------------------------------------------------------- Table 3
+@dataclass
+class PairRun:
+    """One trained morph of a corresponding pair: the result, the split and the held-out error."""
+    result: object                 # efis_nb.train.MorphResult
+    train_idx: np.ndarray
+    held_idx: np.ndarray
+    error: dict                    # held_out_error(...) on held_idx
+    column: str = ""
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def flow(self):
+        return self.result.flow
+
+
+def morph_pair(source, target, *, fraction: float = 0.01, method: str = "fps", seed: int = 0,
+               weights: dict | None = None, preset: str = "laptop", held_idx=None, **overrides) -> PairRun:
+    """Train one morph of a corresponding pair with ``fraction`` of the vertices as landmarks (Eq. 14).
+
+    Parameters
+    ----------
+    source, target : Shape (or built-in names) with corresponding meshes
+    fraction, method, seed : the landmark split (:func:`split_vertices`); 0 trains without landmarks
+    weights : dict of :class:`efis_nb.losses.LossWeights` overrides (e.g. a Table 3 column's)
+    preset : training preset; ``**overrides``: TrainConfig fields (``steps=``...)
+    held_idx : optional, the vertices to measure on (default: all the vertices not trained on). Give
+        the same set to compare runs with different shares (Fig. 10).
+    """
+    from efis_nb import shapes, train
+    from efis_nb.losses import LossWeights
+    s0 = shapes.get(source) if isinstance(source, str) else source
+    s1 = shapes.get(target) if isinstance(target, str) else target
+    tr, held = split_vertices(s0, fraction, method=method, seed=seed)
+    lm = vertex_pairs(s0, s1, tr) if len(tr) else None
+    t = time.perf_counter()
+    result = train.morph(s0, s1, preset=preset, weights=LossWeights(**(weights or {})), landmarks=lm,
+                         **overrides)
+    seconds = time.perf_counter() - t
+    held = held if held_idx is None else np.asarray(held_idx, dtype=np.int64)
+    if np.intersect1d(held, tr).size:
+        raise ValueError("held_idx overlaps the trained landmarks")
+    return PairRun(result, tr, held, held_out_error(result.flow, s0, s1, held), seconds=seconds)
+
+
+def table3(source, targets, *, columns=None, fraction: float = 0.01, method: str = "fps", seed: int = 0,
+           preset: str = "laptop", progress: bool = True, **overrides) -> dict:
+    """Table 3 analog: for each target and each column, a morph and its held-out error.
+
+    The held-out set of a pair is the same for every column: the vertices not among the ``fraction``
+    landmarks (so the columns without landmarks are measured on the same points).
+
+    Returns
+    -------
+    dict ``{target name: {column: PairRun}}`` (PairRun.error["mean"], ["std"] are the table's entries)
+    """
+    from efis_nb import shapes
+    from efis_nb.device import progress as bar
+    cols = TABLE3_COLUMNS if columns is None else {c: TABLE3_COLUMNS[c] if isinstance(c, str) else c
+                                                  for c in columns}
+    s0 = shapes.get(source) if isinstance(source, str) else source
+    _, held = split_vertices(s0, fraction, method=method, seed=seed)
+    out: dict = {}
+    jobs = [(tg, c) for tg in targets for c in cols]
+    for tg, c in bar(jobs, desc="Table 3 morphs", total=len(jobs), disable=not progress):
+        s1 = shapes.get(tg) if isinstance(tg, str) else tg
+        spec = cols[c]
+        run = morph_pair(s0, s1, fraction=fraction if spec["landmarks"] else 0.0, method=method, seed=seed,
+                         weights=spec["weights"], preset=preset, held_idx=held, **overrides)
+        run.column = c
+        out.setdefault(getattr(s1, "name", str(tg)), {})[c] = run
+    return out
+
+
+def format_table3(table: dict, *, scale: float = 1.0, paper: bool = True) -> str:
+    """Text table: rows = pairs, columns = mean / std of the held-out squared error (x ``scale``), then
+    the paper's Table 3 rows (FAUST, its own units) below, for the ordering."""
+    cols = list(next(iter(table.values())))
+    lines = [f"{'pair':<24}" + "".join(f"{c:>26}" for c in cols)]
+    for name, row in table.items():
+        lines.append(f"{name:<24}" + "".join(f"{scale * row[c].error['mean']:>14.3g} +- {scale * row[c].error['std']:<8.3g}"
+                                             for c in cols))
+    if paper:
+        lines.append("")
+        lines.append("paper, Table 3 (FAUST, units not stated; mean / deviation):")
+        for name, row in PAPER_TABLE3.items():
+            lines.append(f"{name:<24}" + "".join(f"{row[c][0]:>14.3g} +- {row[c][1]:<8.3g}" for c in cols if c in row))
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------- Table 4
+def keyframe_split(n_frames: int, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices supervised (0, every, 2 every, ..., and the last frame) and the others (Table 4)."""
+    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 2:
+        raise ValueError(f"n_frames must be an int >= 2, got {n_frames!r}")
+    if isinstance(every, bool) or int(every) != every or every < 1:
+        raise ValueError(f"every must be a positive int, got {every!r}")
+    key = np.union1d(np.arange(0, int(n_frames), int(every)), [int(n_frames) - 1])
+    return key, np.setdiff1d(np.arange(int(n_frames)), key)
+
+
+def sequence_supervision(frames, times, tracked_idx, key_frames) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe times (F,) and the tracked vertices' positions (F, K, 3) for the keyframe loss.
+
+    ``frames``: meshes (or Shapes) of the sequence, vertex i corresponding across frames; ``times``: their
+    times; ``tracked_idx``: the K supervised vertices; ``key_frames``: indices of the supervised frames.
+    """
+    meshes = [_mesh_of(f) for f in frames]
+    if len(meshes) != len(times):
+        raise ValueError(f"one time per frame: {len(meshes)} frames, {len(times)} times")
+    nv = {len(m.vertices) for m in meshes}
+    if len(nv) != 1:
+        raise ValueError(f"the frames must correspond vertex by vertex, got vertex counts {sorted(nv)}")
+    idx = np.asarray(tracked_idx, dtype=np.int64)
+    kf = np.asarray(key_frames, dtype=np.int64)
+    return (np.asarray(times, dtype=np.float64)[kf],
+            np.stack([np.asarray(meshes[k].vertices)[idx] for k in kf]))
+
+
+def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, method: str = "fps",
+                        seed: int = 0, preset: str = "laptop", arap: bool = True, n_samples: int = 5000,
+                        progress: bool = True, **overrides) -> dict:
+    """Table 4 analog on a sequence with per-vertex ground truth.
+
+    ``n_tracked`` vertices (:func:`split_vertices`) are supervised at every ``every``-th frame
+    (:func:`keyframe_split`); the methods are measured by Chamfer and Hausdorff distances
+    (:func:`efis_nb.metrics.sequence_distances`) to the ground-truth meshes at the *other* frames:
+
+    * ``"EFIS (keyframes)"``: a morph from the first to the last frame with the keyframe loss on the
+      tracked vertices (:func:`efis_nb.losses.keyframe_loss`); its frames are the first mesh advected,
+      phi((x, 0), t) (an explicit flow moves the mesh, no marching cubes);
+    * ``"EFIS (end poses)"``: the same flow trained on the two end frames only, the tracked vertices as
+      landmarks there (Eq. 14);
+    * ``"ARAP (keyframes)"``: :func:`efis_nb.arap.arap_sequence` of the first mesh with the same
+      constraints (tracked vertices at the keyframes, linearly interpolated in between).
+
+    Returns
+    -------
+    dict with ``methods`` ({name: sequence_distances dict, plus ``seconds``}), ``key_frames``,
+    ``other_frames``, ``tracked_idx``, ``runs`` ({name: MorphResult}), ``frames`` ({name: list of meshes
+    at the other frames})
+    """
+    from efis_nb import arap as _arap
+    from efis_nb import fields, train
+    from efis_nb.device import progress as bar
+    meshes = [_mesh_of(f) for f in frames]
+    times = np.asarray(times, dtype=np.float64)
+    if times[0] != 0.0 or times[-1] != 1.0:
+        raise ValueError(f"the sequence must run from t = 0 to t = 1, got times {times[0]} ... {times[-1]}")
+    key, other = keyframe_split(len(meshes), every)
+    n_v = len(meshes[0].vertices)
+    tracked, _ = split_vertices(meshes[0], min(1.0, n_tracked / n_v), method=method, seed=seed)
+    kt, kp = sequence_supervision(meshes, times, tracked, key)
+    gt = [meshes[i] for i in other]
+    out = {"methods": {}, "runs": {}, "frames": {}, "key_frames": key, "other_frames": other,
+           "tracked_idx": tracked}
+    s0, s1 = frames[0], frames[-1]
+    jobs = ["EFIS (keyframes)", "EFIS (end poses)"] + (["ARAP (keyframes)"] if arap else [])
+    for name in bar(jobs, desc="Table 4 methods", disable=not progress):
+        t = time.perf_counter()
+        if name.startswith("EFIS"):
+            kw = ({"keyframes": (kt, kp)} if name == "EFIS (keyframes)"
+                  else {"landmarks": (kp[0], kp[-1])})
+            res = train.morph(s0, s1, preset=preset, **kw, **overrides)
+            pred = [fields.advect(meshes[0], res.flow, float(times[i]), 0.0) for i in other]
+            out["runs"][name] = res
+        else:
+            pred = _arap.arap_sequence(meshes[0], tracked, kt, kp, times[other])
+        seconds = time.perf_counter() - t
+        out["frames"][name] = pred
+        out["methods"][name] = {**metrics.sequence_distances(pred, gt, n_samples=n_samples, seed=seed),
+                                "seconds": seconds}
+    return out
+
+
+def format_table4(result: dict, *, paper: bool = True) -> str:
+    """Text table of :func:`sequence_experiment`'s Chamfer x1e3 and Hausdorff x1e2, the paper's beside."""
+    lines = [f"{'method':<20}{'Chamfer x1e3':>14}{'Hausdorff x1e2':>16}"]
+    for name, m in result["methods"].items():
+        lines.append(f"{name:<20}{m['chamfer_x1e3']:>14.3g}{m['hausdorff_x1e2']:>16.3g}")
+    if paper:
+        lines.append("")
+        lines.append("paper, Table 4 (DeformingThings4D bear; its own normalisation):")
+        for name, (c, h) in PAPER_TABLE4.items():
+            lines.append(f"{name:<20}{c:>14.3g}{h:>16.3g}")
+    return "\n".join(lines)
