@@ -155,11 +155,14 @@ def morph_pair(source, target, *, fraction: float = 0.01, method: str = "fps", s
 
 
 def table3(source, targets, *, columns=None, fraction: float = 0.01, method: str = "fps", seed: int = 0,
-           preset: str = "laptop", progress: bool = True, **overrides) -> dict:
+           preset: str = "laptop", progress: bool = True, reuse: dict | None = None, **overrides) -> dict:
     """Table 3 analog: for each target and each column, a morph and its held-out error.
 
     The held-out set of a pair is the same for every column: the vertices not among the ``fraction``
-    landmarks (so the columns without landmarks are measured on the same points).
+    landmarks (so the columns without landmarks are measured on the same points). ``reuse``:
+    ``{(target name, column): PairRun}`` of runs already trained the same way (same split, weights and
+    training settings, e.g. by :func:`morph_pair` in a sweep); they are re-measured on this held-out set
+    instead of trained again.
 
     Returns
     -------
@@ -176,6 +179,13 @@ def table3(source, targets, *, columns=None, fraction: float = 0.01, method: str
     for tg, c in bar(jobs, desc="Table 3 morphs", total=len(jobs), disable=not progress):
         s1 = shapes.get(tg) if isinstance(tg, str) else tg
         spec = cols[c]
+        key = (getattr(s1, "name", str(tg)), c)
+        if reuse and key in reuse:
+            old = reuse[key]
+            run = PairRun(old.result, old.train_idx, held, held_out_error(old.flow, s0, s1, held), column=c,
+                          seconds=old.seconds)
+            out.setdefault(key[0], {})[c] = run
+            continue
         run = morph_pair(s0, s1, fraction=fraction if spec["landmarks"] else 0.0, method=method, seed=seed,
                          weights=spec["weights"], preset=preset, held_idx=held, **overrides)
         run.column = c
