@@ -194,13 +194,18 @@ def table3(source, targets, *, columns=None, fraction: float = 0.01, method: str
 
 
 def format_table3(table: dict, *, scale: float = 1.0, paper: bool = True) -> str:
-    """Text table: rows = pairs, columns = mean / std of the held-out squared error (x ``scale``), then
-    the paper's Table 3 rows (FAUST, its own units) below, for the ordering."""
-    cols = list(next(iter(table.values())))
+    """Text table: rows = pairs, columns = mean +- std of the held-out squared error (x ``scale``; "-" where
+    a row lacks a column), then the paper's Table 3 rows (FAUST, its own units) below, for the ordering."""
+    seen = [c for row in table.values() for c in row]
+    cols = [c for c in TABLE3_COLUMNS if c in seen] + [c for c in dict.fromkeys(seen) if c not in TABLE3_COLUMNS]
+
+    def cell(run):
+        if run is None:
+            return f"{'-':>14}    {'':<8}"
+        return f"{scale * run.error['mean']:>14.3g} +- {scale * run.error['std']:<8.3g}"
     lines = [f"{'pair':<24}" + "".join(f"{c:>26}" for c in cols)]
     for name, row in table.items():
-        lines.append(f"{name:<24}" + "".join(f"{scale * row[c].error['mean']:>14.3g} +- {scale * row[c].error['std']:<8.3g}"
-                                             for c in cols))
+        lines.append(f"{name:<24}" + "".join(cell(row.get(c)) for c in cols))
     if paper:
         lines.append("")
         lines.append("paper, Table 3 (FAUST, units not stated; mean / deviation):")
