@@ -151,7 +151,9 @@ def morph_pair(source, target, *, fraction: float = 0.01, method: str = "fps", s
     held = held if held_idx is None else np.asarray(held_idx, dtype=np.int64)
     if np.intersect1d(held, tr).size:
         raise ValueError("held_idx overlaps the trained landmarks")
-    return PairRun(result, tr, held, held_out_error(result.flow, s0, s1, held), seconds=seconds)
+    # measured against the shapes trained on (equalise_volumes, paper preset, may have rescaled one)
+    return PairRun(result, tr, held, held_out_error(result.flow, result.source, result.target, held),
+                   seconds=seconds)
 
 
 def table3(source, targets, *, columns=None, fraction: float = 0.01, method: str = "fps", seed: int = 0,
@@ -182,7 +184,8 @@ def table3(source, targets, *, columns=None, fraction: float = 0.01, method: str
         key = (getattr(s1, "name", str(tg)), c)
         if reuse and key in reuse:
             old = reuse[key]
-            run = PairRun(old.result, old.train_idx, held, held_out_error(old.flow, s0, s1, held), column=c,
+            run = PairRun(old.result, old.train_idx, held,
+                          held_out_error(old.flow, old.result.source, old.result.target, held), column=c,
                           seconds=old.seconds)
             out.setdefault(key[0], {})[c] = run
             continue
@@ -260,6 +263,9 @@ def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, 
     * ``"ARAP (keyframes)"``: :func:`efis_nb.arap.arap_sequence` of the first mesh with the same
       constraints (tracked vertices at the keyframes, linearly interpolated in between).
 
+    The frames are used as given: ``equalise_volumes`` is off (rescaling one end would contradict the
+    keyframes in between), whatever the preset says.
+
     Returns
     -------
     dict with ``methods`` ({name: sequence_distances dict, plus ``seconds``}), ``key_frames``,
@@ -287,7 +293,7 @@ def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, 
         if name.startswith("EFIS"):
             kw = ({"keyframes": (kt, kp)} if name == "EFIS (keyframes)"
                   else {"landmarks": (kp[0], kp[-1])})
-            res = train.morph(s0, s1, preset=preset, **kw, **overrides)
+            res = train.morph(s0, s1, preset=preset, **kw, **{"equalise_volumes": False, **overrides})
             pred = [fields.advect(meshes[0], res.flow, float(times[i]), 0.0) for i in other]
             out["runs"][name] = res
         else:

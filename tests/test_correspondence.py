@@ -180,3 +180,20 @@ def test_shipped_figure_landmark_config_through_the_cli(tmp_path):
     assert m["train"]["pairs"] == len(a) and m["held_out"]["pairs"] == len(ha)
     identity = float(((ha - hb) ** 2).sum(1).mean())
     assert m["held_out"]["forward"] < 0.5 * identity, (m, identity)
+
+
+def test_morph_pair_measures_against_the_shapes_trained_on(poses):
+    """With equalise_volumes (the paper preset's default) one shape is rescaled: the error uses that shape."""
+    import dataclasses
+    from efis_nb.implicit import Scale
+    walk = poses["walk"]
+    mesh = walk.mesh.copy()
+    mesh.vertices = np.asarray(mesh.vertices) * 0.85
+    small = dataclasses.replace(walk, implicit=Scale(walk.implicit, 0.85), mesh=mesh)   # a smaller walk pose
+    run = C.morph_pair(poses["rest"], small, fraction=0.02, preset="ci", steps=3, equalise_volumes=True)
+    src = run.result.source
+    assert not np.allclose(np.asarray(src.mesh.vertices), np.asarray(poses["rest"].mesh.vertices))  # rescaled
+    again = C.held_out_error(run.flow, src, run.result.target, run.held_idx)
+    assert again["mean"] == pytest.approx(run.error["mean"], rel=1e-12)
+    unscaled = C.held_out_error(run.flow, poses["rest"], small, run.held_idx)
+    assert unscaled["mean"] != pytest.approx(run.error["mean"], rel=1e-3)
