@@ -190,10 +190,13 @@ def sequence_distances(pred_meshes: Sequence, gt_meshes: Sequence, *, n_samples:
     if len(pred_meshes) != len(gt_meshes) or not len(pred_meshes):
         raise ValueError(f"sequence_distances: expected two non-empty sequences of the same length, got "
                          f"{len(pred_meshes)} and {len(gt_meshes)}")
-    ch = np.array([chamfer_distance(a, b, n_samples=n_samples, seed=seed + i)
-                   for i, (a, b) in enumerate(zip(pred_meshes, gt_meshes))])
-    hd = np.array([hausdorff_distance(a, b, n_samples=n_samples, seed=seed + i)
-                   for i, (a, b) in enumerate(zip(pred_meshes, gt_meshes))])
+    ch, hd = np.empty(len(pred_meshes)), np.empty(len(pred_meshes))
+    for i, (a, b) in enumerate(zip(pred_meshes, gt_meshes)):
+        # one nearest-point query per frame for both: the same samples chamfer_distance and
+        # hausdorff_distance draw with this seed, so the same values at half the cost
+        d_ab, d_ba = _nearest(a, b, n_samples, seed + i)
+        ch[i] = np.mean(d_ab ** 2) + np.mean(d_ba ** 2)
+        hd[i] = max(d_ab.max(), d_ba.max())
     return {"chamfer": ch, "hausdorff": hd, "chamfer_mean": float(ch.mean()), "hausdorff_mean": float(hd.mean()),
             "chamfer_x1e3": float(1e3 * ch.mean()), "hausdorff_x1e2": float(1e2 * hd.mean())}
 

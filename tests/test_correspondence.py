@@ -64,6 +64,8 @@ def test_correspondence_error_and_sequence_distances():
     s = metrics.sequence_distances([m, moved], [m, m], n_samples=4000)
     assert s["chamfer"][0] < 0.2 * s["chamfer"][1] and s["hausdorff"][1] > 0.09      # sampling floor vs 10%
     assert np.isclose(s["chamfer_x1e3"], 1e3 * s["chamfer"].mean())
+    assert s["chamfer"][1] == metrics.chamfer_distance(moved, m, n_samples=4000, seed=1)      # frame i: seed + i
+    assert s["hausdorff"][1] == metrics.hausdorff_distance(moved, m, n_samples=4000, seed=1)
     with pytest.raises(ValueError, match="same length"):
         metrics.sequence_distances([m], [m, m])
 
