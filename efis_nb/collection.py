@@ -74,7 +74,7 @@ def _label(spec: str) -> str:
 
 def load_collection_config(path_or_dict, *, base_dir=None, preset: str | None = None) -> CollectionConfig:
     """Read and check a collection YAML (or dict); see the module docstring for its keys."""
-    from efis_nb.config import RunConfig, read_yaml
+    from efis_nb.config import RunConfig, check_keys, read_yaml
     from efis_nb.runs import safe_name
 
     path = None
@@ -86,14 +86,7 @@ def load_collection_config(path_or_dict, *, base_dir=None, preset: str | None = 
         if not path.is_file():
             raise FileNotFoundError(f"collection config not found: {path}")
         data, where, base = read_yaml(path), str(path), path.resolve().parent
-    if not isinstance(data, dict):
-        raise TypeError(f"{where}: expected a mapping of {list(COLLECTION_KEYS)}, got {type(data).__name__}")
-    unknown = [k for k in data if k not in COLLECTION_KEYS]
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {list(COLLECTION_KEYS)}")
-    for key in ("canonical", "shapes"):
-        if key not in data:
-            raise ValueError(f"{where}: missing required key {key!r}")
+    check_keys(data, COLLECTION_KEYS, ("canonical", "shapes"), where)
     canonical, shapes = data["canonical"], data["shapes"]
     if not isinstance(canonical, str) or not canonical:
         raise TypeError(f"{where}: canonical must be a shape name or mesh path, got {canonical!r}")

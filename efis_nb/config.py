@@ -159,14 +159,7 @@ class RunConfig:
     def from_dict(cls, data: dict, *, base_dir=None, name: str | None = None,
                   where: str = "run config") -> RunConfig:
         """Validate a plain dict (as read from YAML); relative mesh paths are taken from ``base_dir``."""
-        if not isinstance(data, dict):
-            raise TypeError(f"{where}: expected a mapping of {list(RUN_KEYS)}, got {type(data).__name__}")
-        unknown = [k for k in data if k not in RUN_KEYS]
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {list(RUN_KEYS)}")
-        for key in ("source", "target"):
-            if key not in data:
-                raise ValueError(f"{where}: missing required key {key!r} (a built-in shape name or a mesh path)")
+        check_keys(data, RUN_KEYS, ("source", "target"), where, hint=" (a built-in shape name or a mesh path)")
         base = Path(base_dir) if base_dir is not None else Path.cwd()
         source = _shape_spec(data["source"], base, f"{where}: source")
         target = _shape_spec(data["target"], base, f"{where}: target")
@@ -298,6 +291,18 @@ class RunConfig:
     def shape_args(self) -> tuple[str, str]:
         """``(source, target)`` as accepted by :func:`efis_nb.train.morph` (names or mesh paths)."""
         return _spec_arg(self.source), _spec_arg(self.target)
+
+
+def check_keys(data, valid, required, where: str, hint: str = "") -> None:
+    """Refuse a config mapping that is not a dict, has a key outside ``valid`` or lacks one of ``required``."""
+    if not isinstance(data, dict):
+        raise TypeError(f"{where}: expected a mapping of {list(valid)}, got {type(data).__name__}")
+    unknown = [k for k in data if k not in valid]
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {list(valid)}")
+    for key in required:
+        if key not in data:
+            raise ValueError(f"{where}: missing required key {key!r}{hint}")
 
 
 def _landmarks(value, dim: int, where: str) -> dict | None:
