@@ -957,6 +957,60 @@ def live(field, t: float = 0.5, *, res: int | None = None, bound: float = 1.2, m
                     height=height, menu=menu, band=band, num_threads=num_threads)
 
 
+class ValueView(StaticFallback, _widgets.VBox):
+    """The widget :func:`show_values` returns: a k3d mesh coloured by a per-vertex value, with a legend.
+
+    Attributes: ``plot`` (k3d.Plot), ``mesh`` (trimesh.Trimesh), ``values`` ((V,) ndarray), ``vmax``,
+    ``label``. Its static fallback is the same colouring rendered by :func:`show_meshes`.
+    """
+
+    def __init__(self, plot, mesh, values, vmax, label, bound):
+        self.plot, self.mesh, self.values, self.vmax, self.label = plot, mesh, values, vmax, label
+        self.bound = float(bound)
+        legend = _widgets.HTML(f"colour: {label or 'value'} from 0 (dark) to {vmax:.3g} (yellow), viridis; "
+                               f"mean {values.mean():.3g}, max {values.max():.3g}")
+        super().__init__([plot, legend])
+
+    def poster(self) -> bytes:
+        fig = show_meshes([self.mesh], [self.label], bound=self.bound, size=4.0, values=[self.values],
+                          vmax=self.vmax, value_label=self.label)
+        return figure_png(fig, dpi=80)
+
+
+def show_values(mesh: trimesh.Trimesh, values, *, label: str = "", vmax: float | None = None,
+                bound: float = 1.2, height: int = 380, menu: bool = False) -> ValueView:
+    """A k3d view of ``mesh`` coloured by one value per vertex (e.g. a correspondence error, Fig. 11).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh with V vertices
+    values : (V,) finite array, one value per vertex
+    label : what the values are (legend and poster title)
+    vmax : top of the colour range [0, vmax] (default: the largest value)
+    bound, height, menu : as :func:`scrub`
+
+    Returns
+    -------
+    ValueView (a widget; its static fallback is a matplotlib render with a colour bar)
+    """
+    k3d = _k3d()
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"mesh must be a non-empty trimesh.Trimesh, got {type(mesh).__name__}")
+    v = np.asarray(values.detach().cpu().numpy() if hasattr(values, "detach") else values, dtype=np.float64)
+    if v.shape != (len(mesh.vertices),):
+        raise ValueError(f"values must be one per vertex, shape ({len(mesh.vertices)},), got {v.shape}")
+    if not np.isfinite(v).all():
+        raise ValueError("values contain NaN or infinite values")
+    top = float(v.max()) if vmax is None else float(vmax)
+    if not top > 0:
+        top = 1.0
+    plot = _new_plot(bound, height, menu)
+    plot += k3d.mesh(np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32),
+                     attribute=v.astype(np.float32), color_map=k3d.colormaps.matplotlib_color_maps.Viridis,
+                     color_range=[0.0, top], flat_shading=False, name=label or "values")
+    return ValueView(plot, mesh, v, top, label, bound)
+
+
 def _poster_png(meshes, titles, bound, lines=None, points=None, color=None) -> bytes:
     """A small matplotlib render (PNG bytes) of meshes: the static fallback of the 3D widgets."""
     fig = show_meshes(meshes, titles, bound=bound, size=4.0, lines=lines, points=points, colors=color)

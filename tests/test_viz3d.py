@@ -345,3 +345,19 @@ def test_num_threads_is_restored(field):
     with pytest.raises(ValueError, match="num_threads"):
         viz3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=0)
     assert torch.get_num_threads() == before
+
+
+def test_show_values_colours_the_mesh_by_vertex_and_has_a_poster():
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    values = np.linalg.norm(mesh.vertices - [0.0, 0.0, 1.0], axis=1)
+    view = viz3d.show_values(mesh, values, label="distance")
+    k3d_mesh = view.plot.objects[0]
+    np.testing.assert_allclose(np.asarray(k3d_mesh.attribute), values, rtol=1e-6)   # one value per vertex
+    assert list(k3d_mesh.color_range) == pytest.approx([0.0, values.max()])
+    assert np.asarray(k3d_mesh.indices).shape == mesh.faces.shape
+    bundle = view._repr_mimebundle_()
+    assert "image/png" in bundle and bundle["text/plain"].startswith("live widget")
+    with pytest.raises(ValueError, match=r"one per vertex, shape \(162,\)"):
+        viz3d.show_values(mesh, values[:-1])
+    with pytest.raises(ValueError, match="NaN"):
+        viz3d.show_values(mesh, np.full(len(mesh.vertices), np.nan))
