@@ -144,16 +144,7 @@ def evaluate_grid(
                 idx.append(flat % res)
                 flat = torch.div(flat, res, rounding_mode="floor")
             x = torch.stack([axis[i] for i in reversed(idx)], dim=1)  # (n, dim)
-            values = field(x)
-            if not isinstance(values, torch.Tensor):
-                raise TypeError(f"field must return a torch.Tensor, got {type(values).__name__}")
-            if values.dim() == 2 and values.shape[1] == 1:
-                values = values[:, 0]
-            if values.shape != (stop - start,):
-                raise ValueError(
-                    f"field must map x of shape ({stop - start}, {dim}) to ({stop - start},) or "
-                    f"({stop - start}, 1) values, got shape {tuple(values.shape)}"
-                )
+            values = field_values(field, x)
             out[start:stop] = values.detach().to("cpu", torch.float64 if dtype == torch.float64
                                                  else torch.float32).numpy()
     grid = out.reshape((res,) * dim)
@@ -228,12 +219,7 @@ def refine_grid(field: Field, grid, bound: float = 1.2, levels: int = 1, *, band
                 i, j, k = np.unravel_index(flat[start:start + chunk], G.shape)
                 x = torch.stack([axis[torch.as_tensor(i, device=device)], axis[torch.as_tensor(j, device=device)],
                                  axis[torch.as_tensor(k, device=device)]], dim=1)
-                v = field(x)
-                if v.dim() == 2 and v.shape[1] == 1:
-                    v = v[:, 0]
-                if v.shape != (len(i),):
-                    raise ValueError(f"field must map x of shape ({len(i)}, 3) to ({len(i)},) values, got "
-                                     f"shape {tuple(v.shape)}")
+                v = field_values(field, x)
                 values[start:start + len(i)] = v.detach().to("cpu", torch.float64 if dtype == torch.float64
                                                              else torch.float32).numpy()
         G.reshape(-1)[flat] = values
@@ -249,6 +235,24 @@ def refine_grid(field: Field, grid, bound: float = 1.2, levels: int = 1, *, band
                       f"the band (band = {band:g} cells) provably holds every zero-level piece: raise band",
                       stacklevel=2)
     return G, stats
+
+
+def field_values(field: Field, x: torch.Tensor) -> torch.Tensor:
+    """``field(x)`` for (n, d) points, as (n,) values ((n, 1) outputs squeezed); refuses anything else.
+
+    The one place the grid evaluators (:func:`evaluate_grid`, :func:`refine_grid`, ``viz3d.band_grid``)
+    check a field's output.
+    """
+    v = field(x)
+    if not isinstance(v, torch.Tensor):
+        raise TypeError(f"field must return a torch.Tensor, got {type(v).__name__}")
+    if v.dim() == 2 and v.shape[1] == 1:
+        v = v[:, 0]
+    n, d = x.shape
+    if v.shape != (n,):
+        raise ValueError(f"field must map x of shape ({n}, {d}) to ({n},) or ({n}, 1) values, "
+                         f"got shape {tuple(v.shape)}")
+    return v
 
 
 def _band_cells(G: np.ndarray, level: float, width: float) -> np.ndarray:

@@ -270,13 +270,7 @@ def band_grid(field, res: int, bound: float = 1.2, *, step: int = 8, safety: flo
             for s in range(0, len(idx), chunk):
                 part = idx[s:s + chunk]
                 x = torch.as_tensor(axis[part], dtype=dtype, device=device)       # (n, 3)
-                v = field(x)
-                if v.dim() == 2 and v.shape[1] == 1:
-                    v = v[:, 0]
-                if v.shape != (len(x),):
-                    raise ValueError(f"field must map ({len(x)}, 3) points to ({len(x)},) values, "
-                                     f"got shape {tuple(v.shape)}")
-                v = v.detach().to("cpu", torch.float64).numpy()
+                v = meshing.field_values(field, x).detach().to("cpu", torch.float64).numpy()
                 if not np.isfinite(v).all():
                     raise ValueError(f"field returned {int((~np.isfinite(v)).sum())} NaN/inf values on the "
                                      f"grid over [-{bound}, {bound}]^3")
