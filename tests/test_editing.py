@@ -21,7 +21,9 @@ DT = torch.float64
 
 
 def _flow(dim, seed=0, scale=0.05):
-    flow = EFISFlow(dim=dim, preset="ci", n_layers=4, width=16).to(DT)
+    with torch.random.fork_rng():          # the initial weights too are seeded: tests do not depend on their order
+        torch.manual_seed(seed)
+        flow = EFISFlow(dim=dim, preset="ci", n_layers=4, width=16).to(DT)
     return flow.perturb_(scale, torch.Generator().manual_seed(seed))
 
 
