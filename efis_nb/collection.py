@@ -12,8 +12,14 @@ A collection config (``python -m efis_nb collection configs/NAME.yaml``)::
     canonical: sphere             # S0, t = 0 of every flow (built-in name, mesh path or prepared:NAME)
     shapes: [rounded_box, blob]   # the S_i, t = 1 (same kinds of names); a run folder per shape
     preset: laptop                # as in a run config (efis_nb.config), shared by every flow:
-    train: {}                     #   train / flow / weights / sdf / reconstruction
+    train: {}                     #   train / flow / weights / sdf / landmarks / reconstruction
     reconstruction: {times: [0, 0.5, 1], res: 48, modes: [forw]}
+
+``landmarks`` is shared too, in its vertex form only in practice (``{vertices: fps, fraction: 0.01}``):
+each flow then takes 1% of the canonical mesh's vertices as landmarks, paired with the same vertices of
+its shape, which needs meshes that correspond vertex by vertex (the poses of the articulated figure, or
+FAUST); a shape whose mesh does not is refused with the reason. This is Figs. 16-17: poses through a
+posed canonical with 1% landmarks.
 
 Each task is an ordinary run folder ``out/<name>/<canonical>_to_<shape>`` made by
 :func:`efis_nb.runs.run_morph` (atomic writes, resumable, locked), so a task whose worker is killed is
@@ -41,8 +47,9 @@ __all__ = ["CollectionConfig", "Collection", "COLLECTION_KEYS", "INDEX", "load_c
 INDEX = "index.json"
 _INDEX_FORMAT = "efis_nb.collection"
 #: Top-level keys of a collection config.
-COLLECTION_KEYS = ("name", "canonical", "shapes", "preset", "train", "flow", "weights", "sdf", "reconstruction")
-_SHARED = ("preset", "train", "flow", "weights", "sdf", "reconstruction")
+COLLECTION_KEYS = ("name", "canonical", "shapes", "preset", "train", "flow", "weights", "sdf", "landmarks",
+                   "reconstruction")
+_SHARED = ("preset", "train", "flow", "weights", "sdf", "landmarks", "reconstruction")
 
 
 @dataclasses.dataclass

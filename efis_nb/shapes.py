@@ -148,6 +148,40 @@ class _RoundedTube(imp.Implicit):
         return inside + torch.linalg.vector_norm(q.clamp(min=0), dim=1) - self.rho
 
 
+class _NoisySphere(imp.Implicit):
+    """A sphere with small radial oscillations: the "sphere with added noise" canonical of Fig. 15 (Sec. 7).
+
+    Star-shaped about the origin, so genus 0 for any amplitude below the radius:
+    g(x) = |x| - (R + a n(x / |x|)), with n(u) = sum_k cos(w d_k . u + p_k) / sqrt(K) a sum of K plane
+    waves of angular frequency w on the unit sphere, directions d_k and phases p_k drawn once from a
+    fixed seed (the shape is the same on every machine). The noise fades linearly to 0 inside
+    |x| < R / 2 (far from S), where u = x / |x| would make grad g blow up. Not an exact SDF: near S,
+    |grad g| lies within 1 +- a w sqrt(K) / R, which is enough for the losses and for meshing (the
+    vertices are still Newton-projected onto g = 0).
+    """
+
+    dim = 3
+
+    def __init__(self, radius: float = 0.6, amplitude: float = 0.015, frequency: float = 16.0, waves: int = 16,
+                 seed: int = 0):
+        super().__init__()
+        if not 0 < amplitude * waves**0.5 < radius:
+            raise ValueError(f"_NoisySphere: expected 0 < amplitude sqrt(waves) < radius, given amplitude "
+                             f"{amplitude}, waves {waves}, radius {radius}")
+        rng = np.random.default_rng(seed)
+        d = rng.normal(size=(waves, 3))
+        self.register_buffer("d", torch.as_tensor(d / np.linalg.norm(d, axis=1, keepdims=True)))
+        self.register_buffer("p", torch.as_tensor(rng.uniform(0, 2 * np.pi, waves)))
+        self.radius, self.amplitude, self.frequency, self.waves = float(radius), float(amplitude), float(frequency), waves
+
+    def _eval(self, x):
+        r = torch.linalg.vector_norm(x, dim=1)
+        u = x / r.clamp(min=1e-9)[:, None]
+        n = torch.cos(self.frequency * u @ self._buf("d", x).T + self._buf("p", x)).sum(1) / self.waves**0.5
+        fade = (r / (0.5 * self.radius)).clamp(max=1.0)      # 1 on and near S; tames grad g near the centre
+        return r - (self.radius + self.amplitude * fade * n)
+
+
 # ------------------------------------------------------------------------------------ registry
 
 
@@ -181,6 +215,8 @@ _SPECS: dict[str, _Spec] = {
     "sphere": _Spec(3, lambda: imp.Sphere(0.6), 0, "sphere of radius 0.6 (icosphere mesh)", None),
     "rounded_box": _Spec(3, lambda: imp.RoundedBox((0.6, 0.45, 0.35), radius=0.15), 0,
                          "box of half extents (0.6, 0.45, 0.35) with edges rounded by 0.15"),
+    "noisy_sphere": _Spec(3, _NoisySphere, 0, "sphere of radius 0.6 with radial noise: 16 plane waves of frequency 16, "
+                          "amplitude 0.015 (Fig. 15's noisy canonical)", 128),
     "blob": _Spec(3, _blob, 0, "sphere of radius 0.55 with seven smooth bumps (smooth union, k=0.15)"),
     "torus": _Spec(3, lambda: imp.Torus(0.55, 0.22), 1,
                    "torus around the z axis, major radius 0.55, minor radius 0.22"),

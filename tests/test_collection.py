@@ -120,3 +120,22 @@ def test_shipped_collection_configs_validate():
     for f in files:
         cc = collection.load_collection_config(f)
         assert cc.tasks and not cc.refused, (f, cc.refused)
+
+
+def test_collection_with_vertex_landmarks_refuses_a_shape_without_correspondence(tmp_path):
+    """Figs. 16-17: the landmarks block is shared by every flow; 1% of the canonical's vertices pair with the
+    same vertices of each pose, and a shape whose mesh does not correspond is refused, the others go on."""
+    cfg = {"canonical": "figure_t_pose", "shapes": ["figure_walk", "blob"], "preset": "ci",
+           "train": {"steps": 3}, "landmarks": {"vertices": "fps", "fraction": 0.01},
+           "reconstruction": {"times": [1.0], "res": 16, "modes": ["forw"]}}
+    index = collection.run_collection(cfg, tmp_path / "poses", workers=1)
+    states = {t["target"]: t for t in index["tasks"]}
+    assert states["figure_walk"]["state"] == "done", states["figure_walk"]["error"]
+    assert states["blob"]["state"] == "refused" and "correspond vertex by vertex" in states["blob"]["error"]
+    assert not (tmp_path / "poses" / "figure_t_pose_to_blob").exists()       # no half-made folder
+    run = yaml.safe_load((tmp_path / "poses" / "figure_t_pose_to_figure_walk" / "config.yaml").read_text())
+    assert run["landmarks"]["vertices"] == "fps" and run["landmarks"]["fraction"] == 0.01
+    metrics = json.loads((tmp_path / "poses" / "figure_t_pose_to_figure_walk" / "metrics.json").read_text())
+    n = len(collection.load_collection(tmp_path / "poses").shape("figure_walk").mesh.vertices)
+    lm = metrics["landmarks"]
+    assert lm["train"]["pairs"] == round(0.01 * n) and lm["train"]["pairs"] + lm["held_out"]["pairs"] == n, (n, lm)

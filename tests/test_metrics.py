@@ -134,3 +134,34 @@ def test_volume_and_topology_over_time():
         topology_over_time([spheres[0], open_mesh])
     with pytest.raises(ValueError, match="mesh 0 is not watertight"):
         volume_over_time([open_mesh])
+
+
+def test_mean_curvature_of_analytic_level_sets():
+    """H = div(n) / (d - 1): 1 / R on spheres and circles, the torus formula, and the same H for any
+    implicit with the same level set (here a squared, scaled one that is not a distance)."""
+    from efis_nb import implicit as imp
+    from efis_nb.metrics import mean_curvature
+
+    u = torch.nn.functional.normalize(torch.randn(64, 3, dtype=D, generator=torch.Generator().manual_seed(0)), dim=1)
+    for g in (imp.Sphere(0.4), lambda x: 3.0 * ((x * x).sum(1) - 0.16)):
+        assert torch.allclose(mean_curvature(g, 0.4 * u), torch.full((64,), 2.5, dtype=D), atol=1e-10)
+    c = torch.nn.functional.normalize(torch.randn(16, 2, dtype=D), dim=1)
+    assert torch.allclose(mean_curvature(imp.Circle(0.5), 0.5 * c), torch.full((16,), 2.0, dtype=D), atol=1e-10)
+    R, r = 0.5, 0.2
+    x = torch.tensor([[R + r, 0.0, 0.0], [R - r, 0.0, 0.0], [0.0, R, r]], dtype=D)
+    want = torch.tensor([(R + 2 * r) / (2 * r * (R + r)), (R - 2 * r) / (2 * r * (R - r)), 1 / (2 * r)], dtype=D)
+    assert torch.allclose(mean_curvature(imp.Torus(R, r), x), want, atol=1e-10)
+    with pytest.raises(ValueError, match=r"expected floating points \(N, 2\) or \(N, 3\)"):
+        mean_curvature(imp.Sphere(0.4), torch.zeros(5, 4, dtype=D))
+
+
+def test_curvature_roughness_sees_the_noise_of_a_noisy_sphere():
+    from efis_nb import shapes
+    from efis_nb.metrics import curvature_roughness
+
+    sphere, noisy = shapes.get("sphere"), shapes.get("noisy_sphere")
+    smooth = curvature_roughness(sphere.implicit, sphere.mesh, n=500)
+    rough = curvature_roughness(noisy.implicit, noisy.mesh, n=500)
+    assert smooth < 1e-8 and rough > 1.0, (smooth, rough)    # round-off against the bumps (about 2.6)
+    with pytest.raises(TypeError, match="expected a trimesh.Trimesh"):
+        curvature_roughness(sphere.implicit, sphere.mesh.vertices)

@@ -10,7 +10,7 @@ import trimesh
 from efis_nb import figure, shapes
 
 # genus expected for each shape, independent of what the registry declares
-GENUS_3D = {"sphere": 0, "rounded_box": 0, "blob": 0, "torus": 1, "square_ring": 1, "double_torus": 2,
+GENUS_3D = {"sphere": 0, "noisy_sphere": 0, "rounded_box": 0, "blob": 0, "torus": 1, "square_ring": 1, "double_torus": 2,
             "bar": 0, "tube": 1, "figure_rest": 0, "figure_t_pose": 0, "figure_arms_up": 0,
             "figure_walk": 0, "figure_wave": 0}
 HOLES_2D = {"circle": 0, "disc": 0, "star": 0, "rounded_box_2d": 0, "annulus": 1, "letter_A": 1,
