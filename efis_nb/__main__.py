@@ -14,8 +14,20 @@
     (``--force`` overwrites it); the same run is resumed from its checkpoint, or reported as done
     (``--force`` trains it again from scratch). See :mod:`efis_nb.runs`.
 
+``python -m efis_nb edit CONFIG.yaml [--out RUN_DIR] [--preset ci|laptop|paper] [--force]``
+    Train the thin-shell edit (Sec. 8, App. C) of a YAML edit config (a shape, handle pairs x0 -> x1:
+    a handle set of the bar or the tube, explicit points or a .npz/.json file; the format is in
+    efis_nb.config, examples in configs/edit/) into RUN_DIR (default ``out/<name>``), with the run-folder
+    guarantees of ``morph`` (resume, lock, ``--force``, manifest.json, nothing left by a run refused
+    before training): ``config.yaml``, ``checkpoint.pt``, ``sdf_source.pt`` (mesh files),
+    ``meshes/edit_t<t>.ply`` (the edited shape S~_t at the reconstruction times), ``metrics.json``
+    (handle errors both ways, bending and stretching at t = 1, topology over t, E_inv / E_group, training
+    time), ``filmstrip.png``. Handles off the surface are a warning on stderr. See
+    :func:`efis_nb.runs.run_edit`.
+
 ``python -m efis_nb reconstruct RUN_DIR [--modes forw backw meanw] [--times 0 0.5 1] [--res 64]``
-    Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section).
+    Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section); an
+    edit run folder is meshed as ``meshes/edit_t<t>.ply`` (``--modes`` does not apply to it).
     Given a collection's ``index.json`` (or its folder), meshes every done flow of the collection.
 
 ``python -m efis_nb collection CONFIG.yaml [--out DIR] [--scheduler tcp://host:8786] [--workers N] [--preset ...]``
@@ -34,9 +46,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from efis_nb.runs import RunError, RunFolderError, RunInterrupted, reconstruct_run, run_morph
+from efis_nb.runs import RunError, RunFolderError, RunInterrupted, reconstruct_run, run_edit, run_morph
 
-__all__ = ["main", "run_morph", "reconstruct_run", "RunFolderError"]
+__all__ = ["main", "run_morph", "run_edit", "reconstruct_run", "RunFolderError"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -56,8 +68,16 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--force", action="store_true",
                    help="overwrite a run folder that holds a different run, or train the same run again from "
                         "scratch (only files this package wrote are deleted)")
+    e = sub.add_parser("edit", parents=[common],
+                       help="train the thin-shell edit of a YAML edit config into a run folder (Sec. 8)")
+    e.add_argument("config", help="YAML edit config (see configs/edit/ and efis_nb.config)")
+    e.add_argument("--out", help="run folder (default: out/<config name>)")
+    e.add_argument("--preset", choices=("ci", "laptop", "paper"), help="override the config's edit preset")
+    e.add_argument("--force", action="store_true",
+                   help="overwrite a run folder that holds a different run, or train the same edit again from "
+                        "scratch (only files this package wrote are deleted)")
     r = sub.add_parser("reconstruct", parents=[common], help="mesh a trained run folder into RUN/meshes")
-    r.add_argument("run", help="run folder written by 'morph'")
+    r.add_argument("run", help="run folder written by 'morph' or 'edit'")
     r.add_argument("--modes", nargs="+", choices=("forw", "backw", "meanw"))
     r.add_argument("--times", nargs="+", type=float)
     r.add_argument("--res", type=int)
@@ -86,6 +106,9 @@ def main(argv=None) -> int:
         if args.command == "morph":
             run_morph(args.config, args.out, preset=args.preset, force=args.force,
                       allow_large_grid=args.allow_large_grid)
+        elif args.command == "edit":
+            run_edit(args.config, args.out, preset=args.preset, force=args.force,
+                     allow_large_grid=args.allow_large_grid)
         elif args.command == "collection":
             from efis_nb.collection import run_collection
             if args.workers is not None and args.workers < 1:

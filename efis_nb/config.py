@@ -1,4 +1,4 @@
-"""YAML run configurations for headless experiments (``python -m efis_nb morph CONFIG.yaml``).
+"""YAML run configurations for headless experiments (``python -m efis_nb morph / edit CONFIG.yaml``).
 
 A run config names the two shapes, the presets and any overrides, and how to reconstruct the result::
 
@@ -30,11 +30,44 @@ A run config names the two shapes, the presets and any overrides, and how to rec
       topology_refine: 0                #   3D: narrow-band halvings of the grid for metrics.json's
                                         #   topology (2: res 64 -> 253; efis_nb.metrics.field_topology)
 
+Edit configs (``python -m efis_nb edit CONFIG.yaml``, :class:`EditRunConfig`; examples in configs/edit/)
+name one shape and the handle pairs of a thin-shell edit (Sec. 8, App. C, :mod:`efis_nb.edit`)::
+
+    name: bar_twist                     # optional, defaults to the file's stem
+    shape: bar                          # a built-in 3D shape, a mesh file path (relative to this file's
+                                        #   folder; normalised into [-0.9, 0.9]^3, handles in those
+                                        #   coordinates) or prepared:NAME, as source/target above
+    handles: {shape: bar, kind: twist, angle: 90}
+                                        # a handle set of efis_nb.shapes.editing_handles: kind twist or
+                                        #   bend, angle in degrees (default 90), shape bar or tube
+                                        #   (default: the config's shape)
+    handles: [[0.8, 0.0, 0.0], ...]     # or K explicit points x0 on S ...
+    targets: [[0.8, 0.1, 0.0], ...]     #   ... and where each goes at t = 1, x1 (K points)
+    handles: my_handles.npz             # or an NFGP-style file (relative to this file's folder) holding
+                                        #   the (K, 3) arrays 'handles' and 'targets': .npz (numpy.savez,
+                                        #   read without pickles) or .json ({"handles": [...], "targets":
+                                        #   [...]}). A pickled .npy dict is refused: np.savez(path, **d)
+    preset: laptop                      # edit preset: ci, laptop or paper (efis_nb.edit.EDIT_PRESETS)
+    train: {steps: 400}                 # any TrainConfig field
+    flow: {}                            # any EFISFlow option
+    edit: {time_weight: authors}        # any EditConfig field (weights, App. C choices; default: the paper's)
+    sdf: {res: 128}                     # mesh files only, as above
+    reconstruction:                     # times, res, bound, topology_refine as above (no modes: an edit
+      times: [0, 0.25, 0.5, 0.75, 1]    #   has one field, the edited shape g~_t(x) = g(phi((x, t), -t)))
+      res: 64
+
+Handles must be K x 3 finite points, as many targets as handles; handles off the surface
+(|g(x0)| > 0.02) are warned about when training starts (:class:`efis_nb.edit.EditWarning`). An edit
+config given to ``morph`` (or a morph config to ``edit``) is an error that says which command to use
+(:func:`is_edit_config`: a config with ``shape`` and no ``source``/``target`` is an edit).
+
 Validation is strict: unknown keys are errors naming the key and the valid ones, a missing mesh file
 is an error naming the path, wrong types are errors. :meth:`RunConfig.resolved` gives the fully resolved
 configuration (every training field, shapes as ``{name: ...}`` or ``{path: ..., sha256: ...}``), which is
 itself a valid run config: the CLI writes it as ``RUN_DIR/config.yaml`` and compares it to decide whether
-a run folder holds the same run.
+a run folder holds the same run. :meth:`EditRunConfig.resolved` does the same for an edit (every
+TrainConfig and EditConfig field, the handles as explicit points, so that a changed handle file or
+handle set is a different run).
 """
 from __future__ import annotations
 
@@ -53,13 +86,18 @@ from efis_nb._atomic import atomic_write
 from efis_nb.boxes import RECON_BOUND
 from efis_nb.train import SDF_OPTIONS, TRAIN_PRESETS, TrainConfig, _plain, file_sha256, train_config
 
-__all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES"]
+__all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES",
+           "EditRunConfig", "load_edit_config", "is_edit_config", "EDIT_KEYS"]
 
 #: Top-level keys of a run config.
 RUN_KEYS = ("name", "source", "target", "dim", "preset", "train", "flow", "weights", "sdf", "landmarks",
             "reconstruction")
 #: Reconstruction modes (Sec. 5.2): f0 (forw), f1 (backw), their blend (meanw).
 MODES = ("forw", "backw", "meanw")
+#: Top-level keys of an edit config (``python -m efis_nb edit``), of its handle set, of its reconstruction.
+EDIT_KEYS = ("name", "shape", "preset", "handles", "targets", "train", "flow", "edit", "sdf", "reconstruction")
+HANDLE_SET_KEYS = ("shape", "kind", "angle")
+EDIT_RECONSTRUCTION_KEYS = ("times", "res", "bound", "topology_refine")
 
 
 class _Loader(yaml.SafeLoader):
@@ -159,6 +197,9 @@ class RunConfig:
     def from_dict(cls, data: dict, *, base_dir=None, name: str | None = None,
                   where: str = "run config") -> RunConfig:
         """Validate a plain dict (as read from YAML); relative mesh paths are taken from ``base_dir``."""
+        if is_edit_config(data):
+            raise ValueError(f"{where}: this is an edit config (it has 'shape' and no 'source'/'target'): run it "
+                             "with `python -m efis_nb edit`")
         check_keys(data, RUN_KEYS, ("source", "target"), where, hint=" (a built-in shape name or a mesh path)")
         base = Path(base_dir) if base_dir is not None else Path.cwd()
         source = _shape_spec(data["source"], base, f"{where}: source")
@@ -195,31 +236,9 @@ class RunConfig:
         for k, v in weights.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{where}: weights.{k} must be a number, got {v!r}")
-        sdf = _mapping(data.get("sdf"), f"{where}: sdf")
-        bad_s = [k for k in sdf if k not in SDF_OPTIONS]
-        if bad_s:
-            raise ValueError(f"{where}: sdf: unknown key(s) {bad_s}; valid keys: {list(SDF_OPTIONS)}")
-        for k, v in sdf.items():
-            if k == "sign_supervision":
-                if not isinstance(v, bool):
-                    raise TypeError(f"{where}: sdf.sign_supervision must be true or false, got {v!r}")
-            elif k in ("method", "repair"):
-                from efis_nb.fitting import SDF_METHODS
-                from efis_nb.mesh_io import REPAIRS
-                valid = SDF_METHODS if k == "method" else (None, *REPAIRS)
-                if v not in valid:
-                    raise ValueError(f"{where}: sdf.{k} must be one of {list(valid)}, got {v!r}")
-            elif isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise TypeError(f"{where}: sdf.{k} must be a number, got {v!r}")
-        recon = _mapping(data.get("reconstruction"), f"{where}: reconstruction")
-        valid_r = [f.name for f in dataclasses.fields(ReconstructionConfig)]
-        bad_r = [k for k in recon if k not in valid_r]
-        if bad_r:
-            raise ValueError(f"{where}: reconstruction: unknown key(s) {bad_r}; valid keys: {valid_r}")
-        try:
-            reconstruction = ReconstructionConfig(**recon)
-        except (TypeError, ValueError) as e:
-            raise type(e)(f"{where}: {e}") from e
+        sdf = _sdf_options(data.get("sdf"), where)
+        reconstruction = _reconstruction(data.get("reconstruction"), where,
+                                         [f.name for f in dataclasses.fields(ReconstructionConfig)])
         landmarks = _landmarks(data.get("landmarks"), dim, f"{where}: landmarks")
         run_name = data.get("name", name or "run")
         if not isinstance(run_name, str) or not run_name:
@@ -334,15 +353,7 @@ def _landmarks(value, dim: int, where: str) -> dict | None:
     for key in ("source", "target"):
         if key not in value:
             raise ValueError(f"{where}: missing {key!r} (a list of {dim}D points)")
-        rows = value[key]
-        ok = (isinstance(rows, list) and rows and all(
-            isinstance(r, list) and len(r) == dim
-            and all(not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c) for c in r)
-            for r in rows))
-        if not ok:
-            raise ValueError(f"{where}: {key} must be a non-empty list of {dim}D points with finite "
-                             f"coordinates, e.g. [[{', '.join(['0.0'] * dim)}]], got {rows!r}")
-        pts[key] = [[float(c) for c in r] for r in rows]
+        pts[key] = _point_list(value[key], dim, f"{where}: {key}")
     if len(pts["source"]) != len(pts["target"]):
         raise ValueError(f"{where}: source and target must list the same number of points (pairs), got "
                          f"{len(pts['source'])} and {len(pts['target'])}")
@@ -351,6 +362,52 @@ def _landmarks(value, dim: int, where: str) -> dict | None:
         raise ValueError(f"{where}: held_out must be an int in [0, {len(pts['source']) - 1}] (at least one "
                          f"pair is trained on), got {held!r}")
     return {"source": pts["source"], "target": pts["target"], "held_out": held}
+
+
+def _point_list(rows, dim: int, where: str) -> list:
+    """A non-empty list of ``dim``-D points with finite coordinates, as plain floats (else ValueError)."""
+    ok = (isinstance(rows, list) and rows and all(
+        isinstance(r, list) and len(r) == dim
+        and all(not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c) for c in r)
+        for r in rows))
+    if not ok:
+        shown = repr(rows) if len(repr(rows)) <= 300 else repr(rows)[:300] + "..."
+        raise ValueError(f"{where} must be a non-empty list of {dim}D points with finite "
+                         f"coordinates, e.g. [[{', '.join(['0.0'] * dim)}]], got {shown}")
+    return [[float(c) for c in r] for r in rows]
+
+
+def _sdf_options(value, where: str) -> dict:
+    """The ``sdf:`` section (SDF fitting of mesh files, :data:`efis_nb.train.SDF_OPTIONS`), validated."""
+    sdf = _mapping(value, f"{where}: sdf")
+    bad_s = [k for k in sdf if k not in SDF_OPTIONS]
+    if bad_s:
+        raise ValueError(f"{where}: sdf: unknown key(s) {bad_s}; valid keys: {list(SDF_OPTIONS)}")
+    for k, v in sdf.items():
+        if k == "sign_supervision":
+            if not isinstance(v, bool):
+                raise TypeError(f"{where}: sdf.sign_supervision must be true or false, got {v!r}")
+        elif k in ("method", "repair"):
+            from efis_nb.fitting import SDF_METHODS
+            from efis_nb.mesh_io import REPAIRS
+            valid = SDF_METHODS if k == "method" else (None, *REPAIRS)
+            if v not in valid:
+                raise ValueError(f"{where}: sdf.{k} must be one of {list(valid)}, got {v!r}")
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(f"{where}: sdf.{k} must be a number, got {v!r}")
+    return sdf
+
+
+def _reconstruction(value, where: str, valid: list) -> ReconstructionConfig:
+    """The ``reconstruction:`` section with the keys ``valid`` (a subset of ReconstructionConfig's fields)."""
+    recon = _mapping(value, f"{where}: reconstruction")
+    bad_r = [k for k in recon if k not in valid]
+    if bad_r:
+        raise ValueError(f"{where}: reconstruction: unknown key(s) {bad_r}; valid keys: {valid}")
+    try:
+        return ReconstructionConfig(**recon)
+    except (TypeError, ValueError) as e:
+        raise type(e)(f"{where}: {e}") from e
 
 
 def _spec_arg(spec: dict) -> str:
@@ -422,15 +479,207 @@ def _spec_dim(spec: dict) -> int:
     return 3  # mesh files are triangle meshes
 
 
-def load_run_config(path) -> RunConfig:
-    """Read and validate a YAML run config; mesh paths are relative to the file's folder."""
+# ---------------------------------------------------------------------------------------------------- edits
+def is_edit_config(data) -> bool:
+    """Whether a config mapping is an edit config (``shape:``, no ``source``/``target``)."""
+    return isinstance(data, dict) and "shape" in data and "source" not in data and "target" not in data
+
+
+def _handle_pairs(data: dict, shape: dict, base: Path, where: str) -> tuple[list, list]:
+    """The (K, 3) handles x0 and targets x1 of an edit config (module docstring), as plain lists."""
+    h, w = data["handles"], f"{where}: handles"
+    if isinstance(h, dict):
+        if "targets" in data:
+            raise ValueError(f"{where}: targets: a handle set ({{shape, kind, angle}}) makes its own targets; "
+                             "remove 'targets', or give the handles as a list of points")
+        check_keys(h, HANDLE_SET_KEYS, ("kind",), w, hint=" ('twist' or 'bend')")
+        name = h.get("shape", shape.get("name"))
+        angle = h.get("angle", 90.0)
+        if isinstance(angle, bool) or not isinstance(angle, (int, float)):
+            raise TypeError(f"{w}.angle must be a number of degrees, got {angle!r}")
+        if name is None:
+            raise ValueError(f"{w}: shape is needed when the edited shape is not a built-in one: the handle "
+                             "sets exist for 'bar' and 'tube' (efis_nb.shapes.editing_handles)")
+        from efis_nb import shapes
+        try:
+            pairs = shapes.editing_handles(name, h["kind"], angle)
+        except ValueError as e:
+            raise ValueError(f"{w}: {e}") from e
+        a, b = pairs["handles"].tolist(), pairs["targets"].tolist()
+    elif isinstance(h, str):
+        if "targets" in data:
+            raise ValueError(f"{where}: targets: a handle file holds its own targets; remove 'targets'")
+        a, b = _handle_file(base / Path(h).expanduser(), w)
+    elif isinstance(h, list):
+        if "targets" not in data:
+            raise ValueError(f"{where}: missing 'targets' (one target point per handle) next to the list "
+                             "of handles")
+        a, b = h, data["targets"]
+    else:
+        raise TypeError(f"{w}: expected a handle set {{shape: bar, kind: twist, angle: 90}}, a list of 3D "
+                        f"points (with targets) or the path of a .npz/.json file, got {h!r}")
+    a, b = _point_list(a, 3, w), _point_list(b, 3, f"{where}: targets")
+    if len(a) != len(b):
+        raise ValueError(f"{where}: handles and targets must list the same number of points (pairs), got "
+                         f"{len(a)} and {len(b)}")
+    return a, b
+
+
+def _handle_file(path: Path, where: str) -> tuple:
+    """``handles`` and ``targets`` (K x 3) of an NFGP-style handle file: .npz (no pickles) or .json."""
+    import json
+    import zipfile
+    if not path.is_file():
+        raise FileNotFoundError(f"{where}: handle file not found: {path}")
+    expected = ("a .npz (numpy.savez) or .json file with the arrays 'handles' and 'targets' (K x 3 each, "
+                "NFGP format)")
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        elif path.suffix == ".json":
+            data = json.loads(path.read_text())
+        else:
+            raise ValueError(f"unsupported suffix {path.suffix!r}")
+        if not isinstance(data, dict) or not {"handles", "targets"} <= set(data):
+            raise ValueError(f"it holds {sorted(data) if isinstance(data, dict) else type(data).__name__}")
+        return [np.asarray(data[k], dtype=float).tolist() for k in ("handles", "targets")]
+    except (OSError, ValueError, TypeError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{where}: {path} is not {expected} ({' '.join(str(e).split())[:200]})") from e
+
+
+@dataclass
+class EditRunConfig:
+    """A validated edit config (``python -m efis_nb edit``; the YAML keys are in the module docstring).
+
+    Attributes
+    ----------
+    name : str
+    shape : dict               ``{"name": builtin}``, ``{"path": ..., "sha256": ...}`` or ``{"prepared": ...}``.
+    preset : str               edit preset (:data:`efis_nb.edit.EDIT_PRESETS`).
+    train : TrainConfig        the preset + ``train`` overrides;  train_overrides : dict, as given.
+    flow : dict                EFISFlow overrides.
+    edit : EditConfig          the editing loss (:class:`efis_nb.edit.EditConfig`);  edit_overrides : dict.
+    sdf : dict                 SDF fitting options of a mesh-file shape.
+    handles, targets : list    (K, 3) points x0 on S and where they go, x1.
+    reconstruction : ReconstructionConfig  times, res, bound, topology_refine (its ``modes`` do not apply:
+                               an edit has one field, the edited shape g~_t).
+    """
+
+    name: str
+    shape: dict
+    preset: str
+    train: TrainConfig
+    train_overrides: dict
+    flow: dict
+    edit: Any
+    edit_overrides: dict
+    sdf: dict
+    handles: list
+    targets: list
+    reconstruction: ReconstructionConfig
+    path: Path | None = None
+    dim: int = 3
+
+    @classmethod
+    def from_dict(cls, data: dict, *, base_dir=None, name: str | None = None,
+                  where: str = "edit config") -> EditRunConfig:
+        """Validate a plain dict (as read from YAML); relative paths are taken from ``base_dir``."""
+        from efis_nb.edit import EDIT_PRESETS, EditConfig, edit_config
+        if isinstance(data, dict) and ("source" in data or "target" in data) and "shape" not in data:
+            raise ValueError(f"{where}: this is a morph config (it has 'source'/'target'): run it with "
+                             "`python -m efis_nb morph`, or give the edited shape as 'shape'")
+        check_keys(data, EDIT_KEYS, ("shape", "handles"), where,
+                   hint=" (see efis_nb.config: a shape name or mesh path, and the handle pairs)")
+        base = Path(base_dir) if base_dir is not None else Path.cwd()
+        shape = _shape_spec(data["shape"], base, f"{where}: shape")
+        if _spec_dim(shape) != 3:
+            raise ValueError(f"{where}: shape: edit runs are 3D (the bar, the tube, mesh files), "
+                             f"{shape['name']!r} is {_spec_dim(shape)}D; edit 2D shapes in Python with "
+                             "efis_nb.edit.edit")
+        handles, targets = _handle_pairs(data, shape, base, where)
+        preset = data.get("preset", "laptop")
+        if preset not in EDIT_PRESETS:
+            raise ValueError(f"{where}: preset must be one of {sorted(EDIT_PRESETS)}, got {preset!r}")
+        train_over = _mapping(data.get("train"), f"{where}: train")
+        try:
+            train = edit_config(preset, **train_over)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{where}: train: {e}") from e
+        flow = _mapping(data.get("flow"), f"{where}: flow")
+        try:
+            from efis_nb.flow import make_config
+            make_config(3, train.flow_preset, **flow)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{where}: flow: {e}") from e
+        edit_over = _mapping(data.get("edit"), f"{where}: edit")
+        try:
+            edit = EditConfig().replace(**edit_over)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{where}: edit: {e}") from e
+        sdf = _sdf_options(data.get("sdf"), where)
+        reconstruction = _reconstruction(data.get("reconstruction"), where, list(EDIT_RECONSTRUCTION_KEYS))
+        run_name = data.get("name", name or "edit")
+        if not isinstance(run_name, str) or not run_name:
+            raise TypeError(f"{where}: name must be a non-empty string, got {run_name!r}")
+        return cls(name=run_name, shape=shape, preset=preset, train=train, train_overrides=train_over, flow=flow,
+                   edit=edit, edit_overrides=edit_over, sdf=sdf, handles=handles, targets=targets,
+                   reconstruction=reconstruction)
+
+    def with_preset(self, preset: str) -> EditRunConfig:
+        """The same edit with another preset (the file's overrides still apply)."""
+        data = self.to_input_dict()
+        data["preset"] = preset
+        out = EditRunConfig.from_dict(data, where=str(self.path or "edit config"))
+        out.path = self.path
+        return out
+
+    def to_input_dict(self) -> dict:
+        """The config as given (overrides only), with the shape and the handle pairs resolved."""
+        rec = dataclasses.asdict(self.reconstruction)
+        return {"name": self.name, "shape": dict(self.shape), "preset": self.preset,
+                "handles": [list(p) for p in self.handles], "targets": [list(p) for p in self.targets],
+                "train": dict(self.train_overrides), "flow": dict(self.flow), "edit": dict(self.edit_overrides),
+                "sdf": dict(self.sdf), "reconstruction": {k: rec[k] for k in EDIT_RECONSTRUCTION_KEYS}}
+
+    def resolved(self) -> dict:
+        """Fully resolved plain dict: every TrainConfig and EditConfig field, the shape with its sha256,
+        the handles as points. Valid input, compared by the CLI to tell the same run from another."""
+        out = self.to_input_dict()
+        out["train"] = self.train.to_dict()
+        out["edit"] = self.edit.to_dict()
+        if "name" not in self.shape:   # the fitting method the preset picks
+            from efis_nb.fitting import method_for_preset
+            out["sdf"] = {"method": method_for_preset(self.preset), **out["sdf"]}
+        return _plain(out)
+
+    def shape_arg(self) -> str:
+        """The shape as accepted by :func:`efis_nb.edit.edit` (a name, a mesh path or a prepared folder)."""
+        return _spec_arg(self.shape)
+
+
+def load_edit_config(path) -> EditRunConfig:
+    """Read and validate a YAML edit config; paths (mesh, handle file) are relative to the file's folder."""
+    data, path = _read_config_file(path, "edit config")
+    ec = EditRunConfig.from_dict(data if data is not None else {}, base_dir=path.parent, name=path.stem,
+                                 where=str(path))
+    ec.path = path
+    return ec
+
+
+def _read_config_file(path, what: str):
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"run config not found: {path}")
+        raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        data = yaml.load(path.read_text(), Loader=_Loader)
+        return yaml.load(path.read_text(), Loader=_Loader), path
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML: {e}") from e
+
+
+def load_run_config(path) -> RunConfig:
+    """Read and validate a YAML run config; mesh paths are relative to the file's folder."""
+    data, path = _read_config_file(path, "run config")
     rc = RunConfig.from_dict(data if data is not None else {}, base_dir=path.parent, name=path.stem,
                              where=str(path))
     rc.path = path

@@ -422,25 +422,27 @@ class AffineFlow(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- entry point
-def _load_shape(spec, preset):
+def _load_shape(spec, preset, sdf=None, sdf_cache=None):
     from efis_nb import shapes
     from efis_nb.train import load_shape
     if isinstance(spec, str) and spec in shapes.names():
         return shapes.get(spec)
-    return load_shape(spec, preset=preset)          # a mesh file: its SDF fitted (and cached) per preset
+    # a mesh file: its SDF fitted (and cached) per preset and options, a copy written to sdf_cache if given
+    return load_shape(spec, sdf=sdf, preset=preset, sdf_cache=sdf_cache)
 
 
 def build_edit_trainer(shape, handles, targets=None, preset: str = "laptop", *, config=None,
                        flow: dict | None = None, callbacks: Sequence = (), checkpoint=None,
-                       train: TrainConfig | None = None, **overrides):
+                       train: TrainConfig | None = None, sdf: dict | None = None, sdf_cache=None, **overrides):
     """The :class:`~efis_nb.train.Trainer` that :func:`edit` runs: ``(trainer, shape, handles, targets,
     edit_config)``. The trainer also carries ``shape``, ``g``, ``handles``, ``targets`` and
-    ``edit_config`` for callbacks."""
+    ``edit_config`` for callbacks. ``sdf`` (:data:`efis_nb.train.SDF_OPTIONS`) and ``sdf_cache`` (a file
+    that receives a copy of the fitted SDF, a run folder's record) apply to mesh-file shapes only."""
     from efis_nb.flow import EFISFlow
     from efis_nb.train import _DTYPES, _implicit_on
 
     ident = shape_identity(shape)
-    src = _load_shape(shape, preset)
+    src = _load_shape(shape, preset, sdf, sdf_cache)
     a, b = _handle_pairs(handles, targets, src.dim)
     cfg_e = _edit_config(config)
     cfg = edit_config(preset, **overrides) if train is None else train.replace(**overrides)

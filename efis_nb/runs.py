@@ -1,6 +1,10 @@
 """Run folders: where a headless run writes, how it resumes, what it may delete, and its reports.
 
-The CLI (``python -m efis_nb morph / reconstruct``) and the notebooks share this module.
+The CLI (``python -m efis_nb morph / edit / reconstruct``) and the notebooks share this module. A morph
+(:func:`run_morph`) and a thin-shell edit (:func:`run_edit`, Sec. 8) are trained into run folders by the
+same code (:func:`_train_in_folder`), with the same guarantees; they differ in their Trainer, their meshes
+and their metrics (:func:`_reconstruct` / :func:`_metrics` and :func:`_reconstruct_edit` /
+:func:`_edit_metrics`), and :func:`reconstruct_run` tells them apart by their config.yaml.
 
 A run folder ``RUN`` (``--out``, default ``out/<config name>``) holds
 
@@ -10,9 +14,11 @@ A run folder ``RUN`` (``--out``, default ``out/<config name>``) holds
 * ``config.yaml``     the resolved run config (:meth:`efis_nb.config.RunConfig.resolved`);
 * ``checkpoint.pt``   the training state, written every ``train.checkpoint_every_s`` seconds (and every
   ``train.checkpoint_every`` steps when set), at the end, on Ctrl-C, on SIGTERM and on divergence;
-* ``sdf_source.pt`` / ``sdf_target.pt``  the fitted SDFs (grid or SIREN) of mesh-file shapes, the run's
+* ``sdf_source.pt`` / ``sdf_target.pt``  the fitted SDFs (grid or SIREN) of mesh-file shapes (an edit has
+  only its ``sdf_source.pt``), the run's
   own record: ``reconstruct`` meshes with them and never refits, whatever the fit cache holds;
-* ``meshes/<mode>_t<t>.ply`` and ``metrics.json`` after training (see :func:`reconstruct_run`);
+* ``meshes/<mode>_t<t>.ply`` (an edit: ``meshes/edit_t<t>.ply``, the edited shape S~_t) and
+  ``metrics.json`` after training (see :func:`reconstruct_run`);
 * ``.efis_nb.lock``   while a process works in the folder: an exclusive lock (``fcntl.flock``) and that
   process's pid. A second process gets :class:`RunLocked` ("locked by pid N"); the lock of a process
   that died is taken over, with a message.
@@ -39,7 +45,7 @@ import numpy as np
 
 from efis_nb._atomic import atomic_write
 
-__all__ = ["run_morph", "reconstruct_run", "RunFolder", "RunError", "RunFolderError", "RunLocked",
+__all__ = ["run_morph", "run_edit", "reconstruct_run", "RunFolder", "RunError", "RunFolderError", "RunLocked",
            "RunInterrupted", "safe_name", "grid_memory_bytes", "available_memory_bytes", "MANIFEST", "LOCK"]
 
 MANIFEST = "manifest.json"
@@ -48,6 +54,10 @@ _MANIFEST_FORMAT = "efis_nb.run"
 #: The files a morph run writes besides meshes/ (claimed in the manifest before they are written).
 _OUTPUTS = ("config.yaml", "checkpoint.pt", "sdf_source.pt", "sdf_target.pt", "metrics.json", "sdf_fit.json",
             "filmstrip.png")
+#: The same for an edit run (one shape, so one fitted SDF at most).
+_EDIT_OUTPUTS = ("config.yaml", "checkpoint.pt", "sdf_source.pt", "metrics.json", "sdf_fit.json", "filmstrip.png")
+#: Surface samples (seeded) of S at which metrics.json evaluates an edit's energies at t = 1.
+EDIT_ENERGY_SAMPLES = 4000
 _NAME = re.compile(r"\w[\w .+-]*")
 
 
@@ -381,8 +391,7 @@ class RunFolder:
                                  "or pass --force to train it again from scratch")
         if ckpt["step"] < resolved["train"]["steps"]:
             return "resume"
-        rec = resolved["reconstruction"]
-        meshes = [f"meshes/{m}_t{t:.2f}.ply" for m in rec["modes"] for t in rec["times"]]
+        _, meshes = _planned_outputs(resolved)
         if all((self.path / m).is_file() for m in [*meshes, "metrics.json"]):
             return "done"
         return "remesh"
@@ -394,14 +403,23 @@ class RunFolder:
 
     def _check_no_collisions(self, resolved) -> None:
         """Before training: none of our outputs may land on a file that is not ours, or go through a link."""
-        rec = resolved["reconstruction"]
-        names = [*_OUTPUTS, *(f"meshes/{m}_t{t:.2f}.ply" for m in rec["modes"] for t in rec["times"])]
-        for rel in names:
+        files, meshes = _planned_outputs(resolved)
+        for rel in [*files, *meshes]:
             p = self._no_links(rel)
             if rel not in self.files and (p.exists() or p.is_symlink()):
                 raise RunFolderError(f"{p} exists and was not written by an efis_nb run (it is not in "
                                      f"{MANIFEST}); efis_nb will not overwrite it: move it away or choose "
                                      "another --out")
+
+
+def _planned_outputs(resolved: dict) -> tuple[list[str], list[str]]:
+    """The files (besides meshes/) and the meshes a run of this resolved config writes: a morph's
+    ``meshes/<mode>_t<t>.ply`` for its modes, an edit's ``meshes/edit_t<t>.ply``."""
+    from efis_nb.config import is_edit_config
+    rec = resolved["reconstruction"]
+    if is_edit_config(resolved):
+        return list(_EDIT_OUTPUTS), [f"meshes/edit_t{t:.2f}.ply" for t in rec["times"]]
+    return list(_OUTPUTS), [f"meshes/{m}_t{t:.2f}.ply" for m in rec["modes"] for t in rec["times"]]
 
 
 def glob_escape(name: str) -> str:
@@ -438,9 +456,8 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     :class:`RunInterrupted` after saving the checkpoint on Ctrl-C or SIGTERM. A run that fails before
     training leaves nothing behind (no half-made folder).
     """
-    from efis_nb.config import RunConfig, load_run_config, save_run_config
-    from efis_nb.device import progress_disabled
-    from efis_nb.train import TrainingDiverged, build_morph_trainer
+    from efis_nb.config import RunConfig, load_run_config
+    from efis_nb.train import build_morph_trainer
 
     rc = config if isinstance(config, RunConfig) else load_run_config(config)
     if preset is not None:
@@ -453,6 +470,31 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     # before any folder or fit, and only here (training is told not to check again): unreadable, NaN,
     # open or pinched meshes (after the config's opt-in repair), and a pair no flow can morph
     check_shapes(*rc.shape_args(), sdf=rc.sdf)
+
+    def build(run: RunFolder):
+        source, target = rc.shape_args()
+        trainer, _, _, _ = build_morph_trainer(
+            source, target, rc.preset, flow=rc.flow, weights=rc.weights, config=rc.train,
+            landmarks=rc.landmark_pairs("train"), checkpoint=run.path / "checkpoint.pt", sdf=rc.sdf,
+            sdf_cache=(run.path / "sdf_source.pt", run.path / "sdf_target.pt"), topology=None)
+        return trainer
+
+    return _train_in_folder(run_dir, resolved, force=force, build=build,
+                            claims=("checkpoint.pt", "sdf_source.pt", "sdf_target.pt"),
+                            allow_large_grid=allow_large_grid)
+
+
+def _train_in_folder(run_dir: Path, resolved: dict, *, force: bool, build, claims, allow_large_grid: bool) -> Path:
+    """What a morph and an edit run share: lock and prepare the folder (:meth:`RunFolder.prepare`), write
+    the resolved config, ``build(run)`` the Trainer (checkpoint at ``RUN/checkpoint.pt``), resume it, fit
+    it, turn Ctrl-C / SIGTERM into :class:`RunInterrupted` and divergence into :class:`RunError`, then
+    mesh the run and write its metrics (:func:`reconstruct_run`). ``claims``: the files the build may
+    write. A run that fails before training leaves nothing behind."""
+    from efis_nb.config import save_run_config
+    from efis_nb.device import progress_disabled
+    from efis_nb.train import TrainingDiverged
+
+    steps, lr = resolved["train"]["steps"], resolved["train"]["lr"]
     with RunFolder(run_dir) as run:
         try:
             state = run.prepare(resolved, force)
@@ -471,13 +513,9 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
         ckpt_path = run.path / "checkpoint.pt"
         try:
             save_run_config(resolved, run.claim("config.yaml"))
-            for name in ("checkpoint.pt", "sdf_source.pt", "sdf_target.pt"):
+            for name in claims:
                 run.claim(name)
-            source, target = rc.shape_args()
-            trainer, _, _, _ = build_morph_trainer(
-                source, target, rc.preset, flow=rc.flow, weights=rc.weights, config=rc.train,
-                landmarks=rc.landmark_pairs("train"), checkpoint=ckpt_path, sdf=rc.sdf,
-                sdf_cache=(run.path / "sdf_source.pt", run.path / "sdf_target.pt"), topology=None)
+            trainer = build(run)
             if state == "resume":
                 trainer.resume(ckpt_path)
         except BaseException:
@@ -485,19 +523,19 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
                 run.discard()
             raise
         if state == "resume":
-            print(f"{run_dir}: resuming from step {trainer.step} of {rc.train.steps}")
+            print(f"{run_dir}: resuming from step {trainer.step} of {steps}")
         try:
             result = trainer.fit()
         except TrainingDiverged as e:
             raise RunError(f"{run_dir}: {e} The checkpoint ({ckpt_path}, marked diverged) keeps the best "
-                           f"weights. Change the config (e.g. train.lr, now {rc.train.lr:g}) and rerun, or "
+                           f"weights. Change the config (e.g. train.lr, now {lr:g}) and rerun, or "
                            "pass --force to start again") from e
         if progress_disabled():   # otherwise the trainer has printed it under its progress bar
             print(f"{run_dir}: {trainer.summary}")
         if result.interrupted or trainer.terminated_by is not None:
             by_term = trainer.terminated_by is not None
             how = "stopped by SIGTERM" if by_term else "interrupted"
-            print(f"{run_dir}: {how} at step {trainer.step} of {rc.train.steps}; the checkpoint is saved, "
+            print(f"{run_dir}: {how} at step {trainer.step} of {steps}; the checkpoint is saved, "
                   "run the same command to resume")
             raise RunInterrupted(f"{run_dir}: {how}", 143 if by_term else 130)
         paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
@@ -505,16 +543,71 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     return run_dir
 
 
+# ---------------------------------------------------------------------------------------------------- edit
+def run_edit(config, out=None, *, preset: str | None = None, force: bool = False,
+             allow_large_grid: bool = False) -> Path:
+    """Train (or resume) the thin-shell edit of ``config`` (a YAML edit config or an
+    :class:`~efis_nb.config.EditRunConfig`) into ``out`` (default ``out/<name>``), as :func:`run_morph`
+    does for a morph: the same folder guarantees (manifest, lock, resume, ``force``, nothing left behind
+    by a run that fails before training) and errors.
+
+    Training is :func:`efis_nb.edit.build_edit_trainer`'s (Sec. 8, App. C). Writes ``config.yaml``,
+    ``checkpoint.pt``, ``sdf_source.pt`` (mesh files: the run's fitted SDF), ``meshes/edit_t<t>.ply``
+    (the edited shape S~_t = {g(phi((x, t), -t)) = 0} at the reconstruction times), ``metrics.json``
+    (:func:`reconstruct_run`) and ``filmstrip.png``. Handles off the surface (|g(x0)| > 0.02) are
+    reported on stderr (``RUN: warning: ...``), as :class:`efis_nb.edit.EditWarning`, and in metrics.json.
+    """
+    from efis_nb.config import EditRunConfig, load_edit_config
+    from efis_nb.edit import EditWarning, build_edit_trainer
+
+    ec = config if isinstance(config, EditRunConfig) else load_edit_config(config)
+    if preset is not None:
+        ec = ec.with_preset(preset)
+    name = safe_name(ec.name, f"{ec.path or 'edit config'}: name (the run folder's name under out/)")
+    run_dir = Path(out) if out is not None else Path("out") / name
+    resolved = ec.resolved()
+    check_grid(ec.reconstruction.res, 3, allow_large_grid)
+    _check_mesh_shape(ec.shape_arg(), ec.sdf)   # before any folder or fit: unreadable, open, NaN meshes
+
+    def build(run: RunFolder):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", EditWarning)
+            trainer, _, _, _, _ = build_edit_trainer(
+                ec.shape_arg(), ec.handles, ec.targets, ec.preset, config=ec.edit, flow=ec.flow, train=ec.train,
+                checkpoint=run.path / "checkpoint.pt", sdf=ec.sdf, sdf_cache=run.path / "sdf_source.pt")
+        for w in caught:
+            if issubclass(w.category, EditWarning):
+                print(f"{run_dir}: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        return trainer
+
+    return _train_in_folder(run_dir, resolved, force=force, build=build, claims=("checkpoint.pt", "sdf_source.pt"),
+                            allow_large_grid=allow_large_grid)
+
+
+def _check_mesh_shape(spec, sdf: dict) -> None:
+    """Load and check the mesh of a mesh-file or prepared shape (ValueError / OSError when unusable)."""
+    from efis_nb.train import _check_sdf_options, _source_mesh, shape_identity
+    ident = shape_identity(spec)
+    if "path" in ident or "prepared" in ident:
+        _check_sdf_options(dict(sdf))
+        _source_mesh(ident, dict(sdf))
+
+
+
+
 # ---------------------------------------------------------------------------------------------------- reconstruct
 def reconstruct_run(run_dir, *, modes=None, times=None, res: int | None = None, bound: float | None = None,
                     write_metrics: bool = False, allow_large_grid: bool = False, _run=None) -> list[Path]:
-    """Mesh a trained run folder: ``meshes/<mode>_t<t:.2f>.ply`` for every mode and time.
+    """Mesh a trained run folder: ``meshes/<mode>_t<t:.2f>.ply`` for every mode and time (an edit run:
+    ``meshes/edit_t<t:.2f>.ply``, the edited shape; ``modes`` does not apply).
 
     Defaults come from the run's ``config.yaml`` reconstruction section. With ``write_metrics`` also
     writes ``metrics.json``. Takes the run folder's lock; refuses a grid larger than the memory
     available (unless ``allow_large_grid``). Returns the paths written.
     """
-    from efis_nb.config import ReconstructionConfig, RunConfig, read_yaml
+    from efis_nb.config import EditRunConfig, ReconstructionConfig, RunConfig, is_edit_config, read_yaml
 
     run_dir = Path(run_dir)
     cfg_file, ckpt_path = run_dir / "config.yaml", run_dir / "checkpoint.pt"
@@ -528,7 +621,11 @@ def reconstruct_run(run_dir, *, modes=None, times=None, res: int | None = None, 
     except Exception as e:
         raise RunFolderError(f"{cfg_file} is not a valid run config ({type(e).__name__}: "
                              f"{str(e).splitlines()[0][:200]})") from e
-    rc = RunConfig.from_dict(data, base_dir=run_dir, where=str(cfg_file))
+    edit = is_edit_config(data)
+    if edit and modes is not None:
+        raise ValueError(f"{run_dir} is an edit run: it has one field, the edited shape "
+                         "(meshes/edit_t<t>.ply); --modes does not apply")
+    rc = (EditRunConfig if edit else RunConfig).from_dict(data, base_dir=run_dir, where=str(cfg_file))
     rec = rc.reconstruction
     rec = ReconstructionConfig(times=list(times) if times is not None else rec.times,
                                res=res if res is not None else rec.res,
@@ -536,10 +633,11 @@ def reconstruct_run(run_dir, *, modes=None, times=None, res: int | None = None, 
                                bound=bound if bound is not None else rec.bound,
                                topology_refine=rec.topology_refine)
     check_grid(rec.res, rc.dim, allow_large_grid, where="res")
+    mesh = _reconstruct_edit if edit else _reconstruct
     if _run is not None:
-        return _reconstruct(_run, rc, rec, write_metrics)
+        return mesh(_run, rc, rec, write_metrics)
     with RunFolder(run_dir, create=False) as run:
-        return _reconstruct(run, rc, rec, write_metrics)
+        return mesh(run, rc, rec, write_metrics)
 
 
 def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
@@ -591,6 +689,47 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     return written
 
 
+def _reconstruct_edit(run: RunFolder, ec, rec, write_metrics: bool) -> list[Path]:
+    """:func:`reconstruct_run` of an edit run: S~_t = {g~_t = 0}, g~_t(x) = g(phi((x, t), -t))
+    (:class:`efis_nb.edit.EditField`) at ``rec.times``; with ``write_metrics`` also at t = 0 and 1, with the
+    topology of every frame, and metrics.json (:func:`_edit_metrics`)."""
+    import torch
+
+    from efis_nb.checkpoint import load_checkpoint, load_flow
+    from efis_nb.device import default_device
+    from efis_nb.edit import EditField
+    from efis_nb.train import _implicit_on
+
+    run_dir, ckpt_path = run.path, run.path / "checkpoint.pt"
+    device = torch.device(ec.train.device) if ec.train.device else default_device()
+    flow = load_flow(ckpt_path, map_location=device).eval()
+    shape = _run_shape(ec.shape_arg(), ec.sdf, run_dir / "sdf_source.pt")
+    g = _implicit_on(shape.implicit, device)   # a built-in shape's implicit is shared: never moved in place
+    run.claim("meshes", folder=True)
+    times = sorted(set(rec.times) | {0.0, 1.0}) if write_metrics else rec.times
+    with torch.no_grad():
+        frames, topology = _mesh_frames(EditField(flow, g), times, rec, check=write_metrics)
+    written = []
+    for t in rec.times:
+        path = run.claim(f"meshes/edit_t{t:.2f}.ply")
+        _write_frame(frames[t], path, 3)
+        written.append(path)
+    ref = next(flow.parameters())
+    with torch.no_grad():   # the handles carried along, phi((x0, 0), t), drawn in each panel
+        x0 = torch.as_tensor(ec.handles, dtype=ref.dtype, device=ref.device)
+        moved = [flow(x0, 0.0, float(t)).cpu().numpy() for t in rec.times]
+    from efis_nb import viz3d
+    fig = viz3d.show_meshes([frames[t] for t in rec.times], [f"edit, t = {t:.2f}" for t in rec.times],
+                            bound=rec.bound, points=moved)
+    _save_figure(fig, run.claim("filmstrip.png"))
+    if write_metrics:
+        metrics = _edit_metrics(ec, rec, flow, shape, frames, topology, load_checkpoint(ckpt_path))
+        _write_json(metrics, run.claim("metrics.json"))
+        if shape.fit_report:
+            _write_json(metrics["sdf_fit"], run.claim("sdf_fit.json"))
+    return written
+
+
 def _run_shape(spec, sdf: dict, sdf_file: Path):
     """The Shape a run trained on: built-in and prepared shapes as they are; a mesh file's mesh (cleaned,
     repaired as the config says, normalised) with the run's own fitted g from ``sdf_file`` (never refitted,
@@ -635,8 +774,6 @@ def _mesh_frames(field, times, rec, check: bool):
 
 def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
     """One PNG of the first reconstruction mode at the reconstruction times (3D: the meshes made)."""
-    import matplotlib.pyplot as plt
-
     from efis_nb import fields, viz2d, viz3d
     mode = rec.modes[0]
     if dim == 3:
@@ -644,6 +781,11 @@ def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
                                 bound=rec.bound)
     else:
         fig = viz2d.filmstrip(fields.MorphField(flow, g0, g1, mode), rec.times, res=rec.res, bound=rec.bound)
+    _save_figure(fig, path)
+
+
+def _save_figure(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
     plt.close(fig)
 
@@ -767,4 +909,62 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
         "landmarks": _landmark_metrics(rc, flow),
         "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or _topology(fr, rc.dim))}
                             for t, fr in sorted(frames[mode].items())] for mode in rec.modes},
+    }
+
+
+def _edit_metrics(ec, rec, flow, shape, frames, topology, ckpt) -> dict:
+    """metrics.json of an edit run: training, handle errors both ways (Eq. 14), the energies of App. C at
+    t = 1 over the edited surface, E_inv / E_group, and the topology of S~_t over t."""
+    import time as _time
+
+    import torch
+
+    from efis_nb import editing, metrics, sampling
+    from efis_nb.edit import HANDLE_OFF_SURFACE, handle_errors
+    from efis_nb.train import _implicit_on
+    history = ckpt["history"]
+    last = history[-1] if history else {}
+    a, b = np.asarray(ec.handles), np.asarray(ec.targets)
+    err = handle_errors(flow, a, b)
+    g = shape.implicit
+    with torch.no_grad():
+        gp = next(iter(list(g.parameters()) + list(g.buffers())), None)
+        kw = {"dtype": gp.dtype, "device": gp.device} if gp is not None else {"dtype": torch.float64}
+        off = float(g(torch.as_tensor(a, **kw)).abs().max())
+    ref = next(flow.parameters())
+    start = _time.perf_counter()
+    y, _ = sampling.sample_surface(shape, EDIT_ENERGY_SAMPLES, seed=ec.train.seed + 1, dtype=ref.dtype,
+                                   device=ref.device)
+    e = editing.editing_energies(flow, _implicit_on(g, ref.device), y, 1.0, weighting="area", points="advected")
+    energies = {"bending": float(e["bending_mean"].detach()), "stretching": float(e["stretching_mean"].detach()),
+                "samples": EDIT_ENERGY_SAMPLES, "time_s": _time.perf_counter() - start,
+                "definition": "editing.editing_energies at t = 1: means over fresh samples y of S of the "
+                              "per-point bending (Eq. A7) and stretching (Eq. A8) of S~_1 at x = D^-1(y), "
+                              "times the exact area ratio (weighting='area'), whatever the training used"}
+    topo = [{"t": t, **(topology.get(t) or _topology(fr, 3))} for t, fr in sorted(frames.items())]
+    seen = {(f.get("components_checked", f.get("components")), str(f.get("genus_checked", f.get("genus"))))
+            for f in topo}
+
+    def stats(v):
+        return {"mean": float(np.mean(v)), "max": float(np.max(v)), "per_handle": [float(x) for x in v]}
+    return {
+        "task": "edit", "name": ec.name, "dim": 3, "shape": ec.shape, "preset": ec.preset,
+        "steps": ckpt["step"], "steps_planned": ec.train.steps, "stop_reason": ckpt["stop_reason"],
+        "training_time_s": ckpt["elapsed_s"], "best_loss": ckpt["best_loss"], "best_step": ckpt["best_step"],
+        "final_losses": {k: v for k, v in last.items() if k not in ("step", "time_s")},
+        "events": ckpt["events"],
+        "flow_parameters": flow.num_parameters(),
+        "edit_config": ec.edit.to_dict(),
+        "handles": {"count": len(a),
+                    "definition": "edit.handle_errors: |phi((x0, 0), 1) - x1| (forward) and "
+                                  "|phi((x1, 1), -1) - x0| (backward) per handle",
+                    "forward": stats(err["forward"]), "backward": stats(err["backward"]),
+                    "displacement": stats(np.linalg.norm(b - a, axis=1)),
+                    "off_surface_max": off, "off_surface_tolerance": HANDLE_OFF_SURFACE},
+        "energies_t1": energies,
+        "E_inv": metrics.inversion_error(flow, n=5000), "E_group": metrics.group_error(flow, n=5000),
+        "reconstruction": {"res": rec.res, "bound": rec.bound, "times": rec.times,
+                           "topology_refine": rec.topology_refine},
+        "topology": topo, "topology_constant": len(seen) == 1,
+        "sdf_fit": shape.fit_report,
     }
