@@ -335,7 +335,7 @@ class RunFolder:
 
     # ------------------------------------------------------------------ state
     def prepare(self, resolved: dict, force: bool = False) -> str:
-        """Decide what a morph run does here: ``"new"``, ``"resume"``, ``"remesh"`` or ``"done"``.
+        """Decide what a morph or edit run does here: ``"new"``, ``"resume"``, ``"remesh"`` or ``"done"``.
 
         ``"new"`` clears what an earlier run of ours left (under ``force``, after a divergence replaced by
         a changed config). Raises :class:`RunFolderError` for a folder that holds a different run or

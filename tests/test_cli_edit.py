@@ -144,7 +144,8 @@ def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
     stamp = (out / "checkpoint.pt").stat().st_mtime_ns
     capsys.readouterr()
     assert main(["edit", str(cfg), "--out", str(out)]) == 0
-    assert "this run is complete" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "this run is complete; nothing to do" in said and "meshing it again" not in said
     assert (out / "checkpoint.pt").stat().st_mtime_ns == stamp
     # metrics gone: re-meshed, not retrained
     (out / "metrics.json").unlink()
@@ -215,7 +216,9 @@ def test_edit_killed_by_sigterm_resumes_bit_identically_and_is_locked_meanwhile(
         for k in reference[key]:
             assert torch.equal(done[key][k], reference[key][k]), (key, k)
     assert [h["total"] for h in done["history"]] == [h["total"] for h in reference["history"]]
-    assert json.loads((out / "metrics.json").read_text())["steps"] == 150
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 150                # written by the child
+    assert (out / "filmstrip.png").stat().st_size > 1000
+    assert all(trimesh.load(out / "meshes" / f"edit_t{t}.ply", force="mesh").is_watertight for t in ("0.00", "1.00"))
 
 
 def _open_box(path: Path) -> str:
