@@ -53,6 +53,10 @@ a named option:
   not D = phi((x, 1), -1); their configs always have the time term, so that branch never ran. Our
   ``energy_times="final"`` uses D of App. C.
 
+Headless: ``python -m efis_nb edit CONFIG.yaml`` trains an edit from a YAML edit config (format in
+:mod:`efis_nb.config`, examples in configs/edit/) into a run folder (:func:`efis_nb.runs.run_edit`, through
+:func:`build_edit_trainer`).
+
 Checkpoints, resume, seeds: as :func:`efis_nb.train.morph` (the same :class:`~efis_nb.train.Trainer`):
 written atomically, loadable on a CPU, ``resume=True`` continues bit for bit, ``seed`` fixes the flow's
 initialisation and every batch. This module reuses train.py's public pieces and changes nothing there.
