@@ -16,8 +16,10 @@ the SDF of the box is below the SIREN's (|g| <= distance to the box face), so no
 
 :func:`fit_report` checks a fitted g against its mesh: surface error (mean |g| on surface samples),
 normal error, sign accuracy against the exact SDF on uniform points of the reconstruction box, and the
-topology of the zero set of g over the *whole* reconstruction box [-1.2, 1.2]^3 (marching cubes),
-component by component, against the mesh's; a mismatch is a warning that says what to do.
+topology of the zero set of g over the *whole* reconstruction box [-1.2, 1.2]^3, component by
+component, against the mesh's, by the morph's own check (:func:`efis_nb.metrics.field_topology`: marching
+cubes refined in a narrow band, thin pieces resampled finer and joined, never dropped); a mismatch is a
+warning that says what to do.
 
 :func:`fit_mesh_sdf` fits and reports; :func:`cached_fit` does it once per mesh and fit options, in a
 cache folder outside any run (``EFIS_CACHE`` or the user cache folder, ``efis_nb/sdf``), so a rerun,
@@ -40,7 +42,7 @@ from efis_nb import boxes
 from efis_nb._atomic import atomic_write
 from efis_nb.implicit import Box, GridSDF, Implicit, Intersection, exact_sdf
 
-__all__ = ["SDF_DEFAULTS", "SDF_METHODS", "FitWarning", "cache_dir", "cached_fit", "fit_mesh_sdf", "fit_report",
+__all__ = ["REPORT_FORMAT", "SDF_DEFAULTS", "SDF_METHODS", "FitWarning", "cache_dir", "cached_fit", "fit_mesh_sdf", "fit_report",
            "load_sdf", "method_for_preset", "save_sdf"]
 
 SDF_METHODS = ("grid", "siren")
@@ -48,14 +50,20 @@ SDF_METHODS = ("grid", "siren")
 #: Fitting options and their defaults. ``method`` "grid" or "siren" (None: by preset, see
 #: :func:`method_for_preset`); ``res``: grid nodes per axis (grid); the SIREN's ``hidden``, ``layers``,
 #: ``w0`` (the paper's 128, 6, 60), ``steps``, ``batch``, ``lr``, ``tol`` (early stop on the surface
-#: error), ``sign_supervision``; ``seed``; ``check_res``: marching-cubes resolution of the topology
-#: check over the reconstruction box; ``repair``: None, "fill_holes" or "watertight"
+#: error), ``sign_supervision``; ``seed``; ``check_res``, ``check_refine``, ``check_verify``: the zero-set
+#: check over the reconstruction box (:func:`fit_report`: grid nodes per axis, narrow-band halvings, how
+#: many times finer small extra pieces are resampled; they change the report, not g); ``repair``: None, "fill_holes" or "watertight"
 #: (:func:`efis_nb.mesh_io.repair_mesh`, opt-in).
 SDF_DEFAULTS = {"method": None, "res": 128, "hidden": 128, "layers": 6, "w0": 60.0, "steps": 3000,
                 "batch": 4096, "lr": 1e-4, "tol": 1e-3, "sign_supervision": True, "seed": 0, "check_res": 128,
-                "repair": None}
+                "check_refine": 1, "check_verify": 8, "repair": None}
 _SIREN_KEYS = ("hidden", "layers", "w0", "steps", "batch", "lr", "tol", "sign_supervision", "seed")
 _FORMAT = "efis_nb.fitted_sdf/v1"
+#: Version of :func:`fit_report`'s dict. v2: the zero-set check is :func:`efis_nb.metrics.field_topology`
+#: (narrow-band refinement, thin pieces joined), with ``check_refine``, ``check_verify`` and the
+#: ``zero_set`` keys ``components_checked`` / ``genus_checked`` / ``pieces_joined``; v1 (no
+#: ``report_format`` key) was plain marching cubes at ``check_res``.
+REPORT_FORMAT = "efis_nb.fit_report/v2"
 
 
 class FitWarning(UserWarning):
@@ -75,12 +83,20 @@ def _options(options: dict | None, preset: str | None = None) -> dict:
     opts.update(options or {})
     if opts["method"] is None:
         opts["method"] = method_for_preset(preset or "laptop")
+    _check_check_options(opts["check_refine"], opts["check_verify"])
     if opts["method"] not in SDF_METHODS:
         raise ValueError(f"sdf method: expected one of {SDF_METHODS}, given {opts['method']!r}")
     from efis_nb.mesh_io import REPAIRS
     if opts["repair"] not in (None, *REPAIRS):
         raise ValueError(f"sdf repair: expected none or one of {REPAIRS}, given {opts['repair']!r}")
     return opts
+
+
+def _check_check_options(check_refine, check_verify) -> None:
+    if isinstance(check_refine, bool) or not isinstance(check_refine, (int, np.integer)) or not 0 <= check_refine <= 3:
+        raise ValueError(f"sdf check_refine: expected an int in 0..3, given {check_refine!r}")
+    if isinstance(check_verify, bool) or not isinstance(check_verify, (int, np.integer)) or check_verify < 0:
+        raise ValueError(f"sdf check_verify: expected an int >= 0, given {check_verify!r}")
 
 
 def _clip(g: Implicit) -> Implicit:
@@ -98,7 +114,7 @@ def _check_inside(mesh: trimesh.Trimesh) -> None:
 
 
 def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: str | None = None,
-                 progress: bool = True, name: str = "mesh"):
+                 progress: bool = True, name: str = "mesh", mesh_topology: dict | None = None):
     """Fit g to a normalised, watertight mesh (in [-0.9, 0.9]^3) and check it (:func:`fit_report`).
 
     Parameters
@@ -107,6 +123,7 @@ def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: 
     options : dict of :data:`SDF_DEFAULTS` keys (``repair`` is the caller's business, ignored here).
     preset : the training preset that picks the method when ``options["method"]`` is None.
     progress : progress bars.  name : quoted in warnings.
+    mesh_topology : the mesh's ``{"components", "genus"}`` when already checked (see :func:`fit_report`).
 
     Returns
     -------
@@ -130,8 +147,9 @@ def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: 
     fit_time = time.perf_counter() - t0
     g = g.eval().requires_grad_(False)
     t1 = time.perf_counter()
-    check = fit_report(g, mesh, check_res=int(opts["check_res"]), seed=int(opts["seed"]), name=name,
-                       progress=progress)
+    check = fit_report(g, mesh, check_res=int(opts["check_res"]), check_refine=opts["check_refine"],
+                       check_verify=opts["check_verify"], seed=int(opts["seed"]), name=name, progress=progress,
+                       mesh_topology=mesh_topology)
     report = {"method": opts["method"], "time_s": fit_time, "check_time_s": time.perf_counter() - t1, **extra,
               **check}
     report["tol"] = float(opts["tol"])
@@ -144,10 +162,32 @@ def fit_mesh_sdf(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: 
     return g, report
 
 
-def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, n_surface: int = 20_000,
-               n_volume: int = 100_000, bound: float = boxes.RECON_BOUND, seed: int = 0,
-               name: str = "mesh", progress: bool = False) -> dict:
+def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, check_refine: int = 1,
+               check_verify: int = 8, n_surface: int = 20_000, n_volume: int = 100_000,
+               bound: float = boxes.RECON_BOUND, seed: int = 0, name: str = "mesh", progress: bool = False,
+               mesh_topology: dict | None = None) -> dict:
     """Check a fitted implicit g against its (normalised, watertight) mesh.
+
+    The zero-set check is the morph's own (:func:`efis_nb.metrics.field_topology`, as metrics.json's
+    topology over t with ``reconstruction.topology_refine``): g on a ``check_res``^3 grid over the whole
+    box [-bound, bound]^3, refined ``check_refine`` times in a narrow band around the zero level
+    (:func:`efis_nb.meshing.refine_grid`: res (check_res - 1) 2^check_refine + 1 there), meshed by marching
+    cubes, and every small extra closed piece sampled ``check_verify`` times finer, where it is *joined*
+    (listed, not dropped) when it connects to the main body or the outside. Plain marching cubes at
+    check_res (``check_refine=0, check_verify=0``, the v1 report) aliases parts thinner than a cell
+    (0.019 at res 128 over [-1.2, 1.2]) into extra pieces or holes that g does not have.
+
+    Parameters
+    ----------
+    g : the fitted implicit.  mesh : its normalised, watertight mesh.
+    check_res : grid nodes per axis of the zero-set check (``sdf.check_res``).
+    check_refine : narrow-band halvings of that grid (``sdf.check_refine``, 0..3; 1: res 128 -> 255).
+    check_verify : how many times finer small extra pieces are resampled (``sdf.check_verify``; 0: none).
+    n_surface, n_volume, seed : samples of the surface and volume errors.
+    bound : half-width of the checked box (the reconstruction box).  name : quoted in the warning.
+    mesh_topology : optional ``{"components": int, "genus": [..]}`` of the mesh, when the caller has
+        already checked it (:func:`efis_nb.mesh_io.check_mesh`; topology does not change under
+        normalisation); else the mesh is checked here.
 
     Returns
     -------
@@ -155,15 +195,18 @@ def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, n_su
     ``surface_error`` mean |g| on ``n_surface`` surface samples (normalised units), ``surface_error_max``,
     ``normal_error`` mean 1 - cos(grad g, n) there; ``sign_accuracy`` the share of ``n_volume`` uniform
     points of [-bound, bound]^3 where sign g = sign of the exact SDF, ``sign_errors_far`` the number of
-    wrong signs farther than 0.01 from the surface; ``zero_set`` the :func:`efis_nb.metrics.surface_topology`
-    of marching cubes of g over the whole box [-bound, bound]^3 at ``check_res``; ``mesh_topology``
-    the mesh's components and genus; ``topology_ok`` whether they agree (and the zero set is closed).
+    wrong signs farther than 0.01 from the surface; ``zero_set`` the :func:`efis_nb.metrics.field_topology`
+    of g over [-bound, bound]^3 (``components`` / ``genus`` those of the marching-cubes mesh, as in v1;
+    ``components_checked`` / ``genus_checked`` after the joined pieces, ``pieces_joined``, ``res`` the
+    resolution meshed, ``band``); ``check_res``, ``check_refine``, ``check_verify``, ``bound``;
+    ``mesh_topology`` the mesh's components and genus; ``topology_ok`` whether the zero set has the mesh's
+    components and genus (after the joins) and is closed; ``report_format`` ``"efis_nb.fit_report/v2"``.
     A disagreement warns (:class:`FitWarning`) with what to do.
     """
-    from efis_nb.meshing import extract_mesh
-    from efis_nb.mesh_io import check_mesh
-    from efis_nb.metrics import surface_topology
+    from efis_nb.meshing import evaluate_grid
+    from efis_nb.metrics import field_topology
 
+    _check_check_options(check_refine, check_verify)
     pts, fid = trimesh.sample.sample_surface(mesh, n_surface, seed=seed)
     x = torch.as_tensor(pts, dtype=torch.float64).requires_grad_(True)
     with torch.enable_grad():
@@ -176,25 +219,32 @@ def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, n_su
         gq = g(torch.as_tensor(q)).numpy()
     dq = exact_sdf(mesh, q)
     agree = np.sign(gq) == np.sign(dq)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        zero = extract_mesh(g, res=int(check_res), bound=bound, dtype=torch.float32, device="cpu",
-                            progress=None if progress else False, allow_empty=True)
-    zs = surface_topology(zero)
-    rep = check_mesh(mesh, name=name)
-    want = {"components": rep.n_components, "genus": sorted(rep.component_genus)}
-    ok = zs["closed"] and zs["components"] == want["components"] and sorted(zs["genus"]) == want["genus"]
+    with torch.no_grad():
+        grid = evaluate_grid(g, int(check_res), bound, dtype=torch.float32, device="cpu",
+                             progress=None if progress else False)
+        zs = field_topology(g, grid, bound=bound, refine=int(check_refine), verify=int(check_verify))
+    if mesh_topology is None:
+        from efis_nb.mesh_io import check_mesh
+        rep = check_mesh(mesh, name=name)
+        mesh_topology = {"components": rep.n_components, "genus": rep.component_genus}
+    want = {"components": int(mesh_topology["components"]), "genus": sorted(int(k) for k in mesh_topology["genus"])}
+    got = {"components": zs["components_checked"], "genus": sorted(zs["genus_checked"])}
+    ok = zs["closed"] and got == want
     out = {"surface_error": float(v.detach().abs().mean()), "surface_error_max": float(v.detach().abs().max()),
            "normal_error": float((1 - torch.cosine_similarity(grad, normals, dim=1)).mean()),
            "sign_accuracy": float(agree.mean()), "sign_errors_far": int((~agree & (np.abs(dq) > 0.01)).sum()),
-           "check_res": int(check_res), "bound": float(bound), "zero_set": zs, "mesh_topology": want,
-           "topology_ok": bool(ok)}
+           "check_res": int(check_res), "check_refine": int(check_refine), "check_verify": int(check_verify),
+           "bound": float(bound), "zero_set": zs, "mesh_topology": want, "topology_ok": bool(ok),
+           "report_format": REPORT_FORMAT}
     if not ok:
-        warnings.warn(f"{name}: the zero set of the fitted SDF over [-{bound}, {bound}]^3 has {zs['components']} "
-                      f"component(s) of genus {zs['genus']}{'' if zs['closed'] else ' and is open'}; the mesh has "
+        joined = len(zs["pieces_joined"])
+        warnings.warn(f"{name}: the zero set of the fitted SDF over [-{bound}, {bound}]^3 has {got['components']} "
+                      f"component(s) of genus {zs['genus_checked']}{'' if zs['closed'] else ' and is open'} "
+                      f"(res {zs['res']}{f', {joined} thin piece(s) joined' if joined else ''}); the mesh has "
                       f"{want['components']} of genus {want['genus']}. A flow keeps the topology of g0, so the morph "
                       f"would too: fit on a finer grid (sdf.res), or check that parts of the mesh thinner than a "
-                      f"grid cell ({2 * bound / (check_res - 1):.3g}) are meant to be there", FitWarning, stacklevel=3)
+                      f"grid cell of the check ({2 * bound / (zs['res'] - 1):.3g}) are meant to be there "
+                      f"(sdf.check_refine refines the check near the surface)", FitWarning, stacklevel=3)
     return out
 
 
@@ -261,7 +311,7 @@ def cache_key(mesh: trimesh.Trimesh, options: dict) -> str:
 
 
 def cached_fit(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: str | None = None,
-               progress: bool = True, name: str = "mesh", cache: bool = True):
+               progress: bool = True, name: str = "mesh", cache: bool = True, mesh_topology: dict | None = None):
     """:func:`fit_mesh_sdf` once per mesh and options: ``(g, report)``, ``report["cache"]`` the file.
 
     The file is ``cache_dir() / (cache_key + ".pt")``; ``report["cached"]`` says whether it was reused.
@@ -272,7 +322,7 @@ def cached_fit(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: st
         g, report = load_sdf(path)
         report.update(cached=True, cache=str(path))
         return g, report
-    g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name)
+    g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)
     if cache:
         save_sdf(g, report, path)
     report.update(cached=False, cache=str(path) if cache else None)

@@ -957,7 +957,7 @@ def file_sha256(path) -> str:
 
 #: Options of the SDF fitting of mesh files (:data:`efis_nb.fitting.SDF_DEFAULTS`) a run may set.
 SDF_OPTIONS = ("method", "res", "hidden", "layers", "w0", "steps", "batch", "lr", "tol", "seed",
-               "sign_supervision", "check_res", "repair")
+               "sign_supervision", "check_res", "check_refine", "check_verify", "repair")
 
 
 def _source_mesh(ident: dict, options: dict):
