@@ -15,11 +15,16 @@ What a user's mesh goes through, in order:
    different topology, which no flow can morph.
 4. :func:`normalise` / :func:`normalise_pair` map it into [-EXTENT, EXTENT]^3 (:mod:`efis_nb.boxes`)
    by :class:`Similarity` maps that can be undone.
+
+:func:`load_checked` does 1-3 for a file once per process and file version (a command that checks a
+pair before fitting, fits and then meshes reads each file once).
 """
 from __future__ import annotations
 
+import copy
 import os
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,8 +33,8 @@ import trimesh
 
 from efis_nb.boxes import EXTENT, TRAIN_BOUND
 
-__all__ = ["MeshError", "MeshReport", "Similarity", "check_mesh", "clean_mesh", "load_mesh", "normalise", "normalise_pair",
-           "repair_mesh", "REPAIRS"]
+__all__ = ["MeshError", "MeshReport", "Similarity", "check_mesh", "clean_mesh", "load_checked", "load_mesh", "normalise",
+           "normalise_pair", "repair_mesh", "REPAIRS"]
 
 class MeshError(ValueError):
     """A mesh an implicit cannot be made of (open, pinched), or a pair no flow can morph."""
@@ -138,6 +143,42 @@ def load_mesh(path, process: bool | None = None, clean: bool = True) -> trimesh.
     if clean:
         mesh, _ = clean_mesh(mesh)
     return mesh
+
+
+#: :func:`load_checked`'s results in this process: (path, size, mtime, inode, repair) -> (mesh, report, repair).
+_CHECKED: OrderedDict = OrderedDict()
+_CHECKED_MAX = 8
+
+
+def load_checked(path, repair: str | None = None, *, name: str | None = None, cache: bool = True):
+    """A mesh file loaded (:func:`load_mesh`), repaired when asked (:func:`repair_mesh`) and checked
+    (:func:`check_mesh`), once per process and file version: ``(mesh, MeshReport, repair info or None)``.
+
+    The result is kept (the last 8 files) under the file's resolved path, size, modification time (ns)
+    and inode, and ``repair``: a file written again is read again; each call returns copies, so a caller
+    may change its mesh. A file that fails to load or check raises each time (nothing is kept). Warnings
+    of :func:`check_mesh` are given on the first read only. ``name`` (default: the path) is quoted in
+    messages; ``cache=False`` reads and checks anew (and keeps nothing).
+    """
+    path = os.fspath(path)
+    name = path if name is None else name
+    key = None
+    if cache and os.path.isfile(path):
+        st = os.stat(path)
+        key = (os.path.realpath(path), st.st_size, st.st_mtime_ns, st.st_ino, repair)
+        if key in _CHECKED:
+            _CHECKED.move_to_end(key)
+            return copy.deepcopy(_CHECKED[key])
+    mesh = load_mesh(path)
+    info = None
+    if repair:
+        mesh, info = repair_mesh(mesh, repair)
+    out = (mesh, check_mesh(mesh, name=name), info)
+    if key is not None:
+        _CHECKED[key] = copy.deepcopy(out)
+        while len(_CHECKED) > _CHECKED_MAX:
+            _CHECKED.popitem(last=False)
+    return out
 
 
 def clean_mesh(mesh: trimesh.Trimesh, digits: int = 9):

@@ -962,18 +962,13 @@ SDF_OPTIONS = ("method", "res", "hidden", "layers", "w0", "steps", "batch", "lr"
 
 def _source_mesh(ident: dict, options: dict):
     """The checked mesh of a mesh-file or prepared identity, cleaned (and repaired when asked):
-    ``(mesh, MeshReport, repair info or None)``. Raises ValueError with what to do when unusable."""
+    ``(mesh, MeshReport, repair info or None)``. Raises ValueError with what to do when unusable.
+    Read and checked once per process and file version (:func:`efis_nb.mesh_io.load_checked`): the pair
+    check, the fit and the meshing of one command share it."""
     from efis_nb import mesh_io
     if "prepared" in ident:
-        path = Path(ident["prepared"]) / "mesh.ply"
-        mesh = mesh_io.load_mesh(path)
-        return mesh, mesh_io.check_mesh(mesh, name=str(path)), None
-    path = Path(ident["path"])
-    mesh = mesh_io.load_mesh(path)
-    repair = None
-    if options.get("repair"):
-        mesh, repair = mesh_io.repair_mesh(mesh, options["repair"])
-    return mesh, mesh_io.check_mesh(mesh, name=str(path)), repair
+        return mesh_io.load_checked(Path(ident["prepared"]) / "mesh.ply")
+    return mesh_io.load_checked(Path(ident["path"]), options.get("repair") or None)
 
 
 def check_shapes(source, target, *, sdf: dict | None = None, topology: str = "refuse"):
@@ -1060,7 +1055,8 @@ def load_shape(spec, *, sdf: dict | None = None, preset: str | None = None, sdf_
     mesh, report, repair = _source_mesh(ident, options)
     normalised, _ = mesh_io.normalise(mesh)
     g, fit = fitting.cached_fit(normalised, options, preset=preset, progress=not progress_disabled(),
-                                name=str(path))
+                                name=str(path), mesh_topology={"components": report.n_components,
+                                                               "genus": report.component_genus})
     fit.update(cleaning=report.cleaning, repair=repair, mesh=report.summary())
     if sdf_cache is not None:
         fitting.save_sdf(g, fit, sdf_cache)

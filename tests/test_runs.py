@@ -534,3 +534,37 @@ def test_a_mesh_run_checks_its_pair_once_and_reconstruct_never_refits(tmp_path, 
     assert main(["reconstruct", str(run_dir)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("efis-nb: error: ") and "sdf_target.pt is missing: the run's fitted SDF" in err
+
+
+def test_a_mesh_morph_reads_and_checks_each_mesh_file_once(tmp_path, monkeypatch):
+    """`python -m efis_nb morph` with two mesh files: each is read from disk (trimesh.load) and checked
+    (mesh_io.check_mesh under its path) once, though the pair check, both fits and the meshing use it."""
+    import collections
+
+    from efis_nb import mesh_io
+    monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("EFIS_PROGRESS", "0")
+    monkeypatch.chdir(tmp_path)
+    trimesh.creation.icosphere(subdivisions=2, radius=0.6).export(tmp_path / "ball.ply")
+    trimesh.creation.box(extents=(1.2, 0.9, 0.7)).export(tmp_path / "box.ply")
+    reads, checks = collections.Counter(), collections.Counter()
+    load, check = trimesh.load, mesh_io.check_mesh
+
+    def counted_load(path, *args, **kwargs):
+        reads[Path(path).name] += 1
+        return load(path, *args, **kwargs)
+
+    def counted_check(mesh, name="mesh"):
+        checks[Path(name).name] += 1
+        return check(mesh, name=name)
+    monkeypatch.setattr(trimesh, "load", counted_load)
+    monkeypatch.setattr(mesh_io, "check_mesh", counted_check)
+    cfg = write(tmp_path / "m.yaml", {**TINY, "source": "ball.ply", "target": "box.ply",
+                                      "train": {**TINY["train"], "steps": 4}, "sdf": {"res": 40, "check_res": 32},
+                                      "reconstruction": {**TINY["reconstruction"], "modes": ["forw"]}})
+    assert main(["morph", str(cfg), "--out", str(tmp_path / "run")]) == 0
+    assert reads["ball.ply"] == 1 and reads["box.ply"] == 1, reads
+    assert checks["ball.ply"] == 1 and checks["box.ply"] == 1, checks
+    fit = json.loads((tmp_path / "run" / "metrics.json").read_text())["sdf_fit"]
+    assert fit["source"]["topology_ok"] and fit["target"]["topology_ok"]   # fitted, with the mesh's topology
+    assert fit["source"]["mesh_topology"] == {"components": 1, "genus": [0]}

@@ -1,0 +1,121 @@
+"""efis_nb.fitting's zero-set check (fit_report) on generated shapes with a part thinner than a grid cell,
+and mesh_io.load_checked (a mesh file read and checked once per process and file version)."""
+import os
+import warnings
+
+import numpy as np
+import pytest
+import trimesh
+
+from efis_nb import fitting, mesh_io, meshing
+from efis_nb import implicit as imp
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("EFIS_PROGRESS", "0")
+
+
+def finned_sphere():
+    """A sphere of radius 0.45 with a tilted fin 0.04 thick (CSG of efis_nb.implicit), and its mesh by the
+    package's marching cubes at res 121 over [-1, 1]^3 (cell 0.017: the fin is 2.4 cells thick there)."""
+    fin = imp.Rotate(imp.Box((0.75, 0.02, 0.3)), (0.3, 0.2, 0.5))
+    g = imp.union(imp.Sphere(0.45), fin)
+    return g, meshing.extract_mesh(g, res=121, bound=1.0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def finned():
+    g, mesh = finned_sphere()
+    rep = mesh_io.check_mesh(mesh)
+    assert rep.n_components == 1 and rep.component_genus == [0] and rep.watertight
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", fitting.FitWarning)           # the default check must pass
+        fitted, report = fitting.fit_mesh_sdf(mesh, {"res": 64, "check_res": 48}, progress=False)
+    return g, mesh, fitted, report
+
+
+def test_refined_check_sees_the_fin_as_the_plain_check_does_not(finned):
+    """check_res 48 over [-1.2, 1.2]^3 is a cell of 0.051, more than the fin's 0.04: plain marching cubes
+    (the v1 check) breaks the fin into spurious pieces, the morph's check (narrow band + pieces 8x finer)
+    finds the mesh's one genus-0 component, for the fitted grid SDF and for the exact CSG implicit."""
+    _, mesh, fitted, rep = finned
+    assert rep["report_format"] == fitting.REPORT_FORMAT and rep["converged"]
+    assert (rep["check_res"], rep["check_refine"], rep["check_verify"]) == (48, 1, 8)
+    zs = rep["zero_set"]
+    assert rep["topology_ok"] and zs["res"] == 95 and zs["closed"]
+    assert zs["components_checked"] == 1 and zs["genus_checked"] == [0]
+    assert rep["mesh_topology"] == {"components": 1, "genus": [0]}
+    assert zs["band"]["evaluated"][0] < 95 ** 3 / 4                  # a narrow band, not the full finer grid
+    with pytest.warns(fitting.FitWarning, match=r"component\(s\) of genus .*\(res 48\); the mesh has 1 of genus \[0\]"):
+        plain = fitting.fit_report(fitted, mesh, check_res=48, check_refine=0, check_verify=0, n_volume=20_000)
+    pz = plain["zero_set"]
+    assert not plain["topology_ok"] and pz["res"] == 48 and pz["pieces_checked"] == 0
+    assert pz["components"] > 1 and pz["components_checked"] == pz["components"]   # spurious pieces, kept
+    # the piece check alone (no refinement) is not enough here either: pieces joined, but not all of it
+    with pytest.warns(fitting.FitWarning, match=r"thin piece\(s\) joined"):
+        pieces = fitting.fit_report(fitted, mesh, check_res=48, check_refine=0, n_volume=20_000)
+    assert not pieces["topology_ok"] and len(pieces["zero_set"]["pieces_joined"]) >= 1
+    # the same surface error and signs whatever the check: only the zero-set check differs
+    assert plain["surface_error"] == pytest.approx(rep["surface_error"], rel=1e-12)
+
+
+def test_exact_implicit_passes_and_an_extra_piece_or_handle_fails(finned):
+    """Negative controls: implicits that really differ from the mesh are caught by the refined check,
+    with their pieces counted (a real piece is never joined)."""
+    g, mesh, _, _ = finned
+    topo = {"components": 1, "genus": [0]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", fitting.FitWarning)
+        exact = fitting.fit_report(g, mesh, check_res=48, n_volume=20_000, mesh_topology=topo)
+    assert exact["topology_ok"] and exact["surface_error"] < 1e-3 and exact["sign_accuracy"] > 0.999
+    speck = imp.union(g, imp.Sphere(0.06, centre=(0.0, 0.0, -0.75)))       # an extra component in the box
+    with pytest.warns(fitting.FitWarning, match=r"has 2 component\(s\) of genus \[0, 0\]"):
+        rep = fitting.fit_report(speck, mesh, check_res=48, n_volume=20_000, mesh_topology=topo)
+    assert not rep["topology_ok"] and rep["zero_set"]["components_checked"] == 2
+    assert all(np.linalg.norm(np.subtract(j["at"], (0.0, 0.0, -0.75))) > 0.1
+               for j in rep["zero_set"]["pieces_joined"])           # the speck is not among the joined
+    handle = imp.difference(g, imp.Cylinder(0.12, 1.0))                  # a hole through the sphere: genus 1
+    with pytest.warns(fitting.FitWarning, match=r"1 component\(s\) of genus \[1\]"):
+        rep = fitting.fit_report(handle, mesh, check_res=48, n_volume=20_000, mesh_topology=topo)
+    assert not rep["topology_ok"] and rep["zero_set"]["genus_checked"] == [1]
+    # the mesh's own topology, when not given, is checked here and is the same
+    assert fitting.fit_report(g, mesh, check_res=32, n_volume=2_000)["mesh_topology"] == topo
+
+
+def test_check_options_are_validated_and_keyed():
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    for bad, match in (({"check_refine": 4}, "check_refine: expected an int in 0..3"),
+                       ({"check_refine": True}, "check_refine"), ({"check_verify": -1}, "check_verify")):
+        with pytest.raises(ValueError, match=match):
+            fitting.fit_mesh_sdf(mesh, bad, progress=False)
+    with pytest.raises(TypeError, match="unknown SDF fitting option"):
+        fitting.fit_mesh_sdf(mesh, {"check_refin": 1}, progress=False)
+    a = fitting.cache_key(mesh, fitting._options({"check_refine": 1}))
+    assert a != fitting.cache_key(mesh, fitting._options({"check_refine": 2}))   # the report differs
+
+
+# --------------------------------------------------------------------------------------- load_checked
+def test_load_checked_reads_a_file_once_per_version(tmp_path, monkeypatch):
+    path = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(path)
+    reads, load = [], trimesh.load
+    monkeypatch.setattr(trimesh, "load", lambda *a, **k: reads.append(a[0]) or load(*a, **k))
+    m1, r1, info = mesh_io.load_checked(path)
+    m1.vertices[0] = 99.0                                                # a caller's change stays its own
+    m2, r2, _ = mesh_io.load_checked(path)
+    assert len(reads) == 1 and info is None and r1 == r2 and r2.component_genus == [0]
+    assert np.abs(m2.vertices).max() < 0.51
+    trimesh.creation.icosphere(subdivisions=3, radius=0.5).export(path)  # a new version of the file
+    st = os.stat(path)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    m3, r3, _ = mesh_io.load_checked(path)
+    assert len(reads) == 2 and r3.n_faces == 1280 and len(m3.faces) == 1280
+    mesh_io.load_checked(path, cache=False)
+    assert len(reads) == 3
+    path.write_text("ply\nnot a mesh\n")
+    for _ in range(2):                                                   # failures are never kept
+        with pytest.raises(ValueError):
+            mesh_io.load_checked(path)
+    assert len(reads) == 5
