@@ -72,7 +72,8 @@ def main():
     for key, r in rows.items():
         zs = r["zero_set"]
         print(f"| {key} | {r['time_s']:.1f} | {r['check_time_s']:.1f} | {r['steps'] or '-'} | {r['surface_error']:.2e} | {r['normal_error']:.2e} "
-              f"| {r['sign_accuracy']:.5f} | {zs['components']}, {zs['genus']}{'' if zs['closed'] else ' (open)'} "
+              f"| {r['sign_accuracy']:.5f} | {zs.get('components_checked', zs['components'])}, "
+              f"{zs.get('genus_checked', zs['genus'])}{'' if zs['closed'] else ' (open)'} "
               f"| {r['mesh_topology']['components']}, {r['mesh_topology']['genus']} |")
     print(f"written to {path}")
 
