@@ -42,8 +42,8 @@ from efis_nb import boxes
 from efis_nb._atomic import atomic_write
 from efis_nb.implicit import Box, GridSDF, Implicit, Intersection, exact_sdf
 
-__all__ = ["REPORT_FORMAT", "SDF_DEFAULTS", "SDF_METHODS", "FitWarning", "cache_dir", "cached_fit", "fit_mesh_sdf", "fit_report",
-           "load_sdf", "method_for_preset", "save_sdf"]
+__all__ = ["REPORT_FORMAT", "SDF_DEFAULTS", "SDF_METHODS", "FitWarning", "cache_dir", "cached_fit", "fit_mesh_sdf",
+           "fit_report", "load_sdf", "method_for_preset", "save_sdf"]
 
 SDF_METHODS = ("grid", "siren")
 
@@ -52,8 +52,8 @@ SDF_METHODS = ("grid", "siren")
 #: ``w0`` (the paper's 128, 6, 60), ``steps``, ``batch``, ``lr``, ``tol`` (early stop on the surface
 #: error), ``sign_supervision``; ``seed``; ``check_res``, ``check_refine``, ``check_verify``: the zero-set
 #: check over the reconstruction box (:func:`fit_report`: grid nodes per axis, narrow-band halvings, how
-#: many times finer small extra pieces are resampled; they change the report, not g); ``repair``: None, "fill_holes" or "watertight"
-#: (:func:`efis_nb.mesh_io.repair_mesh`, opt-in).
+#: many times finer small extra pieces are resampled; they change the report, not g); ``repair``: None,
+#: "fill_holes" or "watertight" (:func:`efis_nb.mesh_io.repair_mesh`, opt-in).
 SDF_DEFAULTS = {"method": None, "res": 128, "hidden": 128, "layers": 6, "w0": 60.0, "steps": 3000,
                 "batch": 4096, "lr": 1e-4, "tol": 1e-3, "sign_supervision": True, "seed": 0, "check_res": 128,
                 "check_refine": 1, "check_verify": 8, "repair": None}

@@ -33,8 +33,8 @@ import trimesh
 
 from efis_nb.boxes import EXTENT, TRAIN_BOUND
 
-__all__ = ["MeshError", "MeshReport", "Similarity", "check_mesh", "clean_mesh", "load_checked", "load_mesh", "normalise",
-           "normalise_pair", "repair_mesh", "REPAIRS"]
+__all__ = ["MeshError", "MeshReport", "Similarity", "check_mesh", "clean_mesh", "load_checked", "load_mesh",
+           "normalise", "normalise_pair", "repair_mesh", "REPAIRS"]
 
 class MeshError(ValueError):
     """A mesh an implicit cannot be made of (open, pinched), or a pair no flow can morph."""
