@@ -158,7 +158,8 @@ def load_checked(path, repair: str | None = None, *, name: str | None = None, ca
     and inode, and ``repair``: a file written again is read again; each call returns copies, so a caller
     may change its mesh. A file that fails to load or check raises each time (nothing is kept). Warnings
     of :func:`check_mesh` are given on the first read only. ``name`` (default: the path) is quoted in
-    messages; ``cache=False`` reads and checks anew (and keeps nothing).
+    messages; ``cache=False`` reads and checks anew (and keeps nothing). On a file system with coarse
+    timestamps, a rewrite of the same size within one timestamp tick is not seen: use ``cache=False``.
     """
     path = os.fspath(path)
     name = path if name is None else name
