@@ -240,7 +240,7 @@ _SPECS: dict[str, _Spec] = {
                      "annulus between radii 0.35 and 0.7", 400),
 }
 _LETTERS = "ABCDEOPS"  # listed by names(); get("letter_X") accepts any one-piece glyph
-_FIGURE_POSES = ("rest", "t_pose", "arms_up", "walk", "wave")
+_FIGURE_POSES = ("rest", "t_pose", "arms_up", "walk", "wave", "turned", "step_up")  # = figure.POSES (tested)
 
 
 def names(dim: int | None = None) -> list[str]:

@@ -12,7 +12,7 @@ from efis_nb import figure, shapes
 # genus expected for each shape, independent of what the registry declares
 GENUS_3D = {"sphere": 0, "noisy_sphere": 0, "rounded_box": 0, "blob": 0, "torus": 1, "square_ring": 1, "double_torus": 2,
             "bar": 0, "tube": 1, "figure_rest": 0, "figure_t_pose": 0, "figure_arms_up": 0,
-            "figure_walk": 0, "figure_wave": 0}
+            "figure_walk": 0, "figure_wave": 0, "figure_turned": 0, "figure_step_up": 0}
 HOLES_2D = {"circle": 0, "disc": 0, "star": 0, "rounded_box_2d": 0, "annulus": 1, "letter_A": 1,
             "letter_B": 2, "letter_C": 0, "letter_D": 1, "letter_E": 0, "letter_O": 1, "letter_P": 1,
             "letter_S": 0}
@@ -338,3 +338,8 @@ def test_check_pair():
     with pytest.warns(UserWarning), pytest.raises(ValueError, match="component mismatch"):
         shapes.check_pair(two, sphere)
     assert math.isfinite(ra.volume)
+
+
+def test_names_list_every_pose_of_the_figure():
+    from efis_nb import figure
+    assert [n for n in shapes.names(3) if n.startswith("figure_")] == [f"figure_{p}" for p in figure.POSES]
