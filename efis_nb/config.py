@@ -213,20 +213,7 @@ class RunConfig:
             raise TypeError(f"{where}: dim must be 2 or 3, got {dim!r}")
         if dim != dims["source"]:
             raise ValueError(f"{where}: dim is {dim} but the shapes are {dims['source']}D")
-        preset = data.get("preset", "laptop")
-        if preset not in TRAIN_PRESETS:
-            raise ValueError(f"{where}: preset must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")
-        train_over = _mapping(data.get("train"), f"{where}: train")
-        try:
-            train = train_config(preset, **train_over)
-        except (TypeError, ValueError) as e:
-            raise type(e)(f"{where}: train: {e}") from e
-        flow = _mapping(data.get("flow"), f"{where}: flow")
-        try:
-            from efis_nb.flow import make_config
-            make_config(dim, train.flow_preset, **flow)
-        except (TypeError, ValueError) as e:
-            raise type(e)(f"{where}: flow: {e}") from e
+        preset, train, train_over, flow = _preset_train_flow(data, where, TRAIN_PRESETS, train_config, dim)
         weights = _mapping(data.get("weights"), f"{where}: weights")
         from efis_nb.losses import LossWeights
         valid_w = [f.name for f in dataclasses.fields(LossWeights)]
@@ -408,6 +395,28 @@ def _reconstruction(value, where: str, valid: list) -> ReconstructionConfig:
         return ReconstructionConfig(**recon)
     except (TypeError, ValueError) as e:
         raise type(e)(f"{where}: {e}") from e
+
+
+def _preset_train_flow(data: dict, where: str, presets, make_train, dim: int) -> tuple:
+    """``(preset, TrainConfig, train overrides, flow overrides)`` of a run or edit config, each checked:
+    the preset is one of ``presets`` (default ``"laptop"``), ``make_train(preset, **train)`` builds the
+    training settings and the flow overrides must build an EFISFlow config of dimension ``dim``."""
+    from efis_nb.flow import make_config
+
+    preset = data.get("preset", "laptop")
+    if preset not in presets:
+        raise ValueError(f"{where}: preset must be one of {sorted(presets)}, got {preset!r}")
+    train_over = _mapping(data.get("train"), f"{where}: train")
+    try:
+        train = make_train(preset, **train_over)
+    except (TypeError, ValueError) as e:
+        raise type(e)(f"{where}: train: {e}") from e
+    flow = _mapping(data.get("flow"), f"{where}: flow")
+    try:
+        make_config(dim, train.flow_preset, **flow)
+    except (TypeError, ValueError) as e:
+        raise type(e)(f"{where}: flow: {e}") from e
+    return preset, train, train_over, flow
 
 
 def _spec_arg(spec: dict) -> str:
@@ -598,20 +607,7 @@ class EditRunConfig:
                              f"{shape['name']!r} is {_spec_dim(shape)}D; edit 2D shapes in Python with "
                              "efis_nb.edit.edit")
         handles, targets = _handle_pairs(data, shape, base, where)
-        preset = data.get("preset", "laptop")
-        if preset not in EDIT_PRESETS:
-            raise ValueError(f"{where}: preset must be one of {sorted(EDIT_PRESETS)}, got {preset!r}")
-        train_over = _mapping(data.get("train"), f"{where}: train")
-        try:
-            train = edit_config(preset, **train_over)
-        except (TypeError, ValueError) as e:
-            raise type(e)(f"{where}: train: {e}") from e
-        flow = _mapping(data.get("flow"), f"{where}: flow")
-        try:
-            from efis_nb.flow import make_config
-            make_config(3, train.flow_preset, **flow)
-        except (TypeError, ValueError) as e:
-            raise type(e)(f"{where}: flow: {e}") from e
+        preset, train, train_over, flow = _preset_train_flow(data, where, EDIT_PRESETS, edit_config, 3)
         edit_over = _mapping(data.get("edit"), f"{where}: edit")
         try:
             edit = EditConfig().replace(**edit_over)

@@ -25,6 +25,7 @@ from efis_nb import runs, shapes
 from efis_nb.__main__ import main
 from efis_nb.checkpoint import load_checkpoint
 from efis_nb.config import EDIT_KEYS, EditRunConfig, load_edit_config, load_run_config
+from _cli import cli_env, write
 
 ROOT = Path(__file__).resolve().parents[1]
 EDIT_CONFIGS = ROOT / "configs" / "edit"
@@ -40,17 +41,6 @@ TINY = {
 #: long enough that a SIGTERM sent right after the first checkpoint (step 5) lands mid-training
 KILLED = {**TINY, "name": "killed_edit", "train": {"steps": 150, "batch_size": 80, "checkpoint_every": 5},
           "reconstruction": {"times": [0, 1], "res": 24}}
-
-
-def write(path: Path, data) -> Path:
-    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
-    return path
-
-
-def _env():
-    env = dict(os.environ, EFIS_PROGRESS="0")
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    return env
 
 
 def _one_error_line(err: str) -> str:
@@ -191,7 +181,7 @@ def test_edit_killed_by_sigterm_resumes_bit_identically_and_is_locked_meanwhile(
     out = tmp_path / "run"
     ckpt = out / "checkpoint.pt"
     proc = subprocess.Popen([sys.executable, "-m", "efis_nb", "edit", str(cfg), "--out", str(out)], cwd=tmp_path,
-                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     while not ckpt.exists():
         if proc.poll() is not None:
             pytest.fail(f"the edit ended (rc {proc.returncode}) before its first checkpoint:\n{proc.communicate()}")
@@ -207,7 +197,7 @@ def test_edit_killed_by_sigterm_resumes_bit_identically_and_is_locked_meanwhile(
     assert f"stopped by SIGTERM at step {saved['step']} of 150" in stdout
     assert not (out / "metrics.json").exists() and not (out / runs.LOCK).exists()
     rerun = subprocess.run([sys.executable, "-m", "efis_nb", "edit", str(cfg), "--out", str(out)], cwd=tmp_path,
-                           env=_env(), capture_output=True, text=True, timeout=600)
+                           env=cli_env(), capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     assert f"resuming from step {saved['step']} of 150" in rerun.stdout
     done = load_checkpoint(ckpt)

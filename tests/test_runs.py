@@ -25,6 +25,7 @@ from efis_nb import runs
 from efis_nb.__main__ import main
 from efis_nb.checkpoint import load_checkpoint, load_flow
 from efis_nb.config import load_run_config, read_yaml, save_run_config
+from _cli import cli_env, write
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,19 +43,8 @@ TINY = {
 KILLED = {**TINY, "name": "killed", "train": {"steps": 160, "batch_size": 160, "lr": 2e-3, "checkpoint_every": 25}}
 
 
-def write(path: Path, data) -> Path:
-    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
-    return path
-
-
-def _env():
-    env = dict(os.environ, EFIS_PROGRESS="0")
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    return env
-
-
 def _start(args, cwd) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "efis_nb", *args], cwd=cwd, env=_env(),
+    return subprocess.Popen([sys.executable, "-m", "efis_nb", *args], cwd=cwd, env=cli_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -112,7 +102,7 @@ def test_killed_run_resumes_bit_identically(tmp_path, reference, sig):
         assert not (out / runs.LOCK).exists()
     assert not (out / "metrics.json").exists()
     rerun = subprocess.run([sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(out)], cwd=tmp_path,
-                           env=_env(), capture_output=True, text=True, timeout=600)
+                           env=cli_env(), capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     assert f"resuming from step {saved['step']} of 160" in rerun.stdout
     if sig == signal.SIGKILL:
