@@ -1057,7 +1057,7 @@ def _hex(c: int) -> str:
 def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None = None, *, bound: float = 1.2,
                 colors=None, view: tuple[float, float] = (20.0, -60.0), size: float = 2.4, lines=None,
                 points=None, values=None, cmap: str = "viridis", vmax: float | None = None,
-                value_label: str = ""):
+                value_label: str = "", title: str | None = None):
     """Matplotlib renders of meshes side by side (flat Lambert shading, painter's order).
 
     Parameters
@@ -1073,6 +1073,7 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
     values : list of one (V_k,) per-vertex array or None per mesh, optional
         Colours those meshes by value (a face gets the mean of its vertices) with ``cmap`` over
         [0, ``vmax``] (default: the largest value), and adds a colour bar labelled ``value_label``.
+    title : a title over the whole row, optional (room is made for it above the panels' titles)
 
     Returns
     -------
@@ -1102,7 +1103,8 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         top = max((float(v.max()) for v in values if v is not None and v.size), default=1.0)
         norm = Normalize(0.0, float(vmax) if vmax is not None else (top if top > 0 else 1.0))
         colormap = plt.get_cmap(cmap)
-    fig = plt.figure(figsize=(size * len(meshes) + (1.1 if values is not None else 0.0), size * 1.05))
+    head = 0.3 if title else 0.0                      # inches above the panels for the row's title
+    fig = plt.figure(figsize=(size * len(meshes) + (1.1 if values is not None else 0.0), size * 1.05 + head))
     # one common cube around everything drawn (the box [-bound, bound]^3 leaves the shapes small)
     pts = [np.asarray(m.vertices) for m in meshes if len(m.vertices)]
     if lines is not None:
@@ -1139,7 +1141,10 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         right = 1.0 - 1.1 / fig.get_figwidth()
         cax = fig.add_axes([right + 0.05 / fig.get_figwidth(), 0.15, 0.12 / fig.get_figwidth(), 0.65])
         fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=colormap), cax=cax, label=value_label)
-    fig.subplots_adjust(left=0, right=right, bottom=0, top=0.92, wspace=0)
+    top = 1.0 - (0.08 * size * 1.05 + head) / fig.get_figheight()
+    if title:
+        fig.suptitle(title, fontsize=11, y=1.0 - 0.05 / fig.get_figheight(), va="top")
+    fig.subplots_adjust(left=0, right=right, bottom=0, top=top, wspace=0)
     return fig
 
 
@@ -1194,7 +1199,8 @@ def compare_modes(field, t: float = 0.5, *, res: int = 64, bound: float = 1.2, n
 
 def filmstrip(field, times=(0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 48, bound: float = 1.2,
               mode: str | None = "meanw", meshes: Sequence[trimesh.Trimesh] | None = None, progress: bool = False,
-              view: tuple[float, float] = (20.0, -60.0), size: float = 2.2, num_threads: int | None = None):
+              view: tuple[float, float] = (20.0, -60.0), size: float = 2.2, num_threads: int | None = None,
+              title: str | None = None):
     """A static filmstrip of the morph: the zero level set of f(., t) at a few times, side by side.
 
     Parameters
@@ -1205,7 +1211,7 @@ def filmstrip(field, times=(0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 48, bound:
     mode : "forw" | "backw" | "meanw" | None
     meshes : precomputed meshes, one per time (e.g. ``scrubber.meshes`` at the matching times), optional
     progress : bool, a progress bar over the frames
-    view, size : as in :func:`show_meshes`
+    view, size, title : as in :func:`show_meshes`
     num_threads : int, optional, torch CPU threads while meshing (as in :func:`scrub`)
 
     Returns
@@ -1219,4 +1225,4 @@ def filmstrip(field, times=(0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 48, bound:
                              num_threads=num_threads)
     elif len(meshes) != len(times):
         raise ValueError(f"expected one mesh per time: {len(times)} times, got {len(meshes)} meshes")
-    return show_meshes(meshes, [f"t = {t:.2f}" for t in times], bound=bound, view=view, size=size)
+    return show_meshes(meshes, [f"t = {t:.2f}" for t in times], bound=bound, view=view, size=size, title=title)

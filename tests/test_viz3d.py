@@ -289,7 +289,13 @@ def test_filmstrip_and_show_meshes_return_figures(field):
     fig = viz3d.filmstrip(field, [0.0, 0.5, 1.0], res=16)
     assert isinstance(fig, Figure) and len(fig.axes) == 3
     assert [ax.get_title() for ax in fig.axes] == ["t = 0.00", "t = 0.50", "t = 1.00"]
-    assert len(fig.axes[0].collections) == 1
+    assert len(fig.axes[0].collections) == 1 and fig._suptitle is None
+    titled = viz3d.filmstrip(None, [0.0, 1.0], meshes=[trimesh.creation.icosphere()] * 2, title="a -> b")
+    assert titled._suptitle.get_text() == "a -> b"
+    # the row's title sits above the panels' titles, never over them
+    renderer = titled.canvas.get_renderer()
+    assert titled._suptitle.get_window_extent(renderer).y0 >= max(
+        ax.title.get_window_extent(renderer).y1 for ax in titled.axes)
     with pytest.raises(ValueError, match="one mesh per time"):
         viz3d.filmstrip(field, [0.0, 1.0], meshes=[trimesh.creation.icosphere()])
     with pytest.raises(ValueError, match="one title"):
