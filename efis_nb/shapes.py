@@ -453,7 +453,8 @@ class TopologyMismatch(MeshError):
 
 
 def check_pair(a, b) -> tuple:
-    """Check two shapes (meshes or :class:`Shape`) for morphing; raise on different topology.
+    """Check two shapes (meshes, :class:`Shape` or the :class:`MeshReport` of a checked mesh) for morphing; raise
+    on different topology. A report is used as it is (a mesh file checked once is not checked again).
 
     A flow is a diffeomorphism of space, so source and target must have the same number of components
     and the same genus component for component (Sec. 10): otherwise no flow can morph one into the other.
@@ -472,8 +473,7 @@ def check_pair(a, b) -> tuple:
         if isinstance(s, Shape) and s.dim == 2:
             infos.append((s.genus, 1, [s.genus], s.genus))
         else:
-            mesh = s.mesh if isinstance(s, Shape) else s
-            rep = check_mesh(mesh, name=who)
+            rep = s if isinstance(s, MeshReport) else check_mesh(s.mesh if isinstance(s, Shape) else s, name=who)
             infos.append((rep.genus, rep.n_components, sorted(rep.component_genus), rep))
     (ga, ca, la, ra), (gb, cb, lb, rb) = infos
     if ca != cb:

@@ -995,8 +995,8 @@ def check_shapes(source, target, *, sdf: dict | None = None, topology: str = "re
         else:
             opts = {**(sdf or {})}
             _check_sdf_options(opts)
-            mesh, _, _ = _source_mesh(ident, opts)
-            items.append(mesh)
+            _, report, _ = _source_mesh(ident, opts)
+            items.append(report)               # checked once when loaded: check_pair takes the report
             meshes = True
     dims = [getattr(s, "dim", 3) for s in items]
     if dims[0] != dims[1]:

@@ -338,6 +338,11 @@ def test_check_pair():
     with pytest.warns(UserWarning), pytest.raises(ValueError, match="component mismatch"):
         shapes.check_pair(two, sphere)
     assert math.isfinite(ra.volume)
+    # reports of meshes checked before are taken as they are, not checked again
+    rt = shapes.check_mesh(torus)
+    assert shapes.check_pair(ra, rb) == (ra, rb)
+    with pytest.raises(ValueError, match="genus mismatch: source has genus 0, target has genus 1"):
+        shapes.check_pair(ra, rt)
 
 
 def test_names_list_every_pose_of_the_figure():
