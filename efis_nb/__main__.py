@@ -61,21 +61,18 @@ def _parser() -> argparse.ArgumentParser:
                                 description="EFIS (explicit flows for implicit surfaces): headless runs.")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
-    m = sub.add_parser("morph", parents=[common], help="train the morph of a YAML run config into a run folder")
-    m.add_argument("config", help="YAML run config (see configs/ and efis_nb.config)")
-    m.add_argument("--out", help="run folder (default: out/<config name>)")
-    m.add_argument("--preset", choices=("ci", "laptop", "paper"), help="override the config's training preset")
-    m.add_argument("--force", action="store_true",
-                   help="overwrite a run folder that holds a different run, or train the same run again from "
-                        "scratch (only files this package wrote are deleted)")
-    e = sub.add_parser("edit", parents=[common],
-                       help="train the thin-shell edit of a YAML edit config into a run folder (Sec. 8)")
-    e.add_argument("config", help="YAML edit config (see configs/edit/ and efis_nb.config)")
-    e.add_argument("--out", help="run folder (default: out/<config name>)")
-    e.add_argument("--preset", choices=("ci", "laptop", "paper"), help="override the config's edit preset")
-    e.add_argument("--force", action="store_true",
-                   help="overwrite a run folder that holds a different run, or train the same edit again from "
-                        "scratch (only files this package wrote are deleted)")
+    for command, what, where, help_ in (
+            ("morph", "run", "configs/", "train the morph of a YAML run config into a run folder"),
+            ("edit", "edit", "configs/edit/", "train the thin-shell edit of a YAML edit config into a run folder "
+                                              "(Sec. 8)")):
+        c = sub.add_parser(command, parents=[common], help=help_)
+        c.add_argument("config", help=f"YAML {what} config (see {where} and efis_nb.config)")
+        c.add_argument("--out", help="run folder (default: out/<config name>)")
+        c.add_argument("--preset", choices=("ci", "laptop", "paper"), help="override the config's "
+                       + ("training" if command == "morph" else "edit") + " preset")
+        c.add_argument("--force", action="store_true",
+                       help=f"overwrite a run folder that holds a different run, or train the same {what} again "
+                            "from scratch (only files this package wrote are deleted)")
     r = sub.add_parser("reconstruct", parents=[common], help="mesh a trained run folder into RUN/meshes")
     r.add_argument("run", help="run folder written by 'morph' or 'edit'")
     r.add_argument("--modes", nargs="+", choices=("forw", "backw", "meanw"))
