@@ -49,6 +49,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import ipywidgets as _widgets
 import numpy as np
 import trimesh
 from tqdm.auto import tqdm
@@ -503,12 +504,6 @@ def _as_points(x, name: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------- the scrubber
-try:  # ipywidgets is a dependency of the package; the classes below are widgets
-    import ipywidgets as _widgets
-except ImportError as e:  # pragma: no cover - stated, not swallowed
-    raise ImportError("efis_nb.viz3d needs ipywidgets (pip install ipywidgets)") from e
-
-
 class Scrubber(StaticFallback, _widgets.VBox):
     """The widget :func:`scrub` returns: a k3d plot, a time slider jslinked to ``plot.time``, Play.
 
