@@ -5,7 +5,7 @@ Run: ``python benchmarks/bench_editing.py`` (options: --n, --preset, --repeats, 
 Both compute the same bending (Eq. A7) and stretching (Eq. A8) with the weight of Eq. (A9) at x = D^{-1}(y)
 for N samples y of a torus, on the same perturbed EFISFlow, float32:
 
-* ``efis``: efis_nb.editing.editing_energies (J_D from the flow's forward-mode Jacobians, its second
+* ``efis``: efis_nb.losses.thin_shell.editing_energies (J_D from the flow's forward-mode Jacobians, its second
   derivatives by d forward-mode JVPs of that Jacobian, H_g~ by the chain rule);
 * ``naive``: D(x) = flow(x, 1, -1) by autograd: d reverse passes for J_D, one for grad g~, d more through
   that gradient for H_g~ (double backward through the flow), d + 1 through g for H_g.
@@ -21,10 +21,11 @@ import argparse
 import math
 
 import torch
-
 from _common import machine_info, peak_memory_mb, save, summary, timeit_interleaved, turn_ratio
 
-from efis_nb import EFISFlow, editing, implicit
+from efis_nb import EFISFlow
+from efis_nb.losses import thin_shell
+from efis_nb.surfaces import implicit
 
 
 def naive_energies(flow, g, y, t=1.0):
@@ -50,7 +51,7 @@ def naive_energies(flow, g, y, t=1.0):
 
 
 def efis_energies(flow, g, y, t=1.0):
-    e = editing.editing_energies(flow, g, y, t)
+    e = thin_shell.editing_energies(flow, g, y, t)
     return e["bending_mean"], e["stretching_mean"]
 
 

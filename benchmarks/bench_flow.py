@@ -16,9 +16,18 @@ import argparse
 import time
 
 import torch
-
-from _common import (bmm_flops, floor_kernels, flow_cost, machine_floor, machine_info, peak_memory_mb, save,
-                     summary, timeit_interleaved, turn_ratio)
+from _common import (
+    bmm_flops,
+    floor_kernels,
+    flow_cost,
+    machine_floor,
+    machine_info,
+    peak_memory_mb,
+    save,
+    summary,
+    timeit_interleaved,
+    turn_ratio,
+)
 from naive_flow import NaiveFlow
 
 from efis_nb import EFISFlow

@@ -5,7 +5,7 @@ at res 96 over [-1.2, 1.2]^3:
 
 * Chamfer at t = 1 both ways: the forward field f0(., 1) (S0 pushed to t = 1) against the target mesh,
   and the backward field f1(., 0) against the source mesh. Chamfer = mean of squared nearest distances,
-  both directions summed, shapes in [-1, 1]^3 (efis_nb.metrics.chamfer_distance);
+  both directions summed, shapes in [-1, 1]^3 (efis_nb.surfaces.distances.chamfer_distance);
 * the same for the identity flow (untrained) and for the target against a remeshing of itself (the
   measure's own floor at this resolution and sample count), in the same run;
 * topology (components, genus) of the blended field's meshes (res 48) at 11 times: constant (Sec. 3.2).
@@ -18,12 +18,13 @@ import time
 
 import numpy as np
 import torch
-
 from _common import machine_info, save
 
-from efis_nb import EFISFlow, MorphField, morph, shapes
-from efis_nb.meshing import extract_mesh
-from efis_nb.metrics import chamfer_distance, topology_over_time
+from efis_nb import EFISFlow, MorphField, morph
+from efis_nb.surfaces import shapes
+from efis_nb.surfaces.distances import chamfer_distance
+from efis_nb.surfaces.meshing import extract_mesh
+from efis_nb.surfaces.topology import topology_over_time
 
 RES = 96
 

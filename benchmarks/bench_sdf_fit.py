@@ -2,7 +2,7 @@
 
 For one mesh (a path; default: the package's own articulated figure at res 128, about 15k faces,
 since no third-party mesh ships with the repo), normalised into [-0.9, 0.9]^3, each option is fitted by
-``efis_nb.fitting.fit_mesh_sdf`` (no cache) and checked by ``fit_report``:
+``efis_nb.surfaces.fitting.fit_mesh_sdf`` (no cache) and checked by ``fit_report``:
 
 * ``grid-R``: the exact SDF (point-cloud-utils) on an R^3 grid, tricubic B-spline (ci / laptop presets);
 * ``siren-paper``: the paper's SIREN (6 x 128, w0 = 60, lr 1e-4, batch 4096, sign-supervised) with a
@@ -23,10 +23,9 @@ import os
 import warnings
 
 import torch
-
 from _common import machine_info, save
 
-from efis_nb import fitting, mesh_io, shapes
+from efis_nb.surfaces import fitting, mesh_io, shapes
 
 
 def options(siren_steps: int) -> dict:

@@ -1,7 +1,7 @@
 """One training step of the full morphing loss, side by side (issue: morphing end to end).
 
 Paper network (EFISFlow preset "paper"), sphere -> rounded box, batch 5000 and 20000, float32:
-efis_nb.losses.morph_losses (shared passes, forward-mode Jacobians) against the naive step of
+efis_nb.losses.terms.morph_losses (shared passes, forward-mode Jacobians) against the naive step of
 naive_step.py (naive flow, autograd Jacobians, Dirichlet through a mid time, no shared work). A step is
 loss + backward + Adam update, the two implementations timed in turns (same machine conditions for
 both). Peak memory in fresh child processes. Writes
@@ -12,13 +12,13 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _common import machine_info, peak_memory_mb, save, summary, timeit_interleaved, turn_ratio
 from naive_flow import NaiveFlow
 from naive_step import naive_losses
 
-from efis_nb import EFISFlow, shapes
-from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
+from efis_nb import EFISFlow
+from efis_nb.losses.terms import LossWeights, morph_losses, sample_morph_batch
+from efis_nb.surfaces import shapes
 
 
 def build(kind, n, seed=0):

@@ -12,7 +12,7 @@ alecjacobson/common-3d-test-models; no third-party mesh ships with this repo):
 * ``twist.yaml``, ``fat.yaml``, ``ring.yaml``: laptop-preset runs, the forward field meshed at 11 times
   at res 64 (the metrics add the backward field at t = 0), its topology in metrics.json taken at res 253
   in a narrow band with every extra small piece sampled 8x finer (``reconstruction.topology_refine: 2``,
-  :func:`efis_nb.metrics.field_topology`): cheburashka's ears are 0.019 thick after normalisation, half
+  :func:`efis_nb.surfaces.topology.field_topology`): cheburashka's ears are 0.019 thick after normalisation, half
   a cell of res 64, and marching cubes at res 64 sees them at lone nodes.
 
     python benchmarks/make_real_pairs.py MESH OUT_DIR
@@ -29,7 +29,7 @@ import trimesh
 import yaml
 from skimage import measure
 
-from efis_nb import implicit, mesh_io
+from efis_nb.surfaces import implicit, mesh_io
 
 TIMES = [round(0.1 * k, 1) for k in range(11)]
 

@@ -1,6 +1,6 @@
 """A naive training step of the full morphing loss, the baseline of bench_train_step.py.
 
-Same maths as efis_nb.losses.morph_losses, written the way the authors' code does it: the naive flow of
+Same maths as efis_nb.losses.terms.morph_losses, written the way the authors' code does it: the naive flow of
 naive_flow.py (separate s and v networks, masked full inputs), every term evaluated on its own (no
 shared psi^{-1} passes), Dirichlet and Neumann through an intermediate time (x -> t = 0.5 -> t = 1),
 Jacobians and d/dt by autograd (one reverse pass per output coordinate, graph kept).

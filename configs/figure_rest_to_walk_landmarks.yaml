@@ -1,4 +1,4 @@
-# Table 3, one row, headless: the rest pose of the built-in articulated figure (efis_nb.figure) to its
+# Table 3, one row, headless: the rest pose of the built-in articulated figure (efis_nb.surfaces.figure) to its
 # "walk" pose, with 1% of the vertices as landmarks (Eq. 14, "Isometry + Landmarks" column). The two
 # meshes have the same connectivity and vertex order, so vertex i of one corresponds to vertex i of the
 # other: the landmarks are 1% of the vertices chosen by farthest-point sampling, every other vertex is

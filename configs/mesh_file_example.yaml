@@ -13,7 +13,7 @@ name: sphere_to_mesh_file
 source: sphere
 target: meshes/blob.ply
 preset: laptop
-# Fitting options (efis_nb.train.SDF_OPTIONS), all optional: method (grid | siren), res (grid),
+# Fitting options (efis_nb.surfaces.spec.SDF_OPTIONS), all optional: method (grid | siren), res (grid),
 # steps / hidden / layers / w0 (siren), repair (fill_holes | watertight: off unless asked).
 sdf: {res: 96, check_res: 96}
 reconstruction:

@@ -3,7 +3,7 @@
 name: sphere_to_roundedbox
 source: sphere
 target: rounded_box
-preset: laptop            # ci | laptop | paper (efis_nb.train.TRAIN_PRESETS)
+preset: laptop            # ci | laptop | paper (efis_nb.training.settings.TRAIN_PRESETS)
 train: {}                 # TrainConfig overrides, e.g. {steps: 600, lr: 3.0e-3, time_budget_s: 120}
 flow: {}                  # EFISFlow overrides, e.g. {n_layers: 8, width: 64}
 weights: {}               # LossWeights overrides (default: the paper's, Sec. 6.1)

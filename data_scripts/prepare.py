@@ -4,14 +4,14 @@ Nothing here is needed by the notebooks' built-in shapes; this is for users who 
 or a dataset. Each prepared shape is a folder ``data/prepared/NAME/`` with
 
     mesh.ply      the normalised mesh (binary PLY, opens in MeshLab / Blender)
-    sdf.pt        the fitted SDF (efis_nb.fitting.save_sdf: the grid SDF, or the paper's SIREN with
+    sdf.pt        the fitted SDF (efis_nb.surfaces.fitting.save_sdf: the grid SDF, or the paper's SIREN with
                   --method siren), CPU-loadable, valid in all of R^3 (clipped to the training box)
     report.json   mesh checks (watertight, components, genus), cleaning and repair, the normalisation,
                   the fit report (time, surface error, sign accuracy, topology of the zero set)
 
 A run config uses it as ``source: prepared:NAME`` (or the folder's path), reusing the fitted SDF.
 
-which ``efis_nb.shapes.load_prepared(NAME)`` turns back into a Shape, and notebook 02 picks up.
+which ``efis_nb.surfaces.shapes.load_prepared(NAME)`` turns back into a Shape, and notebook 02 picks up.
 
 Commands
 --------
@@ -34,10 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from efis_nb import fitting, mesh_io, shapes
-from efis_nb._atomic import atomic_write
-from efis_nb.meshing import export_ply
-from efis_nb.runs import safe_name
+from efis_nb.runs.folder import safe_name
+from efis_nb.surfaces import fitting, mesh_io, shapes
+from efis_nb.surfaces.meshing import export_ply
+from efis_nb.util.atomic import atomic_write
 
 DEFAULT_OUT = Path("data/prepared")
 
@@ -46,7 +46,7 @@ def prepare_one(mesh, name, out=DEFAULT_OUT, *, transform=None, method="grid", r
                 tol=1e-3, seed=0, hidden=128, layers=6, w0=60.0, check_res=128, progress=True, repair=None):
     """Check a (normalised) mesh, fit its SDF and write the prepared folder. Returns its path.
 
-    The fit is :func:`efis_nb.fitting.cached_fit` (the cache is reused across runs): ``method="grid"``
+    The fit is :func:`efis_nb.surfaces.fitting.cached_fit` (the cache is reused across runs): ``method="grid"``
     samples the exact SDF on a res^3 grid (seconds), ``"siren"`` fits the paper's SIREN, sign-supervised
     by the exact SDF, so the SDF is negative inside away from the surface too, which the
     interior/exterior loss (Eq. 13) needs. ``repair`` is what was done to the mesh before (recorded).

@@ -1,7 +1,7 @@
 """A plain transcription of the authors' morphing loss (src/losses/loss_morphing.py, LossMorphing), one term
-per line, for tests/test_reference_losses.py to hold efis_nb.losses.morph_losses against.
+per line, for tests/test_reference_losses.py to hold efis_nb.losses.terms.morph_losses against.
 
-Written from the authors' formulas, not from efis_nb.losses: plain flow calls phi = flow(x, t0, t), autograd
+Written from the authors' formulas, not from efis_nb.losses.terms: plain flow calls phi = flow(x, t0, t), autograd
 for every derivative (spatial gradients, Jacobian rows as in their ``jacobien``, d psi/dt), the Dirichlet
 term through the random middle time as they evaluate it, torch's ``BCELoss`` on probabilities and
 ``CosineSimilarity`` as they call them. Their loss dict holds weighted terms; here each term is returned

@@ -1,10 +1,10 @@
-"""ARAP baseline (efis_nb.arap, libigl): constraints, rigid invariance, sequences, bad input."""
+"""ARAP baseline (efis_nb.edit.arap, libigl): constraints, rigid invariance, sequences, bad input."""
 import numpy as np
 import pytest
-import trimesh
 from scipy.spatial.transform import Rotation
 
-from efis_nb import arap, shapes
+from efis_nb.edit import arap
+from efis_nb.surfaces import shapes
 
 
 @pytest.fixture(scope="module")

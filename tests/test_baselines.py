@@ -1,6 +1,6 @@
-"""The comparison backbones of Sec. 9 / Table 2 (efis_nb/baselines.py), in float64 on small models.
+"""The comparison backbones of Sec. 9 / Table 2 (efis_nb/baselines/table2.py), in float64 on small models.
 
-What each backbone should and should not satisfy (module docstring of efis_nb.baselines):
+What each backbone should and should not satisfy (module docstring of efis_nb.baselines.table2):
 Neural Flow: identity at t = 0 and inverse exact, group law exact when evaluated as the paper does
 (F_{t0+t} o F_{t0}^{-1}), broken as a trajectory map F(x, t); NODE: flow laws up to the solver
 tolerance, at a cost in velocity evaluations; iResNet: flow laws up to the fixed-point error, residuals
@@ -16,13 +16,13 @@ import pytest
 import torch
 
 from efis_nb import EFISFlow
-from efis_nb.baselines import (
+from efis_nb.baselines.iresnet import IResNetFlow
+from efis_nb.baselines.ncf import NeuralConjugateFlow
+from efis_nb.baselines.neural_flow import NeuralFlow
+from efis_nb.baselines.node import NODEFlow
+from efis_nb.baselines.table2 import (
     PAPER_TABLE2,
     TABLE2_MODELS,
-    IResNetFlow,
-    NeuralConjugateFlow,
-    NeuralFlow,
-    NODEFlow,
     compare_backbones,
     format_table,
     similar_size_models,
@@ -384,8 +384,8 @@ def test_similar_size_models_are_reproducible():
 
 def test_neural_flow_psi_interface_trains_with_morph_losses():
     """psi_derivatives equals torch.func references, and the paper's losses run on a Neural Flow."""
-    from efis_nb import shapes
-    from efis_nb.losses import morph_losses, sample_morph_batch
+    from efis_nb.losses.terms import morph_losses, sample_morph_batch
+    from efis_nb.surfaces import shapes
 
     nf = NeuralFlow(dim=2, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(0))
     x = torch.rand(12, 2, dtype=torch.float64) * 2 - 1

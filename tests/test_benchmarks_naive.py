@@ -7,7 +7,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from naive_flow import NaiveFlow  # noqa: E402
 
-from efis_nb import EFISFlow  # noqa: E402
+from efis_nb import EFISFlow
 
 
 def test_naive_flow_matches_efis_flow():
@@ -29,8 +29,8 @@ def test_naive_step_computes_the_same_loss():
     """The naive training step (benchmarks/naive_step.py) is the same objective as morph_losses."""
     from naive_step import naive_losses
 
-    from efis_nb import shapes
-    from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
+    from efis_nb.losses.terms import LossWeights, morph_losses, sample_morph_batch
+    from efis_nb.surfaces import shapes
 
     torch.manual_seed(0)
     flow = EFISFlow(dim=3, preset="ci").double().perturb_(0.1, torch.Generator().manual_seed(0))

@@ -1,4 +1,4 @@
-"""Tests of the YAML run configs (efis_nb.config) and the command line (python -m efis_nb)."""
+"""Tests of the YAML run configs (efis_nb.runs.config) and the command line (python -m efis_nb)."""
 from __future__ import annotations
 
 import json
@@ -10,9 +10,9 @@ import torch
 import trimesh
 import yaml
 
-from efis_nb.__main__ import main
-from efis_nb.config import RUN_KEYS, RunConfig, load_run_config
-from efis_nb.train import load_checkpoint
+from efis_nb.runs.cli import main
+from efis_nb.runs.config import RUN_KEYS, RunConfig, load_run_config
+from efis_nb.training.checkpoint import load_checkpoint
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -242,7 +242,7 @@ def test_module_entry_point():
 
 
 def test_expected_errors_are_one_line_bugs_keep_their_traceback(tmp_path, capsys, monkeypatch):
-    import efis_nb.__main__ as cli
+    import efis_nb.runs.cli as cli
     bad = write(tmp_path / "bad.yaml", "source: circle\ntarget: [unclosed\n")
     for argv in (["morph", str(bad)], ["--debug", "morph", str(bad)], ["morph", str(bad), "--debug"]):
         if "--debug" in argv:

@@ -1,5 +1,5 @@
-"""The headless edit (``python -m efis_nb edit``): edit configs (efis_nb.config) and edit run folders
-(efis_nb.runs.run_edit) with the guarantees of ``morph``: files written, done / --force / a different run,
+"""The headless edit (``python -m efis_nb edit``): edit configs (efis_nb.runs.config) and edit run folders
+(efis_nb.runs.edit_run.run_edit) with the guarantees of ``morph``: files written, done / --force / a different run,
 a SIGTERM mid-training resumed bit for bit, the lock, one-line errors that leave no folder, reconstruct.
 
 Tiny runs (ci preset, a few dozen steps, coarse grids); the kill test signals the child once its first
@@ -20,12 +20,13 @@ import pytest
 import torch
 import trimesh
 import yaml
-
-from efis_nb import runs, shapes
-from efis_nb.__main__ import main
-from efis_nb.checkpoint import load_checkpoint
-from efis_nb.config import EDIT_KEYS, EditRunConfig, load_edit_config, load_run_config
 from _cli import cli_env, write
+
+from efis_nb.runs import edit_run, folder
+from efis_nb.runs.cli import main
+from efis_nb.runs.config import EDIT_KEYS, EditRunConfig, load_edit_config, load_run_config
+from efis_nb.surfaces import shapes
+from efis_nb.training.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 EDIT_CONFIGS = ROOT / "configs" / "edit"
@@ -94,7 +95,7 @@ def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
     cfg = write(tmp_path / "tiny.yaml", TINY)
     out = tmp_path / "run"
     assert main(["edit", str(cfg), "--out", str(out)]) == 0
-    for name in ("config.yaml", "checkpoint.pt", "metrics.json", "filmstrip.png", runs.MANIFEST):
+    for name in ("config.yaml", "checkpoint.pt", "metrics.json", "filmstrip.png", folder.MANIFEST):
         assert (out / name).is_file(), name
     assert sorted(p.name for p in (out / "meshes").glob("*.ply")) == ["edit_t0.00.ply", "edit_t0.50.ply",
                                                                       "edit_t1.00.ply"]
@@ -119,7 +120,7 @@ def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
         assert len(m["handles"][way]["per_handle"]) == 18
     assert m["handles"]["off_surface_max"] < 1e-6
     e = m["energies_t1"]
-    assert np.isfinite(e["bending"]) and e["stretching"] > 1e-6 and e["samples"] == runs.EDIT_ENERGY_SAMPLES
+    assert np.isfinite(e["bending"]) and e["stretching"] > 1e-6 and e["samples"] == edit_run.EDIT_ENERGY_SAMPLES
     assert m["E_inv"] < 1e-8 and m["E_group"] < 1e-8
     assert [f["t"] for f in m["topology"]] == [0.0, 0.5, 1.0] and m["topology_constant"] is True
     assert all(f["components_checked"] == 1 and f["genus_checked"] == [0] for f in m["topology"])
@@ -128,7 +129,7 @@ def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
     assert ckpt["meta"]["task"] == "edit" and ckpt["meta"]["shape"] == {"name": "bar"} and ckpt["step"] == 25
     saved = yaml.safe_load((out / "config.yaml").read_text())
     assert saved["train"]["steps"] == 25 and np.allclose(saved["targets"], h["targets"])
-    assert json.loads((out / runs.MANIFEST).read_text())["files"][:2] == ["config.yaml", "checkpoint.pt"]
+    assert json.loads((out / folder.MANIFEST).read_text())["files"][:2] == ["config.yaml", "checkpoint.pt"]
 
     # the same config again: reported as done, nothing rewritten
     stamp = (out / "checkpoint.pt").stat().st_mtime_ns
@@ -195,7 +196,7 @@ def test_edit_killed_by_sigterm_resumes_bit_identically_and_is_locked_meanwhile(
     saved = load_checkpoint(ckpt)
     assert 5 <= saved["step"] < 150 and saved["stop_reason"].startswith("stopped by SIGTERM")
     assert f"stopped by SIGTERM at step {saved['step']} of 150" in stdout
-    assert not (out / "metrics.json").exists() and not (out / runs.LOCK).exists()
+    assert not (out / "metrics.json").exists() and not (out / folder.LOCK).exists()
     rerun = subprocess.run([sys.executable, "-m", "efis_nb", "edit", str(cfg), "--out", str(out)], cwd=tmp_path,
                            env=cli_env(), capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
@@ -270,7 +271,7 @@ def test_handles_off_the_surface_are_a_warning_and_in_the_metrics(tmp_path, caps
 
 
 def test_a_mesh_file_edit_keeps_its_sdf_and_reconstruct_never_refits(tmp_path, monkeypatch, capsys):
-    from efis_nb import fitting
+    from efis_nb.surfaces import fitting
     (tmp_path / "meshes").mkdir()
     trimesh.creation.box(extents=(1.8, 0.36, 0.36)).subdivide().subdivide().export(tmp_path / "meshes" / "slab.ply")
     data = {"name": "slab", "shape": "meshes/slab.ply", "preset": "ci", "sdf": {"res": 40, "tol": 0.01},

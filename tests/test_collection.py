@@ -9,8 +9,8 @@ import pytest
 import torch
 import yaml
 
-from efis_nb import collection
-from efis_nb.__main__ import main
+from efis_nb.runs import collection
+from efis_nb.runs.cli import main
 
 distributed = pytest.importorskip("distributed")
 

@@ -10,7 +10,10 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import EFISFlow, correspondence as C, figure, metrics, sampling
+from efis_nb import EFISFlow
+from efis_nb.baselines import table4
+from efis_nb.morphing import correspondence, metrics
+from efis_nb.surfaces import distances, figure, sampling
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 RES = 40            # a coarse figure keeps the runners' tests quick
@@ -64,8 +67,8 @@ def test_correspondence_error_and_sequence_distances():
     s = metrics.sequence_distances([m, moved], [m, m], n_samples=4000)
     assert s["chamfer"][0] < 0.2 * s["chamfer"][1] and s["hausdorff"][1] > 0.09      # sampling floor vs 10%
     assert np.isclose(s["chamfer_x1e3"], 1e3 * s["chamfer"].mean())
-    assert s["chamfer"][1] == metrics.chamfer_distance(moved, m, n_samples=4000, seed=1)      # frame i: seed + i
-    assert s["hausdorff"][1] == metrics.hausdorff_distance(moved, m, n_samples=4000, seed=1)
+    assert s["chamfer"][1] == distances.chamfer_distance(moved, m, n_samples=4000, seed=1)      # frame i: seed + i
+    assert s["hausdorff"][1] == distances.hausdorff_distance(moved, m, n_samples=4000, seed=1)
     with pytest.raises(ValueError, match="same length"):
         metrics.sequence_distances([m], [m, m])
 
@@ -95,33 +98,33 @@ def test_figure_new_poses_path_and_extremities(poses):
 # ------------------------------------------------------------------------------------ splits
 def test_held_out_error_of_the_identity_flow(poses):
     rest, walk = poses["rest"], poses["walk"]
-    tr, held = C.split_vertices(rest, 0.02)
+    tr, held = correspondence.split_vertices(rest, 0.02)
     assert len(tr) == round(0.02 * len(rest.mesh.vertices)) and not np.intersect1d(tr, held).size
     flow = EFISFlow(dim=3, preset="ci").double()                      # starts at the identity exactly
-    e = C.held_out_error(flow, rest, walk, held, both_ways=True)
-    a, b = C.vertex_pairs(rest, walk, held)
+    e = correspondence.held_out_error(flow, rest, walk, held, both_ways=True)
+    a, b = correspondence.vertex_pairs(rest, walk, held)
     assert np.isclose(e["mean"], ((a - b) ** 2).sum(1).mean(), rtol=1e-12)
     assert np.isclose(e["backward"]["mean"], e["mean"], rtol=1e-12)
     with pytest.raises(ValueError, match="vertex by vertex"):
-        C.vertex_pairs(rest, trimesh.creation.icosphere(1), [0])
+        correspondence.vertex_pairs(rest, trimesh.creation.icosphere(1), [0])
 
 
 def test_keyframe_split_and_supervision(poses):
-    key, other = C.keyframe_split(21, 5)
+    key, other = table4.keyframe_split(21, 5)
     assert key.tolist() == [0, 5, 10, 15, 20] and len(other) == 16
-    key, other = C.keyframe_split(23, 5)
+    key, other = table4.keyframe_split(23, 5)
     assert key.tolist() == [0, 5, 10, 15, 20, 22]
     frames = [poses["rest"], poses["arms_up"], poses["walk"]]
-    kt, kp = C.sequence_supervision(frames, [0.0, 0.5, 1.0], [3, 7], [0, 2])
+    kt, kp = table4.sequence_supervision(frames, [0.0, 0.5, 1.0], [3, 7], [0, 2])
     assert kt.tolist() == [0.0, 1.0] and kp.shape == (2, 2, 3)
     assert np.array_equal(kp[1], np.asarray(poses["walk"].mesh.vertices)[[3, 7]])
     with pytest.raises(ValueError, match="every"):
-        C.keyframe_split(10, 0)
+        table4.keyframe_split(10, 0)
 
 
 # ------------------------------------------------------------------------------------ runners
 def test_table3_runner_same_held_out_set_and_landmarks_fitted(poses):
-    tab = C.table3(poses["rest"], [poses["walk"]], columns=["isometry", "isometry + landmarks"],
+    tab = correspondence.table3(poses["rest"], [poses["walk"]], columns=["isometry", "isometry + landmarks"],
                    fraction=0.02, preset="ci", steps=40, progress=False)
     row = tab[poses["walk"].name]
     a, b = row["isometry"], row["isometry + landmarks"]
@@ -129,27 +132,27 @@ def test_table3_runner_same_held_out_set_and_landmarks_fitted(poses):
     assert np.array_equal(a.held_idx, b.held_idx) and not np.intersect1d(b.held_idx, b.train_idx).size
     assert b.error["n"] == len(b.held_idx)
     # the trained landmarks themselves end closer to their targets than without them
-    on_lm = [C.held_out_error(r.flow, poses["rest"], poses["walk"], b.train_idx)["mean"] for r in (a, b)]
+    on_lm = [correspondence.held_out_error(r.flow, poses["rest"], poses["walk"], b.train_idx)["mean"] for r in (a, b)]
     assert on_lm[1] < on_lm[0]
-    text = C.format_table3(tab)
+    text = correspondence.format_table3(tab)
     assert "isometry + landmarks" in text and "faust 1-9" in text
 
 
 def test_sequence_runner(poses):
     times = np.linspace(0.0, 1.0, 6)
     frames = figure.figure_path(["rest", "arms_up"], times, res=RES)
-    out = C.sequence_experiment(frames, times, every=5, n_tracked=30, preset="ci", steps=10, n_samples=2000,
+    out = table4.sequence_experiment(frames, times, every=5, n_tracked=30, preset="ci", steps=10, n_samples=2000,
                                 progress=False)
     assert out["key_frames"].tolist() == [0, 5] and out["other_frames"].tolist() == [1, 2, 3, 4]
     assert set(out["methods"]) == {"EFIS (keyframes)", "EFIS (end poses)", "ARAP (keyframes)"}
     for m in out["methods"].values():
         assert np.isfinite(m["chamfer"]).all() and len(m["hausdorff"]) == 4
-    assert "ARAP" in C.format_table4(out)
+    assert "ARAP" in table4.format_table4(out)
 
 
 # ------------------------------------------------------------------------------------ config / CLI
 def test_vertex_landmark_config_validation(tmp_path):
-    from efis_nb.config import RunConfig
+    from efis_nb.runs.config import RunConfig
     base = {"source": "figure_rest", "target": "figure_walk"}
     rc = RunConfig.from_dict({**base, "landmarks": {"vertices": "fps", "fraction": 0.01}})
     assert rc.landmarks == {"vertices": "fps", "fraction": 0.01, "seed": 0}
@@ -168,8 +171,8 @@ def test_vertex_landmark_config_validation(tmp_path):
 
 def test_shipped_figure_landmark_config_through_the_cli(tmp_path):
     """The shipped Table 3 row, ci preset, through the CLI: the held-out error lands in metrics.json."""
-    from efis_nb.__main__ import main
-    from efis_nb.config import load_run_config
+    from efis_nb.runs.cli import main
+    from efis_nb.runs.config import load_run_config
     cfg = CONFIGS / "figure_rest_to_walk_landmarks.yaml"
     rc = load_run_config(cfg)
     a, b = rc.landmark_pairs("train")
@@ -187,15 +190,16 @@ def test_shipped_figure_landmark_config_through_the_cli(tmp_path):
 def test_morph_pair_measures_against_the_shapes_trained_on(poses):
     """With equalise_volumes (the paper preset's default) one shape is rescaled: the error uses that shape."""
     import dataclasses
-    from efis_nb.implicit import Scale
+
+    from efis_nb.surfaces.implicit import Scale
     walk = poses["walk"]
     mesh = walk.mesh.copy()
     mesh.vertices = np.asarray(mesh.vertices) * 0.85
     small = dataclasses.replace(walk, implicit=Scale(walk.implicit, 0.85), mesh=mesh)   # a smaller walk pose
-    run = C.morph_pair(poses["rest"], small, fraction=0.02, preset="ci", steps=3, equalise_volumes=True)
+    run = correspondence.morph_pair(poses["rest"], small, fraction=0.02, preset="ci", steps=3, equalise_volumes=True)
     src = run.result.source
     assert not np.allclose(np.asarray(src.mesh.vertices), np.asarray(poses["rest"].mesh.vertices))  # rescaled
-    again = C.held_out_error(run.flow, src, run.result.target, run.held_idx)
+    again = correspondence.held_out_error(run.flow, src, run.result.target, run.held_idx)
     assert again["mean"] == pytest.approx(run.error["mean"], rel=1e-12)
-    unscaled = C.held_out_error(run.flow, poses["rest"], small, run.held_idx)
+    unscaled = correspondence.held_out_error(run.flow, poses["rest"], small, run.held_idx)
     assert unscaled["mean"] != pytest.approx(run.error["mean"], rel=1e-3)

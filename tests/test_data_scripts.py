@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import shapes
+from efis_nb.surfaces import shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "data_scripts"))

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_editing import _torus_points
 
 from efis_nb import edit as E
-from efis_nb import implicit, shapes
-from efis_nb.flow import EFISFlow
-from test_editing import _torus_points
+from efis_nb.flow.efis_flow import EFISFlow
+from efis_nb.surfaces import implicit, shapes
 
 DT = torch.float64
 

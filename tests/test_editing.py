@@ -1,6 +1,6 @@
 """Thin-shell editing energies (App. C, Eq. A7-A9), float64.
 
-Every derivative of efis_nb.editing (J_D, grad/Hessian of g and of g~ = g o D, n, P) is checked against
+Every derivative of efis_nb.losses.thin_shell (J_D, grad/Hessian of g and of g~ = g o D, n, P) is checked against
 plain autograd evaluated one point at a time on EFISFlows whose zero-initialised last layers were
 randomised (``perturb_``), in 2D and 3D, and so are the parameter gradients of the energies. Then the
 properties of the energies: both vanish for a rigid motion, bending vanishes for any affine map while
@@ -14,8 +14,9 @@ import pytest
 import torch
 from torch.autograd.functional import hessian, jacobian
 
-from efis_nb import editing, implicit
-from efis_nb.flow import EFISFlow
+from efis_nb.flow.efis_flow import EFISFlow
+from efis_nb.losses import thin_shell
+from efis_nb.surfaces import implicit
 
 DT = torch.float64
 
@@ -48,7 +49,7 @@ def test_derivatives_match_plain_autograd_per_point(case, t):
     dim, g, sample = CASES[case]
     flow = _flow(dim)
     y = sample(6)
-    geom = editing.edit_geometry(flow, g, y, t)
+    geom = thin_shell.edit_geometry(flow, g, y, t)
     x = flow(y, 0.0, t)
     assert torch.allclose(geom.x, x, atol=1e-12, rtol=0)
     # the flow really deforms: x is far from y, D(x) comes back to y (group law)
@@ -84,11 +85,11 @@ def test_derivatives_match_plain_autograd_per_point(case, t):
         stretch = ((P @ (torch.eye(dim, dtype=DT) - J.T @ J) @ P) ** 2).sum()
         ng = jacobian(g1, dk) / jacobian(g1, dk).norm()
         w = torch.linalg.det(J @ P + torch.outer(ng, n)).abs() ** -2
-        assert torch.allclose(editing.bending(geom)[k], bend, atol=1e-8, rtol=1e-7)
-        assert torch.allclose(editing.stretching(geom)[k], stretch, atol=1e-10, rtol=1e-9)
-        assert torch.allclose(editing.change_of_variables_weight(geom)[k], w, atol=1e-10, rtol=1e-9)
+        assert torch.allclose(thin_shell.bending(geom)[k], bend, atol=1e-8, rtol=1e-7)
+        assert torch.allclose(thin_shell.stretching(geom)[k], stretch, atol=1e-10, rtol=1e-9)
+        assert torch.allclose(thin_shell.change_of_variables_weight(geom)[k], w, atol=1e-10, rtol=1e-9)
     # the energies are not trivially small on this flow (the comparisons above could fail)
-    assert editing.bending(geom).max() > 1e-4 and editing.stretching(geom).max() > 1e-4
+    assert thin_shell.bending(geom).max() > 1e-4 and thin_shell.stretching(geom).max() > 1e-4
 
 
 def _naive_energies():
@@ -111,7 +112,7 @@ def test_parameter_gradients_match_double_autograd():
     flow = _flow(dim, seed=1)
     y = sample(5)
     params = [p for p in flow.parameters() if p.requires_grad]
-    e = editing.editing_energies(flow, g, y, 1.0)
+    e = thin_shell.editing_energies(flow, g, y, 1.0)
     ref_b, ref_s = _naive_energies()(flow, g, y, 1.0)
     assert torch.allclose(e["bending_mean"], ref_b, rtol=1e-8) and torch.allclose(e["stretching_mean"], ref_s,
                                                                                     rtol=1e-9)
@@ -163,13 +164,13 @@ def _rotation(t, dim):
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-@pytest.mark.parametrize("weighting", editing.WEIGHTINGS)
+@pytest.mark.parametrize("weighting", thin_shell.WEIGHTINGS)
 def test_rigid_motion_has_zero_energies(case, weighting):
     dim, g, sample = CASES[case]
     y = sample(64)
     flow = AffineFlow(lambda t: _rotation(t, dim), [0.3, -0.2, 0.1][:dim])
     for t in (1.0, 0.5):
-        e = editing.editing_energies(flow, g, y, t, weighting=weighting)
+        e = thin_shell.editing_energies(flow, g, y, t, weighting=weighting)
         assert (e["geometry"].x - y).norm(dim=1).min() > 0.05          # the shape really moved
         assert e["bending"].abs().max() < 1e-10 and e["stretching"].abs().max() < 1e-10
         assert torch.allclose(e["w"], torch.ones_like(e["w"]), atol=1e-10, rtol=0)
@@ -182,7 +183,7 @@ def test_affine_map_bends_nothing_but_stretches(case):
     y = sample(64)
     S = torch.diag(torch.tensor([1.4, 1.2, 1.3][:dim], dtype=DT))
     flow = AffineFlow(lambda t: torch.eye(dim, dtype=DT) + t * (S - torch.eye(dim, dtype=DT)), [0.1] * dim)
-    e = editing.editing_energies(flow, g, y, 1.0)
+    e = thin_shell.editing_energies(flow, g, y, 1.0)
     assert e["bending"].abs().max() < 1e-10
     assert e["stretching"].min() > 1e-3
 
@@ -194,16 +195,16 @@ def test_uniform_scaling_closed_forms(dim):
     g = implicit.Circle(0.5) if dim == 2 else implicit.Sphere(0.5)
     y = _circle_points(32, dim=dim)
     flow = AffineFlow(lambda t: (1 + (s - 1) * t) * torch.eye(dim, dtype=DT), [0.0] * dim)
-    e = editing.editing_energies(flow, g, y, 1.0)
+    e = thin_shell.editing_energies(flow, g, y, 1.0)
     assert torch.allclose(e["geometry"].x, s * y, atol=1e-12, rtol=0)
     assert torch.allclose(e["stretching"] / e["w"], torch.full_like(e["w"], (dim - 1) * (1 - s ** -2) ** 2),
                           atol=1e-12, rtol=0)
     geom = e["geometry"]
     for weighting, power in (("paper", 2), ("area", 1), ("authors", 4), ("none", 0)):
-        w = editing.change_of_variables_weight(geom, weighting)
+        w = thin_shell.change_of_variables_weight(geom, weighting)
         assert torch.allclose(w, torch.full_like(w, s ** (power * (dim - 1))), rtol=1e-12)
     # "area" is the exact change of variables: mean over S of w times |S| is |S~| = s^(d-1) |S|
-    assert torch.allclose(editing.change_of_variables_weight(geom, "area").mean(), torch.tensor(s ** (dim - 1),
+    assert torch.allclose(thin_shell.change_of_variables_weight(geom, "area").mean(), torch.tensor(s ** (dim - 1),
                                                                                                dtype=DT))
 
 
@@ -212,9 +213,9 @@ def test_energies_grow_for_a_non_isometric_flow(case):
     dim, g, sample = CASES[case]
     y = sample(32)
     small, large = _flow(dim, scale=0.02), _flow(dim, scale=0.06)
-    e0 = editing.editing_energies(small, g, y, 0.0)           # D = id at t = 0: nothing to pay
+    e0 = thin_shell.editing_energies(small, g, y, 0.0)           # D = id at t = 0: nothing to pay
     assert e0["bending"].abs().max() < 1e-10 and e0["stretching"].abs().max() < 1e-10
-    es, el = (editing.editing_energies(f, g, y, 1.0) for f in (small, large))
+    es, el = (thin_shell.editing_energies(f, g, y, 1.0) for f in (small, large))
     for key in ("bending_mean", "stretching_mean"):
         assert es[key] > 1e-6 and el[key] > 2 * es[key]
 
@@ -222,7 +223,7 @@ def test_energies_grow_for_a_non_isometric_flow(case):
 def test_points_rest_evaluates_at_the_samples():
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim), sample(8)
-    geom = editing.edit_geometry(flow, g, y, 0.7, points="rest")
+    geom = thin_shell.edit_geometry(flow, g, y, 0.7, points="rest")
     assert torch.equal(geom.x, y)
     assert torch.allclose(geom.D, flow(y, 0.7, -0.7), atol=1e-12, rtol=0)
 
@@ -231,19 +232,19 @@ def test_one_time_per_point_is_each_time_alone():
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim), sample(6)
     t = torch.linspace(0.1, 1.0, 6, dtype=DT)
-    e = editing.editing_energies(flow, g, y, t)
+    e = thin_shell.editing_energies(flow, g, y, t)
     for k in (0, 3, 5):
-        ek = editing.editing_energies(flow, g, y[k:k + 1], float(t[k]))
+        ek = thin_shell.editing_energies(flow, g, y[k:k + 1], float(t[k]))
         for key in ("bending", "stretching", "w"):
             assert torch.allclose(e[key][k], ek[key][0], rtol=1e-10, atol=1e-14)
-    e_rest = editing.editing_energies(flow, g, y, t[:, None], points="rest")
+    e_rest = thin_shell.editing_energies(flow, g, y, t[:, None], points="rest")
     assert torch.allclose(e_rest["geometry"].D, flow(y, t, -t), atol=1e-12, rtol=0)
 
 
 def test_shapes_and_dtype():
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim), sample(7)
-    e = editing.editing_energies(flow, g, y)
+    e = thin_shell.editing_energies(flow, g, y)
     for key in ("bending", "stretching", "w"):
         assert e[key].shape == (7,) and e[key].dtype == DT
     assert e["bending_mean"].shape == () and e["stretching_mean"].shape == ()
@@ -253,7 +254,7 @@ def test_shapes_and_dtype():
     for name in ("x", "D", "grad_g", "grad_gt", "n", "n_g"):
         assert getattr(geom, name).shape == (7, 3)
     with torch.no_grad():                               # derivatives are still taken under no_grad
-        e2 = editing.editing_energies(flow, g, y)
+        e2 = thin_shell.editing_energies(flow, g, y)
     assert torch.allclose(e2["bending"], e["bending"].detach(), rtol=1e-12)
     assert not e2["bending"].requires_grad and not e2["geometry"].H_gt.requires_grad
 
@@ -262,25 +263,25 @@ def test_bad_inputs_say_what_was_expected():
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim), sample(4)
     with pytest.raises(ValueError, match=r"shape \(N, 3\).*given \(4, 2\)"):
-        editing.editing_energies(flow, g, y[:, :2])
+        thin_shell.editing_energies(flow, g, y[:, :2])
     with pytest.raises(ValueError, match=r"shape \(N, 3\).*given list"):
-        editing.editing_energies(flow, g, y.tolist())
+        thin_shell.editing_energies(flow, g, y.tolist())
     with pytest.raises(ValueError, match="finite float"):
-        editing.editing_energies(flow, g, y, float("nan"))
+        thin_shell.editing_energies(flow, g, y, float("nan"))
     with pytest.raises(ValueError, match=r"one time per point, shape \(4,\) or \(4, 1\).*given .*\(3,\)"):
-        editing.editing_energies(flow, g, y, torch.ones(3))
+        thin_shell.editing_energies(flow, g, y, torch.ones(3))
     with pytest.raises(ValueError, match=r"weighting must be one of .*'paper'.*given 'nfgp'"):
-        editing.editing_energies(flow, g, y, weighting="nfgp")
+        thin_shell.editing_energies(flow, g, y, weighting="nfgp")
     with pytest.raises(ValueError, match="points must be one of"):
-        editing.edit_geometry(flow, g, y, points="surface")
+        thin_shell.edit_geometry(flow, g, y, points="surface")
     with pytest.raises(TypeError, match="g must be an implicit"):
-        editing.editing_energies(flow, 3.0, y)
+        thin_shell.editing_energies(flow, 3.0, y)
     with pytest.raises(TypeError, match="flow must be an EFISFlow"):
-        editing.editing_energies(object(), g, y)
+        thin_shell.editing_energies(object(), g, y)
     with pytest.raises(ValueError, match=r"g must map points \(N, d\) to values \(N,\)"):
-        editing.editing_energies(flow, lambda p: p, y)
+        thin_shell.editing_energies(flow, lambda p: p, y)
     with pytest.raises(TypeError, match="floating-point"):
-        editing.editing_energies(flow, g, torch.zeros(4, 3, dtype=torch.long))
+        thin_shell.editing_energies(flow, g, torch.zeros(4, 3, dtype=torch.long))
 
 
 def test_benchmark_naive_version_and_script(tmp_path):
@@ -296,7 +297,7 @@ def test_benchmark_naive_version_and_script(tmp_path):
     naive_energies = _naive_energies()
     dim, g, sample = CASES["3d"]
     flow, y = _flow(dim, seed=2), sample(8)
-    e = editing.editing_energies(flow, g, y, 1.0)
+    e = thin_shell.editing_energies(flow, g, y, 1.0)
     b, s = naive_energies(flow, g, y, 1.0)
     assert e["bending_mean"] > 1e-4 and torch.allclose(e["bending_mean"], b, rtol=1e-9)
     assert torch.allclose(e["stretching_mean"], s, rtol=1e-10)

@@ -6,8 +6,8 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import EFISFlow, meshing
-from efis_nb.fields import (
+from efis_nb import EFISFlow
+from efis_nb.morphing.fields import (
     MorphField,
     PairwiseMorph,
     advect,
@@ -18,7 +18,8 @@ from efis_nb.fields import (
     mesh_sequence,
     trajectories,
 )
-from efis_nb.implicit import Circle, Sphere
+from efis_nb.surfaces import meshing
+from efis_nb.surfaces.implicit import Circle, Sphere
 
 D = torch.float64
 
@@ -185,8 +186,8 @@ def test_field_argument_errors():
 
 def test_blend_with_shared_inverse_equals_the_two_fields():
     """meanw evaluates psi_t^{-1}(x) once for f0 and f1; it must equal (1 - t) f0 + t f1 exactly."""
-    from efis_nb.fields import MorphField
-    from efis_nb.implicit import Sphere
+    from efis_nb.morphing.fields import MorphField
+    from efis_nb.surfaces.implicit import Sphere
 
     flow = EFISFlow(dim=3, preset="ci").double().perturb_(0.3, torch.Generator().manual_seed(3))
     field = MorphField(flow, Sphere(0.5), Sphere(0.3))
@@ -198,7 +199,7 @@ def test_blend_with_shared_inverse_equals_the_two_fields():
 
 
 # ---------------------------------------------------------------------------------------- pairwise fields (Sec. 7)
-from efis_nb.fields import (  # noqa: E402
+from efis_nb.morphing.fields import (
     PairwiseField,
     canonical_alpha,
     canonical_correspondences,
@@ -296,7 +297,7 @@ def test_transitivity_through_one_canonical_in_float64():
 
 def test_canonical_correspondences_are_the_pairwise_carry():
     """Vertex i of the canonical mesh advected by flow_a and by flow_b: chi_{a->b}.carry maps one onto the other."""
-    from efis_nb.shapes import get
+    from efis_nb.surfaces.shapes import get
     mesh0 = get("figure_t_pose", res=48).mesh
     fa, fb = flow3(seed=9, scale=0.3), flow3(seed=10, scale=0.3)
     ma, mb = canonical_correspondences(mesh0, [fa.double(), fb.double()])
@@ -311,8 +312,8 @@ def test_canonical_correspondences_are_the_pairwise_carry():
 @pytest.mark.filterwarnings("ignore:pose .* fold over")
 def test_correspondences_between_two_poses_through_a_posed_canonical():
     """Figs. 16-17 in small: T-pose canonical, 1% landmarks, flows to two poses (exact correspondences)."""
-    from efis_nb.shapes import get
-    from efis_nb.train import morph
+    from efis_nb.morphing.task import morph
+    from efis_nb.surfaces.shapes import get
 
     c, a, b = (get(f"figure_{p}", res=48) for p in ("t_pose", "walk", "wave"))
     idx = np.random.default_rng(0).choice(len(c.mesh.vertices), len(c.mesh.vertices) // 100, replace=False)
@@ -329,7 +330,7 @@ def test_correspondences_between_two_poses_through_a_posed_canonical():
 
 
 def test_reversed_flow_and_isometry_energy():
-    from efis_nb.fields import ReversedFlow, isometry_energy
+    from efis_nb.morphing.fields import ReversedFlow, isometry_energy
     f, x = flow3(seed=11, scale=0.3), points(30) * 0.8
     r = ReversedFlow(f)
     for t0, t in ((0.0, 1.0), (0.3, 0.4), (1.0, -0.7)):

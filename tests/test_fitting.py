@@ -1,4 +1,4 @@
-"""efis_nb.fitting's zero-set check (fit_report) on generated shapes with a part thinner than a grid cell,
+"""efis_nb.surfaces.fitting's zero-set check (fit_report) on generated shapes with a part thinner than a grid cell,
 and mesh_io.load_checked (a mesh file read and checked once per process and file version)."""
 import os
 import warnings
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from efis_nb import fitting, mesh_io, meshing
-from efis_nb import implicit as imp
+from efis_nb.surfaces import fitting, mesh_io, meshing
+from efis_nb.surfaces import implicit as imp
 
 
 @pytest.fixture(autouse=True)
@@ -18,7 +18,7 @@ def _cache(tmp_path, monkeypatch):
 
 
 def finned_sphere():
-    """A sphere of radius 0.45 with a tilted fin 0.04 thick (CSG of efis_nb.implicit), and its mesh by the
+    """A sphere of radius 0.45 with a tilted fin 0.04 thick (CSG of efis_nb.surfaces.implicit), and its mesh by the
     package's marching cubes at res 121 over [-1, 1]^3 (cell 0.017: the fin is 2.4 cells thick there)."""
     fin = imp.Rotate(imp.Box((0.75, 0.02, 0.3)), (0.3, 0.2, 0.5))
     g = imp.union(imp.Sphere(0.45), fin)

@@ -1,4 +1,4 @@
-"""The flow's contract (efis_nb/flow.py docstring), checked in float64 on flows that really deform space.
+"""The flow's contract (efis_nb/flow/efis_flow.py docstring), checked in float64 on flows that really deform space.
 
 Every check runs on flows whose zero-initialised last layers were randomised (``perturb_``): on the
 identity initialisation the identity, group-law and inverse checks would pass trivially, so each test
@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from efis_nb import EFISFlow
-from efis_nb.coupling import PAPER_MASKS_3D, default_masks
-from efis_nb.flow import PRESETS
+from efis_nb.flow.coupling import PAPER_MASKS_3D, default_masks
+from efis_nb.flow.efis_flow import PRESETS
 
 # (dim, preset overrides, perturbation scale): the paper network and a smaller one, in 2D and 3D.
 CASES = [
@@ -197,7 +197,7 @@ def test_inverse_derivatives_train_through_parameters():
 def test_narrow_product_backward_and_double_backward(with_bias):
     """The narrow output product's hand-written backward ((g^T a)^T for the weight) matches autograd's,
     to first and second order."""
-    from efis_nb.coupling import _NarrowProduct
+    from efis_nb.flow.coupling import _NarrowProduct
 
     gen = torch.Generator().manual_seed(3)
     a = torch.randn(2, 6, 5, dtype=torch.float64, generator=gen, requires_grad=True)
@@ -217,7 +217,7 @@ def test_narrow_product_backward_and_double_backward(with_bias):
 
 def test_sincos_backward_and_double_backward():
     """The fused (sin, cos) of the forward-mode path differentiates like torch.sin / torch.cos, twice."""
-    from efis_nb.coupling import _SinCos
+    from efis_nb.flow.coupling import _SinCos
 
     z = torch.randn(7, 5, dtype=torch.float64, requires_grad=True)
 
@@ -280,7 +280,7 @@ def test_float32_roundtrip_is_accurate():
 
 
 def test_paper_preset_parameter_count():
-    # 411,684 in 3D: Table 2 lists 421,302 for the authors' masked-input variant (see efis_nb/flow.py).
+    # 411,684 in 3D: Table 2 lists 421,302 for the authors' masked-input variant (see efis_nb/flow/efis_flow.py).
     assert EFISFlow(dim=3, preset="paper").num_parameters() == 411_684
     assert abs(EFISFlow(dim=3, preset="paper").num_parameters() - 421_302) / 421_302 < 0.03
     cfg = EFISFlow(dim=3, preset="paper").config

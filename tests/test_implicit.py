@@ -1,4 +1,4 @@
-"""Tests of efis_nb.implicit: exact values, eikonal property, oracles, CSG, transforms, SIREN, MeshSDF."""
+"""Tests of efis_nb.surfaces.implicit: exact values, eikonal property, oracles, CSG, transforms, SIREN, MeshSDF."""
 import math
 
 import numpy as np
@@ -7,7 +7,7 @@ import torch
 import trimesh
 from matplotlib.path import Path as MplPath
 
-from efis_nb import implicit as I
+from efis_nb.surfaces import implicit as I
 
 DT = torch.float64
 

@@ -7,12 +7,12 @@ import torch
 import trimesh
 
 from efis_nb import EFISFlow
-from efis_nb.implicit import Sphere
-from efis_nb.losses import (
+from efis_nb.losses import thin_shell
+from efis_nb.losses.terms import (
     LossWeights,
     MorphBatch,
-    dirichlet_loss,
     bend_stretch_terms,
+    dirichlet_loss,
     isometry_loss,
     keyframe_loss,
     landmark_loss,
@@ -23,6 +23,7 @@ from efis_nb.losses import (
     time_loss,
     volume_loss,
 )
+from efis_nb.surfaces.implicit import Sphere
 
 # Tiny tensors: one thread avoids the thread-pool spin that costs 10x on a loaded 2-core machine.
 D = torch.float64
@@ -432,11 +433,10 @@ def test_bend_stretch_zero_for_the_identity_flow():
 def test_bend_stretch_sides_match_editing_and_a_direct_stretching():
     """S0's side is editing_energies as it is; S1's side, through the time-reversed flow, equals the
     stretching of D(x) = phi((x, t), 1 - t) at x = phi((x1, 1), t - 1) computed here by plain autograd."""
-    from efis_nb import editing
     flow, g0, g1, b = _bend_case()
     n = 6
     both = bend_stretch_terms(flow, g0, g1, b, n_points=n, weighting="none")
-    e0 = editing.editing_energies(flow, g0, b.x0[:n], b.ts0[:n], weighting="none")
+    e0 = thin_shell.editing_energies(flow, g0, b.x0[:n], b.ts0[:n], weighting="none")
     direct = []
     for y, t in zip(b.x1[:n], b.ts1[:n]):
         x = flow(y[None], 1.0, t - 1.0)[0].detach()

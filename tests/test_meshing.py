@@ -1,4 +1,4 @@
-"""Tests of efis_nb.meshing: exact grid positions, marching-cubes round trips, contours, export."""
+"""Tests of efis_nb.surfaces.meshing: exact grid positions, marching-cubes round trips, contours, export."""
 import math
 import os
 import warnings
@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import meshing
+from efis_nb.surfaces import meshing, topology
 
 
 def sphere_field(r=0.7, centre=(0.0, 0.0, 0.0)):
@@ -298,15 +298,14 @@ def hair_and_speck():
 
 
 def test_field_topology_joins_a_thin_feature_and_keeps_a_real_piece():
-    from efis_nb import metrics
     f = hair_and_speck()
-    t = metrics.field_topology(f, res=33)
+    t = topology.field_topology(f, res=33)
     assert t["res"] == 33 and t["components"] == 3 and t["faces"][1:] == [8, 8]   # two lone-node pieces
     assert t["pieces_checked"] == 2 and len(t["pieces_joined"]) == 1
     (j,) = t["pieces_joined"]
     assert j["inside"] and j["faces"] == 8 and np.allclose(j["at"], [0.6, 0.0, 0.0], atol=0.05)   # the hair's
     assert t["components_checked"] == 2 and t["genus_checked"] == [0, 0]      # the speck is a real piece
-    none = metrics.field_topology(f, res=33, verify=0)
+    none = topology.field_topology(f, res=33, verify=0)
     assert none["pieces_checked"] == 0 and none["components_checked"] == 3
-    fine = metrics.field_topology(f, res=33, refine=1)
+    fine = topology.field_topology(f, res=33, refine=1)
     assert fine["res"] == 65 and fine["band"]["evaluated"][0] < 65 ** 3 / 4

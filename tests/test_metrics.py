@@ -7,16 +7,9 @@ import torch
 import trimesh
 
 from efis_nb import EFISFlow
-from efis_nb.metrics import (
-    assert_topology_constant,
-    chamfer_distance,
-    group_error,
-    hausdorff_distance,
-    inversion_error,
-    landmark_error,
-    topology_over_time,
-    volume_over_time,
-)
+from efis_nb.morphing.metrics import group_error, inversion_error, landmark_error, volume_over_time
+from efis_nb.surfaces.distances import chamfer_distance, hausdorff_distance
+from efis_nb.surfaces.topology import assert_topology_constant, topology_over_time
 
 D = torch.float64
 
@@ -139,8 +132,8 @@ def test_volume_and_topology_over_time():
 def test_mean_curvature_of_analytic_level_sets():
     """H = div(n) / (d - 1): 1 / R on spheres and circles, the torus formula, and the same H for any
     implicit with the same level set (here a squared, scaled one that is not a distance)."""
-    from efis_nb import implicit as imp
-    from efis_nb.metrics import mean_curvature
+    from efis_nb.surfaces import implicit as imp
+    from efis_nb.surfaces.curvature import mean_curvature
 
     u = torch.nn.functional.normalize(torch.randn(64, 3, dtype=D, generator=torch.Generator().manual_seed(0)), dim=1)
     for g in (imp.Sphere(0.4), lambda x: 3.0 * ((x * x).sum(1) - 0.16)):
@@ -156,8 +149,8 @@ def test_mean_curvature_of_analytic_level_sets():
 
 
 def test_curvature_roughness_sees_the_noise_of_a_noisy_sphere():
-    from efis_nb import shapes
-    from efis_nb.metrics import curvature_roughness
+    from efis_nb.surfaces import shapes
+    from efis_nb.surfaces.curvature import curvature_roughness
 
     sphere, noisy = shapes.get("sphere"), shapes.get("noisy_sphere")
     smooth = curvature_roughness(sphere.implicit, sphere.mesh, n=500)

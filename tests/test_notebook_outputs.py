@@ -52,7 +52,7 @@ def test_the_notebooks_are_found():
 
 
 def test_the_path_pattern_finds_what_it_should():
-    hits = ["/work/main/efis_nb/train.py:924: TrainingWarning", "no pair in /home/ann/data/prepared",
+    hits = ["/work/main/efis_nb/morphing/task.py:924: TrainingWarning", "no pair in /home/ann/data/prepared",
             "C:\\Users\\ann\\x.py", "see /tmp/ipykernel_12/3.py", "/Users/bob/efis/train.py"]
     misses = ["phi((x, t0), t) = a/b", "https://github.com/a/b", "../out/02_morph_snapshot.html",
               "data/prepared", "ratio 0.5/1.0/2.0", "(0.7 - 0.35)/2"]

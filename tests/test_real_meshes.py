@@ -11,9 +11,9 @@ import torch
 import trimesh
 from skimage import measure
 
-from efis_nb import boxes, fitting, mesh_io, metrics, shapes
-from efis_nb import implicit as imp
-from efis_nb.config import ReconstructionConfig, RunConfig
+from efis_nb.runs.config import ReconstructionConfig, RunConfig
+from efis_nb.surfaces import boxes, distances, fitting, mesh_io, shapes, topology
+from efis_nb.surfaces import implicit as imp
 
 
 @pytest.fixture(autouse=True)
@@ -97,7 +97,7 @@ def test_repair_watertight_reports_the_distance_moved():
     assert info["watertight"] and mesh_io.check_mesh(fixed).n_components == 1   # closed and manifold
     assert len(mesh_io._pinched_vertices(fixed.faces, len(fixed.vertices))) == 0
     assert 0 < info["hausdorff"] < 0.3 * info["bbox_diagonal"]
-    assert info["hausdorff"] == pytest.approx(metrics.hausdorff_distance(fixed, holed, n_samples=20000))
+    assert info["hausdorff"] == pytest.approx(distances.hausdorff_distance(fixed, holed, n_samples=20000))
 
 
 def test_pinched_vertex_is_refused():
@@ -118,14 +118,14 @@ def test_pinched_vertex_is_refused():
 def test_surface_topology_per_component():
     torus = genus1_mesh()
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.1).apply_translation((0.8, 0.8, 0.8))
-    topo = metrics.surface_topology(trimesh.util.concatenate([torus, ball]))
+    topo = topology.surface_topology(trimesh.util.concatenate([torus, ball]))
     assert topo["components"] == 2 and topo["genus"] == [1, 0] and topo["closed"]
     assert topo["faces"] == [len(torus.faces), len(ball.faces)] and topo["boundary_edges"] == 0
     assert mesh_io.check_mesh(torus).component_genus == [1]
     cut = trimesh.Trimesh(ball.vertices, ball.faces[1:], process=False)
-    topo = metrics.surface_topology(cut)     # a sphere minus a face: a disc, genus 0 with one loop
+    topo = topology.surface_topology(cut)     # a sphere minus a face: a disc, genus 0 with one loop
     assert topo["genus"] == [0] and topo["boundary_loops"] == [1] and topo["boundary_edges"] == 3
-    assert not topo["closed"] and metrics.surface_topology(trimesh.Trimesh())["components"] == 0
+    assert not topo["closed"] and topology.surface_topology(trimesh.Trimesh())["components"] == 0
 
 
 # ----------------------------------------------------------------------------------------- grid SDF
@@ -213,7 +213,7 @@ def test_cached_fit_reuses_and_keys_on_mesh_and_options(tmp_path):
 
 # ----------------------------------------------------------------------------------------- runs
 def test_load_shape_of_a_seamed_obj(tmp_path):
-    from efis_nb.train import load_shape
+    from efis_nb.surfaces.spec import load_shape
     path, _, _ = uv_sphere_obj(tmp_path / "ball.obj", 48, 24)
     shape = load_shape(path, sdf={"res": 48, "check_res": 48}, preset="laptop")
     assert isinstance(shape.implicit, imp.GridSDF) and shape.genus == 0
@@ -224,7 +224,8 @@ def test_load_shape_of_a_seamed_obj(tmp_path):
 
 
 def test_mismatched_pair_is_refused_before_any_fitting(tmp_path):
-    from efis_nb.train import build_morph_trainer, check_shapes, morph
+    from efis_nb.morphing.task import build_morph_trainer, morph
+    from efis_nb.surfaces.spec import check_shapes
     path, _, _ = uv_sphere_obj(tmp_path / "ball.obj")
     with pytest.raises(shapes.TopologyMismatch, match="genus mismatch: source has genus 0, target has genus 1"):
         morph(path, "torus", preset="ci", steps=1)
@@ -243,7 +244,7 @@ def test_mismatched_pair_is_refused_before_any_fitting(tmp_path):
 def test_cli_refuses_a_mismatched_pair_without_a_run_folder(tmp_path, capsys):
     import yaml
 
-    from efis_nb.__main__ import main
+    from efis_nb.runs.cli import main
     uv_sphere_obj(tmp_path / "ball.obj")
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(yaml.safe_dump({"source": "ball.obj", "target": "torus", "preset": "ci"}))
@@ -256,7 +257,7 @@ def test_cli_refuses_a_mismatched_pair_without_a_run_folder(tmp_path, capsys):
 def test_prepared_shape_in_a_run_config(tmp_path, monkeypatch):
     import yaml
 
-    from efis_nb.train import load_shape
+    from efis_nb.surfaces.spec import load_shape
     folder = tmp_path / "data" / "prepared" / "ball"
     folder.mkdir(parents=True)
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.6)
@@ -266,7 +267,7 @@ def test_prepared_shape_in_a_run_config(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump({"source": "prepared:ball", "target": "sphere"}))
-    from efis_nb.config import load_run_config
+    from efis_nb.runs.config import load_run_config
     rc = load_run_config(cfg)
     assert rc.source["prepared"] == str(folder.resolve()) and len(rc.source["sha256"]) == 64
     again = RunConfig.from_dict(rc.resolved())                       # the resolved form is valid input
@@ -296,7 +297,7 @@ def test_shipped_mesh_file_example_runs(tmp_path, capsys):
     """configs/mesh_file_example.yaml as shipped (ci preset): fit report, topology, filmstrip, no refit."""
     from pathlib import Path
 
-    from efis_nb.__main__ import main
+    from efis_nb.runs.cli import main
     cfg = Path(__file__).resolve().parents[1] / "configs" / "mesh_file_example.yaml"
     out = tmp_path / "run"
     assert main(["morph", str(cfg), "--preset", "ci", "--out", str(out)]) == 0
@@ -309,7 +310,7 @@ def test_shipped_mesh_file_example_runs(tmp_path, capsys):
     stamp = cached.stat().st_mtime_ns
     assert json.loads((out / "sdf_fit.json").read_text())["target"]["surface_error"] == fit["surface_error"]
     first = m["topology"]["forw"][0]
-    mesh_topo = metrics.surface_topology(trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False))
+    mesh_topo = topology.surface_topology(trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False))
     assert first["t"] == 0.0 and {k: first[k] for k in mesh_topo} == mesh_topo      # topology_refine 0: at res
     assert first["res"] == m["reconstruction"]["res"] and first["components_checked"] == 1
     assert m["topology"]["forw"][0]["genus"] == [0] and (out / "filmstrip.png").stat().st_size > 1000
@@ -321,8 +322,9 @@ def test_shipped_mesh_file_example_runs(tmp_path, capsys):
 def test_builtin_mismatch_warns_in_the_library_and_is_refused_by_a_run(tmp_path, capsys):
     import yaml
 
-    from efis_nb.__main__ import main
-    from efis_nb.train import TopologyWarning, check_shapes, morph
+    from efis_nb.morphing.task import morph
+    from efis_nb.runs.cli import main
+    from efis_nb.surfaces.spec import TopologyWarning, check_shapes
     with pytest.raises(shapes.TopologyMismatch, match="genus mismatch"):
         check_shapes("sphere", "torus")                                  # default: refuse
     with pytest.warns(TopologyWarning, match="genus mismatch.*training anyway"):

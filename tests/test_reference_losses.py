@@ -2,12 +2,12 @@
 their loss (tests/reference_losses.py) on one fixed batch, in float64, on a flow that really deforms."""
 import pytest
 import torch
-
-from efis_nb import EFISFlow, shapes
-from efis_nb.baselines import NeuralFlow
-from efis_nb.losses import LossWeights, morph_losses, sample_morph_batch
-
 from reference_losses import authors_loss
+
+from efis_nb import EFISFlow
+from efis_nb.baselines.neural_flow import NeuralFlow
+from efis_nb.losses.terms import LossWeights, morph_losses, sample_morph_batch
+from efis_nb.surfaces import shapes
 
 D = torch.float64
 
@@ -54,7 +54,7 @@ def test_the_near_surface_samples_are_detached():
     _, terms = morph_losses(flow, g0, g1, b, w)
     params = [p for p in flow.parameters() if p.requires_grad]
     g_total = torch.autograd.grad(terms["iso"], params)
-    from efis_nb.losses import isometry_loss
+    from efis_nb.losses.terms import isometry_loss
     pts = torch.cat([flow(b.x0, 0.0, b.ts0), flow(b.x1, 1.0, b.ts1 - 1.0)])     # differentiable samples
     ts = torch.cat([b.ts0, b.ts1])
     fixed = isometry_loss(flow, b.xr, b.tr) + isometry_loss(flow, pts.detach(), ts)

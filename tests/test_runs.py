@@ -1,4 +1,4 @@
-"""Run folders that survive kills, divergence, hostile files and careless paths (efis_nb.runs, the CLI).
+"""Run folders that survive kills, divergence, hostile files and careless paths (efis_nb.runs.morph_run, the CLI).
 
 The kill tests run the real command line in a child process and signal it by its own pid once its first
 automatic checkpoint is on disk (polled, never a fixed sleep), then rerun the same command and compare
@@ -20,12 +20,12 @@ import pytest
 import torch
 import trimesh
 import yaml
-
-from efis_nb import runs
-from efis_nb.__main__ import main
-from efis_nb.checkpoint import load_checkpoint, load_flow
-from efis_nb.config import load_run_config, read_yaml, save_run_config
 from _cli import cli_env, write
+
+from efis_nb.runs import folder
+from efis_nb.runs.cli import main
+from efis_nb.runs.config import load_run_config, read_yaml, save_run_config
+from efis_nb.training.checkpoint import load_checkpoint, load_flow
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,12 +94,12 @@ def test_killed_run_resumes_bit_identically(tmp_path, reference, sig):
     if sig == signal.SIGKILL:
         assert proc.returncode == -signal.SIGKILL
         assert saved["step"] % 25 == 0 and saved["stop_reason"] is None   # the last automatic checkpoint
-        assert (out / runs.LOCK).read_text().strip() == str(proc.pid)     # the dead run's lock is left
+        assert (out / folder.LOCK).read_text().strip() == str(proc.pid)     # the dead run's lock is left
     else:   # handled like Ctrl-C: saved between two steps, a message, a non-zero status
         assert proc.returncode == 143, (stdout, stderr)
         assert saved["stop_reason"].startswith("stopped by SIGTERM")
         assert f"stopped by SIGTERM at step {saved['step']} of 160" in stdout and "to resume" in stdout
-        assert not (out / runs.LOCK).exists()
+        assert not (out / folder.LOCK).exists()
     assert not (out / "metrics.json").exists()
     rerun = subprocess.run([sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(out)], cwd=tmp_path,
                            env=cli_env(), capture_output=True, text=True, timeout=600)
@@ -129,9 +129,9 @@ def test_two_runs_on_one_folder_one_is_locked_out(tmp_path):
     os.kill(winner.pid, signal.SIGTERM)
     winner.communicate(timeout=300)
     assert winner.returncode == 143 and load_checkpoint(out / "checkpoint.pt")["step"] >= 25
-    with runs.RunFolder(out) as run:   # the lock is free again
-        assert (out / runs.LOCK).read_text().strip() == str(os.getpid()) and run.owns("checkpoint.pt")
-    assert not (out / runs.LOCK).exists()
+    with folder.RunFolder(out) as run:   # the lock is free again
+        assert (out / folder.LOCK).read_text().strip() == str(os.getpid()) and run.owns("checkpoint.pt")
+    assert not (out / folder.LOCK).exists()
 
 
 # ---------------------------------------------------------------------------------------- divergence
@@ -176,7 +176,7 @@ def _evil_files(tmp_path: Path, marker: Path) -> dict[str, Path]:
     files = {}
     files["pickle"] = tmp_path / "evil_pickle.pt"
     with open(files["pickle"], "wb") as f:
-        pickle.dump({"format": "efis_nb.checkpoint", "x": _Payload(marker)}, f)
+        pickle.dump({"format": "efis_nb.training.checkpoint", "x": _Payload(marker)}, f)
     files["torch"] = tmp_path / "evil_torch.pt"
     torch.save({"format": "efis_nb.SirenSDF/v1", "x": _Payload(marker)}, files["torch"])
     files["yaml"] = tmp_path / "evil.yaml"
@@ -185,8 +185,9 @@ def _evil_files(tmp_path: Path, marker: Path) -> dict[str, Path]:
 
 
 def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
-    from efis_nb import fitting, implicit, shapes, siren
-    from efis_nb.train import Trainer, train_config
+    from efis_nb.surfaces import fitting, implicit, shapes, siren
+    from efis_nb.training.settings import train_config
+    from efis_nb.training.trainer import Trainer
 
     marker = tmp_path / "PWNED"
     evil = _evil_files(tmp_path, marker)
@@ -216,7 +217,7 @@ def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
     assert main(["morph", str(evil["yaml"]), "--out", str(tmp_path / "o1")]) == 2
     run_dir = tmp_path / "run"
     rc = load_run_config(write(tmp_path / "tiny.yaml", TINY))
-    with runs.RunFolder(run_dir) as run:
+    with folder.RunFolder(run_dir) as run:
         save_run_config(rc.resolved(), run.claim("config.yaml"))
         (run.claim("checkpoint.pt")).write_bytes(evil["torch"].read_bytes())
     assert main(["morph", str(tmp_path / "tiny.yaml"), "--out", str(run_dir)]) == 2
@@ -263,15 +264,15 @@ def test_force_deletes_only_our_files_never_through_links(tmp_path, capsys):
     cfg = write(tmp_path / "tiny.yaml", TINY)
     out = tmp_path / "run"
     assert main(["morph", str(cfg), "--out", str(out)]) == 0
-    manifest = json.loads((out / runs.MANIFEST).read_text())["files"]
+    manifest = json.loads((out / folder.MANIFEST).read_text())["files"]
     assert {"config.yaml", "checkpoint.pt", "metrics.json", "meshes/", "meshes/forw_t0.00.ply"} <= set(manifest)
     # a crafted manifest cannot point outside the folder
     victims = [tmp_path / "victim.txt", tmp_path / "victim2.txt"]
     for v in victims:
         v.write_text("keep me")
-    data = json.loads((out / runs.MANIFEST).read_text())
+    data = json.loads((out / folder.MANIFEST).read_text())
     data["files"] += ["../victim.txt", str(victims[1]), "meshes/../../victim.txt"]
-    (out / runs.MANIFEST).write_text(json.dumps(data))
+    (out / folder.MANIFEST).write_text(json.dumps(data))
     # a user's files beside ours and inside our meshes/: kept by --force
     (out / "notes.txt").write_text("mine")
     (out / "meshes" / "mine.ply").write_text("mine too")
@@ -309,7 +310,7 @@ def test_orphan_tmp_files_are_cleaned_and_a_deleted_meshes_folder_is_remade(tmp_
     cfg = write(tmp_path / "tiny.yaml", TINY)
     out = tmp_path / "run"
     assert main(["morph", str(cfg), "--out", str(out)]) == 0
-    orphans = [out / ".checkpoint.pt.k1ll3d.tmp", out / f".{runs.MANIFEST}.x.tmp"]
+    orphans = [out / ".checkpoint.pt.k1ll3d.tmp", out / f".{folder.MANIFEST}.x.tmp"]
     for p in orphans:
         p.write_bytes(b"half")
     (out / ".my_editor.tmp").write_text("mine")
@@ -364,11 +365,11 @@ def test_refused_meshes_are_one_line_and_leave_no_folder(tmp_path, capsys, mesh,
 def test_opt_in_repair_reaches_the_cli_checks(tmp_path, monkeypatch, capsys):
     """A mesh with a hole and ``sdf: {repair: fill_holes}`` is repaired before it is checked, not refused
     as not watertight by an earlier check of the raw file."""
-    import efis_nb.train
+    import efis_nb.morphing.task
 
     def stop(*args, **kwargs):
         raise ValueError("stop here: the shapes passed their checks")
-    monkeypatch.setattr(efis_nb.train, "build_morph_trainer", stop)
+    monkeypatch.setattr(efis_nb.morphing.task, "build_morph_trainer", stop)
     path = _open_box(tmp_path / "holed.ply")
     base = {**TINY, "source": "sphere", "target": path.name, "reconstruction": {"res": 16}}
     cfg = write(tmp_path / "m.yaml", base)
@@ -381,11 +382,11 @@ def test_opt_in_repair_reaches_the_cli_checks(tmp_path, monkeypatch, capsys):
 
 
 def test_a_run_failing_before_training_leaves_nothing(tmp_path, monkeypatch, capsys):
-    import efis_nb.train
+    import efis_nb.morphing.task
 
     def broken(*args, **kwargs):
         raise ValueError("the SIREN fit could not start (a stand-in for any failure before training)")
-    monkeypatch.setattr(efis_nb.train, "build_morph_trainer", broken)
+    monkeypatch.setattr(efis_nb.morphing.task, "build_morph_trainer", broken)
     cfg = write(tmp_path / "tiny.yaml", TINY)
     assert main(["morph", str(cfg), "--out", str(tmp_path / "new" / "run")]) == 2
     assert "could not start" in capsys.readouterr().err
@@ -432,11 +433,11 @@ def test_a_large_grid_is_refused_before_training(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "needs about" in err and "GiB" in err and "--allow-large-grid" in err
     assert not (tmp_path / "run").exists()
-    assert runs.grid_memory_bytes(1200, 3) == 16 * 1200 ** 3
+    assert folder.grid_memory_bytes(1200, 3) == 16 * 1200 ** 3
 
 
 def test_written_files_follow_the_umask(tmp_path):
-    from efis_nb._atomic import atomic_write
+    from efis_nb.util.atomic import atomic_write
     old = os.umask(0o022)
     try:
         p = atomic_write(tmp_path / "a.txt", lambda f: f.write("x"), binary=False)
@@ -450,10 +451,10 @@ def test_written_files_follow_the_umask(tmp_path):
 
 def test_safe_name():
     for ok in ("sphere_to_box", "run 2", "a.b-c+d", "é"):
-        assert runs.safe_name(ok) == ok
+        assert folder.safe_name(ok) == ok
     for bad in ("", ".", "..", "../x", "/x", "a/b", "a\\b", ".x", "-x", " x", "x ", None, 3):
         with pytest.raises(ValueError, match="must be a single file name"):
-            runs.safe_name(bad)
+            folder.safe_name(bad)
 
 
 def test_prepare_fetch_without_sha256_prints_the_hash_to_pin(tmp_path, monkeypatch, capsys):
@@ -489,17 +490,17 @@ def test_a_mesh_run_checks_its_pair_once_and_reconstruct_never_refits(tmp_path, 
     sdf_*.pt even after the fit cache was cleared, and rewrites nothing of it."""
     import shutil
 
-    import efis_nb.fitting
-    import efis_nb.shapes
+    import efis_nb.surfaces.fitting
+    import efis_nb.surfaces.shapes
     monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("EFIS_PROGRESS", "0")
     trimesh.creation.box(extents=(1.2, 0.9, 0.7)).export(tmp_path / "box.ply")
-    calls, check_pair = [], efis_nb.shapes.check_pair
+    calls, check_pair = [], efis_nb.surfaces.shapes.check_pair
 
     def counted(*args, **kwargs):
         calls.append(Path.cwd())
         return check_pair(*args, **kwargs)
-    monkeypatch.setattr(efis_nb.shapes, "check_pair", counted)
+    monkeypatch.setattr(efis_nb.surfaces.shapes, "check_pair", counted)
     cfg = write(tmp_path / "m.yaml", {**TINY, "source": "sphere", "target": "box.ply",
                                       "train": {**TINY["train"], "steps": 4}, "sdf": {"res": 40, "check_res": 32},
                                       "reconstruction": {**TINY["reconstruction"], "topology_refine": 1}})
@@ -515,7 +516,7 @@ def test_a_mesh_run_checks_its_pair_once_and_reconstruct_never_refits(tmp_path, 
 
     def no_fit(*args, **kwargs):
         raise AssertionError("reconstruct refitted the SDF")
-    monkeypatch.setattr(efis_nb.fitting, "fit_mesh_sdf", no_fit)
+    monkeypatch.setattr(efis_nb.surfaces.fitting, "fit_mesh_sdf", no_fit)
     assert main(["reconstruct", str(run_dir)]) == 0
     assert sdf.read_bytes() == saved and sdf.stat().st_mtime_ns == stamp and not (tmp_path / "cache").exists()
     after = trimesh.load(run_dir / "meshes" / "forw_t1.00.ply", process=False)
@@ -531,7 +532,7 @@ def test_a_mesh_morph_reads_and_checks_each_mesh_file_once(tmp_path, monkeypatch
     (mesh_io.check_mesh under its path) once, though the pair check, both fits and the meshing use it."""
     import collections
 
-    from efis_nb import mesh_io
+    from efis_nb.surfaces import mesh_io
     monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("EFIS_PROGRESS", "0")
     monkeypatch.chdir(tmp_path)

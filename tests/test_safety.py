@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from efis_nb import fields, siren
-from efis_nb.checkpoint import load_checkpoint, load_flow
-from efis_nb.flow import EFISFlow
-from efis_nb.implicit import Circle
-from efis_nb.train import Trainer, save_checkpoint, train_config
+from efis_nb.flow.efis_flow import EFISFlow
+from efis_nb.morphing import fields
+from efis_nb.surfaces import siren
+from efis_nb.surfaces.implicit import Circle
+from efis_nb.training.checkpoint import load_checkpoint, load_flow, save_checkpoint
+from efis_nb.training.settings import train_config
+from efis_nb.training.trainer import Trainer
 
 
 def _flow_checkpoint(tmp_path, **flow_kw):

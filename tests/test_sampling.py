@@ -1,4 +1,4 @@
-"""Tests of efis_nb.sampling: samples on the surface, uniform by area / length, reproducible."""
+"""Tests of efis_nb.surfaces.sampling: samples on the surface, uniform by area / length, reproducible."""
 import math
 from types import SimpleNamespace
 
@@ -7,8 +7,8 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import implicit as imp
-from efis_nb import sampling
+from efis_nb.surfaces import implicit as imp
+from efis_nb.surfaces import sampling
 
 
 def binomial_ok(count, n, p, sigmas=5.0):

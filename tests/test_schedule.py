@@ -1,22 +1,16 @@
-"""The authors' training schedule (efis_nb.train.Schedule) on scripted loss sequences, and the volume
-equalisation that precedes their morphs (efis_nb.train.equalise_volumes)."""
+"""The authors' training schedule (efis_nb.training.trainer.Schedule) on scripted loss sequences, and the volume
+equalisation that precedes their morphs (efis_nb.morphing.task.equalise_volumes)."""
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from efis_nb import shapes
-from efis_nb.implicit import Circle, Sphere
-from efis_nb.train import (
-    AUTHORS_SCHEDULE,
-    TRAIN_PRESETS,
-    TrainConfig,
-    Trainer,
-    equalise_volumes,
-    inside_volume,
-    train_config,
-)
+from efis_nb.morphing.task import equalise_volumes, inside_volume
+from efis_nb.surfaces import shapes
+from efis_nb.surfaces.implicit import Circle, Sphere
+from efis_nb.training.settings import AUTHORS_SCHEDULE, TRAIN_PRESETS, TrainConfig, train_config
+from efis_nb.training.trainer import Trainer
 
 
 def scripted(values, terms=None):
@@ -118,7 +112,7 @@ def test_equalise_volumes_scales_the_larger_shape():
     x = scaled.mesh.vertices[:100]
     assert float(scaled.implicit(torch.as_tensor(x)).abs().max()) < 1e-3        # the mesh is on the new zero set
     # two spheres: alpha is the ratio of the radii (to the grid's resolution)
-    from efis_nb.shapes import Shape
+    from efis_nb.surfaces.shapes import Shape
     a = Shape("a", 3, Sphere(0.8), mesh=None)
     b = Shape("b", 3, Sphere(0.5), mesh=None)
     _, _, alpha, which = equalise_volumes(a, b, res=160)
@@ -130,7 +124,7 @@ def test_equalise_volumes_scales_the_larger_shape():
 
 
 def test_morph_pipeline_equalises_volumes_when_asked():
-    from efis_nb.train import build_morph_trainer
+    from efis_nb.morphing.task import build_morph_trainer
     lm = (np.array([[0.0, 0.0, 0.6]]), np.array([[0.0, 0.0, 0.35]]))
     trainer, s0, s1, _ = build_morph_trainer("sphere", "rounded_box", "ci", equalise_volumes=True, landmarks=lm,
                                              device="cpu")

@@ -1,4 +1,4 @@
-"""Tests of efis_nb.shapes: built-in shapes, the articulated figure, editing handles, real meshes."""
+"""Tests of efis_nb.surfaces.shapes: built-in shapes, the articulated figure, editing handles, real meshes."""
 import math
 import warnings
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import figure, shapes
+from efis_nb.surfaces import figure, shapes
 
 # genus expected for each shape, independent of what the registry declares
 GENUS_3D = {"sphere": 0, "noisy_sphere": 0, "rounded_box": 0, "blob": 0, "torus": 1, "square_ring": 1, "double_torus": 2,
@@ -346,5 +346,5 @@ def test_check_pair():
 
 
 def test_names_list_every_pose_of_the_figure():
-    from efis_nb import figure
+    from efis_nb.surfaces import figure
     assert [n for n in shapes.names(3) if n.startswith("figure_")] == [f"figure_{p}" for p in figure.POSES]

@@ -1,4 +1,4 @@
-"""Tests of efis_nb.train: convergence, best weights, guard, time budget, checkpoints, exact resume."""
+"""Tests of efis_nb.morphing.task: convergence, best weights, guard, time budget, checkpoints, exact resume."""
 from __future__ import annotations
 
 import math
@@ -8,21 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from efis_nb.flow import EFISFlow
-from efis_nb.implicit import Circle
-from efis_nb.train import (
-    CHECKPOINT_FORMAT,
-    TRAIN_PRESETS,
-    Trainer,
-    TrainingDiverged,
-    TrainingWarning,
-    history_arrays,
-    load_checkpoint,
-    load_flow,
-    morph,
-    save_checkpoint,
-    train_config,
-)
+from efis_nb.flow.efis_flow import EFISFlow
+from efis_nb.morphing.task import morph
+from efis_nb.surfaces import distances
+from efis_nb.surfaces.implicit import Circle
+from efis_nb.training.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, load_flow, save_checkpoint
+from efis_nb.training.settings import TRAIN_PRESETS, train_config
+from efis_nb.training.trainer import Trainer, TrainingDiverged, TrainingWarning, history_arrays
 
 G0, G1 = Circle(0.4), Circle(0.6, centre=[0.1, 0.0])
 C1 = torch.tensor([0.1, 0.0], dtype=torch.float64)
@@ -336,7 +328,7 @@ def test_load_errors_are_clear(tmp_path):
     other = tmp_path / "other.pt"
     torch.save({"state_dict": {"w": torch.zeros(2)}}, other)
     with pytest.raises(ValueError, match=r"not an efis_nb checkpoint: expected a dict with format tag "
-                                         r"'efis_nb.checkpoint', got a dict with keys \['state_dict'\]"):
+                                         r"'efis_nb.training.checkpoint', got a dict with keys \['state_dict'\]"):
         load_checkpoint(other)
     wrong = tmp_path / "wrong.pt"
     torch.save({"format": "someone.else"}, wrong)
@@ -365,22 +357,22 @@ def test_bad_loss_fn_output_is_an_error():
 
 # ------------------------------------------------------------------------------------------ morph
 def _contour_points(field, res=96):
-    from efis_nb.meshing import extract_contours
+    from efis_nb.surfaces.meshing import extract_contours
     return np.concatenate(extract_contours(field, res=res))
 
 
 def test_morph_circle_to_disc_reduces_dirichlet_and_chamfer():
-    from efis_nb import metrics, shapes
+    from efis_nb.surfaces import shapes
     source, target = shapes.get("circle"), shapes.get("disc")
     ref = np.concatenate(target.polyline)
-    identity = metrics.chamfer_distance(np.concatenate(source.polyline), ref)
+    identity = distances.chamfer_distance(np.concatenate(source.polyline), ref)
     result = morph("circle", target, preset="ci", steps=30, batch_size=160, lr=2e-3, restart_at=None,
                    device="cpu", flow={"n_layers": 4, "width": 16})
     h = history_arrays(result.history)
     assert h["dirichlet"][-5:].mean() < 0.05 * h["dirichlet"][:3].mean(), h["dirichlet"]
     with torch.no_grad():
         moved = _contour_points(result.field("forw").at(1.0))       # g0(phi((x, 1), -1)) = 0
-    chamfer = metrics.chamfer_distance(moved, ref)
+    chamfer = distances.chamfer_distance(moved, ref)
     assert chamfer < 0.01 * identity, (chamfer, identity)
     assert result.config.steps == 30 and result.config.flow_preset == "ci" and result.flow.config.width == 16
     assert result.source.name == "circle" and result.target is target
@@ -400,8 +392,9 @@ def test_morph_rejects_unknown_options():
 def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path, monkeypatch):
     import trimesh
 
-    from efis_nb.implicit import GridSDF, SirenSDF
-    from efis_nb.train import load_shape, shape_identity
+    from efis_nb.surfaces.implicit import GridSDF
+    from efis_nb.surfaces.siren import SirenSDF
+    from efis_nb.surfaces.spec import load_shape, shape_identity
     monkeypatch.setenv("EFIS_CACHE", str(tmp_path / "cache"))
     path = tmp_path / "box.ply"
     trimesh.creation.box(extents=(2.0, 1.0, 1.0)).apply_translation((3.0, 0.0, 0.0)).export(path)
@@ -443,7 +436,7 @@ def test_morph_with_keyframes_fits_them():
     h = history_arrays(result.history)
     assert "keyframes" in h and "landmarks" not in h
     assert h["keyframes"][-5:].mean() < 0.3 * h["keyframes"][:5].mean()
-    from efis_nb.losses import keyframe_loss
+    from efis_nb.losses.terms import keyframe_loss
     with torch.no_grad():
         fitted = float(keyframe_loss(result.flow.double(), times, pts))
         untrained = float(keyframe_loss(EFISFlow(dim=2, preset="ci").double(), times, pts))   # the identity
@@ -451,7 +444,7 @@ def test_morph_with_keyframes_fits_them():
 
 
 def test_morph_with_bend_stretch_regularisers_trains():
-    from efis_nb.losses import LossWeights
+    from efis_nb.losses.terms import LossWeights
     w = LossWeights(iso=0.0, bending=0.1, stretching=10.0)
     result = morph("circle", "disc", preset="ci", steps=4, batch_size=120, bend_stretch_points=8,
                    weights=w, restart_at=None)

@@ -1,7 +1,7 @@
 """The data behind the 3D views: keyframes, padding of the live mode, payload, figures, snapshots.
 
 What the browser shows is tested in tests/test_browser.py; here, that the arrays handed to k3d are the
-meshes of efis_nb.meshing / efis_nb.fields, keyed by the right times, and that the live mode sends
+meshes of efis_nb.surfaces.meshing / efis_nb.morphing.fields, keyed by the right times, and that the live mode sends
 arrays of constant size, vertices before indices, in one message.
 """
 import math
@@ -17,8 +17,11 @@ import pytest
 import torch
 import trimesh
 
-from efis_nb import EFISFlow, fields, meshing, viz3d
-from efis_nb.implicit import RoundedBox, Sphere
+from efis_nb import EFISFlow
+from efis_nb.morphing import fields
+from efis_nb.surfaces import meshing
+from efis_nb.surfaces.implicit import RoundedBox, Sphere
+from efis_nb.viz import frames3d, live3d, scrub3d, stills3d
 
 RES = 20
 
@@ -41,31 +44,31 @@ def _k3d_array(a):
 
 
 def test_time_key_parses_back_and_rejects_nan():
-    assert viz3d.time_key(0.05) == "0.0500"
-    assert float(viz3d.time_key(1 / 3)) == pytest.approx(1 / 3, abs=5e-5)
+    assert frames3d.time_key(0.05) == "0.0500"
+    assert float(frames3d.time_key(1 / 3)) == pytest.approx(1 / 3, abs=5e-5)
     with pytest.raises(ValueError, match="finite"):
-        viz3d.time_key(float("nan"))
+        frames3d.time_key(float("nan"))
 
 
 def test_times_are_validated():
     with pytest.raises(ValueError, match="increasing"):
-        viz3d.mesh_keyframes([], [0.5, 0.2])
+        frames3d.mesh_keyframes([], [0.5, 0.2])
     with pytest.raises(ValueError, match="equal keyframe keys"):
-        viz3d.mesh_keyframes([], [0.0, 1e-6])
+        frames3d.mesh_keyframes([], [0.0, 1e-6])
     with pytest.raises(ValueError, match="one mesh per time"):
-        viz3d.mesh_keyframes([trimesh.creation.icosphere()], [0.0, 1.0])
+        frames3d.mesh_keyframes([trimesh.creation.icosphere()], [0.0, 1.0])
 
 
 def test_scrubber_keyframes_are_the_meshing_output(field):
     times = [0.0, 0.5, 1.0]
     expected = fields.mesh_sequence(field, times, res=RES, progress=False)
-    sc = viz3d.scrub(field, times, res=RES, show_shapes=False, progress=False)
+    sc = scrub3d.scrub(field, times, res=RES, show_shapes=False, progress=False)
     assert sc.plot.time_interpolation is False
     assert list(sc.keyframes["morph"].vertices) == ["0.0000", "0.5000", "1.0000"]
     mesh = sc.plot.objects[0]
     assert sorted(mesh.vertices) == sorted(mesh.indices) == ["0.0000", "0.5000", "1.0000"]
     for t, m in zip(times, expected):
-        key = viz3d.time_key(t)
+        key = frames3d.time_key(t)
         V, I = _k3d_array(mesh.vertices[key]), _k3d_array(mesh.indices[key])
         assert V.dtype == np.float32 and I.dtype == np.uint32
         np.testing.assert_allclose(V, m.vertices, rtol=0, atol=1e-6)
@@ -85,8 +88,8 @@ def test_scrubber_keyframes_are_the_meshing_output(field):
 
 def test_scrub_modes_follow_f0_and_f1(field):
     times = [0.0, 1.0]
-    forw = viz3d.scrub(field, times, res=RES, mode="forw", show_shapes=False, progress=False)
-    backw = viz3d.scrub(field, times, res=RES, mode="backw", show_shapes=False, progress=False)
+    forw = scrub3d.scrub(field, times, res=RES, mode="forw", show_shapes=False, progress=False)
+    backw = scrub3d.scrub(field, times, res=RES, mode="backw", show_shapes=False, progress=False)
     # f0(., 0) = g0 exactly, f1(., 1) = g1 exactly; f0(., 1) = g0 o phi((x, 1), -1) is not g1 for this flow
     m0 = meshing.extract_mesh(field.g0, res=RES, dtype=torch.float64)
     np.testing.assert_allclose(forw.meshes[0].vertices, m0.vertices, atol=1e-12)
@@ -98,7 +101,7 @@ def test_scrub_modes_follow_f0_and_f1(field):
 def test_payload_is_the_sum_of_the_arrays_sent(field, flow):
     times = np.linspace(0, 1, 3)
     pts = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])
-    sc = viz3d.scrub(field, times, res=RES, show_shapes=True, trajectories=pts, progress=False)
+    sc = scrub3d.scrub(field, times, res=RES, show_shapes=True, trajectories=pts, progress=False)
     arrays = sum(v.nbytes + i.nbytes for v, i in zip(sc.keyframes["morph"].vertices.values(),
                                                      sc.keyframes["morph"].indices.values()))
     assert arrays == sum(len(m.vertices) * 12 + len(m.faces) * 12 for m in sc.meshes)
@@ -115,17 +118,17 @@ def test_payload_is_the_sum_of_the_arrays_sent(field, flow):
 def test_payload_estimate_matches_a_sphere(res):
     r = 0.6
     m = meshing.extract_mesh(Sphere(r), res=res)
-    actual = viz3d.mesh_keyframes([m], [0.0]).nbytes
-    est = viz3d.estimate_payload(1, res, area=4 * math.pi * r ** 2)
+    actual = frames3d.mesh_keyframes([m], [0.0]).nbytes
+    est = frames3d.estimate_payload(1, res, area=4 * math.pi * r ** 2)
     assert 0.8 < est / actual < 1.25, (est, actual)
-    assert viz3d.estimate_payload(21, res, area=4 * math.pi * r ** 2) == pytest.approx(21 * est, abs=21)
+    assert frames3d.estimate_payload(21, res, area=4 * math.pi * r ** 2) == pytest.approx(21 * est, abs=21)
 
 
 def test_trajectories_and_landmarks_follow_the_flow(field, flow):
     times = np.linspace(0, 1, 4)
     pts = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.5], [0.1, 0.2, -0.4]])
     targets = pts + 0.1
-    sc = viz3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, trajectories=pts,
+    sc = scrub3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, trajectories=pts,
                      landmarks=(pts, targets), progress=False)
     moving = sc.keyframes["trajectory points"].vertices
     np.testing.assert_array_equal(moving["0.0000"], pts.astype(np.float32))
@@ -138,20 +141,20 @@ def test_trajectories_and_landmarks_follow_the_flow(field, flow):
     seg = _k3d_array(lines.indices).reshape(-1, 2)
     assert seg.shape == (3 * 3, 2) and (seg[:, 1] - seg[:, 0] == 1).all()
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
-        viz3d.scrub(field, times, res=RES, show_field=False, landmarks=np.zeros((3, 2)), progress=False)
+        scrub3d.scrub(field, times, res=RES, show_field=False, landmarks=np.zeros((3, 2)), progress=False)
 
 
 def test_advected_mesh_keeps_connectivity(field, flow):
     src = meshing.extract_mesh(field.g0, res=RES)
     times = [0.0, 0.5, 1.0]
-    kf = viz3d.advected_keyframes(src, flow, times)
+    kf = frames3d.advected_keyframes(src, flow, times)
     assert isinstance(kf.indices, np.ndarray)
     np.testing.assert_array_equal(kf.indices, src.faces)
     np.testing.assert_array_equal(kf.vertices["0.0000"], src.vertices.astype(np.float32))
     moved = fields.advect(src, flow, 1.0)
     np.testing.assert_allclose(kf.vertices["1.0000"], moved.vertices, atol=1e-6)
     assert np.abs(moved.vertices - src.vertices).max() > 1e-2      # the flow really moves it
-    sc = viz3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, advected_mesh=src, progress=False)
+    sc = scrub3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, advected_mesh=src, progress=False)
     obj = next(o for o in sc.plot.objects if o.name == "advected mesh")
     assert sorted(obj.vertices) == ["0.0000", "0.5000", "1.0000"]
     np.testing.assert_array_equal(_k3d_array(obj.indices), src.faces)
@@ -160,20 +163,20 @@ def test_advected_mesh_keeps_connectivity(field, flow):
 
 def test_pad_mesh_keeps_capacity_and_valid_part():
     m = trimesh.creation.icosphere(subdivisions=1)
-    V, I = viz3d.pad_mesh(m.vertices, m.faces, 100, 120)
+    V, I = frames3d.pad_mesh(m.vertices, m.faces, 100, 120)
     assert V.shape == (100, 3) and I.shape == (120, 3) and V.dtype == np.float32 and I.dtype == np.uint32
     np.testing.assert_array_equal(V[:len(m.vertices)], m.vertices.astype(np.float32))
     np.testing.assert_array_equal(I[:len(m.faces)], m.faces)
     assert (V[len(m.vertices):] == V[0]).all()            # bounding box unchanged
     assert (I[len(m.faces):] == 0).all()                  # degenerate triangles
     with pytest.raises(ValueError, match="exceeds the capacity"):
-        viz3d.pad_mesh(m.vertices, m.faces, 10, 120)
+        frames3d.pad_mesh(m.vertices, m.faces, 10, 120)
     with pytest.raises(ValueError, match="face indices"):
-        viz3d.pad_mesh(m.vertices[:5], m.faces, 100, 120)
+        frames3d.pad_mesh(m.vertices[:5], m.faces, 100, 120)
 
 
 def test_live_view_sends_constant_sizes_vertices_first(field):
-    lv = viz3d.live(field, t=0.2, res=RES, show_shapes=False)
+    lv = live3d.live(field, t=0.2, res=RES, show_shapes=False)
     sent = []
     lv.mesh._send = lambda msg, buffers=None: sent.append(msg)
     caps = (lv.vertex_capacity, lv.face_capacity)
@@ -207,7 +210,7 @@ def test_live_view_sends_constant_sizes_vertices_first(field):
 def test_live_view_says_computing_and_drops_stale_requests(field):
     """Slider moves while a mesh is being made replace each other: after a burst only the first and
     the last are meshed, the view says "computing" until then, and ends at the last request's t."""
-    lv = viz3d.live(field, t=0.2, res=RES, show_shapes=False)
+    lv = live3d.live(field, t=0.2, res=RES, show_shapes=False)
     assert lv.res == RES and "efis-computing" not in lv._dom_classes
     started, release = threading.Event(), threading.Event()
     make = lv._make
@@ -234,8 +237,8 @@ def test_live_view_says_computing_and_drops_stale_requests(field):
 
 
 def test_live_view_default_resolution_follows_the_device(field):
-    assert viz3d.default_live_res("cpu") == viz3d.LIVE_RES["cpu"] == 64
-    assert viz3d.default_live_res("cuda") == viz3d.LIVE_RES["cuda"]
+    assert live3d.default_live_res("cpu") == live3d.LIVE_RES["cpu"] == 64
+    assert live3d.default_live_res("cuda") == live3d.LIVE_RES["cuda"]
 
 
 def test_widgets_carry_a_png_poster_and_one_plain_line(field, flow):
@@ -245,13 +248,13 @@ def test_widgets_carry_a_png_poster_and_one_plain_line(field, flow):
 
     from PIL import Image
 
-    from efis_nb._poster import STATIC_LINE
+    from efis_nb.viz.poster import STATIC_LINE
 
-    sc = viz3d.scrub(field, [0.0, 0.5, 1.0], res=RES, show_shapes=False, progress=False)
-    adv = viz3d.scrub(field, [0.0, 1.0], res=RES, show_field=False, show_shapes=False, progress=False,
+    sc = scrub3d.scrub(field, [0.0, 0.5, 1.0], res=RES, show_shapes=False, progress=False)
+    adv = scrub3d.scrub(field, [0.0, 1.0], res=RES, show_field=False, show_shapes=False, progress=False,
                       advected_mesh=trimesh.creation.icosphere(subdivisions=2, radius=0.5),
                       trajectories=np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]))
-    lv = viz3d.live(field, t=0.3, res=RES, show_shapes=False)
+    lv = live3d.live(field, t=0.3, res=RES, show_shapes=False)
     for w in (sc, adv, lv):
         bundle = w._repr_mimebundle_()
         assert bundle["text/plain"] == STATIC_LINE and "\n" not in STATIC_LINE
@@ -267,7 +270,7 @@ def test_widgets_carry_a_png_poster_and_one_plain_line(field, flow):
 
 
 def test_compare_modes_colours_f0_and_f1_by_their_distance(field):
-    fig = viz3d.compare_modes(field, 0.5, res=RES)
+    fig = stills3d.compare_modes(field, 0.5, res=RES)
     f0, f1 = fig.meshes["forw"], fig.meshes["backw"]
     # the distances are those of the vertices to the other mesh's surface (exact, point to triangle)
     d = fig.distances["forw"]
@@ -281,46 +284,46 @@ def test_compare_modes_colours_f0_and_f1_by_their_distance(field):
     assert (fig.distances["backw"][:200] <= nearest + 1e-9).all()
     assert len(fig.axes) == 4                                             # three meshes and a colour bar
     with pytest.raises(TypeError, match="MorphField"):
-        viz3d.compare_modes(lambda x, t: x[:, 0], 0.5)
+        stills3d.compare_modes(lambda x, t: x[:, 0], 0.5)
 
 
 def test_filmstrip_and_show_meshes_return_figures(field):
     from matplotlib.figure import Figure
-    fig = viz3d.filmstrip(field, [0.0, 0.5, 1.0], res=16)
+    fig = stills3d.filmstrip(field, [0.0, 0.5, 1.0], res=16)
     assert isinstance(fig, Figure) and len(fig.axes) == 3
     assert [ax.get_title() for ax in fig.axes] == ["t = 0.00", "t = 0.50", "t = 1.00"]
     assert len(fig.axes[0].collections) == 1 and fig._suptitle is None
-    titled = viz3d.filmstrip(None, [0.0, 1.0], meshes=[trimesh.creation.icosphere()] * 2, title="a -> b")
+    titled = stills3d.filmstrip(None, [0.0, 1.0], meshes=[trimesh.creation.icosphere()] * 2, title="a -> b")
     assert titled._suptitle.get_text() == "a -> b"
     # the row's title sits above the panels' titles, never over them
     renderer = titled.canvas.get_renderer()
     assert titled._suptitle.get_window_extent(renderer).y0 >= max(
         ax.title.get_window_extent(renderer).y1 for ax in titled.axes)
     with pytest.raises(ValueError, match="one mesh per time"):
-        viz3d.filmstrip(field, [0.0, 1.0], meshes=[trimesh.creation.icosphere()])
+        stills3d.filmstrip(field, [0.0, 1.0], meshes=[trimesh.creation.icosphere()])
     with pytest.raises(ValueError, match="one title"):
-        viz3d.show_meshes([trimesh.creation.icosphere()], ["a", "b"])
+        stills3d.show_meshes([trimesh.creation.icosphere()], ["a", "b"])
     with pytest.raises(ValueError, match="dim 3"):
-        viz3d.filmstrip(lambda x, t: x[:, 0], [0.0, 1.0])
+        stills3d.filmstrip(lambda x, t: x[:, 0], [0.0, 1.0])
     matplotlib.pyplot.close("all")
 
 
 def test_save_snapshot_writes_standalone_html(field, tmp_path):
-    sc = viz3d.scrub(field, [0.0, 1.0], res=12, show_shapes=False, progress=False)
-    path = viz3d.save_snapshot(sc, tmp_path / "morph.html")
+    sc = scrub3d.scrub(field, [0.0, 1.0], res=12, show_shapes=False, progress=False)
+    path = scrub3d.save_snapshot(sc, tmp_path / "morph.html")
     text = Path(path).read_text(encoding="utf-8")
     assert text.lstrip().lower().startswith("<!doctype html") and len(text) > 10_000
     with pytest.raises(ValueError, match=".html"):
-        viz3d.save_snapshot(sc, tmp_path / "morph.png")
+        scrub3d.save_snapshot(sc, tmp_path / "morph.png")
     with pytest.raises(TypeError, match="k3d.Plot"):
-        viz3d.save_snapshot(object(), tmp_path / "x.html")
+        scrub3d.save_snapshot(object(), tmp_path / "x.html")
 
 
 @pytest.mark.parametrize("t", [0.0, 0.3, 0.8])
 def test_band_grid_gives_the_dense_mesh(field, t):
     res = 33
     at = field.at(t)
-    grid, fraction = viz3d.band_grid(at, res, step=8)
+    grid, fraction = frames3d.band_grid(at, res, step=8)
     dense = meshing.evaluate_grid(at, res)
     # signs agree everywhere, and every exactly-evaluated node equals the dense value
     assert (np.sign(grid) == np.sign(dense)).all()
@@ -329,12 +332,12 @@ def test_band_grid_gives_the_dense_mesh(field, t):
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-9)
     assert fraction < 0.6                       # it did skip most of the grid
     with pytest.raises(ValueError, match="power of two"):
-        viz3d.band_grid(at, res, step=3)
+        frames3d.band_grid(at, res, step=3)
 
 
 def test_band_grid_is_exact_near_an_analytic_sphere():
     r, res = 0.55, 40
-    grid, fraction = viz3d.band_grid(Sphere(r), res, bound=1.2, step=8)
+    grid, fraction = frames3d.band_grid(Sphere(r), res, bound=1.2, step=8)
     x = meshing.grid_coordinates(res, 1.2)
     X = np.stack(np.meshgrid(x, x, x, indexing="ij"), -1)
     sdf = np.linalg.norm(X, axis=-1) - r
@@ -346,17 +349,17 @@ def test_band_grid_is_exact_near_an_analytic_sphere():
 
 def test_num_threads_is_restored(field):
     before = torch.get_num_threads()
-    meshes = viz3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=1)
+    meshes = frames3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=1)
     assert torch.get_num_threads() == before and len(meshes[0].faces) > 0
     with pytest.raises(ValueError, match="num_threads"):
-        viz3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=0)
+        frames3d.mesh_frames(field, [0.5], res=12, progress=False, num_threads=0)
     assert torch.get_num_threads() == before
 
 
 def test_show_values_colours_the_mesh_by_vertex_and_has_a_poster():
     mesh = trimesh.creation.icosphere(subdivisions=2)
     values = np.linalg.norm(mesh.vertices - [0.0, 0.0, 1.0], axis=1)
-    view = viz3d.show_values(mesh, values, label="distance")
+    view = scrub3d.show_values(mesh, values, label="distance")
     k3d_mesh = view.plot.objects[0]
     np.testing.assert_allclose(np.asarray(k3d_mesh.attribute), values, rtol=1e-6)   # one value per vertex
     assert list(k3d_mesh.color_range) == pytest.approx([0.0, values.max()])
@@ -364,6 +367,6 @@ def test_show_values_colours_the_mesh_by_vertex_and_has_a_poster():
     bundle = view._repr_mimebundle_()
     assert "image/png" in bundle and bundle["text/plain"].startswith("live widget")
     with pytest.raises(ValueError, match=r"one per vertex, shape \(162,\)"):
-        viz3d.show_values(mesh, values[:-1])
+        scrub3d.show_values(mesh, values[:-1])
     with pytest.raises(ValueError, match="NaN"):
-        viz3d.show_values(mesh, np.full(len(mesh.vertices), np.nan))
+        scrub3d.show_values(mesh, np.full(len(mesh.vertices), np.nan))

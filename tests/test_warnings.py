@@ -6,7 +6,7 @@ import warnings
 from pathlib import Path
 
 import efis_nb
-from efis_nb import device
+from efis_nb.util import device
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,7 +1,7 @@
 # Figs. 16-17: poses of the built-in articulated figure through a posed canonical (its T-pose), each flow
 # trained with 1% of the canonical's vertices as landmarks (Eq. 14), paired with the same vertices of the
 # pose (the poses' meshes correspond vertex by vertex). Any two poses then morph by composition, and the
-# canonical mesh advected by two flows corresponds vertex to vertex (efis_nb.fields.canonical_correspondences;
+# canonical mesh advected by two flows corresponds vertex to vertex (efis_nb.morphing.fields.canonical_correspondences;
 # notebook 04, section 6).
 #   python -m efis_nb collection configs/collections/figure_poses.yaml
 name: figure_poses

@@ -3,7 +3,7 @@
 # python -m efis_nb edit configs/edit/bar_bend.yaml --out out/bar_bend
 name: bar_bend
 shape: bar
-handles: {shape: bar, kind: bend, angle: 90}   # efis_nb.shapes.editing_handles: 18 pairs on the end faces
+handles: {shape: bar, kind: bend, angle: 90}   # efis_nb.surfaces.shapes.editing_handles: 18 pairs on the end faces
 preset: laptop
 train: {}
 flow: {}

@@ -3,8 +3,8 @@
 # python -m efis_nb edit configs/edit/bar_twist.yaml --out out/bar_twist
 name: bar_twist
 shape: bar                          # a built-in shape, a mesh file path (relative to this file) or prepared:NAME
-handles: {kind: twist, angle: 90}   # efis_nb.shapes.editing_handles("bar", "twist", 90): 18 pairs on the end faces
-preset: laptop                      # ci | laptop | paper (efis_nb.edit.EDIT_PRESETS)
+handles: {kind: twist, angle: 90}   # efis_nb.surfaces.shapes.editing_handles("bar", "twist", 90): 18 pairs on the end faces
+preset: laptop                      # ci | laptop | paper (efis_nb.edit.task.EDIT_PRESETS)
 train: {}                           # TrainConfig overrides, e.g. {steps: 400, time_budget_s: 300}
 flow: {}                            # EFISFlow overrides
 edit: {}                            # EditConfig overrides, e.g. {time_weight: authors, energy_times: final}

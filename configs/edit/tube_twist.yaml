@@ -3,7 +3,7 @@
 # python -m efis_nb edit configs/edit/tube_twist.yaml --out out/tube_twist
 name: tube_twist
 shape: tube
-handles: {kind: twist, angle: 90}   # efis_nb.shapes.editing_handles("tube", "twist", 90): 16 pairs on the ends
+handles: {kind: twist, angle: 90}   # efis_nb.surfaces.shapes.editing_handles("tube", "twist", 90): 16 pairs on the ends
 preset: laptop
 train: {}
 flow: {}

@@ -1,0 +1,124 @@
+"""The Table 4 protocol: an animated sequence supervised at keyframes, against end poses and ARAP.
+
+K tracked vertices every few frames (:func:`keyframe_split`, :func:`sequence_supervision`); Chamfer and
+Hausdorff on the frames not supervised (:func:`sequence_experiment`) for EFIS with the keyframe loss,
+EFIS on the two end poses only, and ARAP in-betweens (:mod:`efis_nb.edit.arap`). The paper's numbers
+(:data:`PAPER_TABLE4`) are for the DeformingThings4D bear: only the ordering compares with ours.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from efis_nb.morphing import metrics, task
+from efis_nb.morphing.correspondence import _mesh_of, split_vertices
+
+__all__ = ['PAPER_TABLE4', 'format_table4', 'keyframe_split', 'sequence_experiment', 'sequence_supervision']
+
+
+#: Table 4 of the paper (running bear, 100 vertices every 5 frames): Chamfer x1e3, Hausdorff x1e2.
+PAPER_TABLE4: dict[str, tuple[float, float]] = {
+    "EFIS": (4.34, 6.03), "ARAP": (7.29, 13.72), "NISE": (37.0, 23.0), "ADADIV": (63.0, 33.0),
+    "LipMLP": (73.0, 35.0), "INSD": (51.0, 32.0)}
+
+
+# ----------------------------------------------------------------------------------------- Table 4
+def keyframe_split(n_frames: int, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices supervised (0, every, 2 every, ..., and the last frame) and the others (Table 4)."""
+    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 2:
+        raise ValueError(f"n_frames must be an int >= 2, got {n_frames!r}")
+    if isinstance(every, bool) or int(every) != every or every < 1:
+        raise ValueError(f"every must be a positive int, got {every!r}")
+    key = np.union1d(np.arange(0, int(n_frames), int(every)), [int(n_frames) - 1])
+    return key, np.setdiff1d(np.arange(int(n_frames)), key)
+
+
+def sequence_supervision(frames, times, tracked_idx, key_frames) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe times (F,) and the tracked vertices' positions (F, K, 3) for the keyframe loss.
+
+    ``frames``: meshes (or Shapes) of the sequence, vertex i corresponding across frames; ``times``: their
+    times; ``tracked_idx``: the K supervised vertices; ``key_frames``: indices of the supervised frames.
+    """
+    meshes = [_mesh_of(f) for f in frames]
+    if len(meshes) != len(times):
+        raise ValueError(f"one time per frame: {len(meshes)} frames, {len(times)} times")
+    nv = {len(m.vertices) for m in meshes}
+    if len(nv) != 1:
+        raise ValueError(f"the frames must correspond vertex by vertex, got vertex counts {sorted(nv)}")
+    idx = np.asarray(tracked_idx, dtype=np.int64)
+    kf = np.asarray(key_frames, dtype=np.int64)
+    return (np.asarray(times, dtype=np.float64)[kf],
+            np.stack([np.asarray(meshes[k].vertices)[idx] for k in kf]))
+
+
+def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, method: str = "fps",
+                        seed: int = 0, preset: str = "laptop", arap: bool = True, n_samples: int = 5000,
+                        progress: bool = True, **overrides) -> dict:
+    """Table 4 analog on a sequence with per-vertex ground truth.
+
+    ``n_tracked`` vertices (:func:`split_vertices`) are supervised at every ``every``-th frame
+    (:func:`keyframe_split`); the methods are measured by Chamfer and Hausdorff distances
+    (:func:`efis_nb.morphing.metrics.sequence_distances`) to the ground-truth meshes at the *other* frames:
+
+    * ``"EFIS (keyframes)"``: a morph from the first to the last frame with the keyframe loss on the
+      tracked vertices (:func:`efis_nb.losses.terms.keyframe_loss`); its frames are the first mesh advected,
+      phi((x, 0), t) (an explicit flow moves the mesh, no marching cubes);
+    * ``"EFIS (end poses)"``: the same flow trained on the two end frames only, the tracked vertices as
+      landmarks there (Eq. 14);
+    * ``"ARAP (keyframes)"``: :func:`efis_nb.edit.arap.arap_sequence` of the first mesh with the same
+      constraints (tracked vertices at the keyframes, linearly interpolated in between).
+
+    The frames are used as given: ``equalise_volumes`` is off (rescaling one end would contradict the
+    keyframes in between), whatever the preset says.
+
+    Returns
+    -------
+    dict with ``methods`` ({name: sequence_distances dict, plus ``seconds``}), ``key_frames``,
+    ``other_frames``, ``tracked_idx``, ``runs`` ({name: MorphResult}), ``frames`` ({name: list of meshes
+    at the other frames})
+    """
+    from efis_nb.edit import arap as _arap
+    from efis_nb.morphing import fields
+    from efis_nb.util.device import progress as bar
+    meshes = [_mesh_of(f) for f in frames]
+    times = np.asarray(times, dtype=np.float64)
+    if times[0] != 0.0 or times[-1] != 1.0:
+        raise ValueError(f"the sequence must run from t = 0 to t = 1, got times {times[0]} ... {times[-1]}")
+    key, other = keyframe_split(len(meshes), every)
+    n_v = len(meshes[0].vertices)
+    tracked, _ = split_vertices(meshes[0], min(1.0, n_tracked / n_v), method=method, seed=seed)
+    kt, kp = sequence_supervision(meshes, times, tracked, key)
+    gt = [meshes[i] for i in other]
+    out = {"methods": {}, "runs": {}, "frames": {}, "key_frames": key, "other_frames": other,
+           "tracked_idx": tracked}
+    s0, s1 = frames[0], frames[-1]
+    jobs = ["EFIS (keyframes)", "EFIS (end poses)"] + (["ARAP (keyframes)"] if arap else [])
+    for name in bar(jobs, desc="Table 4 methods", disable=not progress):
+        t = time.perf_counter()
+        if name.startswith("EFIS"):
+            kw = ({"keyframes": (kt, kp)} if name == "EFIS (keyframes)"
+                  else {"landmarks": (kp[0], kp[-1])})
+            res = task.morph(s0, s1, preset=preset, **kw, **{"equalise_volumes": False, **overrides})
+            pred = [fields.advect(meshes[0], res.flow, float(times[i]), 0.0) for i in other]
+            out["runs"][name] = res
+        else:
+            pred = _arap.arap_sequence(meshes[0], tracked, kt, kp, times[other])
+        seconds = time.perf_counter() - t
+        out["frames"][name] = pred
+        out["methods"][name] = {**metrics.sequence_distances(pred, gt, n_samples=n_samples, seed=seed),
+                                "seconds": seconds}
+    return out
+
+
+def format_table4(result: dict, *, paper: bool = True) -> str:
+    """Text table of :func:`sequence_experiment`'s Chamfer x1e3 and Hausdorff x1e2, the paper's beside."""
+    lines = [f"{'method':<20}{'Chamfer x1e3':>14}{'Hausdorff x1e2':>16}"]
+    for name, m in result["methods"].items():
+        lines.append(f"{name:<20}{m['chamfer_x1e3']:>14.3g}{m['hausdorff_x1e2']:>16.3g}")
+    if paper:
+        lines.append("")
+        lines.append("paper, Table 4 (DeformingThings4D bear; its own normalisation):")
+        for name, (c, h) in PAPER_TABLE4.items():
+            lines.append(f"{name:<20}{c:>14.3g}{h:>16.3g}")
+    return "\n".join(lines)

@@ -1,0 +1,419 @@
+"""3D time scrubber of a morph (k3d): keyframed meshes, a browser-side slider, overlays; value views.
+
+
+The shape at time t is the zero level set of a space-time field f(., t) (Def. 2; f0, f1 or their blend,
+Sec. 5.2, :class:`efis_nb.morphing.fields.MorphField`). Meshes come from marching cubes,
+:func:`efis_nb.surfaces.meshing.extract_mesh`, on grids that :func:`band_grid` evaluates exactly only near the
+surface (the same meshes as the dense :func:`efis_nb.surfaces.meshing.evaluate_grid`, 5x fewer flow evaluations);
+this module only decides what to evaluate and shows the result.
+
+The 3D views, from most to least interactive (this module: :func:`scrub`, :func:`show_values`,
+:func:`save_snapshot`; :mod:`efis_nb.viz.live3d`: the live view; :mod:`efis_nb.viz.stills3d`: static pictures;
+:mod:`efis_nb.viz.frames3d`: the meshes they show)
+------------------------------------------
+:func:`scrub`
+    Precomputes meshes at a list of times (a progress bar) and sends them once to the browser as k3d
+    keyframes: ``mesh.vertices = {"0.0000": V0, "0.0500": V1, ...}`` and the same for ``indices``, in
+    a plot made with ``time_interpolation=False`` (interpolating index arrays garbles them). A
+    ``FloatSlider`` is ``jslink``-ed to ``plot.time``, so scrubbing runs in the browser without a kernel
+    round trip; the Play button starts k3d's own front-end animation, which moves the slider too. Options:
+    the field mode (``forw``/``backw``/``meanw``), source and target shown faintly, point trajectories (k3d
+    lines and moving points), landmarks, and an advected mesh (the source mesh moved by the flow: vertices
+    keyframes only, its connectivity is kept).
+    Payload: about ``54 A / h^2`` bytes per frame for a surface of area A on a grid of spacing
+    ``h = 2 bound / (res - 1)`` (:func:`estimate_payload`); measured, 21 frames at 64^3 of a sphere to a
+    rounded box send 3.4 MB, and the size grows as res^2. Choose ``res`` and the frame count with that in mind
+    (the scrubber says what it sent).
+:class:`LiveView` (:func:`live`)
+    Re-meshes at any t when the slider moves (64^3 by default on a CPU, :data:`LIVE_RES`), in a worker
+    thread: the view says "computing" until the new mesh is sent, moves made meanwhile replace each other
+    (stale requests are dropped), and it shows the grid-evaluation and marching-cubes times.
+    ``update(t)`` re-meshes from code and moves the slider to t. k3d 3.2 patches same-sized buffers in
+    place and, when the indices arrive before the vertices, shows new indices on old vertices; so the arrays are padded to a constant capacity
+    (:func:`pad_mesh`: repeated vertex, degenerate triangles) and sent in one state message with the keys
+    in the order vertices, indices (tests/test_browser.py checks the picture in a real browser).
+:func:`filmstrip`, :func:`show_meshes`
+    Static matplotlib renders (what a notebook viewer such as GitHub shows).
+:func:`save_snapshot`
+    k3d's self-contained HTML page (all keyframes and a working time control, offline).
+:func:`compare_modes`
+    f0, f1 and the blend at one t, f0 and f1 coloured by their distance to each other.
+
+Without a kernel (GitHub, nbconvert) a widget's output shows a PNG of its current frame and one line,
+"live widget: run the notebook to scrub" (:mod:`efis_nb.viz.poster`).
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import ipywidgets as _widgets
+import numpy as np
+import trimesh
+
+from efis_nb.morphing import fields as _fields
+from efis_nb.surfaces import meshing
+from efis_nb.util.atomic import atomic_write
+from efis_nb.viz.frames3d import (
+    _FAINT,
+    COLORS,
+    Keyframes,
+    _check_field,
+    _check_times,
+    _threads,
+    _with_mode,
+    advected_keyframes,
+    mesh_frames,
+    mesh_keyframes,
+    time_key,
+)
+from efis_nb.viz.poster import StaticFallback, figure_png
+from efis_nb.viz.stills3d import _hex, _poster_png, show_meshes
+
+__all__ = ['Scrubber', 'save_snapshot', 'scrub']
+
+
+def _send_geometry(obj, V: np.ndarray, I: np.ndarray) -> None:
+    """Set ``obj.vertices`` and ``obj.indices`` and send them in one message, vertices first.
+
+    ``hold_sync`` alone sends the changed keys in set order, which varies between kernel processes; the
+    keys it queued are dropped here and the state is sent explicitly with an ordered key list (ipywidgets
+    builds the message dict in that order). Relies on ipywidgets' ``_states_to_send``: the real-browser
+    test (tests/test_browser.py) is what checks it.
+    """
+    with obj.hold_sync():
+        obj.vertices = V
+        obj.indices = I
+        obj._states_to_send.clear()
+    obj.send_state(["vertices", "indices"])
+
+
+# ---------------------------------------------------------------------------------------- k3d helpers
+def _k3d():
+    import k3d  # imported on use: the rest of the package does not need a browser stack
+    return k3d
+
+
+def _camera(bound: float) -> list[float]:
+    s = float(bound) / 1.2
+    return [1.55 * s, -1.9 * s, 1.3 * s, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]     # eye, target, up (z)
+
+
+def _new_plot(bound: float, height: int, menu: bool):
+    k3d = _k3d()
+    plot = k3d.plot(time_interpolation=False, camera_auto_fit=False, grid_auto_fit=False, grid_visible=False,
+                    axes_helper=0.0, height=int(height), menu_visibility=bool(menu),
+                    grid=(-bound, -bound, -bound, bound, bound, bound))
+    plot.camera = _camera(bound)
+    return plot
+
+
+def _end_meshes(field, res: int, bound: float):
+    """Meshes of g0 and g1 of a MorphField (else None, None), for the faint source and target."""
+    if not isinstance(field, _fields.MorphField):
+        return None, None
+    return (meshing.extract_mesh(field.g0, res=res, bound=bound, allow_empty=True),
+            meshing.extract_mesh(field.g1, res=res, bound=bound, allow_empty=True))
+
+
+def _flow_of(field, flow):
+    if flow is not None:
+        return flow
+    return getattr(field, "flow", None)
+
+
+def _as_points(x, name: str) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3) points, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return a
+
+
+# ---------------------------------------------------------------------------------------- the scrubber
+class Scrubber(StaticFallback, _widgets.VBox):
+    """The widget :func:`scrub` returns: a k3d plot, a time slider jslinked to ``plot.time``, Play.
+
+    Attributes
+    ----------
+    plot : k3d.Plot
+    slider : ipywidgets.FloatSlider  (jslinked to ``plot.time``: scrubbing needs no kernel)
+    play : ipywidgets.ToggleButton   (starts / stops k3d's front-end animation)
+    info : ipywidgets.HTML           (frames, resolution, payload, precompute time)
+    times : (T,) ndarray
+    meshes : list of T trimesh.Trimesh or None (marching-cubes frames; None with ``show_field=False``)
+    keyframes : dict name -> Keyframes of the objects with time series ("morph", "advected", ...)
+    payload_bytes : int, bytes of all arrays sent to the browser
+    precompute_s : float, seconds spent meshing (and advecting)
+    """
+
+    def __init__(self, plot, times, meshes, keyframes, payload_bytes, precompute_s, res, bound):
+        self.plot, self.times, self.meshes = plot, times, meshes
+        self.keyframes, self.payload_bytes, self.precompute_s = keyframes, payload_bytes, precompute_s
+        step = float(np.min(np.diff(times))) if len(times) > 1 else 1.0
+        uniform = len(times) > 1 and np.allclose(np.diff(times), step, rtol=1e-6, atol=1e-9)
+        self.slider = _widgets.FloatSlider(value=float(times[0]), min=float(times[0]),
+                                           max=float(times[-1]) if len(times) > 1 else float(times[0]) + 1.0,
+                                           step=step if uniform else 1e-3, description="t",
+                                           readout_format=".3f", continuous_update=True,
+                                           layout=_widgets.Layout(flex="1 1 auto", width="auto"))
+        self.link = _widgets.jslink((self.slider, "value"), (plot, "time"))
+        self.play = _widgets.ToggleButton(value=False, description="Play", icon="play",
+                                          tooltip="animate t in the browser (k3d time series)",
+                                          layout=_widgets.Layout(flex="0 0 auto", width="auto"))
+        self.play.observe(self._on_play, names="value")
+        self.info = _widgets.HTML(
+            f"{len(times)} frames at {res}^3 over [-{bound}, {bound}]^3, t in [{times[0]:g}, {times[-1]:g}]: "
+            f"{payload_bytes / 1e6:.2f} MB sent once, precomputed in {precompute_s:.1f} s; "
+            "the slider runs in the browser.")
+        self.bound = float(bound)
+        super().__init__([plot, _widgets.HBox([self.play, self.slider], layout=_widgets.Layout(width="100%")),
+                          self.info])
+        self.add_class("efis-scrubber")          # a handle for styling and for tests/test_browser.py
+
+    def frame_index(self) -> int:
+        """Index of the precomputed time the slider is at (the frame k3d shows)."""
+        return int(np.argmin(np.abs(self.times - float(self.slider.value))))
+
+    def poster(self) -> bytes:
+        """PNG of the frame shown now (the widget's static fallback): the morph's mesh, else the advected
+        mesh, with the trajectories and moving points when there are some."""
+        k = self.frame_index()
+        key = time_key(self.times[k])
+        color = _hex(COLORS["morph"])
+        if self.meshes is not None:
+            mesh = self.meshes[k]
+        elif "advected" in self.keyframes:
+            kf = self.keyframes["advected"]
+            mesh, color = trimesh.Trimesh(kf.vertices[key], kf.indices, process=False), _hex(COLORS["advected"])
+        else:
+            mesh = trimesh.Trimesh()
+        lines = points = None
+        if "trajectory points" in self.keyframes:
+            pos = self.keyframes["trajectory points"].vertices
+            lines = np.stack([pos[time_key(t)] for t in self.times])            # (T, N, 3)
+            points = pos[key]
+        return _poster_png([mesh], [f"t = {self.times[k]:.3f} (frame {k + 1} of {len(self.times)})"],
+                           self.bound, lines=lines, points=points, color=color)
+
+    def _on_play(self, change) -> None:
+        if change["new"]:
+            self.play.description, self.play.icon = "Pause", "pause"
+            self.plot.start_auto_play()
+        else:
+            self.play.description, self.play.icon = "Play", "play"
+            self.plot.stop_auto_play()
+
+
+def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | None = "meanw",
+          trajectories=None, landmarks=None, show_shapes: bool = True, progress: bool = True,
+          advected_mesh: trimesh.Trimesh | None = None, show_field: bool = True, flow=None, t0: float = 0.0,
+          height: int = 420, menu: bool = True, time_speed: float = 0.25, band: bool = True,
+          num_threads: int | None = None) -> Scrubber:
+    """A k3d time scrubber of a 3D morph: meshes precomputed at ``times``, scrubbed in the browser.
+
+    Parameters
+    ----------
+    field : SpaceTimeField with dim 3 (e.g. ``MorphResult.field()``, a :class:`~efis_nb.morphing.fields.MorphField`)
+    times : (T,) increasing times, default 21 in [0, 1] (``np.linspace(0, 1, 21)``)
+    res : int, marching-cubes grid nodes per axis (payload grows as res^2, see :func:`estimate_payload`)
+    bound : float, meshing box [-bound, bound]^3
+    mode : "forw" | "backw" | "meanw" | None
+        f0 (Eq. 18), f1 (Eq. 19) or their blend (Sec. 5.2), for a MorphField; None or other fields: as given.
+    trajectories : (N, 3) points at time ``t0``, or (T', N, 3) positions, optional
+        Points are advected with the flow to every time (:func:`efis_nb.morphing.fields.trajectories`); paths are drawn
+        as k3d lines, and a point moves along each when the paths are given at ``times``.
+    landmarks : (K, 3) array, or a pair (x0, x1) of (K, 3) arrays, optional
+        x0 (at time ``t0``) move with the flow over time; x1 (targets) are drawn fixed.
+    show_shapes : bool, source and target meshes drawn faintly (for a MorphField)
+    progress : bool, a progress bar over the frames (also off when ``$EFIS_PROGRESS=0``)
+    advected_mesh : trimesh.Trimesh at time ``t0``, optional
+        Drawn moved by the flow (vertices keyframes, faces kept): the explicit flow carries a mesh in one call.
+    show_field : bool, False skips the marching-cubes frames (e.g. to show only the advected mesh)
+    flow : EFISFlow, optional, default ``field.flow`` (needed for trajectories, landmarks, advection)
+    t0 : float, time at which trajectory points, landmarks and the advected mesh are given
+    height : int, plot height in pixels
+    menu : bool, k3d's settings panel
+    time_speed : float, model time per second of the Play animation
+    band : bool, evaluate the field exactly only near the surface (:func:`band_grid`, the same meshes for
+        Lipschitz fields, several times faster); False: the dense grid of :func:`efis_nb.morphing.fields.mesh_sequence`
+    num_threads : int, optional, torch CPU threads while precomputing (None: unchanged; one is much faster
+        on a small shared CPU, see ``TrainConfig.num_threads``)
+
+    Returns
+    -------
+    Scrubber (an ipywidgets VBox; display it, or ``save_snapshot(scrubber, path)``)
+    """
+    _check_field(field)
+    times = _check_times(np.linspace(0.0, 1.0, 21) if times is None else times)
+    field = _with_mode(field, mode)
+    flow = _flow_of(field, flow)
+    plot = _new_plot(bound, height, menu)
+    plot.time_speed = float(time_speed)
+    plot.time = float(times[0])
+    k3d = _k3d()
+    keyframes: dict[str, Keyframes] = {}
+    extra_bytes = 0
+    start = time.perf_counter()
+
+    meshes = None
+    if show_field:
+        meshes = mesh_frames(field, times, res=res, bound=bound, band=band, progress=progress,
+                             num_threads=num_threads)
+        kf = mesh_keyframes(meshes, times)
+        keyframes["morph"] = kf
+        plot += k3d.mesh(kf.vertices, kf.indices, color=COLORS["morph"], flat_shading=False, name="morph")
+    if advected_mesh is not None:
+        if flow is None:
+            raise ValueError("advected_mesh needs a flow: pass flow= or a field with a .flow (MorphField)")
+        with _threads(num_threads):
+            kf = advected_keyframes(advected_mesh, flow, times, t0=t0)
+        keyframes["advected"] = kf
+        plot += k3d.mesh(kf.vertices, kf.indices, color=COLORS["advected"], flat_shading=False,
+                         wireframe=show_field, name="advected mesh")
+    if show_shapes:
+        m0, m1 = _end_meshes(field, res, bound)
+        for m, name in ((m0, "source"), (m1, "target")):
+            if m is not None and len(m.faces):
+                plot += k3d.mesh(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32),
+                                 color=COLORS[name], opacity=_FAINT, flat_shading=False, name=name)
+                extra_bytes += len(m.vertices) * 12 + len(m.faces) * 12
+    if trajectories is not None:
+        extra_bytes += _add_trajectories(plot, trajectories, flow, times, t0, keyframes)
+    if landmarks is not None:
+        extra_bytes += _add_landmarks(plot, landmarks, flow, times, t0, keyframes)
+    precompute_s = time.perf_counter() - start
+    payload = extra_bytes + sum(kf.nbytes for kf in keyframes.values())
+    return Scrubber(plot, times, meshes, keyframes, payload, precompute_s, res, bound)
+
+
+def _add_trajectories(plot, trajectories, flow, times, t0, keyframes) -> int:
+    k3d = _k3d()
+    if hasattr(trajectories, "detach"):
+        trajectories = trajectories.detach().cpu().numpy()
+    paths = np.asarray(trajectories, dtype=np.float64)
+    if paths.ndim == 2:
+        if flow is None:
+            raise ValueError("trajectories given as start points need a flow: pass flow= or a MorphField")
+        paths = _fields.trajectories(_as_points(paths, "trajectories"), flow, times, t0=t0)  # (T, N, 3)
+    if paths.ndim != 3 or paths.shape[2] != 3 or paths.shape[0] < 2:
+        raise ValueError(f"trajectories must be (N, 3) start points or (T, N, 3) paths with T >= 2, "
+                         f"got shape {paths.shape}")
+    if not np.isfinite(paths).all():
+        raise ValueError("trajectories contain NaN or infinite values")
+    T, N, _ = paths.shape
+    verts = np.ascontiguousarray(paths.transpose(1, 0, 2).reshape(-1, 3), dtype=np.float32)  # (N*T, 3)
+    seg = np.arange(T - 1)
+    idx = (np.arange(N)[:, None, None] * T + np.stack([seg, seg + 1], 1)[None]).reshape(-1, 2).astype(np.uint32)
+    plot += k3d.lines(verts, idx, indices_type="segment", color=COLORS["trajectory"], width=0.006,
+                      shader="simple", name="trajectories")
+    n = verts.nbytes + idx.nbytes
+    if T == len(times):
+        pos = {time_key(t): np.ascontiguousarray(p, dtype=np.float32) for t, p in zip(times, paths)}
+        keyframes["trajectory points"] = Keyframes(times=times, vertices=pos, indices=np.zeros((0, 3), np.uint32))
+        plot += k3d.points(pos, color=COLORS["point"], point_size=0.035, shader="3d", name="moving points")
+    return n
+
+
+def _add_landmarks(plot, landmarks, flow, times, t0, keyframes) -> int:
+    k3d = _k3d()
+    if isinstance(landmarks, (tuple, list)) and len(landmarks) == 2:
+        x0, x1 = _as_points(landmarks[0], "landmarks[0]"), _as_points(landmarks[1], "landmarks[1]")
+        if x0.shape != x1.shape:
+            raise ValueError(f"landmark pairs must have equal shapes, got {x0.shape} and {x1.shape}")
+    else:
+        x0, x1 = _as_points(landmarks, "landmarks"), None
+    n = 0
+    if flow is not None:
+        paths = _fields.trajectories(x0, flow, times, t0=t0)
+        pos = {time_key(t): np.ascontiguousarray(p, dtype=np.float32) for t, p in zip(times, paths)}
+        keyframes["landmarks"] = Keyframes(times=times, vertices=pos, indices=np.zeros((0, 3), np.uint32))
+        plot += k3d.points(pos, color=COLORS["landmark0"], point_size=0.05, shader="3d", name="landmarks")
+        n += sum(p.nbytes for p in pos.values())
+    else:
+        plot += k3d.points(x0.astype(np.float32), color=COLORS["landmark0"], point_size=0.05, shader="3d",
+                           name="landmarks")
+        n += x0.size * 4
+    if x1 is not None:
+        plot += k3d.points(x1.astype(np.float32), color=COLORS["landmark1"], point_size=0.05, shader="3d",
+                           name="landmark targets")
+        n += x1.size * 4
+    return n
+
+
+class ValueView(StaticFallback, _widgets.VBox):
+    """The widget :func:`show_values` returns: a k3d mesh coloured by a per-vertex value, with a legend.
+
+    Attributes: ``plot`` (k3d.Plot), ``mesh`` (trimesh.Trimesh), ``values`` ((V,) ndarray), ``vmax``,
+    ``label``. Its static fallback is the same colouring rendered by :func:`show_meshes`.
+    """
+
+    def __init__(self, plot, mesh, values, vmax, label, bound):
+        self.plot, self.mesh, self.values, self.vmax, self.label = plot, mesh, values, vmax, label
+        self.bound = float(bound)
+        legend = _widgets.HTML(f"colour: {label or 'value'} from 0 (dark) to {vmax:.3g} (yellow), viridis; "
+                               f"mean {values.mean():.3g}, max {values.max():.3g}")
+        super().__init__([plot, legend])
+
+    def poster(self) -> bytes:
+        fig = show_meshes([self.mesh], [self.label], bound=self.bound, size=4.0, values=[self.values],
+                          vmax=self.vmax, value_label=self.label)
+        return figure_png(fig, dpi=80)
+
+
+def show_values(mesh: trimesh.Trimesh, values, *, label: str = "", vmax: float | None = None,
+                bound: float = 1.2, height: int = 380, menu: bool = False) -> ValueView:
+    """A k3d view of ``mesh`` coloured by one value per vertex (e.g. a correspondence error, Fig. 11).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh with V vertices
+    values : (V,) finite array, one value per vertex
+    label : what the values are (legend and poster title)
+    vmax : top of the colour range [0, vmax] (default: the largest value)
+    bound, height, menu : as :func:`scrub`
+
+    Returns
+    -------
+    ValueView (a widget; its static fallback is a matplotlib render with a colour bar)
+    """
+    k3d = _k3d()
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"mesh must be a non-empty trimesh.Trimesh, got {type(mesh).__name__}")
+    v = np.asarray(values.detach().cpu().numpy() if hasattr(values, "detach") else values, dtype=np.float64)
+    if v.shape != (len(mesh.vertices),):
+        raise ValueError(f"values must be one per vertex, shape ({len(mesh.vertices)},), got {v.shape}")
+    if not np.isfinite(v).all():
+        raise ValueError("values contain NaN or infinite values")
+    top = float(v.max()) if vmax is None else float(vmax)
+    if not top > 0:
+        top = 1.0
+    plot = _new_plot(bound, height, menu)
+    plot += k3d.mesh(np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32),
+                     attribute=v.astype(np.float32), color_map=k3d.colormaps.matplotlib_color_maps.Viridis,
+                     color_range=[0.0, top], flat_shading=False, name=label or "values")
+    return ValueView(plot, mesh, v, top, label, bound)
+
+
+# ---------------------------------------------------------------------------------------- snapshots
+def save_snapshot(plot, path) -> str:
+    """Write k3d's standalone HTML page of a plot (or a :class:`Scrubber` / :class:`LiveView`) to ``path``.
+
+    The page holds every keyframe and k3d's own time control and opens offline in any browser.
+    Written atomically (temporary file, then ``os.replace``). Returns the path.
+    """
+    plot = getattr(plot, "plot", plot)
+    if not hasattr(plot, "get_snapshot"):
+        raise TypeError(f"expected a k3d.Plot, Scrubber or LiveView, got {type(plot).__name__}")
+    path = os.fspath(path)
+    if not path.lower().endswith((".html", ".htm")):
+        raise ValueError(f"a snapshot is an HTML page; the path must end in .html, got {path!r}")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"folder {folder!r} for {path!r} does not exist")
+    html = plot.get_snapshot()
+    atomic_write(path, lambda f: f.write(html), binary=False)
+    return path
