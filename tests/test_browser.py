@@ -61,10 +61,11 @@ RUN_ALL_TIMEOUT_S = 480
 DRAW_CALL_BOUND_MS = 250
 STATIC_LINE = "live widget: run the notebook to scrub"
 # Appended to the copy of the notebook: a 2D scrubber (notebook 01's widget) on an untrained, perturbed flow.
-EXTRA_CELL = """from efis_nb import EFISFlow, viz2d
-from efis_nb.implicit import Circle, Star
+EXTRA_CELL = """from efis_nb import EFISFlow
+from efis_nb.surfaces.implicit import Circle, Star
+from efis_nb.viz import view2d
 flow_2d = EFISFlow(2, "ci").perturb_(0.05, torch.Generator().manual_seed(0))
-scrubber_2d = viz2d.scrub(fields.MorphField(flow_2d, Circle(0.6), Star(5, 0.8, 0.4)), np.linspace(0, 1, 5),
+scrubber_2d = view2d.scrub(fields.MorphField(flow_2d, Circle(0.6), Star(5, 0.8, 0.4)), np.linspace(0, 1, 5),
                           res=64, progress=False)
 display(scrubber_2d)"""
 

@@ -16,8 +16,8 @@ SCRIPT = """
 import warnings
 import numpy as np
 import efis_nb
-from efis_nb import meshing
-from efis_nb.train import TrainingWarning
+from efis_nb.surfaces import meshing
+from efis_nb.training.trainer import TrainingWarning
 meshing.extract_mesh(np.ones((6, 6, 6)), allow_empty=True)          # raised inside efis_nb
 warnings.warn("step 51: loss exploded", TrainingWarning)            # a warning class of efis_nb
 warnings.warn("somebody else's", UserWarning)                       # not the package's: unchanged

@@ -53,7 +53,7 @@ Weights ``bending`` and ``stretching`` (0 by default: the default objective is u
 samples x0 carried to their time ts0, x = phi((x0, 0), ts0), with D = phi((x, ts0), -ts0) and g = g0
 (exactly :func:`efis_nb.losses.thin_shell.editing_energies` with ``points="advected"``); from S1 the same with the
 time reversed, x = phi((x1, 1), ts1 - 1), D = phi((x, ts1), 1 - ts1) back to S1 and g = g1 (a time-reversed
-view of the flow, :class:`_TimeReversed`, which editing.py evaluates unchanged). Each side is a mean over
+view of the flow, :class:`_TimeReversed`, which losses/thin_shell.py evaluates unchanged). Each side is a mean over
 its points (the first ``bend_stretch_points`` of each, the energies cost d + 1 reverse passes through g
 and d through the flow's forward-mode gradient), with the change-of-variables weight of Eq. (A9)
 (``bend_stretch_weighting``, default the paper's). Editing weights of the paper: bending 0.1, stretching 10.

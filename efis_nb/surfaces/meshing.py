@@ -240,7 +240,7 @@ def refine_grid(field: Field, grid, bound: float = 1.2, levels: int = 1, *, band
 def field_values(field: Field, x: torch.Tensor) -> torch.Tensor:
     """``field(x)`` for (n, d) points, as (n,) values ((n, 1) outputs squeezed); refuses anything else.
 
-    The one place the grid evaluators (:func:`evaluate_grid`, :func:`refine_grid`, ``viz3d.band_grid``)
+    The one place the grid evaluators (:func:`evaluate_grid`, :func:`refine_grid`, :func:`efis_nb.viz.frames3d.band_grid`)
     check a field's output.
     """
     v = field(x)
