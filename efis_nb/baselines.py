@@ -468,13 +468,16 @@ class _ResidualBlock(nn.Module):
         return (self.coeff * torch.tanh(self.gain)) * self.linears[-1](h)
 
     def inverse(self, y, t, n_iter, tol):
-        """Fixed point x = y - g(x, t) from x = y; returns x and the number of iterations used."""
+        """Fixed point x = y - g(x, t) from x = y; returns x and the number of iterations used.
+
+        Stops when the largest update is <= ``tol`` (``tol`` > 0), else after exactly ``n_iter`` iterations.
+        """
         x = y
         for k in range(1, n_iter + 1):
             x_new = y - self.g(x, t)
             delta = (x_new - x).abs().max()
             x = x_new
-            if delta <= tol:
+            if tol > 0 and delta <= tol:
                 return x, k
         return x, n_iter
 
@@ -519,7 +522,9 @@ class IResNetFlow(_Backbone):
     n_iter : int
         Maximum number of fixed-point iterations per block (default 100).
     tol : float, optional
-        Stop a block's iteration when max |x_{k+1} - x_k| <= tol; default 10 eps of the dtype.
+        Stop a block's iteration when max |x_{k+1} - x_k| <= tol; default 10 eps of the dtype. ``tol=0``
+        never stops early: every block runs exactly ``n_iter`` iterations, as the authors' code does (an
+        early stop at an update of exactly zero would depend on the CPU's floating-point reductions).
     activation : {"elu", "tanh"}
         1-Lipschitz activation (iResNet uses ELU).
 
@@ -572,7 +577,7 @@ class IResNetFlow(_Backbone):
         """The authors' iResNet (``src/models/iResNet.py``): 6 blocks, MLPs of two hidden layers (width 256
         at the paper preset, else matched to EFIS's parameter count), ELU, the Lipschitz-bounded positional
         encoding with 5 frequencies, spectral norm without coefficient, and 15 fixed-point iterations per
-        block, no tolerance (468,504 parameters in 3D with our gains; Table 2 lists 407,862)."""
+        block, no tolerance (``tol=0``: always exactly 15) (468,504 parameters in 3D with our gains; Table 2 lists 407,862)."""
         kw = dict(n_blocks=6, depth=2, pos_enc_freq=5, n_iter=15, tol=0.0, coeff=1.0,
                   width=256 if preset == "paper" else None)
         return cls(dim, preset, **{**kw, **overrides})
