@@ -3,7 +3,7 @@
 The same N run configs (sphere -> rounded_box, blob, bar, figure_rest by default: laptop-size built-in genus-0
 shapes; the collection config's reconstruction) are trained twice into fresh temporary folders:
 
-* ``sequential``: :func:`efis_nb.runs.morph_run.run_morph` of each task in this process, one after the other
+* ``sequential``: :func:`efis_nb.runs.jobs.run_morph` of each task in this process, one after the other
   (one torch thread, as the laptop preset trains);
 * ``local_cluster``: :func:`efis_nb.runs.collection.run_collection` on an embedded LocalCluster of
   ``--workers`` worker processes (one torch thread each), cluster start-up included (also timed alone).
@@ -41,7 +41,7 @@ def main() -> None:
 
     from efis_nb.runs.collection import load_collection_config, local_cluster, run_collection
     from efis_nb.runs.config import RunConfig
-    from efis_nb.runs.morph_run import run_morph
+    from efis_nb.runs.jobs import run_morph
 
     data = {"name": "bench", "canonical": "sphere", "shapes": SHAPES[:args.n], "preset": args.preset,
             "train": {} if args.steps is None else {"steps": args.steps},

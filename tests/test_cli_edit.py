@@ -1,5 +1,5 @@
 """The headless edit (``python -m efis_nb edit``): edit configs (efis_nb.runs.config) and edit run folders
-(efis_nb.runs.edit_run.run_edit) with the guarantees of ``morph``: files written, done / --force / a different run,
+(efis_nb.runs.jobs.run_edit) with the guarantees of ``morph``: files written, done / --force / a different run,
 a SIGTERM mid-training resumed bit for bit, the lock, one-line errors that leave no folder, reconstruct.
 
 Tiny runs (ci preset, a few dozen steps, coarse grids); the kill test signals the child once its first

@@ -9,7 +9,7 @@ import pytest
 import torch
 from test_editing import _torus_points
 
-from efis_nb import edit as E
+from efis_nb.edit import task as E
 from efis_nb.flow.efis_flow import EFISFlow
 from efis_nb.surfaces import implicit, shapes
 

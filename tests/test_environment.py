@@ -44,10 +44,12 @@ def test_torch_requirement_is_a_plain_lower_bound():
 
 
 def test_readme_maps_every_module_and_notebook():
-    """README.md's maps name every public module of efis_nb/ and every notebook (newcomers find their way
-    by them)."""
+    """README.md's maps name every folder and every module of efis_nb/ (as ``folder/module.py``) and every
+    notebook (newcomers find their way by them)."""
     readme = (ROOT / "README.md").read_text()
-    modules = [p.name for p in (ROOT / "efis_nb").glob("*.py") if not p.name.startswith("_") or p.name == "__main__.py"]
+    pkg = ROOT / "efis_nb"
+    modules = [f"{p.parent.name}/" for p in pkg.glob("*/__init__.py")]
+    modules += [p.relative_to(pkg).as_posix() for p in pkg.glob("*/*.py") if p.name != "__init__.py"]
     notebooks = [p.name for p in (ROOT / "notebooks").glob("*.ipynb")]
     missing = [m for m in modules if f"`{m}`" not in readme]
     missing += [nb for nb in notebooks if nb not in readme]

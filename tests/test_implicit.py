@@ -8,6 +8,7 @@ import trimesh
 from matplotlib.path import Path as MplPath
 
 from efis_nb.surfaces import implicit as I
+from efis_nb.surfaces import siren
 
 DT = torch.float64
 
@@ -348,7 +349,7 @@ FIT = {"hidden": 32, "layers": 2, "w0": 15.0, "batch": 256, "lr": 1e-3, "steps":
 
 @pytest.fixture(scope="module")
 def fitted():
-    return I.fit_siren_sdf(SPHERE, seed=0, **FIT)
+    return siren.fit_siren_sdf(SPHERE, seed=0, **FIT)
 
 
 def test_siren_fit_reaches_tolerance(fitted):
@@ -370,9 +371,9 @@ def test_siren_fit_reaches_tolerance(fitted):
 
 def test_siren_seed_reproduces():
     small = dict(FIT, steps=10, tol=0.0)
-    a, ra = I.fit_siren_sdf(SPHERE, seed=3, **small)
-    b, rb = I.fit_siren_sdf(SPHERE, seed=3, **small)
-    c, _ = I.fit_siren_sdf(SPHERE, seed=4, **small)
+    a, ra = siren.fit_siren_sdf(SPHERE, seed=3, **small)
+    b, rb = siren.fit_siren_sdf(SPHERE, seed=3, **small)
+    c, _ = siren.fit_siren_sdf(SPHERE, seed=4, **small)
     for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
         assert torch.equal(pa, pb)
     assert ra == rb and ra["steps"] == 10 and not ra["converged"]
@@ -382,7 +383,7 @@ def test_siren_seed_reproduces():
 def test_siren_fit_normalises_mesh_and_sign_supervision():
     mesh = trimesh.creation.icosphere(subdivisions=1, radius=2.0)
     mesh.apply_translation((3.0, 0.0, 0.0))
-    sdf, rep = I.fit_siren_sdf(mesh, seed=0, **dict(FIT, normalise=True, extent=0.8, steps=5, tol=0.0,
+    sdf, rep = siren.fit_siren_sdf(mesh, seed=0, **dict(FIT, normalise=True, extent=0.8, steps=5, tol=0.0,
                                                     sign_supervision=True))
     # the bounding box centre goes to 0 and its largest half side (2, up to faceting) to 0.8
     half = (mesh.bounds[1] - mesh.bounds[0]).max() / 2
@@ -391,13 +392,13 @@ def test_siren_fit_normalises_mesh_and_sign_supervision():
     assert set(rep["losses"]) == {"surface", "normal", "eikonal", "off", "sign"}
     assert all(math.isfinite(v) for v in rep["losses"].values()) and rep["steps"] == 5
     with pytest.raises(ValueError, match="unknown"):
-        I.fit_siren_sdf(mesh, weights={"dirichlet": 1.0}, **dict(FIT, steps=1))
+        siren.fit_siren_sdf(mesh, weights={"dirichlet": 1.0}, **dict(FIT, steps=1))
     with pytest.raises(TypeError, match="trimesh.Trimesh"):
-        I.fit_siren_sdf(np.zeros((3, 3)), **FIT)
+        siren.fit_siren_sdf(np.zeros((3, 3)), **FIT)
 
 
 def test_siren_architecture_and_normalisation():
-    g = I.SirenSDF(3, hidden=16, layers=3, w0=60.0, centre=(1.0, 2.0, 3.0), scale=2.0,
+    g = siren.SirenSDF(3, hidden=16, layers=3, w0=60.0, centre=(1.0, 2.0, 3.0), scale=2.0,
                    generator=torch.Generator().manual_seed(0))
     assert [lin.in_features for lin in g.linears] == [3, 16, 16, 16] and g.linears[-1].out_features == 1
     assert g.linears[0].weight.abs().max() <= 1 / 3
@@ -405,32 +406,32 @@ def test_siren_architecture_and_normalisation():
     x = _rand(5, 3, 13).to(g.linears[0].weight.dtype) + torch.tensor([1.0, 2.0, 3.0])
     torch.testing.assert_close(g.normalise(x), (x - torch.tensor([1.0, 2.0, 3.0])) / 2)
     torch.testing.assert_close(g.mesh_sdf(x), 2 * g(g.normalise(x)))
-    paper = I.SirenSDF()
+    paper = siren.SirenSDF()
     assert (paper.hidden, paper.layers, paper.w0) == (128, 6, 60.0)
 
 
 def test_save_load_round_trip_and_errors(fitted, tmp_path):
     sdf, _ = fitted
-    path = I.save_siren(sdf, tmp_path / "sub" / "sphere.pt")
+    path = siren.save_siren(sdf, tmp_path / "sub" / "sphere.pt")
     assert path.is_file() and not list(path.parent.glob("*.tmp"))
-    back = I.load_siren(path)
+    back = siren.load_siren(path)
     x = _rand(300, 3, 14)
     with torch.no_grad():
         assert torch.equal(back(x), sdf(x))
     assert (back.w0, back.hidden, back.layers) == (sdf.w0, sdf.hidden, sdf.layers)
     torch.testing.assert_close(back.norm_centre, sdf.norm_centre.to(back.norm_centre.dtype))
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        I.load_siren(tmp_path / "missing.pt")
+        siren.load_siren(tmp_path / "missing.pt")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"this is not a checkpoint" * 10)
     with pytest.raises(ValueError, match="is not a SirenSDF checkpoint"):
-        I.load_siren(garbage)
+        siren.load_siren(garbage)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(3)}, other)
     with pytest.raises(ValueError, match="expected format"):
-        I.load_siren(other)
+        siren.load_siren(other)
     with pytest.raises(TypeError, match="expected a SirenSDF"):
-        I.save_siren(I.Sphere(), tmp_path / "x.pt")
+        siren.save_siren(I.Sphere(), tmp_path / "x.pt")
 
 
 # ---------------------------------------------------------------- MeshSDF

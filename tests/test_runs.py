@@ -1,4 +1,4 @@
-"""Run folders that survive kills, divergence, hostile files and careless paths (efis_nb.runs.morph_run, the CLI).
+"""Run folders that survive kills, divergence, hostile files and careless paths (efis_nb.runs.jobs, the CLI).
 
 The kill tests run the real command line in a child process and signal it by its own pid once its first
 automatic checkpoint is on disk (polled, never a fixed sleep), then rerun the same command and compare
@@ -185,7 +185,7 @@ def _evil_files(tmp_path: Path, marker: Path) -> dict[str, Path]:
 
 
 def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
-    from efis_nb.surfaces import fitting, implicit, shapes, siren
+    from efis_nb.surfaces import fitting, shapes, siren
     from efis_nb.training.settings import train_config
     from efis_nb.training.trainer import Trainer
 
@@ -196,7 +196,7 @@ def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
     marker.unlink()
     for kind in ("pickle", "torch"):
         p = evil[kind]
-        for load in (load_checkpoint, load_flow, implicit.load_siren, siren.load_siren):
+        for load in (load_checkpoint, load_flow, siren.load_siren):
             with pytest.raises(ValueError):
                 load(p)
         model = torch.nn.Linear(2, 1)

@@ -54,7 +54,7 @@ a named option:
   ``energy_times="final"`` uses D of App. C.
 
 Headless: ``python -m efis_nb edit CONFIG.yaml`` trains an edit from a YAML edit config (format in
-:mod:`efis_nb.runs.config`, examples in configs/edit/) into a run folder (:func:`efis_nb.runs.edit_run.run_edit`, through
+:mod:`efis_nb.runs.config`, examples in configs/edit/) into a run folder (:func:`efis_nb.runs.jobs.run_edit`, through
 :func:`build_edit_trainer`).
 
 Checkpoints, resume, seeds: as :func:`efis_nb.morphing.task.morph` (the same :class:`~efis_nb.training.trainer.Trainer`):

@@ -1,5 +1,5 @@
 """Headless use: ``python -m efis_nb`` (also installed as ``efis-nb``). The run-folder logic lives in
-:mod:`efis_nb.runs.morph_run`; this module only parses arguments and turns expected errors into one line.
+:mod:`efis_nb.runs.jobs`; this module only parses arguments and turns expected errors into one line.
 
 ``python -m efis_nb morph CONFIG.yaml [--out RUN_DIR] [--preset ci|laptop|paper] [--force]``
     Train the morph of a YAML run config (efis_nb.runs.config) and write into RUN_DIR (default
@@ -12,7 +12,7 @@
     ``sdf_fit.json``, and ``manifest.json`` (what the run wrote: the only files ``--force`` ever
     deletes). A pair of different topology is refused before the folder is made. A RUN_DIR that holds a different run is an error
     (``--force`` overwrites it); the same run is resumed from its checkpoint, or reported as done
-    (``--force`` trains it again from scratch). See :mod:`efis_nb.runs.morph_run`.
+    (``--force`` trains it again from scratch). See :mod:`efis_nb.runs.jobs`.
 
 ``python -m efis_nb edit CONFIG.yaml [--out RUN_DIR] [--preset ci|laptop|paper] [--force]``
     Train the thin-shell edit (Sec. 8, App. C) of a YAML edit config (a shape, handle pairs x0 -> x1:
@@ -23,7 +23,7 @@
     ``meshes/edit_t<t>.ply`` (the edited shape S~_t at the reconstruction times), ``metrics.json``
     (handle errors both ways, bending and stretching at t = 1, topology over t, E_inv / E_group, training
     time), ``filmstrip.png``. Handles off the surface are a warning on stderr. See
-    :func:`efis_nb.runs.edit_run.run_edit`.
+    :func:`efis_nb.runs.jobs.run_edit`.
 
 ``python -m efis_nb reconstruct RUN_DIR [--modes forw backw meanw] [--times 0 0.5 1] [--res 64]``
     Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section); an
@@ -47,8 +47,7 @@ import argparse
 import sys
 
 from efis_nb.runs.folder import RunError, RunFolderError, RunInterrupted
-from efis_nb.runs.morph_run import reconstruct_run, run_morph
-from efis_nb.runs.edit_run import run_edit
+from efis_nb.runs.jobs import reconstruct_run, run_edit, run_morph
 
 __all__ = ["main", "run_morph", "run_edit", "reconstruct_run", "RunFolderError"]
 

@@ -22,7 +22,7 @@ FAUST); a shape whose mesh does not is refused with the reason. This is Figs. 16
 posed canonical with 1% landmarks.
 
 Each task is an ordinary run folder ``out/<name>/<canonical>_to_<shape>`` made by
-:func:`efis_nb.runs.morph_run.run_morph` (atomic writes, resumable, locked), so a task whose worker is killed is
+:func:`efis_nb.runs.jobs.run_morph` (atomic writes, resumable, locked), so a task whose worker is killed is
 rescheduled by Dask and resumes from its checkpoint; a shape that is refused (e.g. another genus than the
 canonical) or fails is reported and does not stop the others. ``out/<name>/index.json`` lists every flow,
 its run folder, state (``done``, ``refused``, ``failed``), metrics and volume scale; it is rewritten
@@ -133,10 +133,10 @@ def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | No
     os.environ["EFIS_PROGRESS"] = "0"          # one progress bar, the client's (tasks counted)
     import torch
 
-    from efis_nb.training.checkpoint import load_checkpoint
     from efis_nb.runs.config import RunConfig
     from efis_nb.runs.folder import RunError
-    from efis_nb.runs.morph_run import run_morph
+    from efis_nb.runs.jobs import run_morph
+    from efis_nb.training.checkpoint import load_checkpoint
 
     if threads:
         torch.set_num_threads(int(threads))
@@ -426,8 +426,8 @@ def load_collection(path) -> Collection:
 
 
 def reconstruct_collection(path, **kwargs) -> list:
-    """:func:`efis_nb.runs.morph_run.reconstruct_run` for every done flow of a collection; returns the paths written."""
-    from efis_nb.runs.morph_run import reconstruct_run
+    """:func:`efis_nb.runs.jobs.reconstruct_run` for every done flow of a collection; returns the paths written."""
+    from efis_nb.runs.jobs import reconstruct_run
     col = load_collection(path)
     paths = []
     for name in col.names:

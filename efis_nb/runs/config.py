@@ -83,12 +83,11 @@ import numpy as np
 import yaml
 
 from efis_nb.morphing import correspondence
-
-from efis_nb.util.atomic import atomic_write
 from efis_nb.surfaces.boxes import RECON_BOUND
 from efis_nb.surfaces.spec import SDF_OPTIONS, file_sha256
-from efis_nb.training.settings import TRAIN_PRESETS, TrainConfig, train_config
 from efis_nb.training.checkpoint import _plain
+from efis_nb.training.settings import TRAIN_PRESETS, TrainConfig, train_config
+from efis_nb.util.atomic import atomic_write
 
 __all__ = ["RunConfig", "ReconstructionConfig", "load_run_config", "save_run_config", "RUN_KEYS", "MODES",
            "EditRunConfig", "load_edit_config", "is_edit_config", "EDIT_KEYS"]

@@ -1,0 +1,163 @@
+"""What runs write: meshes of fields at times, filmstrips, JSON, and the distances and topology of frames.
+
+Shared by morph and edit runs (:mod:`efis_nb.runs.jobs`, :mod:`efis_nb.runs.jobs`).
+"""
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from efis_nb.runs.folder import RunFolderError
+from efis_nb.surfaces import distances, topology
+from efis_nb.util.atomic import atomic_write
+from efis_nb.viz import stills3d
+
+
+def _run_shape(spec, sdf: dict, sdf_file: Path):
+    """The Shape a run trained on: built-in and prepared shapes as they are; a mesh file's mesh (cleaned,
+    repaired as the config says, normalised) with the run's own fitted g from ``sdf_file`` (never refitted,
+    whatever the fit cache holds)."""
+    from efis_nb.surfaces import fitting, mesh_io, shapes
+    from efis_nb.surfaces.spec import _source_mesh, load_shape, shape_identity
+    ident = shape_identity(spec)
+    if "path" not in ident:
+        return load_shape(spec, sdf=sdf)
+    if not sdf_file.is_file():
+        raise RunFolderError(f"{sdf_file} is missing: the run's fitted SDF of {ident['path']} (written when it "
+                             "trained); without it the meshes would not be of the implicit the flow was trained "
+                             "on. Train the run again (--force)")
+    g, fit = fitting.load_sdf(sdf_file)
+    mesh, report, _ = _source_mesh(ident, dict(sdf or {}))
+    normalised, _ = mesh_io.normalise(mesh)
+    path = Path(ident["path"])
+    return shapes.Shape(name=path.stem, dim=3, implicit=g, mesh=normalised, genus=report.genus,
+                        description=f"mesh file {path} ({fit['method']} SDF of the run)", fit_report=fit)
+
+
+def _mesh_frames(field, times, rec, check: bool):
+    """3D frames of ``field`` at ``times`` (marching cubes at ``rec.res``) and, with ``check``, the topology
+    of each (:func:`efis_nb.surfaces.topology.field_topology` from the same grid, refined ``rec.topology_refine``
+    times in a narrow band, small pieces checked 8x finer)."""
+    from tqdm.auto import tqdm
+
+    from efis_nb.surfaces import meshing
+    from efis_nb.util.device import progress_disabled
+    frames, topology = {}, {}
+    for t in tqdm(list(times), desc="meshing" + (" + topology" if check else ""), unit="frame", leave=False,
+                  disable=progress_disabled()):
+        at = field.at(float(t))
+        grid = meshing.evaluate_grid(at, rec.res, rec.bound, progress=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")       # an empty frame is reported in metrics.json
+            frames[t] = meshing.extract_mesh(grid, bound=rec.bound, allow_empty=True)
+        if check:
+            topology[t] = topology.field_topology(at, grid, bound=rec.bound, refine=rec.topology_refine)
+    return frames, topology
+
+
+def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
+    """One PNG of the first reconstruction mode at the reconstruction times (3D: the meshes made)."""
+    from efis_nb.morphing import fields
+    from efis_nb.viz import view2d
+    mode = rec.modes[0]
+    if dim == 3:
+        fig = stills3d.show_meshes([frames[mode][t] for t in rec.times], [f"{mode}, t = {t:.2f}" for t in rec.times],
+                                bound=rec.bound)
+    else:
+        fig = view2d.filmstrip(fields.MorphField(flow, g0, g1, mode), rec.times, res=rec.res, bound=rec.bound)
+    _save_figure(fig, path)
+
+
+def _save_figure(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
+    plt.close(fig)
+
+
+def _write_frame(frame, path: Path, dim: int) -> None:
+    from efis_nb.surfaces import meshing
+    if dim == 3:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # an empty frame is reported in metrics.json
+            meshing.export_ply(frame, path)
+    else:
+        _export_curves_ply(frame, path)
+
+
+def _export_curves_ply(curves, path: Path) -> None:
+    """2D contours as an ASCII PLY of vertices (z = 0) and edges, written atomically."""
+    verts, edges, base = [], [], 0
+    for c in curves:
+        c = np.asarray(c, dtype=float)
+        closed = len(c) > 2 and np.allclose(c[0], c[-1])
+        pts = c[:-1] if closed else c
+        m = len(pts)
+        verts.append(pts)
+        idx = np.arange(m) + base
+        nxt = np.roll(idx, -1) if closed else idx[1:]
+        edges.append(np.stack([idx[:len(nxt)], nxt], 1))
+        base += m
+    V = np.concatenate(verts) if verts else np.zeros((0, 2))
+    E = np.concatenate(edges) if edges else np.zeros((0, 2), dtype=int)
+    lines = ["ply", "format ascii 1.0", "comment efis_nb 2D contours (z = 0)", f"element vertex {len(V)}",
+             "property float x", "property float y", "property float z", f"element edge {len(E)}",
+             "property int vertex1", "property int vertex2", "end_header"]
+    lines += [f"{x:.7g} {y:.7g} 0" for x, y in V] + [f"{a} {b}" for a, b in E]
+    _atomic_write(path, "\n".join(lines) + "\n")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text), binary=False)
+
+
+def _write_json(data: dict, path: Path) -> None:
+    _atomic_write(path, json.dumps(data, indent=2, allow_nan=True) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------------- reports
+def _surface_points(shape) -> np.ndarray:
+    """Points of a shape's explicit surface (3D: the mesh, sampled by the metrics; 2D: the contours)."""
+    if shape.dim == 3:
+        return shape.mesh
+    return np.concatenate([np.asarray(c) for c in shape.polyline])
+
+
+def _frame_points(frame, dim):
+    if dim == 3:
+        return frame if len(frame.faces) else None
+    return np.concatenate([np.asarray(c) for c in frame]) if frame else None
+
+
+def _distances(frame, shape, dim) -> dict:
+    pred = _frame_points(frame, dim)
+    if pred is None:
+        return {"chamfer": math.nan, "hausdorff": math.nan, "note": "empty reconstruction"}
+    ref = _surface_points(shape)
+    return {"chamfer": distances.chamfer_distance(pred, ref, n_samples=30000),
+            "hausdorff": distances.hausdorff_distance(pred, ref, n_samples=30000)}
+
+
+def _topology(frame, dim) -> dict:
+    """3D: components with the genus of each; 2D: (solid regions, holes) from the orientation of closed contours."""
+    if dim == 3:   # per component: {"components": n, "genus": [one per component], "boundary_edges": ...}
+        return topology.surface_topology(frame)
+    solids = holes = 0
+    for c in frame:
+        c = np.asarray(c)
+        if len(c) > 2 and np.allclose(c[0], c[-1]):
+            area = 0.5 * np.sum(c[:-1, 0] * c[1:, 1] - c[1:, 0] * c[:-1, 1])
+            solids, holes = (solids + 1, holes) if area > 0 else (solids, holes + 1)
+    return {"solids": solids, "holes": holes}
+
+
+def _check_mesh_shape(spec, sdf: dict) -> None:
+    """Load and check the mesh of a mesh-file or prepared shape (ValueError / OSError when unusable)."""
+    from efis_nb.surfaces.spec import _check_sdf_options, _source_mesh, shape_identity
+    ident = shape_identity(spec)
+    if "path" in ident or "prepared" in ident:
+        _check_sdf_options(dict(sdf))
+        _source_mesh(ident, dict(sdf))
