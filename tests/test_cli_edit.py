@@ -22,7 +22,7 @@ import trimesh
 import yaml
 from _cli import cli_env, write
 
-from efis_nb.runs import edit_run, folder
+from efis_nb.runs import folder, jobs
 from efis_nb.runs.cli import main
 from efis_nb.runs.config import EDIT_KEYS, EditRunConfig, load_edit_config, load_run_config
 from efis_nb.surfaces import shapes
@@ -120,7 +120,7 @@ def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
         assert len(m["handles"][way]["per_handle"]) == 18
     assert m["handles"]["off_surface_max"] < 1e-6
     e = m["energies_t1"]
-    assert np.isfinite(e["bending"]) and e["stretching"] > 1e-6 and e["samples"] == edit_run.EDIT_ENERGY_SAMPLES
+    assert np.isfinite(e["bending"]) and e["stretching"] > 1e-6 and e["samples"] == jobs.EDIT_ENERGY_SAMPLES
     assert m["E_inv"] < 1e-8 and m["E_group"] < 1e-8
     assert [f["t"] for f in m["topology"]] == [0.0, 0.5, 1.0] and m["topology_constant"] is True
     assert all(f["components_checked"] == 1 and f["genus_checked"] == [0] for f in m["topology"])

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from efis_nb.runs.folder import RunFolderError
-from efis_nb.surfaces import distances, topology
+from efis_nb.surfaces import distances
+from efis_nb.surfaces.topology import field_topology, surface_topology
 from efis_nb.util.atomic import atomic_write
 from efis_nb.viz import stills3d
 
@@ -55,7 +56,7 @@ def _mesh_frames(field, times, rec, check: bool):
             warnings.simplefilter("ignore")       # an empty frame is reported in metrics.json
             frames[t] = meshing.extract_mesh(grid, bound=rec.bound, allow_empty=True)
         if check:
-            topology[t] = topology.field_topology(at, grid, bound=rec.bound, refine=rec.topology_refine)
+            topology[t] = field_topology(at, grid, bound=rec.bound, refine=rec.topology_refine)
     return frames, topology
 
 
@@ -144,7 +145,7 @@ def _distances(frame, shape, dim) -> dict:
 def _topology(frame, dim) -> dict:
     """3D: components with the genus of each; 2D: (solid regions, holes) from the orientation of closed contours."""
     if dim == 3:   # per component: {"components": n, "genus": [one per component], "boundary_edges": ...}
-        return topology.surface_topology(frame)
+        return surface_topology(frame)
     solids = holes = 0
     for c in frame:
         c = np.asarray(c)

@@ -503,7 +503,7 @@ def load_prepared(name, root="data/prepared") -> Shape:
     FileNotFoundError
         When the folder or one of its files is missing, with the command that makes them.
     """
-    from efis_nb.surfaces import fitting
+    from efis_nb.surfaces import fitting, siren
     folder = Path(name) if Path(name).is_dir() else Path(root) / str(name)
     missing = [f for f in ("mesh.ply", "sdf.pt") if not (folder / f).is_file()]
     if missing:
@@ -515,6 +515,6 @@ def load_prepared(name, root="data/prepared") -> Shape:
     try:
         g, fit = fitting.load_sdf(folder / "sdf.pt")
     except ValueError:
-        g, fit = fitting._clip(imp.load_siren(folder / "sdf.pt")).eval().requires_grad_(False), None
+        g, fit = fitting._clip(siren.load_siren(folder / "sdf.pt")).eval().requires_grad_(False), None
     return Shape(folder.name, 3, g, mesh=mesh, genus=report.genus,
                  description=f"prepared mesh from {folder}", resolution=None, fit_report=fit)
