@@ -12,6 +12,10 @@ STAMP  := $(VENV)/.installed
 TORCH_SPEC ?= torch==2.13.0
 # Preset of the notebooks under `make test`: ci (small, fast). `make lab` leaves the notebooks' default.
 TEST_PRESET ?= ci
+# Test files run in parallel, one file per worker at a time (a notebook's cells stay in one kernel): "auto" is
+# one worker per CPU core. The 15 slowest tests are listed at the end of every run.
+TEST_WORKERS ?= auto
+PYTEST_PARALLEL := -n $(TEST_WORKERS) --dist loadfile --durations=15
 PYTEST_ARGS ?=
 
 .PHONY: lab test test-fast demo bench notebooks clean-venv help
@@ -35,11 +39,13 @@ lab: $(STAMP)
 
 test: $(STAMP)
 	EFIS_PRESET=$(TEST_PRESET) $(BIN)/python -m pytest -p no:cacheprovider tests notebooks \
-		--nbval-lax --nbval-current-env --nbval-sanitize-with notebooks/sanitize.cfg $(PYTEST_ARGS)
+		--nbval-lax --nbval-current-env --nbval-sanitize-with notebooks/sanitize.cfg $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
-# Library tests only (no notebooks, no browser): the quick loop while editing efis_nb/.
+# The quick loop while editing efis_nb/: library tests without the notebooks, the browser and the tests
+# marked slow (whole runs through the CLI, kills and resumes, collections on Dask; `make test` runs them).
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -p no:cacheprovider tests -m "not browser" $(PYTEST_ARGS)
+	EFIS_PRESET=$(TEST_PRESET) $(BIN)/python -m pytest -p no:cacheprovider tests -m "not browser and not slow" \
+		$(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 demo: $(STAMP)
 	$(BIN)/python -m efis_nb morph configs/sphere_to_roundedbox.yaml --preset laptop --out out/sphere_to_roundedbox

@@ -2,6 +2,7 @@
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -46,6 +47,7 @@ def test_naive_step_computes_the_same_loss():
     # masked full inputs, lay out and scale their parameters differently; the objective is the same)
 
 
+@pytest.mark.slow
 def test_benchmark_scripts_run_end_to_end(tmp_path):
     """Smoke test: the flow and training-step scripts run on tiny sizes and write their JSON (no timing
     is asserted: timings are for BENCHMARKS.md, never limits in tests)."""

@@ -232,6 +232,7 @@ def test_cli_config_errors_exit_2(tmp_path, capsys):
     assert "is not a trained run folder: config.yaml is missing" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_module_entry_point():
     import subprocess
     import sys

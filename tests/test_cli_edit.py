@@ -91,6 +91,7 @@ def test_the_handle_forms_give_the_same_pairs(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ CLI
+@pytest.mark.slow
 def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
     cfg = write(tmp_path / "tiny.yaml", TINY)
     out = tmp_path / "run"
@@ -174,6 +175,7 @@ def test_cli_edit_writes_run_and_guards_the_folder(tmp_path, capsys):
     assert "is an edit run" in _one_error_line(capsys.readouterr().err)
 
 
+@pytest.mark.slow
 def test_edit_killed_by_sigterm_resumes_bit_identically_and_is_locked_meanwhile(tmp_path, capsys):
     ref_dir = tmp_path / "ref"
     cfg = write(tmp_path / "killed.yaml", KILLED)

@@ -47,6 +47,7 @@ def _kill_when_checkpointed(client, run_dir, name, done: dict):
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_collection_on_a_local_cluster_with_a_bad_shape_and_a_killed_worker(tmp_path, capsys):
     cfg_file = tmp_path / "tiny.yaml"
     cfg_file.write_text(yaml.safe_dump(CFG))
@@ -122,6 +123,7 @@ def test_shipped_collection_configs_validate():
         assert cc.tasks and not cc.refused, (f, cc.refused)
 
 
+@pytest.mark.slow
 def test_collection_with_vertex_landmarks_refuses_a_shape_without_correspondence(tmp_path):
     """Figs. 16-17: the landmarks block is shared by every flow; 1% of the canonical's vertices pair with the
     same vertices of each pose, and a shape whose mesh does not correspond is refused, the others go on."""

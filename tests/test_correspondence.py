@@ -169,6 +169,7 @@ def test_vertex_landmark_config_validation(tmp_path):
         bad.landmark_pairs("train")
 
 
+@pytest.mark.slow
 def test_shipped_figure_landmark_config_through_the_cli(tmp_path):
     """The shipped Table 3 row, ci preset, through the CLI: the held-out error lands in metrics.json."""
     from efis_nb.runs.cli import main

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "data_scripts"))
 import prepare  # noqa: E402
 
-SMALL = ["--res", "32", "--check-res", "40"]
+SMALL = ["--res", "64", "--check-res", "40"]
 
 
 @pytest.fixture(autouse=True)
@@ -57,7 +57,7 @@ def test_prepare_faust_pairs_on_figure_stand_ins(tmp_path, monkeypatch):
     reg = tmp_path / "FAUST" / "training" / "registrations"
     reg.mkdir(parents=True)
     for i, pose in ((80, "figure_rest"), (81, "figure_walk")):
-        shapes.get(pose, res=48).mesh.export(reg / f"tr_reg_{i:03d}.ply")
+        shapes.get(pose, res=56).mesh.export(reg / f"tr_reg_{i:03d}.ply")   # res 48 folds 2 faces of the walk
     out = tmp_path / "prepared"
     prepare.main(["faust", str(tmp_path / "FAUST"), "--ids", "80", "81", "--out", str(out), *SMALL])
     a = shapes.load_prepared("faust_080_081_src", root=out)

@@ -127,6 +127,7 @@ def test_sample_edit_batch_counts_and_ranges():
     assert final.t == 1.0 and final.y.shape == (10, 3)
 
 
+@pytest.mark.slow
 def test_tiny_edit_converges_ci():
     """The ci preset's bar twist (90 degrees): handles, which move by up to 0.087, reached both ways to
     below 5e-3 (the identity flow, where training starts, misses them by up to 0.087)."""

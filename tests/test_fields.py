@@ -309,6 +309,7 @@ def test_canonical_correspondences_are_the_pairwise_carry():
         canonical_correspondences(mesh0, [])
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:pose .* fold over")
 def test_correspondences_between_two_poses_through_a_posed_canonical():
     """Figs. 16-17 in small: T-pose canonical, 1% landmarks, flows to two poses (exact correspondences)."""

@@ -36,6 +36,7 @@ def finned():
     return g, mesh, fitted, report
 
 
+@pytest.mark.slow
 def test_refined_check_sees_the_fin_as_the_plain_check_does_not(finned):
     """check_res 48 over [-1.2, 1.2]^3 is a cell of 0.051, more than the fin's 0.04: plain marching cubes
     (the v1 check) breaks the fin into spurious pieces, the morph's check (narrow band + pieces 8x finer)

@@ -427,7 +427,7 @@ def test_bend_stretch_zero_for_the_identity_flow():
     flow = identity_flow()
     g0, g1 = Sphere(R).to(D), Sphere(R, centre=SHIFT).to(D)
     out = bend_stretch_terms(flow, g0, g1, make_batch(centre1=SHIFT), n_points=12)
-    assert float(out["bending"]) < 1e-20 and float(out["stretching"]) < 1e-20
+    assert float(out["bending"].detach()) < 1e-20 and float(out["stretching"].detach()) < 1e-20
 
 
 def test_bend_stretch_sides_match_editing_and_a_direct_stretching():

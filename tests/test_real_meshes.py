@@ -165,6 +165,7 @@ def test_grid_sdf_of_a_mesh_and_its_clipping():
 
 
 # ----------------------------------------------------------------------------------------- fit report
+@pytest.mark.slow
 def test_fit_report_passes_a_good_fit_and_catches_a_spurious_piece():
     mesh = genus1_mesh()
     g, rep = fitting.fit_mesh_sdf(mesh, {"res": 64, "check_res": 64}, progress=False)
@@ -293,6 +294,7 @@ def test_the_boxes_are_defined_once_and_agree():
     assert json.dumps(fitting.SDF_DEFAULTS)      # plain options (they go into cache keys and YAML)
 
 
+@pytest.mark.slow
 def test_shipped_mesh_file_example_runs(tmp_path, capsys):
     """configs/mesh_file_example.yaml as shipped (ci preset): fit report, topology, filmstrip, no refit."""
     from pathlib import Path

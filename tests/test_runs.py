@@ -6,6 +6,7 @@ the result with an uninterrupted run bit for bit.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
@@ -80,6 +81,7 @@ def reference(tmp_path_factory):
     return load_checkpoint(d / "run" / "checkpoint.pt")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_killed_run_resumes_bit_identically(tmp_path, reference, sig):
     cfg = write(tmp_path / "killed.yaml", KILLED)
@@ -111,6 +113,7 @@ def test_killed_run_resumes_bit_identically(tmp_path, reference, sig):
     assert json.loads((out / "metrics.json").read_text())["steps"] == 160
 
 
+@pytest.mark.slow
 def test_two_runs_on_one_folder_one_is_locked_out(tmp_path):
     """Started together on a folder that does not exist yet: one trains, the other is refused."""
     cfg = write(tmp_path / "killed.yaml", KILLED)
@@ -196,20 +199,24 @@ def test_hostile_pickles_and_yaml_never_run(tmp_path, capsys):
     marker.unlink()
     for kind in ("pickle", "torch"):
         p = evil[kind]
-        for load in (load_checkpoint, load_flow, siren.load_siren):
+        # torch's weights-only unpickler warns that a plain pickle (protocol 4) is not its own format,
+        # then refuses it: the warning is expected, and says nothing ran
+        expected = pytest.warns(UserWarning, match="pickle protocol 4") if kind == "pickle" else contextlib.nullcontext()
+        with expected:
+            for load in (load_checkpoint, load_flow, siren.load_siren):
+                with pytest.raises(ValueError):
+                    load(p)
+            model = torch.nn.Linear(2, 1)
             with pytest.raises(ValueError):
-                load(p)
-        model = torch.nn.Linear(2, 1)
-        with pytest.raises(ValueError):
-            Trainer(model, lambda m, s, g: (m(torch.zeros(1, 2)).sum(), {}), train_config("ci")).resume(p)
-        prepared = tmp_path / f"prepared_{kind}"
-        prepared.mkdir()
-        trimesh.creation.icosphere(subdivisions=1).export(prepared / "mesh.ply")
-        (prepared / "sdf.pt").write_bytes(p.read_bytes())
-        with pytest.raises(ValueError):
-            shapes.load_prepared(prepared)
-        with pytest.raises(ValueError):
-            fitting.load_sdf(p)                      # the fit cache's (and a run's sdf_*.pt) loader
+                Trainer(model, lambda m, s, g: (m(torch.zeros(1, 2)).sum(), {}), train_config("ci")).resume(p)
+            prepared = tmp_path / f"prepared_{kind}"
+            prepared.mkdir()
+            trimesh.creation.icosphere(subdivisions=1).export(prepared / "mesh.ply")
+            (prepared / "sdf.pt").write_bytes(p.read_bytes())
+            with pytest.raises(ValueError):
+                shapes.load_prepared(prepared)
+            with pytest.raises(ValueError):
+                fitting.load_sdf(p)                      # the fit cache's (and a run's sdf_*.pt) loader
     for load in (load_run_config, read_yaml):
         with pytest.raises((ValueError, yaml.YAMLError)):
             load(evil["yaml"])

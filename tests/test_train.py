@@ -400,7 +400,8 @@ def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path, monke
     trimesh.creation.box(extents=(2.0, 1.0, 1.0)).apply_translation((3.0, 0.0, 0.0)).export(path)
     record = tmp_path / "sdf.pt"
     opts = {"method": "siren", "steps": 5, "hidden": 16, "layers": 2, "batch": 256, "check_res": 24}
-    with pytest.warns(UserWarning, match="surface error"):            # 5 steps: far from tol, and it says so
+    # 5 SIREN steps: far from tol and from the box's topology, and the fit report says both
+    with pytest.warns(UserWarning, match="surface error"), pytest.warns(UserWarning, match="zero set of the fitted"):
         shape = load_shape(path, sdf=opts, sdf_cache=record)
     assert shape.dim == 3 and shape.name == "box" and isinstance(shape.implicit.parts[0], SirenSDF)
     v = np.asarray(shape.mesh.vertices)
@@ -412,7 +413,9 @@ def test_load_shape_from_mesh_file_normalises_and_caches_the_sdf(tmp_path, monke
     assert again.fit_report["cached"]
     x = torch.rand(20, 3) - 0.5
     assert torch.equal(again.implicit(x), shape.implicit(x))
-    assert isinstance(load_shape(path, sdf={"res": 24, "check_res": 24}, preset="ci").implicit, GridSDF)
+    ball = tmp_path / "ball.ply"                                      # the grid fits a smooth shape at res 32
+    trimesh.creation.icosphere(subdivisions=3).export(ball)            # within tol (a box's edges: not)
+    assert isinstance(load_shape(ball, sdf={"res": 32, "check_res": 24}, preset="ci").implicit, GridSDF)
     ident = shape_identity(path)
     assert ident["path"] == str(path.resolve()) and len(ident["sha256"]) == 64
     with pytest.raises(FileNotFoundError, match="mesh file not found: .*nope.ply"):
