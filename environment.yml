@@ -26,6 +26,7 @@ dependencies:
   - jupyterlab>=4.0
   - ipykernel>=6.0
   - pytest>=7.4
+  - pytest-xdist>=3.5
   - nbval>=0.11
   - playwright>=1.40
   - nbconvert>=7.0
