@@ -21,7 +21,9 @@ Commands
 
 FAUST needs a (free) registration at its website, so it cannot be downloaded by a script: download and
 extract it yourself and pass the folder holding ``training/registrations/tr_reg_0XX.ply``. As in the
-paper (App. D) the default pairs are tr_reg_080 with 081..089, normalised jointly with feet aligned; the
+paper (App. D) the default pairs are Faust1 with Faust2..Faust9, i.e. tr_reg_080 with 081, 084, 087, 085,
+083, 088, 089, 086 (:data:`FAUST_PAPER_IDS`: the paper's names, so Table 3's row "faust 1-3" is 080 -> 084),
+normalised jointly with feet aligned; the
 registered meshes share their vertex order, so vertex i of one corresponds to vertex i of the other
 (landmarks and held-out correspondences for Table 3).
 """
@@ -113,6 +115,16 @@ def cmd_mesh(args):
         print(f"prepared {p}")
 
 
+#: App. D of the paper: its Faust1 .. Faust9 are these FAUST training registrations (tr_reg_0XX), in this
+#: order, so "faust 1-3" in Table 3 is tr_reg_080 -> tr_reg_084, not the third file by number.
+FAUST_PAPER_IDS = (80, 81, 84, 87, 85, 83, 88, 89, 86)
+
+
+def faust_paper_name(i: int) -> str | None:
+    """The paper's name of FAUST registration ``i`` (App. D), e.g. 84 -> "Faust3"; None if it has none."""
+    return f"Faust{FAUST_PAPER_IDS.index(i) + 1}" if i in FAUST_PAPER_IDS else None
+
+
 def cmd_faust(args):
     reg = Path(args.faust_dir) / "training" / "registrations"
     if not reg.is_dir():
@@ -127,8 +139,10 @@ def cmd_faust(args):
                              f"{len(src.vertices)}: registered FAUST meshes share their vertex order")
         shapes.check_pair(src, dst)
         a, b, ta, tb = shapes.normalise_pair(src, dst, align_feet=True)
+        names = [faust_paper_name(j) for j in (src_id, i)]
+        label = f" ({names[0]} -> {names[1]}, App. D)" if all(names) else ""
         for mesh, name, T in ((a, f"faust_{src_id:03d}_{i:03d}_src", ta), (b, f"faust_{src_id:03d}_{i:03d}_dst", tb)):
-            print(f"prepared {prepare_one(mesh, name, args.out, transform=T, **_fit_args(args))}")
+            print(f"prepared {prepare_one(mesh, name, args.out, transform=T, **_fit_args(args))}{label}")
 
 
 def cmd_fetch(args):
@@ -145,7 +159,8 @@ def cmd_fetch(args):
     cmd_mesh(args)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: the subcommands mesh, faust and fetch with their options."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -174,8 +189,9 @@ def main(argv=None):
 
     p = sub.add_parser("faust", help="prepare MPI-FAUST registration pairs (App. D)")
     p.add_argument("faust_dir")
-    p.add_argument("--ids", type=int, nargs="+", default=list(range(80, 90)),
-                   help="first id is the source, the others targets (default 80 -> 81..89)")
+    p.add_argument("--ids", type=int, nargs="+", default=list(FAUST_PAPER_IDS),
+                   help="first id is the source, the others targets (default: the paper's Faust1 -> Faust2..9 "
+                        "of App. D, i.e. 80 -> 81 84 87 85 83 88 89 86)")
     common(p)
     p.set_defaults(fn=cmd_faust)
 
@@ -187,8 +203,11 @@ def main(argv=None):
     p.add_argument("--align-feet", action="store_true")
     common(p)
     p.set_defaults(fn=cmd_fetch)
+    return ap
 
-    args = ap.parse_args(argv)
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     args.fn(args)
 
 

@@ -66,6 +66,13 @@ def test_prepare_faust_pairs_on_figure_stand_ins(tmp_path, monkeypatch):
     assert abs(a.mesh.vertices[:, 1].min() - b.mesh.vertices[:, 1].min()) < 1e-9   # feet aligned
 
 
+def test_faust_defaults_follow_the_papers_naming():
+    """App. D: Faust1..9 are tr_reg_080, 081, 084, 087, 085, 083, 088, 089, 086 (not the files in id order)."""
+    assert prepare.FAUST_PAPER_IDS == (80, 81, 84, 87, 85, 83, 88, 89, 86)
+    assert [prepare.faust_paper_name(i) for i in (80, 84, 86, 82)] == ["Faust1", "Faust3", "Faust9", None]
+    assert prepare.build_parser().parse_args(["faust", "FAUST"]).ids == list(prepare.FAUST_PAPER_IDS)
+
+
 def test_missing_inputs_say_what_is_expected(tmp_path):
     with pytest.raises(FileNotFoundError, match="training/registrations"):
         prepare.main(["faust", str(tmp_path)])
