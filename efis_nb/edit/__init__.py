@@ -7,9 +7,9 @@ The energies are :mod:`efis_nb.losses.thin_shell`. The names of the task are re-
 ``efis_nb.edit.edit(shape, handles)`` is the one call.
 """
 from efis_nb.edit.task import (
+    EDIT_PRESETS,
     TIME_WEIGHTS,
     AffineFlow,
-    EDIT_PRESETS,
     EditBatch,
     EditConfig,
     EditField,

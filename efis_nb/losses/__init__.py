@@ -8,9 +8,9 @@
 The names a notebook needs are re-exported here (``efis_nb.losses.LossWeights``).
 """
 from efis_nb.losses.terms import (
+    SIGN_SHARPNESS,
     LossWeights,
     MorphBatch,
-    SIGN_SHARPNESS,
     advected_surface_points,
     bend_stretch_terms,
     dirichlet_loss,
@@ -25,8 +25,8 @@ from efis_nb.losses.terms import (
     volume_loss,
 )
 from efis_nb.losses.thin_shell import (
-    EditGeometry,
     WEIGHTINGS,
+    EditGeometry,
     bending,
     change_of_variables_weight,
     edit_geometry,

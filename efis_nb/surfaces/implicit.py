@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 __all__ = [
     "Box", "Capsule", "Circle", "Cylinder", "Difference", "Glyph", "GridSDF", "Implicit", "Intersection",
-    "MeshSDF", "Polygon", "RBFImplicit", "Rotate", "RoundedBox", "Scale", "SirenSDF", "Sphere", "Star",
+    "MeshSDF", "Polygon", "RBFImplicit", "Rotate", "RoundedBox", "Scale", "Sphere", "Star",
     "Torus", "Translate", "Union", "difference", "exact_sdf", "intersection",
     "smooth_difference", "smooth_intersection", "smooth_union", "union",
 ]
