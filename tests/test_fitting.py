@@ -120,3 +120,67 @@ def test_load_checked_reads_a_file_once_per_version(tmp_path, monkeypatch):
         with pytest.raises(ValueError):
             mesh_io.load_checked(path)
     assert len(reads) == 5
+
+
+# --------------------------------------------------------------------------------------- the fit cache
+def _entries():
+    return sorted(fitting.cache_dir().glob("*.pt"))
+
+
+def test_bad_cache_entries_are_refitted_with_one_warning_never_used():
+    import torch
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    opts = [{"res": 32, "check_res": 32}, {"res": 36, "check_res": 32}]
+    fresh = [fitting.fit_mesh_sdf(mesh, o, progress=False)[0] for o in opts]
+    for o in opts:
+        assert not fitting.cached_fit(mesh, o, progress=False)[1]["cached"]
+    paths = [fitting.cache_dir() / f"{fitting.cache_key(mesh, fitting._options(o))}.pt" for o in opts]
+    assert _entries() == sorted(paths)
+    # 1: the values negated, the file still a valid torch file (its checksum now disagrees)
+    p = torch.load(paths[0], weights_only=True)
+    p["values"] = -p["values"]
+    torch.save(p, paths[0])
+    fitting.load_sdf(paths[1])                                   # intact: loads
+    with pytest.raises(ValueError, match="does not match its checksum"):
+        fitting.load_sdf(paths[0])
+    # 2: truncated
+    data = paths[1].read_bytes()
+    paths[1].write_bytes(data[: len(data) // 2])
+    x = torch.rand(500, 3, dtype=torch.float64) * 2.4 - 1.2
+    for o, path, want in zip(opts, paths, fresh):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            g, rep = fitting.cached_fit(mesh, o, progress=False, name="ball")
+        fit_warnings = [w for w in caught if issubclass(w.category, fitting.FitWarning)]
+        assert len(fit_warnings) == 1, [str(w.message) for w in caught]
+        message = str(fit_warnings[0].message)
+        assert str(path) in message and "refitting" in message and "\n" not in message
+        assert not rep["cached"] and torch.equal(g(x), want(x))
+        # the entry was replaced: the next load uses it, without a word
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", fitting.FitWarning)
+            g2, rep2 = fitting.cached_fit(mesh, o, progress=False)
+        assert rep2["cached"] and torch.equal(g2(x), want(x))
+    assert _entries() == sorted(paths)                           # no temporary files left
+
+
+def test_cache_entry_of_another_mesh_or_options_is_not_used():
+    import torch
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    other = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    o = {"res": 32, "check_res": 32}
+    fitting.cached_fit(other, o, progress=False)
+    wrong = _entries()[0]
+    path = fitting.cache_dir() / f"{fitting.cache_key(mesh, fitting._options(o))}.pt"
+    path.write_bytes(wrong.read_bytes())        # a valid, intact entry under the wrong key
+    with pytest.warns(fitting.FitWarning, match="another mesh"):
+        g, rep = fitting.cached_fit(mesh, o, progress=False)
+    want, _ = fitting.fit_mesh_sdf(mesh, o, progress=False)
+    x = torch.rand(200, 3, dtype=torch.float64) * 2 - 1
+    assert not rep["cached"] and torch.equal(g(x), want(x))
+    p = torch.load(path, weights_only=True)
+    p["options"] = p["options"].replace('"res": 32', '"res": 33')
+    p["checksum"] = fitting._checksum(p)                          # intact, but made with other options
+    torch.save(p, path)
+    with pytest.warns(fitting.FitWarning, match="other fitting options"):
+        assert not fitting.cached_fit(mesh, o, progress=False)[1]["cached"]

@@ -24,6 +24,13 @@ warning that says what to do.
 :func:`fit_mesh_sdf` fits and reports; :func:`cached_fit` does it once per mesh and fit options, in a
 cache folder outside any run (``EFIS_CACHE`` or the user cache folder, ``efis_nb/sdf``), so a rerun,
 ``--force`` or a changed training setting reuses the fitted g.
+
+A file of :func:`save_sdf` (format v2) carries a SHA-256 ``checksum`` of its content (every tensor's dtype,
+shape and bytes, the scalars and the report); a cache entry also carries the :func:`mesh_hash` of the mesh
+and the fitting options it was made from. :func:`load_sdf` verifies the checksum (a mismatch is a
+ValueError naming the file); :func:`cached_fit` never uses an entry that fails to load, fails its checksum
+or was made from another mesh or other options: it refits, warns once (:class:`FitWarning`, naming the
+file) and replaces the entry atomically.
 """
 from __future__ import annotations
 
@@ -43,7 +50,7 @@ from efis_nb.surfaces.implicit import Box, GridSDF, Implicit, Intersection, exac
 from efis_nb.util.atomic import atomic_write
 
 __all__ = ["REPORT_FORMAT", "SDF_DEFAULTS", "SDF_METHODS", "FitWarning", "cache_dir", "cached_fit", "fit_mesh_sdf",
-           "fit_report", "load_sdf", "method_for_preset", "save_sdf"]
+           "fit_report", "load_sdf", "mesh_hash", "method_for_preset", "save_sdf"]
 
 SDF_METHODS = ("grid", "siren")
 
@@ -58,7 +65,10 @@ SDF_DEFAULTS = {"method": None, "res": 128, "hidden": 128, "layers": 6, "w0": 60
                 "batch": 4096, "lr": 1e-4, "tol": 1e-3, "sign_supervision": True, "seed": 0, "check_res": 128,
                 "check_refine": 1, "check_verify": 8, "repair": None}
 _SIREN_KEYS = ("hidden", "layers", "w0", "steps", "batch", "lr", "tol", "sign_supervision", "seed")
-_FORMAT = "efis_nb.fitted_sdf/v1"
+#: Format of :func:`save_sdf`'s files. v2: with a content ``checksum`` (and, in the cache, ``mesh_hash`` and
+#: ``options``); v1 files (no checksum) are still read by :func:`load_sdf`, never used from the cache.
+_FORMAT = "efis_nb.fitted_sdf/v2"
+_FORMATS = ("efis_nb.fitted_sdf/v1", _FORMAT)
 #: Version of :func:`fit_report`'s dict. v2: the zero-set check is :func:`efis_nb.surfaces.topology.field_topology`
 #: (narrow-band refinement, thin pieces joined), with ``check_refine``, ``check_verify`` and the
 #: ``zero_set`` keys ``components_checked`` / ``genus_checked`` / ``pieces_joined``; v1 (no
@@ -67,7 +77,8 @@ REPORT_FORMAT = "efis_nb.fit_report/v2"
 
 
 class FitWarning(UserWarning):
-    """A fitted implicit does not have the mesh's topology over the reconstruction box, or misses tol."""
+    """A fitted implicit does not have the mesh's topology over the reconstruction box, or misses tol; or a
+    cache entry was bad (unreadable, checksum mismatch, another mesh or options) and was refitted."""
 
 
 def method_for_preset(preset: str) -> str:
@@ -249,8 +260,35 @@ def fit_report(g: Implicit, mesh: trimesh.Trimesh, *, check_res: int = 128, chec
 
 
 # ------------------------------------------------------------------------------------------ files and cache
-def save_sdf(g: Implicit, report: dict, path) -> Path:
-    """Write a fitted implicit (GridSDF or clipped SIREN) and its report to one file, atomically."""
+def _checksum(payload: dict) -> str:
+    """SHA-256 of a save_sdf payload without its ``checksum``: every tensor by name, dtype, shape and bytes
+    (the SIREN's state_dict entry by entry), every other value as sorted JSON."""
+    h = hashlib.sha256()
+
+    def feed(key: str, value) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"{key}:{t.dtype}:{tuple(t.shape)}:".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(value, dict):
+            for k in sorted(value):
+                feed(f"{key}/{k}", value[k])
+        else:
+            h.update(f"{key}={json.dumps(value, sort_keys=True)};".encode())
+
+    for k in sorted(payload):
+        if k != "checksum":
+            feed(k, payload[k])
+    return h.hexdigest()
+
+
+def save_sdf(g: Implicit, report: dict, path, *, mesh_hash: str | None = None, options: dict | None = None) -> Path:
+    """Write a fitted implicit (GridSDF or clipped SIREN) and its report to one file, atomically.
+
+    The file holds a SHA-256 ``checksum`` of its content (verified by :func:`load_sdf`) and, when given,
+    the :func:`mesh_hash` of the mesh and the fitting ``options`` it was made from (the cache's entries:
+    :func:`cached_fit` checks them).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(g, GridSDF):
@@ -263,32 +301,67 @@ def save_sdf(g: Implicit, report: dict, path) -> Path:
     else:
         raise TypeError(f"save_sdf: expected a GridSDF or a clipped SirenSDF from fit_mesh_sdf, given "
                         f"{type(g).__name__}")
-    payload = {"format": _FORMAT, "report": json.dumps(report), **body}
+    payload = {"format": _FORMAT, "report": json.dumps(report), "mesh_hash": mesh_hash,
+               "options": None if options is None else json.dumps(_fit_options(options), sort_keys=True), **body}
+    payload["checksum"] = _checksum(payload)
     return atomic_write(path, lambda f: torch.save(payload, f))
 
 
-def load_sdf(path):
-    """Read a file of :func:`save_sdf`: ``(g, report)`` on the CPU."""
-    path = Path(path)
+def _read_sdf_file(path: Path) -> dict:
+    """The checked payload of a save_sdf file (format, checksum of v2 files); ValueError naming the file."""
     if not path.is_file():
         raise FileNotFoundError(f"load_sdf: no fitted SDF at {path}")
     try:
         p = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise ValueError(f"load_sdf: {path} is not a fitted SDF file ({type(err).__name__}: {err})") from err
-    if not isinstance(p, dict) or p.get("format") != _FORMAT:
+        raise ValueError(f"load_sdf: {path} is not a fitted SDF file ({type(err).__name__}: "
+                         f"{' '.join(str(err).split())[:200]})") from err
+    if not isinstance(p, dict) or p.get("format") not in _FORMATS:
         raise ValueError(f"load_sdf: {path} is not a fitted SDF file: expected format {_FORMAT!r}, given "
                          f"{p.get('format') if isinstance(p, dict) else type(p).__name__!r}")
-    if p["kind"] == "grid":
-        g = GridSDF(p["values"].double().numpy(), p["bound"], p["clip"])
-    else:
-        from efis_nb.surfaces.siren import SirenSDF, _checked_state
-        state = _checked_state(p, path)      # sizes checked against the weights before allocating
-        s = SirenSDF(p["dim"], p["hidden"], p["layers"], p["w0"], centre=p["centre"], scale=p["scale"])
-        s = s.to(dtype=state["linears.0.weight"].dtype)
-        s.load_state_dict(state)
-        g = _clip(s)
-    return g.eval().requires_grad_(False), json.loads(p["report"])
+    if p["format"] == _FORMAT:
+        given = p.get("checksum")
+        try:
+            actual = _checksum(p)
+        except (TypeError, ValueError, RuntimeError):   # values a save_sdf file never holds
+            actual = None
+        if not isinstance(given, str) or given != actual:
+            raise ValueError(f"load_sdf: {path} is damaged: its content does not match its checksum "
+                             "(delete it, or refit)")
+    if p.get("kind") not in ("grid", "siren"):
+        raise ValueError(f"load_sdf: {path}: expected kind 'grid' or 'siren', given {p.get('kind')!r}")
+    return p
+
+
+def load_sdf(path):
+    """Read a file of :func:`save_sdf`: ``(g, report)`` on the CPU.
+
+    Raises FileNotFoundError when there is no file, ValueError when it is not a fitted SDF file, cannot be
+    read (e.g. truncated) or its content does not match its checksum (v2 files).
+    """
+    path = Path(path)
+    p = _read_sdf_file(path)
+    return _build(p, path)
+
+
+def _build(p: dict, path: Path):
+    try:
+        if p["kind"] == "grid":
+            g = GridSDF(p["values"].double().numpy(), p["bound"], p["clip"])
+        else:
+            from efis_nb.surfaces.siren import SirenSDF, _checked_state
+            state = _checked_state(p, path)      # sizes checked against the weights before allocating
+            s = SirenSDF(p["dim"], p["hidden"], p["layers"], p["w0"], centre=p["centre"], scale=p["scale"])
+            s = s.to(dtype=state["linears.0.weight"].dtype)
+            s.load_state_dict(state)
+            g = _clip(s)
+        report = json.loads(p["report"])
+    except ValueError:
+        raise
+    except (KeyError, TypeError, AttributeError, RuntimeError) as err:
+        raise ValueError(f"load_sdf: {path} is not a valid fitted SDF file ({type(err).__name__}: "
+                         f"{' '.join(str(err).split())[:200]})") from err
+    return g.eval().requires_grad_(False), report
 
 
 def cache_dir() -> Path:
@@ -300,14 +373,39 @@ def cache_dir() -> Path:
     return Path(pooch.os_cache("efis_nb")) / "sdf"
 
 
-def cache_key(mesh: trimesh.Trimesh, options: dict) -> str:
-    """SHA-256 of the (normalised) mesh's vertices and faces and of the fitting options."""
+def mesh_hash(mesh: trimesh.Trimesh) -> str:
+    """SHA-256 of a mesh's vertices (float64) and faces (int64)."""
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64)).tobytes())
     h.update(np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64)).tobytes())
-    fit_opts = {k: v for k, v in options.items() if k != "repair"}
-    h.update(json.dumps({"format": _FORMAT, **fit_opts}, sort_keys=True).encode())
     return h.hexdigest()
+
+
+def _fit_options(options: dict) -> dict:
+    """The options that make g and its report (``repair`` is applied before, to the mesh)."""
+    return {k: v for k, v in options.items() if k != "repair"}
+
+
+def cache_key(mesh: trimesh.Trimesh, options: dict) -> str:
+    """SHA-256 of the (normalised) mesh's :func:`mesh_hash`, of the fitting options and of the file format."""
+    h = hashlib.sha256()
+    h.update(mesh_hash(mesh).encode())
+    h.update(json.dumps({"format": _FORMAT, **_fit_options(options)}, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _load_entry(path: Path, want_mesh: str, want_options: str):
+    """``(g, report)`` of a verified cache entry, else ValueError saying what is wrong with it."""
+    p = _read_sdf_file(path)
+    if p["format"] != _FORMAT:
+        raise ValueError(f"{path}: expected a cache entry of format {_FORMAT!r} (with a checksum), "
+                         f"given {p['format']!r}")
+    if p.get("mesh_hash") != want_mesh:
+        raise ValueError(f"{path}: made from another mesh (mesh hash {str(p.get('mesh_hash'))[:12]}..., "
+                         f"expected {want_mesh[:12]}...)")
+    if p.get("options") != want_options:
+        raise ValueError(f"{path}: made with other fitting options ({p.get('options')}, expected {want_options})")
+    return _build(p, path)
 
 
 def cached_fit(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: str | None = None,
@@ -315,15 +413,29 @@ def cached_fit(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: st
     """:func:`fit_mesh_sdf` once per mesh and options: ``(g, report)``, ``report["cache"]`` the file.
 
     The file is ``cache_dir() / (cache_key + ".pt")``; ``report["cached"]`` says whether it was reused.
+    An entry is used only when it loads, its checksum matches its content and its mesh hash and options
+    are this mesh's and these options; otherwise (truncated, altered, an older format, a key collision)
+    g is refitted, a one-line :class:`FitWarning` names the file and why, and the entry is replaced
+    atomically. A bad entry is never used.
     """
     opts = _options(options, preset)
     path = cache_dir() / f"{cache_key(mesh, opts)}.pt"
-    if cache and path.is_file():
-        g, report = load_sdf(path)
-        report.update(cached=True, cache=str(path))
-        return g, report
+    want_mesh, want_options = mesh_hash(mesh), json.dumps(_fit_options(opts), sort_keys=True)
+    if cache and (path.exists() or path.is_symlink()):
+        try:
+            g, report = _load_entry(path, want_mesh, want_options)
+        except (OSError, ValueError) as err:
+            why = " ".join(str(err).split()).removeprefix("load_sdf: ")
+            warnings.warn(f"{name}: the fit cache entry {path} is bad and is not used; refitting and replacing "
+                          f"it ({why[:300]})", FitWarning, stacklevel=2)
+        else:
+            report.update(cached=True, cache=str(path))
+            return g, report
     g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)
     if cache:
-        save_sdf(g, report, path)
+        if path.is_symlink() or path.is_dir():
+            raise ValueError(f"{path}: expected a fit cache file, found a "
+                             f"{'symbolic link' if path.is_symlink() else 'folder'}; remove it")
+        save_sdf(g, report, path, mesh_hash=want_mesh, options=opts)
     report.update(cached=False, cache=str(path) if cache else None)
     return g, report
