@@ -332,6 +332,23 @@ def test_orphan_tmp_files_are_cleaned_and_a_deleted_meshes_folder_is_remade(tmp_
     assert "this run is complete; nothing to do" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("garble", [b"{\"steps\": 12, \"E_inv", b"", b"\xff\xfe\x00garbage", b"[1, 2]"])
+def test_a_garbled_metrics_json_is_rewritten_not_kept(tmp_path, capsys, garble):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    good = json.loads((out / "metrics.json").read_text())
+    (out / "metrics.json").write_bytes(garble)
+    capsys.readouterr()
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "meshing it again" in said and "nothing to do" not in said
+    again = json.loads((out / "metrics.json").read_text())
+    assert again.keys() == good.keys() and again["steps"] == good["steps"]
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    assert "this run is complete; nothing to do" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------------- expected errors
 def _open_box(path: Path) -> Path:
     m = trimesh.creation.box()

@@ -20,7 +20,8 @@ A run folder ``RUN`` (``--out``, default ``out/<config name>``) holds
   that died is taken over, with a message.
 
 What happens to an existing folder (:meth:`RunFolder.prepare`): the same config resumes from its
-checkpoint, or is reported as complete (re-meshed when meshes or metrics are missing); a different
+checkpoint, or is reported as complete (re-meshed when meshes are missing or metrics.json is missing or
+not readable JSON); a different
 config is refused (``--force`` replaces it), except that a run that diverged is replaced by a changed
 config; the same config of a diverged run is refused rather than diverging again. A folder that is not
 a run folder is refused unless ``force``, and then our outputs must not collide with its files.
@@ -81,6 +82,17 @@ def safe_name(name, what: str = "name") -> str:
                          f"'-' starting with a letter, digit or '_' (no '/', no '..', not absolute, not "
                          f"empty), got {name!r}")
     return name
+
+
+def _is_json_object(path: Path) -> bool:
+    """Whether ``path`` is a regular file holding one JSON object (a garbled, truncated, empty or
+    unreadable metrics.json is not: the run is meshed again and the file rewritten)."""
+    if path.is_symlink() or not path.is_file():
+        return False
+    try:
+        return isinstance(json.loads(path.read_text(encoding="utf-8")), dict)
+    except (OSError, ValueError):      # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        return False
 
 
 # ---------------------------------------------------------------------------------------------------- memory
@@ -383,7 +395,7 @@ class RunFolder:
         if ckpt["step"] < resolved["train"]["steps"]:
             return "resume"
         _, meshes = _planned_outputs(resolved)
-        if all((self.path / m).is_file() for m in [*meshes, "metrics.json"]):
+        if all((self.path / m).is_file() for m in meshes) and _is_json_object(self.path / "metrics.json"):
             return "done"
         return "remesh"
 

@@ -387,7 +387,8 @@ def _train_in_folder(run_dir: Path, resolved: dict, *, force: bool, build, claim
             print(f"{run_dir}: this run is complete; nothing to do (--force trains it again)")
             return run_dir
         if state == "remesh":
-            print(f"{run_dir}: this run is complete but its meshes or metrics are missing; meshing it again")
+            print(f"{run_dir}: this run is complete but its meshes or metrics.json are missing or unreadable; "
+                  "meshing it again")
             paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
             print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
             return run_dir
