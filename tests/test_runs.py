@@ -583,3 +583,50 @@ def test_a_mesh_morph_reads_and_checks_each_mesh_file_once(tmp_path, monkeypatch
     fit = json.loads((tmp_path / "run" / "metrics.json").read_text())["sdf_fit"]
     assert fit["source"]["topology_ok"] and fit["target"]["topology_ok"]   # fitted, with the mesh's topology
     assert fit["source"]["mesh_topology"] == {"components": 1, "genus": [0]}
+
+
+# ---------------------------------------------------------------------------------------- environment switches
+def _cli(args, cwd, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "efis_nb", *args], cwd=cwd, env={**cli_env(), **env},
+                          capture_output=True, text=True)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
+def test_efis_device_cuda_without_cuda_is_one_line_and_exit_2(tmp_path):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    r = _cli(["morph", str(cfg), "--out", str(out)], tmp_path, EFIS_DEVICE="cuda")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert lines[0].startswith("efis-nb: error: EFIS_DEVICE: asked for 'cuda'") and "available here: cpu" in lines[0]
+    assert not out.exists()
+    # in a config, and in the library: the same check, when the device is chosen
+    cfg2 = write(tmp_path / "tiny2.yaml", {**TINY, "train": {**TINY["train"], "device": "cuda:0"}})
+    r = _cli(["morph", str(cfg2), "--out", str(out)], tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "train.device" in r.stderr
+    assert not out.exists()
+    from efis_nb.util.device import check_device
+    with pytest.raises(ValueError, match="expected a device such as"):
+        check_device("gpu please")
+    assert check_device("cpu") == torch.device("cpu")
+
+
+def test_an_unknown_efis_preset_is_an_error_even_when_the_config_names_one(tmp_path, monkeypatch):
+    from efis_nb.util.device import env_preset
+    cfg = write(tmp_path / "tiny.yaml", TINY)          # names preset: ci
+    out = tmp_path / "run"
+    for args in (["morph", str(cfg), "--out", str(out)], ["morph", str(cfg), "--out", str(out), "--preset", "ci"],
+                 ["reconstruct", str(out)]):
+        r = _cli(args, tmp_path, EFIS_PRESET="bogus")
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.strip().splitlines() == ["efis-nb: error: EFIS_PRESET: expected one of ci, laptop, paper, "
+                                                 "given 'bogus'"]
+        assert not out.exists()
+    monkeypatch.setenv("EFIS_PRESET", "bogus")
+    with pytest.raises(ValueError, match="EFIS_PRESET: expected one of ci, laptop, paper, given 'bogus'"):
+        env_preset("laptop")
+    monkeypatch.setenv("EFIS_PRESET", " Paper ")
+    assert env_preset() == "paper"
+    monkeypatch.delenv("EFIS_PRESET")
+    assert env_preset("ci") == "ci"

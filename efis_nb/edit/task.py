@@ -82,7 +82,7 @@ from efis_nb.surfaces.spec import shape_identity
 from efis_nb.training.checkpoint import _plain
 from efis_nb.training.settings import AUTHORS_SCHEDULE, TrainConfig, _check_known
 from efis_nb.training.trainer import Trainer
-from efis_nb.util.device import default_device
+from efis_nb.util.device import check_device, default_device
 
 __all__ = ["AffineFlow", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "EditWarning", "TIME_WEIGHTS",
            "build_edit_trainer", "edit", "edit_config", "edit_losses", "handle_errors", "sample_edit_batch"]
@@ -463,7 +463,7 @@ def build_edit_trainer(shape, handles, targets=None, preset: str = "laptop", *, 
     with torch.random.fork_rng(devices=[]):   # the SIREN initialisation, reproducible from the seed
         torch.manual_seed(cfg.seed)
         model = EFISFlow(dim=src.dim, preset=cfg.flow_preset, **(flow or {}))
-    device = torch.device(cfg.device) if cfg.device else default_device()
+    device = check_device(cfg.device, "train.device") if cfg.device else default_device()
     dtype = _DTYPES[cfg.dtype]
     g = _implicit_on(src.implicit, device)
 

@@ -25,7 +25,7 @@ from efis_nb.training.checkpoint import (
 )
 from efis_nb.training.settings import _DTYPES, TrainConfig, train_config
 from efis_nb.training.trainer import Callback, Trainer
-from efis_nb.util.device import default_device
+from efis_nb.util.device import check_device, default_device
 
 __all__ = ['MorphResult', 'morph', 'build_morph_trainer']
 
@@ -227,7 +227,7 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     with torch.random.fork_rng(devices=[]):   # the SIREN initialisation, reproducible from the seed
         torch.manual_seed(cfg.seed)
         model = EFISFlow(dim=shape0.dim, preset=cfg.flow_preset, **(flow or {}))
-    trainer_device = torch.device(cfg.device) if cfg.device else default_device()
+    trainer_device = check_device(cfg.device, "train.device") if cfg.device else default_device()
     dtype = _DTYPES[cfg.dtype]
     g0, g1 = _implicit_on(shape0.implicit, trainer_device), _implicit_on(shape1.implicit, trainer_device)
 

@@ -37,6 +37,10 @@
     ``DIR/index.json``. Exits 2 with one line when a shape was refused or failed (the others complete).
     See :mod:`efis_nb.runs.collection`.
 
+The preset is the config's (or ``--preset``'s); ``EFIS_PRESET`` and ``EFIS_DEVICE`` are checked first
+by every command: a value that is not a preset, or a device this torch cannot use (``EFIS_DEVICE=cuda``
+without CUDA), is an expected error.
+
 Expected errors (bad config, bad folder, unreadable mesh, damaged checkpoint, divergence...) print one
 line ``efis-nb: error: ...`` and exit with status 2; ``--debug`` shows their traceback. Ctrl-C exits 130
 and SIGTERM 143, both after saving the checkpoint.
@@ -48,6 +52,7 @@ import sys
 
 from efis_nb.runs.folder import RunError, RunFolderError, RunInterrupted
 from efis_nb.runs.jobs import reconstruct_run, run_edit, run_morph
+from efis_nb.util.device import check_environment
 
 __all__ = ["main", "run_morph", "run_edit", "reconstruct_run", "RunFolderError"]
 
@@ -101,6 +106,7 @@ def main(argv=None) -> int:
 
     args = _parser().parse_args(argv)
     try:
+        check_environment()     # EFIS_PRESET / EFIS_DEVICE: a bad value is an error even where unused
         if args.command == "morph":
             run_morph(args.config, args.out, preset=args.preset, force=args.force,
                       allow_large_grid=args.allow_large_grid)

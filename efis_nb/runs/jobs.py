@@ -66,6 +66,7 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
     run_dir = Path(out) if out is not None else Path("out") / name
     resolved = rc.resolved()
     check_grid(rc.reconstruction.res, rc.dim, allow_large_grid)
+    _check_devices(rc.train.device)
     from efis_nb.surfaces.spec import check_shapes
     # before any folder or fit, and only here (training is told not to check again): unreadable, NaN,
     # open or pinched meshes (after the config's opt-in repair), and a pair no flow can morph
@@ -84,6 +85,15 @@ def run_morph(config, out=None, *, preset: str | None = None, force: bool = Fals
                             allow_large_grid=allow_large_grid)
 
 
+
+
+def _check_devices(device: str | None) -> None:
+    """The run's device (``train.device``, else ``$EFIS_DEVICE``, else the default) is one this torch can
+    use, and ``$EFIS_PRESET`` is a preset: checked before any folder is made (ValueError)."""
+    from efis_nb.util.device import check_device, check_environment
+    check_environment()
+    if device:
+        check_device(device, "train.device")
 
 
 # ---------------------------------------------------------------------------------------------------- reconstruct
@@ -135,10 +145,10 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     from efis_nb.morphing import fields
     from efis_nb.runs.config import MODES
     from efis_nb.training.checkpoint import load_checkpoint, load_flow
-    from efis_nb.util.device import default_device
+    from efis_nb.util.device import check_device, default_device
 
     run_dir, ckpt_path = run.path, run.path / "checkpoint.pt"
-    device = torch.device(rc.train.device) if rc.train.device else default_device()
+    device = check_device(rc.train.device, "train.device") if rc.train.device else default_device()
     flow = load_flow(ckpt_path, map_location=device).eval()
     source, target = rc.shape_args()
     s0 = _run_shape(source, rc.sdf, run_dir / "sdf_source.pt")
@@ -248,6 +258,7 @@ def run_edit(config, out=None, *, preset: str | None = None, force: bool = False
     run_dir = Path(out) if out is not None else Path("out") / name
     resolved = ec.resolved()
     check_grid(ec.reconstruction.res, 3, allow_large_grid)
+    _check_devices(ec.train.device)
     _check_mesh_shape(ec.shape_arg(), ec.sdf)   # before any folder or fit: unreadable, open, NaN meshes
 
     def build(run: RunFolder):
@@ -276,10 +287,10 @@ def _reconstruct_edit(run: RunFolder, ec, rec, write_metrics: bool) -> list[Path
     from efis_nb.edit.task import EditField
     from efis_nb.surfaces.spec import _implicit_on
     from efis_nb.training.checkpoint import load_checkpoint, load_flow
-    from efis_nb.util.device import default_device
+    from efis_nb.util.device import check_device, default_device
 
     run_dir, ckpt_path = run.path, run.path / "checkpoint.pt"
-    device = torch.device(ec.train.device) if ec.train.device else default_device()
+    device = check_device(ec.train.device, "train.device") if ec.train.device else default_device()
     flow = load_flow(ckpt_path, map_location=device).eval()
     shape = _run_shape(ec.shape_arg(), ec.sdf, run_dir / "sdf_source.pt")
     g = _implicit_on(shape.implicit, device)   # a built-in shape's implicit is shared: never moved in place

@@ -65,7 +65,7 @@ from efis_nb.training.checkpoint import (
     save_checkpoint,
 )
 from efis_nb.training.settings import _DTYPES, TrainConfig, train_config
-from efis_nb.util.device import default_device, progress_disabled
+from efis_nb.util.device import check_device, default_device, progress_disabled
 from efis_nb.util.version import __version__
 
 __all__ = ['Trainer', 'TrainResult', 'TrainingWarning', 'TrainingDiverged', 'history_arrays']
@@ -233,7 +233,7 @@ class Trainer:
             if not callable(cb):
                 raise TypeError(f"callbacks must be callables fn(step, trainer), got {cb!r}")
         self.config = config
-        self.device = torch.device(config.device) if config.device else default_device()
+        self.device = check_device(config.device, "train.device") if config.device else default_device()
         self.dtype = _DTYPES[config.dtype]
         self.model = model.to(device=self.device, dtype=self.dtype)
         self.params = [p for p in self.model.parameters() if p.requires_grad]

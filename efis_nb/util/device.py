@@ -4,9 +4,12 @@ Environment variables (all optional):
 
 ``EFIS_PRESET``
     ``ci`` (smallest runs, used by ``make test``), ``laptop`` (the notebooks' default) or ``paper``
-    (the paper's sizes, for a GPU). Read by :func:`env_preset`.
+    (the paper's sizes, for a GPU). Read by :func:`env_preset`; any other non-empty value is a ValueError
+    (the command line checks it even where the config or ``--preset`` names the preset).
 ``EFIS_DEVICE``
-    Force a device (``cpu``, ``cuda``, ``cuda:1``...). Default: CUDA when present, else CPU.
+    Force a device (``cpu``, ``cuda``, ``cuda:1``...). Default: CUDA when present, else CPU. A device this
+    torch cannot use (``cuda`` without CUDA, ``cuda:3`` of two GPUs) is a ValueError saying what is
+    available (:func:`check_device`).
 ``EFIS_PROGRESS``
     ``0`` hides every progress bar of the package (tqdm's own ``TQDM_DISABLE`` does not reach
     notebook bars, see notebooks/README.md).
@@ -16,6 +19,7 @@ without the source path and line of the default format (:func:`short_warnings`, 
 """
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import warnings
@@ -25,20 +29,79 @@ import torch
 PRESETS = ("ci", "laptop", "paper")
 
 
+def available_devices() -> list[str]:
+    """The devices this torch can compute on: ``cpu``, then ``cuda:0`` ... and ``mps`` where present."""
+    out = ["cpu"]
+    if torch.cuda.is_available():
+        out += [f"cuda:{i}" for i in range(torch.cuda.device_count())]
+    mps = getattr(torch.backends, "mps", None)
+    if mps is not None and mps.is_available():
+        out.append("mps")
+    return out
+
+
+def check_device(name, where: str = "device") -> torch.device:
+    """``torch.device(name)`` after checking that this torch can compute there, else ValueError.
+
+    The message says what was asked (``where``: ``EFIS_DEVICE``, ``train.device``...) and which devices
+    are available, so that ``EFIS_DEVICE=cuda`` on a torch without CUDA fails when the device is chosen,
+    not deep in the first ``.to(device)``.
+    """
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{where}: expected a device such as 'cpu', 'cuda' or 'cuda:1', given {name!r}; "
+                         f"available here: {', '.join(available_devices())}") from None
+    if dev.type == "cpu":
+        return dev
+    available = available_devices()
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            why = ("this torch is built without CUDA" if torch.version.cuda is None
+                   else f"this torch (CUDA {torch.version.cuda}) sees no GPU")
+            raise ValueError(f"{where}: asked for {name!r}, but {why}; available here: {', '.join(available)}")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{where}: asked for {name!r}, but there are {torch.cuda.device_count()} CUDA "
+                             f"device(s); available here: {', '.join(available)}")
+        return dev
+    if dev.type == "mps" and "mps" in available:
+        return dev
+    raise ValueError(f"{where}: asked for {name!r}, which this torch cannot compute on; available here: "
+                     f"{', '.join(available)}")
+
+
 def default_device() -> torch.device:
-    """The device to compute on: ``$EFIS_DEVICE`` if set, else CUDA when available, else CPU."""
-    name = os.environ.get("EFIS_DEVICE")
+    """The device to compute on: ``$EFIS_DEVICE`` if set (checked, :func:`check_device`: ValueError when this
+    torch cannot use it), else CUDA when available, else CPU."""
+    name = os.environ.get("EFIS_DEVICE", "").strip()
     if name:
-        return torch.device(name)
+        return _checked_env_device(name)
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+@functools.lru_cache(maxsize=8)
+def _checked_env_device(name: str) -> torch.device:
+    return check_device(name, "EFIS_DEVICE")
+
+
 def env_preset(default: str = "laptop") -> str:
-    """The preset named by ``$EFIS_PRESET`` (``ci``, ``laptop`` or ``paper``), else ``default``."""
-    preset = os.environ.get("EFIS_PRESET", default).strip().lower()
+    """The preset named by ``$EFIS_PRESET`` (``ci``, ``laptop`` or ``paper``), else ``default``.
+
+    An unset or empty variable gives ``default``; any other value that is not a preset is a ValueError
+    (also where a preset is chosen otherwise: the command line checks it, :func:`check_environment`).
+    """
+    preset = os.environ.get("EFIS_PRESET", "").strip().lower() or default
     if preset not in PRESETS:
-        raise ValueError(f"EFIS_PRESET must be one of {PRESETS}, got {preset!r}")
+        raise ValueError(f"EFIS_PRESET: expected one of {', '.join(PRESETS)}, given "
+                         f"{os.environ.get('EFIS_PRESET', default)!r}")
     return preset
+
+
+def check_environment() -> None:
+    """Check the switches ``EFIS_PRESET`` and ``EFIS_DEVICE`` (ValueError for a value that is not a preset,
+    or a device this torch cannot use), whether or not this run reads them: a typo is never ignored."""
+    env_preset()
+    default_device()
 
 
 def progress_disabled() -> bool:
