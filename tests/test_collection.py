@@ -141,3 +141,28 @@ def test_collection_with_vertex_landmarks_refuses_a_shape_without_correspondence
     n = len(collection.load_collection(tmp_path / "poses").shape("figure_walk").mesh.vertices)
     lm = metrics["landmarks"]
     assert lm["train"]["pairs"] == round(0.01 * n) and lm["train"]["pairs"] + lm["held_out"]["pairs"] == n, (n, lm)
+
+
+@pytest.mark.parametrize("run", ["../outside", "/etc", "a/../../b", "..", ".hidden", "", 7])
+def test_index_run_paths_outside_the_collection_are_refused(tmp_path, capsys, run):
+    col = tmp_path / "col"
+    col.mkdir()
+    (tmp_path / "outside").mkdir()                  # a real folder next to the collection
+    ok = {"name": "a", "target": "blob", "source": "sphere", "run": "sphere_to_blob", "state": "done",
+          "error": None}
+    index = {"format": "efis_nb.runs.collection", "version": 1, "name": "col", "canonical": "sphere",
+             "tasks": [ok, {**ok, "target": "torus", "run": run}], "failed": []}
+    (col / "index.json").write_text(json.dumps(index))
+    with pytest.raises(ValueError, match=r"task 1 \('torus'\): run .*must be a single file name"):
+        collection.load_collection(col)
+    assert main(["reconstruct", str(col / "index.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "must be a single file name" in err
+    # a safe name, and a run of None (a refused shape), load
+    index["tasks"][1]["run"] = None
+    (col / "index.json").write_text(json.dumps(index))
+    with pytest.raises(ValueError, match="expected the run folder of a done flow"):
+        collection.load_collection(col)
+    index["tasks"][1].update(state="refused", error="RunError: genus differs")
+    (col / "index.json").write_text(json.dumps(index))
+    assert collection.load_collection(col).names == ["blob"]

@@ -337,7 +337,25 @@ def read_index(path) -> dict:
         raise ValueError(f"{p} is not a collection index (invalid JSON: {e})") from e
     if not isinstance(index, dict) or index.get("format") != _INDEX_FORMAT:
         raise ValueError(f"{p} is not a collection index: expected format tag {_INDEX_FORMAT!r}")
+    _check_tasks(index.get("tasks"), p)
     return index
+
+
+def _check_tasks(tasks, p: Path) -> None:
+    """The index's task entries: dicts with a ``target`` and a ``state``, whose ``run`` is None (nothing
+    was made) or one safe folder name inside the collection folder (:func:`efis_nb.runs.folder.safe_name`:
+    no ``..``, ``/``, absolute or hidden paths), as written by :func:`run_collection`."""
+    from efis_nb.runs.folder import safe_name
+    if not isinstance(tasks, list):
+        raise ValueError(f"{p} is not a collection index: expected a list of tasks, given "
+                         f"{type(tasks).__name__}")
+    for i, e in enumerate(tasks):
+        if not isinstance(e, dict) or not isinstance(e.get("target"), str) or not isinstance(e.get("state"), str):
+            raise ValueError(f"{p}: task {i}: expected an entry with a 'target' and a 'state', given {e!r:.200}")
+        if e.get("run") is None and e["state"] == "done":
+            raise ValueError(f"{p}: task {i} ({e['target']!r}): expected the run folder of a done flow, given none")
+        if e.get("run") is not None:
+            safe_name(e["run"], f"{p}: task {i} ({e['target']!r}): run (a folder inside the collection folder)")
 
 
 class Collection:
