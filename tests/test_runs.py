@@ -630,3 +630,22 @@ def test_an_unknown_efis_preset_is_an_error_even_when_the_config_names_one(tmp_p
     assert env_preset() == "paper"
     monkeypatch.delenv("EFIS_PRESET")
     assert env_preset("ci") == "ci"
+
+
+def test_unbounded_work_is_refused_unless_allowed(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("EFIS_ALLOW_LARGE", raising=False)
+    out = tmp_path / "run"
+    cases = [({**TINY, "train": {**TINY["train"], "steps": 10**11}}, "TrainConfig.steps must be at most 1_000_000"),
+             ({**TINY, "train": {**TINY["train"], "batch_size": 10**8}}, "TrainConfig.batch_size must be at most"),
+             ({**TINY, "reconstruction": {**TINY["reconstruction"], "times": [0.5] * 1001}},
+              "reconstruction.times: expected at most 1000 times")]
+    for i, (data, match) in enumerate(cases):
+        cfg = write(tmp_path / f"big{i}.yaml", data)
+        capsys.readouterr()
+        assert main(["morph", str(cfg), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and match in err and "EFIS_ALLOW_LARGE=1" in err, err
+        assert not out.exists()
+    monkeypatch.setenv("EFIS_ALLOW_LARGE", "1")       # the override: the configs are valid (not trained here)
+    for i, _ in enumerate(cases):
+        load_run_config(tmp_path / f"big{i}.yaml")

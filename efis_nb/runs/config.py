@@ -117,6 +117,10 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+#: At most this many ``reconstruction.times`` (frames meshed per mode) unless ``EFIS_ALLOW_LARGE=1``.
+MAX_TIMES = 1000
+
+
 @dataclass
 class ReconstructionConfig:
     """What to mesh after training: ``modes`` x ``times`` on a ``res``^d grid over [-bound, bound]^d.
@@ -124,6 +128,8 @@ class ReconstructionConfig:
     ``topology_refine`` (3D): the topology in metrics.json is that of the zero set meshed at res
     (res - 1) 2^topology_refine + 1 in a narrow band (:func:`efis_nb.surfaces.topology.field_topology`), so that
     parts thinner than a cell of ``res`` are not reported as topology changes; 0: at ``res``.
+    At most :data:`MAX_TIMES` times (unless ``EFIS_ALLOW_LARGE=1``); ``res`` is bounded by the memory
+    available (:func:`efis_nb.runs.folder.check_grid`, ``--allow-large-grid``).
     """
 
     times: list = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
@@ -136,6 +142,10 @@ class ReconstructionConfig:
         if not isinstance(self.times, (list, tuple)) or not self.times:
             raise TypeError(f"reconstruction.times must be a non-empty list of numbers in [0, 1], "
                             f"got {self.times!r}")
+        from efis_nb.util.device import allow_large
+        if len(self.times) > MAX_TIMES and not allow_large():
+            raise ValueError(f"reconstruction.times: expected at most {MAX_TIMES} times (frames to mesh), given "
+                             f"{len(self.times)}; set EFIS_ALLOW_LARGE=1 to lift this bound")
         times = []
         for t in self.times:
             if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= t <= 1.0:

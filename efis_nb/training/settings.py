@@ -16,7 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ['TrainConfig', 'TRAIN_PRESETS', 'train_config']
+__all__ = ['LIMITS', 'TrainConfig', 'TRAIN_PRESETS', 'train_config']
+
+#: Upper bounds of the work one config may ask for (about 20 and 50 times the paper's 45001 steps and
+#: batch 20000): a typo such as ``steps: 100000000000`` is refused instead of training until killed.
+#: ``EFIS_ALLOW_LARGE=1`` lifts them (:func:`efis_nb.util.device.allow_large`).
+LIMITS = {"steps": 1_000_000, "batch_size": 1_000_000}
 
 
 # ---------------------------------------------------------------------------------------------------- config
@@ -26,8 +31,10 @@ class TrainConfig:
 
     Attributes
     ----------
-    steps : int                 number of optimisation steps (one fresh batch each; paper: 45001).
-    batch_size : int            points per batch, handed to the loss closure (paper: 20000).
+    steps : int                 number of optimisation steps (one fresh batch each; paper: 45001; at most
+                                ``LIMITS["steps"]`` unless ``EFIS_ALLOW_LARGE=1``).
+    batch_size : int            points per batch, handed to the loss closure (paper: 20000; at most
+                                ``LIMITS["batch_size"]`` unless ``EFIS_ALLOW_LARGE=1``).
     lr : float                  Adam learning rate (paper: 5e-5).
     weight_decay : float        Adam's L2 weight decay (paper: 1e-5).
     grad_clip : float | None    global gradient-norm clip (paper: 1.0); None disables it.
@@ -122,6 +129,12 @@ class TrainConfig:
         for name in positive_int:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        from efis_nb.util.device import allow_large
+        for name, most in LIMITS.items():
+            if getattr(self, name) > most and not allow_large():
+                raise ValueError(f"TrainConfig.{name} must be at most {most:_} (the paper's preset: "
+                                 f"{TRAIN_PRESETS['paper'][name]:_}), got {getattr(self, name):_}; set "
+                                 "EFIS_ALLOW_LARGE=1 to lift this bound on a machine that can take it")
         for name in ("lr", "restart_lr_factor", "rollback_lr_factor", "reload_lr_factor", "regulariser_bound"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")

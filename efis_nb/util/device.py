@@ -10,6 +10,9 @@ Environment variables (all optional):
     Force a device (``cpu``, ``cuda``, ``cuda:1``...). Default: CUDA when present, else CPU. A device this
     torch cannot use (``cuda`` without CUDA, ``cuda:3`` of two GPUs) is a ValueError saying what is
     available (:func:`check_device`).
+``EFIS_ALLOW_LARGE``
+    ``1`` lifts the bounds on the size of the work a config may ask for (``train.steps``,
+    ``train.batch_size``, the number of ``reconstruction.times``: :func:`allow_large`), for a big machine.
 ``EFIS_PROGRESS``
     ``0`` hides every progress bar of the package (tqdm's own ``TQDM_DISABLE`` does not reach
     notebook bars, see notebooks/README.md).
@@ -102,6 +105,12 @@ def check_environment() -> None:
     or a device this torch cannot use), whether or not this run reads them: a typo is never ignored."""
     env_preset()
     default_device()
+
+
+def allow_large() -> bool:
+    """True when ``$EFIS_ALLOW_LARGE`` is ``1``/``true``/``on``/``yes``: the size bounds of the configs
+    (:data:`efis_nb.training.settings.LIMITS`, ``reconstruction.times``) are lifted."""
+    return os.environ.get("EFIS_ALLOW_LARGE", "0").strip().lower() in ("1", "true", "on", "yes")
 
 
 def progress_disabled() -> bool:
