@@ -649,3 +649,50 @@ def test_unbounded_work_is_refused_unless_allowed(tmp_path, capsys, monkeypatch)
     monkeypatch.setenv("EFIS_ALLOW_LARGE", "1")       # the override: the configs are valid (not trained here)
     for i, _ in enumerate(cases):
         load_run_config(tmp_path / f"big{i}.yaml")
+
+
+def test_messages_say_what_is_wrong(tmp_path, capsys):
+    import errno
+
+    from efis_nb.util.atomic import atomic_write
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    # a checkpoint whose weights are NaN: said so, not "Sphere: expected points without NaN"
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    for key in ("model_state", "best_state"):
+        k = next(iter(ck[key]))
+        ck[key][k] = torch.full_like(ck[key][k], float("nan"))
+    torch.save(ck, out / "checkpoint.pt")
+    capsys.readouterr()
+    assert main(["reconstruct", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "weights hold NaN or infinite values" in err and "checkpoint.pt" in err, err
+    # a folder or a fifo given as a mesh
+    (tmp_path / "adir.ply").mkdir()
+    os.mkfifo(tmp_path / "fifo.ply")
+    for mesh, said in (("adir.ply", "is a folder; expected a mesh file"),
+                       ("fifo.ply", "is not a regular file (a fifo, socket or device)")):
+        c = write(tmp_path / f"m_{mesh}.yaml", {**TINY, "dim": 3, "source": "sphere", "target": mesh})
+        assert main(["morph", str(c), "--out", str(tmp_path / "m")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and said in err and "not found" not in err, err
+        assert not (tmp_path / "m").exists()
+    # a binary config names its file
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
+    assert main(["morph", str(binary)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(binary) in err and "expected a YAML text file" in err, err
+    # a full disk names the file being written, and leaves the file before it as it was
+    target = tmp_path / "kept.json"
+    target.write_text("old")
+
+    def full(f):
+        f.write(b"partial")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with pytest.raises(OSError, match="No space left on device; could not write") as info:
+        atomic_write(target, full)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.glob(".kept*")) == []

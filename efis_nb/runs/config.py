@@ -487,7 +487,8 @@ def _shape_spec(value, base: Path, where: str) -> dict:
         return {"prepared": str(path.resolve()), "sha256": file_sha256(path / "mesh.ply")}
     if path.suffix or "/" in value or os.sep in value:
         if not path.is_file():
-            raise FileNotFoundError(f"{where}: mesh file not found: {path}")
+            from efis_nb.surfaces.spec import not_a_mesh_file
+            raise not_a_mesh_file(path, where)
         return {"path": str(path.resolve()), "sha256": file_sha256(path)}
     raise ValueError(f"{where}: unknown built-in shape {value!r}; built-in shapes: {shapes.names()} "
                      "(or give a mesh file path, or prepared:NAME)")
@@ -680,7 +681,7 @@ def _read_config_file(path, what: str):
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        return yaml.load(path.read_text(), Loader=_Loader), path
+        return yaml.load(_read_text(path), Loader=_Loader), path
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML: {e}") from e
 
@@ -703,6 +704,15 @@ def save_run_config(data: dict | RunConfig, path) -> Path:
     return atomic_write(path, lambda f: f.write(yaml.safe_dump(_plain(data), sort_keys=False)), binary=False)
 
 
+def _read_text(path: Path) -> str:
+    """The UTF-8 text of a config file; ValueError naming the file for a binary one."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: expected a YAML text file (UTF-8), given bytes that are not text "
+                         f"({e.reason} at byte {e.start})") from None
+
+
 def read_yaml(path) -> Any:
-    """YAML with the float fix of this module (``1e-3`` is a float)."""
-    return yaml.load(Path(path).read_text(), Loader=_Loader)
+    """YAML with the float fix of this module (``1e-3`` is a float); a binary file is a ValueError naming it."""
+    return yaml.load(_read_text(Path(path)), Loader=_Loader)

@@ -20,7 +20,7 @@ from torch import nn
 
 from efis_nb.util.device import progress_disabled
 
-__all__ = ['check_shapes', 'TopologyWarning', 'load_shape', 'shape_identity']
+__all__ = ['check_shapes', 'TopologyWarning', 'load_shape', 'not_a_mesh_file', 'shape_identity']
 
 
 def _implicit_on(g: nn.Module, device: torch.device) -> nn.Module:
@@ -54,6 +54,18 @@ def _prepared_folder(text: str) -> Path | None:
     return None
 
 
+def not_a_mesh_file(path: Path, where: str | None = None) -> OSError:
+    """The error for a mesh path that is not a regular file, saying what it is: missing
+    (FileNotFoundError), a folder (IsADirectoryError) or a fifo, socket or device (OSError)."""
+    head = f"{where}: " if where else ""
+    if path.is_dir():
+        return IsADirectoryError(f"{head}{path} is a folder; expected a mesh file (or a prepared folder "
+                                 "holding mesh.ply, data_scripts/prepare.py)")
+    if path.exists():
+        return OSError(f"{head}{path} is not a regular file (a fifo, socket or device); expected a mesh file")
+    return FileNotFoundError(f"{head}mesh file not found: {path}")
+
+
 def shape_identity(spec) -> dict:
     """A JSON-like identity of a shape for checkpoints and run folders.
 
@@ -74,7 +86,7 @@ def shape_identity(spec) -> dict:
         if path.is_file():
             return {"path": str(path.resolve()), "sha256": file_sha256(path)}
         if path.suffix or os.sep in text:
-            raise FileNotFoundError(f"mesh file not found: {path}")
+            raise not_a_mesh_file(path)
         raise ValueError(f"unknown shape {text!r}: not a built-in shape ({shapes.names()}), "
                          "not prepared:NAME and not a mesh file path")
     if not (hasattr(spec, "implicit") and hasattr(spec, "dim")):

@@ -124,7 +124,8 @@ def load_checkpoint(path, map_location="cpu") -> dict:
 
 def load_flow(path, which: str = "best", map_location="cpu"):
     """Rebuild the :class:`~efis_nb.flow.efis_flow.EFISFlow` of a checkpoint with its ``"best"`` (default) or
-    ``"last"`` (training state) weights, on ``map_location``."""
+    ``"last"`` (training state) weights, on ``map_location``. Weights that do not match the config, or
+    hold NaN or infinite values, are a ValueError naming the file."""
     from efis_nb.flow.efis_flow import EFISFlow
     if which not in ("best", "last"):
         raise ValueError(f"which must be 'best' or 'last', got {which!r}")
@@ -147,6 +148,11 @@ def load_flow(path, which: str = "best", map_location="cpu"):
         raise ValueError(f"{path}: its {'best' if state is ckpt['best_state'] else 'last'} weights do not "
                          f"match its flow_config ({len(bad)} of {len(expected)} tensors differ or are "
                          f"missing, e.g. {', '.join(f'{k}: {given.get(k)} vs {expected.get(k)}' for k in bad[:3])})")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{path}: its {'best' if state is ckpt['best_state'] else 'last'} weights hold NaN or "
+                         f"infinite values ({len(bad)} of {len(state)} tensors, e.g. {bad[0]}): the checkpoint is "
+                         "damaged; train the run again (--force)")
     flow = EFISFlow.from_config(ckpt["flow_config"])
     dtype = next(iter(state.values())).dtype
     flow = flow.to(dtype=dtype)

@@ -29,7 +29,12 @@ def _umask() -> int:
 
 
 def atomic_write(path, write: Callable, binary: bool = True) -> Path:
-    """Call ``write(f)`` on a temporary file next to ``path``, then rename it to ``path``."""
+    """Call ``write(f)`` on a temporary file next to ``path``, then rename it to ``path``.
+
+    A failed write (a full disk, a quota) removes the temporary file and raises an OSError that names
+    ``path`` (``[Errno 28] No space left on device; could not write: 'RUN/checkpoint.pt'``), the file
+    before it being left as it was.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -40,8 +45,12 @@ def atomic_write(path, write: Callable, binary: bool = True) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno is not None and e.filename is None:   # disk full, quota...
+            raise OSError(e.errno, f"{e.strerror}; could not write", str(path)) from e
+        if isinstance(e, RuntimeError) and "PytorchStreamWriter" in str(e):        # torch.save's own words
+            raise OSError(f"could not write {path}: {' '.join(str(e).split())[:200]}") from e
         raise
     return path
