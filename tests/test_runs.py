@@ -332,6 +332,23 @@ def test_orphan_tmp_files_are_cleaned_and_a_deleted_meshes_folder_is_remade(tmp_
     assert "this run is complete; nothing to do" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("garble", [b"{\"steps\": 12, \"E_inv", b"", b"\xff\xfe\x00garbage", b"[1, 2]"])
+def test_a_garbled_metrics_json_is_rewritten_not_kept(tmp_path, capsys, garble):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    good = json.loads((out / "metrics.json").read_text())
+    (out / "metrics.json").write_bytes(garble)
+    capsys.readouterr()
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "meshing it again" in said and "nothing to do" not in said
+    again = json.loads((out / "metrics.json").read_text())
+    assert again.keys() == good.keys() and again["steps"] == good["steps"]
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    assert "this run is complete; nothing to do" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------------- expected errors
 def _open_box(path: Path) -> Path:
     m = trimesh.creation.box()
@@ -566,3 +583,116 @@ def test_a_mesh_morph_reads_and_checks_each_mesh_file_once(tmp_path, monkeypatch
     fit = json.loads((tmp_path / "run" / "metrics.json").read_text())["sdf_fit"]
     assert fit["source"]["topology_ok"] and fit["target"]["topology_ok"]   # fitted, with the mesh's topology
     assert fit["source"]["mesh_topology"] == {"components": 1, "genus": [0]}
+
+
+# ---------------------------------------------------------------------------------------- environment switches
+def _cli(args, cwd, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "efis_nb", *args], cwd=cwd, env={**cli_env(), **env},
+                          capture_output=True, text=True)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
+def test_efis_device_cuda_without_cuda_is_one_line_and_exit_2(tmp_path):
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    r = _cli(["morph", str(cfg), "--out", str(out)], tmp_path, EFIS_DEVICE="cuda")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert lines[0].startswith("efis-nb: error: EFIS_DEVICE: asked for 'cuda'") and "available here: cpu" in lines[0]
+    assert not out.exists()
+    # in a config, and in the library: the same check, when the device is chosen
+    cfg2 = write(tmp_path / "tiny2.yaml", {**TINY, "train": {**TINY["train"], "device": "cuda:0"}})
+    r = _cli(["morph", str(cfg2), "--out", str(out)], tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "train.device" in r.stderr
+    assert not out.exists()
+    from efis_nb.util.device import check_device
+    with pytest.raises(ValueError, match="expected a device such as"):
+        check_device("gpu please")
+    assert check_device("cpu") == torch.device("cpu")
+
+
+def test_an_unknown_efis_preset_is_an_error_even_when_the_config_names_one(tmp_path, monkeypatch):
+    from efis_nb.util.device import env_preset
+    cfg = write(tmp_path / "tiny.yaml", TINY)          # names preset: ci
+    out = tmp_path / "run"
+    for args in (["morph", str(cfg), "--out", str(out)], ["morph", str(cfg), "--out", str(out), "--preset", "ci"],
+                 ["reconstruct", str(out)]):
+        r = _cli(args, tmp_path, EFIS_PRESET="bogus")
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.strip().splitlines() == ["efis-nb: error: EFIS_PRESET: expected one of ci, laptop, paper, "
+                                                 "given 'bogus'"]
+        assert not out.exists()
+    monkeypatch.setenv("EFIS_PRESET", "bogus")
+    with pytest.raises(ValueError, match="EFIS_PRESET: expected one of ci, laptop, paper, given 'bogus'"):
+        env_preset("laptop")
+    monkeypatch.setenv("EFIS_PRESET", " Paper ")
+    assert env_preset() == "paper"
+    monkeypatch.delenv("EFIS_PRESET")
+    assert env_preset("ci") == "ci"
+
+
+def test_unbounded_work_is_refused_unless_allowed(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("EFIS_ALLOW_LARGE", raising=False)
+    out = tmp_path / "run"
+    cases = [({**TINY, "train": {**TINY["train"], "steps": 10**11}}, "TrainConfig.steps must be at most 1_000_000"),
+             ({**TINY, "train": {**TINY["train"], "batch_size": 10**8}}, "TrainConfig.batch_size must be at most"),
+             ({**TINY, "reconstruction": {**TINY["reconstruction"], "times": [0.5] * 1001}},
+              "reconstruction.times: expected at most 1000 times")]
+    for i, (data, match) in enumerate(cases):
+        cfg = write(tmp_path / f"big{i}.yaml", data)
+        capsys.readouterr()
+        assert main(["morph", str(cfg), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and match in err and "EFIS_ALLOW_LARGE=1" in err, err
+        assert not out.exists()
+    monkeypatch.setenv("EFIS_ALLOW_LARGE", "1")       # the override: the configs are valid (not trained here)
+    for i, _ in enumerate(cases):
+        load_run_config(tmp_path / f"big{i}.yaml")
+
+
+def test_messages_say_what_is_wrong(tmp_path, capsys):
+    import errno
+
+    from efis_nb.util.atomic import atomic_write
+    cfg = write(tmp_path / "tiny.yaml", TINY)
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    # a checkpoint whose weights are NaN: said so, not "Sphere: expected points without NaN"
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    for key in ("model_state", "best_state"):
+        k = next(iter(ck[key]))
+        ck[key][k] = torch.full_like(ck[key][k], float("nan"))
+    torch.save(ck, out / "checkpoint.pt")
+    capsys.readouterr()
+    assert main(["reconstruct", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "weights hold NaN or infinite values" in err and "checkpoint.pt" in err, err
+    # a folder or a fifo given as a mesh
+    (tmp_path / "adir.ply").mkdir()
+    os.mkfifo(tmp_path / "fifo.ply")
+    for mesh, said in (("adir.ply", "is a folder; expected a mesh file"),
+                       ("fifo.ply", "is not a regular file (a fifo, socket or device)")):
+        c = write(tmp_path / f"m_{mesh}.yaml", {**TINY, "dim": 3, "source": "sphere", "target": mesh})
+        assert main(["morph", str(c), "--out", str(tmp_path / "m")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and said in err and "not found" not in err, err
+        assert not (tmp_path / "m").exists()
+    # a binary config names its file
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
+    assert main(["morph", str(binary)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(binary) in err and "expected a YAML text file" in err, err
+    # a full disk names the file being written, and leaves the file before it as it was
+    target = tmp_path / "kept.json"
+    target.write_text("old")
+
+    def full(f):
+        f.write(b"partial")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with pytest.raises(OSError, match="No space left on device; could not write") as info:
+        atomic_write(target, full)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.glob(".kept*")) == []

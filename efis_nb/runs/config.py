@@ -117,6 +117,10 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+#: At most this many ``reconstruction.times`` (frames meshed per mode) unless ``EFIS_ALLOW_LARGE=1``.
+MAX_TIMES = 1000
+
+
 @dataclass
 class ReconstructionConfig:
     """What to mesh after training: ``modes`` x ``times`` on a ``res``^d grid over [-bound, bound]^d.
@@ -124,6 +128,8 @@ class ReconstructionConfig:
     ``topology_refine`` (3D): the topology in metrics.json is that of the zero set meshed at res
     (res - 1) 2^topology_refine + 1 in a narrow band (:func:`efis_nb.surfaces.topology.field_topology`), so that
     parts thinner than a cell of ``res`` are not reported as topology changes; 0: at ``res``.
+    At most :data:`MAX_TIMES` times (unless ``EFIS_ALLOW_LARGE=1``); ``res`` is bounded by the memory
+    available (:func:`efis_nb.runs.folder.check_grid`, ``--allow-large-grid``).
     """
 
     times: list = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
@@ -136,6 +142,10 @@ class ReconstructionConfig:
         if not isinstance(self.times, (list, tuple)) or not self.times:
             raise TypeError(f"reconstruction.times must be a non-empty list of numbers in [0, 1], "
                             f"got {self.times!r}")
+        from efis_nb.util.device import allow_large
+        if len(self.times) > MAX_TIMES and not allow_large():
+            raise ValueError(f"reconstruction.times: expected at most {MAX_TIMES} times (frames to mesh), given "
+                             f"{len(self.times)}; set EFIS_ALLOW_LARGE=1 to lift this bound")
         times = []
         for t in self.times:
             if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= t <= 1.0:
@@ -477,7 +487,8 @@ def _shape_spec(value, base: Path, where: str) -> dict:
         return {"prepared": str(path.resolve()), "sha256": file_sha256(path / "mesh.ply")}
     if path.suffix or "/" in value or os.sep in value:
         if not path.is_file():
-            raise FileNotFoundError(f"{where}: mesh file not found: {path}")
+            from efis_nb.surfaces.spec import not_a_mesh_file
+            raise not_a_mesh_file(path, where)
         return {"path": str(path.resolve()), "sha256": file_sha256(path)}
     raise ValueError(f"{where}: unknown built-in shape {value!r}; built-in shapes: {shapes.names()} "
                      "(or give a mesh file path, or prepared:NAME)")
@@ -670,7 +681,7 @@ def _read_config_file(path, what: str):
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        return yaml.load(path.read_text(), Loader=_Loader), path
+        return yaml.load(_read_text(path), Loader=_Loader), path
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML: {e}") from e
 
@@ -693,6 +704,15 @@ def save_run_config(data: dict | RunConfig, path) -> Path:
     return atomic_write(path, lambda f: f.write(yaml.safe_dump(_plain(data), sort_keys=False)), binary=False)
 
 
+def _read_text(path: Path) -> str:
+    """The UTF-8 text of a config file; ValueError naming the file for a binary one."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: expected a YAML text file (UTF-8), given bytes that are not text "
+                         f"({e.reason} at byte {e.start})") from None
+
+
 def read_yaml(path) -> Any:
-    """YAML with the float fix of this module (``1e-3`` is a float)."""
-    return yaml.load(Path(path).read_text(), Loader=_Loader)
+    """YAML with the float fix of this module (``1e-3`` is a float); a binary file is a ValueError naming it."""
+    return yaml.load(_read_text(Path(path)), Loader=_Loader)
