@@ -123,6 +123,7 @@ def test_mesh_file_paths(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ CLI
+@pytest.mark.slow
 def test_cli_morph_writes_run_and_guards_the_folder(tmp_path, capsys):
     cfg = write(tmp_path / "tiny.yaml", TINY)
     out = tmp_path / "run"

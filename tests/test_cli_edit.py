@@ -272,6 +272,7 @@ def test_handles_off_the_surface_are_a_warning_and_in_the_metrics(tmp_path, caps
     assert m["handles"]["off_surface_max"] > m["handles"]["off_surface_tolerance"]
 
 
+@pytest.mark.slow
 def test_a_mesh_file_edit_keeps_its_sdf_and_reconstruct_never_refits(tmp_path, monkeypatch, capsys):
     from efis_nb.surfaces import fitting
     (tmp_path / "meshes").mkdir()

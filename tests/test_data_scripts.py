@@ -53,6 +53,7 @@ def test_prepare_repairs_on_request_only(tmp_path):
     assert report["repair"]["method"] == "fill_holes" and report["repair"]["watertight"]
     assert report["repair"]["hausdorff"] < 0.2
 
+@pytest.mark.slow
 def test_prepare_faust_pairs_on_figure_stand_ins(tmp_path, monkeypatch):
     reg = tmp_path / "FAUST" / "training" / "registrations"
     reg.mkdir(parents=True)

@@ -62,6 +62,7 @@ def test_refined_check_sees_the_fin_as_the_plain_check_does_not(finned):
     assert plain["surface_error"] == pytest.approx(rep["surface_error"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_exact_implicit_passes_and_an_extra_piece_or_handle_fails(finned):
     """Negative controls: implicits that really differ from the mesh are caught by the refined check,
     with their pieces counted (a real piece is never joined)."""

@@ -591,6 +591,7 @@ def _cli(args, cwd, **env) -> subprocess.CompletedProcess:
                           capture_output=True, text=True)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
 def test_efis_device_cuda_without_cuda_is_one_line_and_exit_2(tmp_path):
     cfg = write(tmp_path / "tiny.yaml", TINY)
@@ -612,6 +613,7 @@ def test_efis_device_cuda_without_cuda_is_one_line_and_exit_2(tmp_path):
     assert check_device("cpu") == torch.device("cpu")
 
 
+@pytest.mark.slow
 def test_an_unknown_efis_preset_is_an_error_even_when_the_config_names_one(tmp_path, monkeypatch):
     from efis_nb.util.device import env_preset
     cfg = write(tmp_path / "tiny.yaml", TINY)          # names preset: ci
