@@ -356,8 +356,6 @@ def _build(p: dict, path: Path):
             s.load_state_dict(state)
             g = _clip(s)
         report = json.loads(p["report"])
-    except ValueError:
-        raise
     except (KeyError, TypeError, AttributeError, RuntimeError) as err:
         raise ValueError(f"load_sdf: {path} is not a valid fitted SDF file ({type(err).__name__}: "
                          f"{' '.join(str(err).split())[:200]})") from err

@@ -254,7 +254,7 @@ def live(field, t: float = 0.5, *, res: int | None = None, bound: float = 1.2, m
     bound : float
     mode : "forw" | "backw" | "meanw" | None
     capacity : (vertices, faces), optional; default 1.5 x the largest of the first mesh, source and target
-    show_shapes, height, menu, band, num_threads : as in :func:`scrub`
+    show_shapes, height, menu, band, num_threads : as in :func:`efis_nb.viz.scrub3d.scrub`
 
     Returns
     -------

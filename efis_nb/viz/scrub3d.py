@@ -3,7 +3,7 @@
 
 The shape at time t is the zero level set of a space-time field f(., t) (Def. 2; f0, f1 or their blend,
 Sec. 5.2, :class:`efis_nb.morphing.fields.MorphField`). Meshes come from marching cubes,
-:func:`efis_nb.surfaces.meshing.extract_mesh`, on grids that :func:`band_grid` evaluates exactly only near the
+:func:`efis_nb.surfaces.meshing.extract_mesh`, on grids that :func:`~efis_nb.viz.frames3d.band_grid` evaluates exactly only near the
 surface (the same meshes as the dense :func:`efis_nb.surfaces.meshing.evaluate_grid`, 5x fewer flow evaluations);
 this module only decides what to evaluate and shows the result.
 
@@ -21,22 +21,22 @@ The 3D views, from most to least interactive (this module: :func:`scrub`, :func:
     lines and moving points), landmarks, and an advected mesh (the source mesh moved by the flow: vertices
     keyframes only, its connectivity is kept).
     Payload: about ``54 A / h^2`` bytes per frame for a surface of area A on a grid of spacing
-    ``h = 2 bound / (res - 1)`` (:func:`estimate_payload`); measured, 21 frames at 64^3 of a sphere to a
+    ``h = 2 bound / (res - 1)`` (:func:`~efis_nb.viz.frames3d.estimate_payload`); measured, 21 frames at 64^3 of a sphere to a
     rounded box send 3.4 MB, and the size grows as res^2. Choose ``res`` and the frame count with that in mind
     (the scrubber says what it sent).
-:class:`LiveView` (:func:`live`)
-    Re-meshes at any t when the slider moves (64^3 by default on a CPU, :data:`LIVE_RES`), in a worker
+:class:`~efis_nb.viz.live3d.LiveView` (:func:`~efis_nb.viz.live3d.live`)
+    Re-meshes at any t when the slider moves (64^3 by default on a CPU, :data:`~efis_nb.viz.live3d.LIVE_RES`), in a worker
     thread: the view says "computing" until the new mesh is sent, moves made meanwhile replace each other
     (stale requests are dropped), and it shows the grid-evaluation and marching-cubes times.
     ``update(t)`` re-meshes from code and moves the slider to t. k3d 3.2 patches same-sized buffers in
     place and, when the indices arrive before the vertices, shows new indices on old vertices; so the arrays are padded to a constant capacity
-    (:func:`pad_mesh`: repeated vertex, degenerate triangles) and sent in one state message with the keys
+    (:func:`~efis_nb.viz.frames3d.pad_mesh`: repeated vertex, degenerate triangles) and sent in one state message with the keys
     in the order vertices, indices (tests/test_browser.py checks the picture in a real browser).
-:func:`filmstrip`, :func:`show_meshes`
+:func:`~efis_nb.viz.stills3d.filmstrip`, :func:`~efis_nb.viz.stills3d.show_meshes`
     Static matplotlib renders (what a notebook viewer such as GitHub shows).
 :func:`save_snapshot`
     k3d's self-contained HTML page (all keyframes and a working time control, offline).
-:func:`compare_modes`
+:func:`~efis_nb.viz.stills3d.compare_modes`
     f0, f1 and the blend at one t, f0 and f1 coloured by their distance to each other.
 
 Without a kernel (GitHub, nbconvert) a widget's output shows a PNG of its current frame and one line,
