@@ -52,6 +52,7 @@ __all__ = [
     "compose_pairwise",
     "f0",
     "f1",
+    "frame_seeds",
     "isometry_energy",
     "mesh_sequence",
     "trajectories",
@@ -259,6 +260,35 @@ def advect(points_or_mesh, flow, t, t0: float = 0.0, *, chunk: int = 65536):
             xt = torch.as_tensor(x[s:s + chunk], dtype=dtype, device=device)
             out[s:s + chunk] = _phi(flow, xt, float(t0), float(t) - float(t0)).cpu().numpy()
     return out
+
+
+def frame_seeds(field: MorphField, t: float, source_points, target_points) -> np.ndarray:
+    """Points on the zero set of a morph's field at time t, from points on the two surfaces, by the flow.
+
+    The frame of the forward field is the source carried by the flow: {f0(., t) = 0} = phi((S0, 0), t),
+    since f0(x, t) = g0(phi((x, t), -t)) (Eq. 18) vanishes exactly where phi((x, t), -t) lies on S0; and
+    {f1(., t) = 0} = phi((S1, 1), t - 1) (Eq. 19). So samples of S0 (or S1) advected to t lie on the frame,
+    however thin the flow has squeezed it, which a grid alone cannot promise. The blend (meanw) has no such
+    image: its zero set lies between the two frames, and both sets of points are returned (the grid
+    evaluator widens its band from them, :func:`efis_nb.surfaces.meshing.seeded_grid`).
+
+    Parameters
+    ----------
+    field : MorphField
+    t : float
+    source_points, target_points : (N, 3) and (M, 3) points on S0 and S1 (e.g. samples of their meshes)
+
+    Returns
+    -------
+    (K, 3) ndarray
+    """
+    t = float(t)
+    out = []
+    if field.mode in ("forw", "meanw"):
+        out.append(advect(np.asarray(source_points, dtype=np.float64), field.flow, t, 0.0))
+    if field.mode in ("backw", "meanw"):
+        out.append(advect(np.asarray(target_points, dtype=np.float64), field.flow, t, 1.0))
+    return np.concatenate(out)
 
 
 def trajectories(points, flow, times: Sequence[float], t0: float = 0.0):

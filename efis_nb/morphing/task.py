@@ -60,6 +60,21 @@ class MorphResult:
     events: list
     trainer: Trainer = field(repr=False)
 
+    def verdict(self, *, times=None, res: int = 96, bound: float = 1.2, refine: int = 0):
+        """Did the morph come out right? :func:`efis_nb.morphing.verdict.assess`, the verdict that
+        ``python -m efis_nb morph`` writes into metrics.json and prints as its last line: the end distances
+        against limits from the shapes' sizes and their own implicits' floors, and the checked topology of
+        the forward field at ``times`` (default 0, 0.1, ..., 1) against the source's. A notebook shows it
+        as a table; ``str(v)`` is its line. Returns a :class:`efis_nb.morphing.verdict.Verdict` (details in
+        ``v.details``)."""
+        from efis_nb.morphing.verdict import assess
+        run = {"stop_reason": self.stop_reason, "steps": self.trainer.step, "steps_planned": self.config.steps,
+               "preset": self.config.flow_preset,
+               "time_budget_s": self.config.time_budget_s, "training_time_s": self.elapsed_s}
+        v, v.details = assess(self.flow, self.source, self.target, times=times, res=res, bound=bound,
+                              refine=refine, g0=self.trainer.g0, g1=self.trainer.g1, run=run)
+        return v
+
     def field(self, mode: str = "meanw"):
         """The space-time implicit field of the morph (``"forw"``: f0, ``"backw"``: f1, ``"meanw"``: the
         blend of Sec. 5.2), a :class:`efis_nb.morphing.fields.MorphField`."""
@@ -204,7 +219,8 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     if shape0.dim != shape1.dim:
         raise ValueError(f"source and target must have the same dimension, got {shape0.dim}D "
                          f"({getattr(shape0, 'name', source)}) and {shape1.dim}D ({getattr(shape1, 'name', target)})")
-    cfg = train_config(preset, **overrides) if config is None else config.replace(**overrides)
+    real = any("path" in i or "prepared" in i for i in (ident0, ident1))    # mesh files: REAL_SHAPE_TRAINING
+    cfg = train_config(preset, real_shapes=real, **overrides) if config is None else config.replace(**overrides)
     volume_scale = None
     if cfg.equalise_volumes:               # the authors' util.scale_volume, before training
         shape0, shape1, alpha, which = equalise_volumes(shape0, shape1)

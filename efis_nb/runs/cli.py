@@ -1,7 +1,7 @@
 """Headless use: ``python -m efis_nb`` (also installed as ``efis-nb``). The run-folder logic lives in
 :mod:`efis_nb.runs.jobs`; this module only parses arguments and turns expected errors into one line.
 
-``python -m efis_nb morph CONFIG.yaml [--out RUN_DIR] [--preset ci|laptop|paper] [--force]``
+``python -m efis_nb morph CONFIG.yaml [--out RUN_DIR] [--preset ci|laptop|paper] [--force] [--strict]``
     Train the morph of a YAML run config (efis_nb.runs.config) and write into RUN_DIR (default
     ``out/<name>``): ``config.yaml`` (the resolved config), ``checkpoint.pt`` (also written every minute
     of training, on Ctrl-C and on SIGTERM), ``meshes/<mode>_t<t>.ply`` (3D: triangle meshes; 2D: the
@@ -12,7 +12,9 @@
     ``sdf_fit.json``, and ``manifest.json`` (what the run wrote: the only files ``--force`` ever
     deletes). A pair of different topology is refused before the folder is made. A RUN_DIR that holds a different run is an error
     (``--force`` overwrites it); the same run is resumed from its checkpoint, or reported as done
-    (``--force`` trains it again from scratch). See :mod:`efis_nb.runs.jobs`.
+    (``--force`` trains it again from scratch). See :mod:`efis_nb.runs.jobs`. The last line printed is the
+    morph's verdict (:mod:`efis_nb.morphing.verdict`, also in metrics.json): "verdict: passed" or "verdict:
+    FAILED: ..." with what failed and what to try; with ``--strict`` a failed verdict exits with status 3.
 
 ``python -m efis_nb edit CONFIG.yaml [--out RUN_DIR] [--preset ci|laptop|paper] [--force]``
     Train the thin-shell edit (Sec. 8, App. C) of a YAML edit config (a shape, handle pairs x0 -> x1:
@@ -25,9 +27,10 @@
     time), ``filmstrip.png``. Handles off the surface are a warning on stderr. See
     :func:`efis_nb.runs.jobs.run_edit`.
 
-``python -m efis_nb reconstruct RUN_DIR [--modes forw backw meanw] [--times 0 0.5 1] [--res 64]``
-    Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section); an
-    edit run folder is meshed as ``meshes/edit_t<t>.ply`` (``--modes`` does not apply to it).
+``python -m efis_nb reconstruct RUN_DIR [--modes forw backw meanw] [--times 0 0.5 1] [--res 64] [--strict]``
+    Mesh a trained run into ``RUN_DIR/meshes`` (defaults: the run config's reconstruction section) and
+    write its metrics.json again, with a morph's verdict as the last line (``--strict``: status 3 when it
+    fails); an edit run folder is meshed as ``meshes/edit_t<t>.ply`` (``--modes`` does not apply to it).
     Given a collection's ``index.json`` (or its folder), meshes every done flow of the collection.
 
 ``python -m efis_nb collection CONFIG.yaml [--out DIR] [--scheduler tcp://host:8786] [--workers N] [--preset ...]``
@@ -50,8 +53,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from efis_nb.morphing.verdict import STRICT_EXIT
 from efis_nb.runs.folder import RunError, RunFolderError, RunInterrupted
-from efis_nb.runs.jobs import reconstruct_run, run_edit, run_morph
+from efis_nb.runs.jobs import _print_verdict, read_verdict, reconstruct_run, run_edit, run_morph
 from efis_nb.util.device import check_environment
 
 __all__ = ["main", "run_morph", "run_edit", "reconstruct_run", "RunFolderError"]
@@ -79,12 +83,18 @@ def _parser() -> argparse.ArgumentParser:
         c.add_argument("--force", action="store_true",
                        help=f"overwrite a run folder that holds a different run, or train the same {what} again "
                             "from scratch (only files this package wrote are deleted)")
+        if command == "morph":
+            c.add_argument("--strict", action="store_true",
+                           help=f"exit with status {STRICT_EXIT} when the morph's verdict fails (metrics.json: end "
+                                "distances or the topology of a frame out of bounds), for scripts")
     r = sub.add_parser("reconstruct", parents=[common], help="mesh a trained run folder into RUN/meshes")
     r.add_argument("run", help="run folder written by 'morph' or 'edit'")
     r.add_argument("--modes", nargs="+", choices=("forw", "backw", "meanw"))
     r.add_argument("--times", nargs="+", type=float)
     r.add_argument("--res", type=int)
     r.add_argument("--bound", type=float)
+    r.add_argument("--strict", action="store_true",
+                   help=f"exit with status {STRICT_EXIT} when the morph's verdict fails")
     c = sub.add_parser("collection", parents=[common],
                        help="train the flows canonical -> shape of a collection config on Dask (Sec. 7)")
     c.add_argument("config", help="YAML collection config (see configs/collections/genus0.yaml, efis_nb.runs.collection)")
@@ -108,8 +118,9 @@ def main(argv=None) -> int:
     try:
         check_environment()     # EFIS_PRESET / EFIS_DEVICE: a bad value is an error even where unused
         if args.command == "morph":
-            run_morph(args.config, args.out, preset=args.preset, force=args.force,
-                      allow_large_grid=args.allow_large_grid)
+            run_dir = run_morph(args.config, args.out, preset=args.preset, force=args.force,
+                                allow_large_grid=args.allow_large_grid)
+            return _strict(args, run_dir)
         elif args.command == "edit":
             run_edit(args.config, args.out, preset=args.preset, force=args.force,
                      allow_large_grid=args.allow_large_grid)
@@ -129,9 +140,11 @@ def main(argv=None) -> int:
                 print(p)
         else:
             paths = reconstruct_run(args.run, modes=args.modes, times=args.times, res=args.res, bound=args.bound,
-                                    allow_large_grid=args.allow_large_grid)
+                                    allow_large_grid=args.allow_large_grid, write_metrics=True)
             for p in paths:
                 print(p)
+            _print_verdict(args.run)
+            return _strict(args, args.run)
     except RunInterrupted as e:
         return e.exit_code
     except KeyboardInterrupt:
@@ -143,6 +156,14 @@ def main(argv=None) -> int:
         print(f"efis-nb: error: {message}", file=sys.stderr)
         return 2
     return 0
+
+
+def _strict(args, run_dir) -> int:
+    """``--strict``: :data:`STRICT_EXIT` when the run's verdict failed (its line is already printed), else 0."""
+    if not getattr(args, "strict", False):
+        return 0
+    v = read_verdict(run_dir)
+    return STRICT_EXIT if v is not None and not v["passed"] else 0
 
 
 def _is_collection(path) -> bool:

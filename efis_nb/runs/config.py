@@ -72,6 +72,7 @@ handle set is a different run).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import re
@@ -226,7 +227,9 @@ class RunConfig:
             raise TypeError(f"{where}: dim must be 2 or 3, got {dim!r}")
         if dim != dims["source"]:
             raise ValueError(f"{where}: dim is {dim} but the shapes are {dims['source']}D")
-        preset, train, train_over, flow = _preset_train_flow(data, where, TRAIN_PRESETS, train_config, dim)
+        real = any("path" in s or "prepared" in s for s in (source, target))     # REAL_SHAPE_TRAINING applies
+        preset, train, train_over, flow = _preset_train_flow(
+            data, where, TRAIN_PRESETS, functools.partial(train_config, real_shapes=real), dim)
         weights = _mapping(data.get("weights"), f"{where}: weights")
         from efis_nb.losses.terms import LossWeights
         valid_w = [f.name for f in dataclasses.fields(LossWeights)]

@@ -18,6 +18,7 @@ import numpy as np
 
 from efis_nb.losses import thin_shell
 from efis_nb.morphing import metrics
+from efis_nb.morphing.verdict import distances_to, mesh_frames, mesh_topology, seed_points
 from efis_nb.runs.folder import (
     MANIFEST,
     RunError,
@@ -29,18 +30,15 @@ from efis_nb.runs.folder import (
 )
 from efis_nb.runs.outputs import (
     _check_mesh_shape,
-    _distances,
-    _mesh_frames,
     _run_shape,
     _save_figure,
-    _topology,
     _write_filmstrip,
     _write_frame,
     _write_json,
 )
 from efis_nb.viz import stills3d
 
-__all__ = ['run_morph', 'run_edit', 'reconstruct_run']
+__all__ = ['read_verdict', 'reconstruct_run', 'run_edit', 'run_morph']
 
 
 
@@ -157,15 +155,19 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     run.claim("meshes", folder=True)
     written, frames, topology = [], {}, {}
     metric_times = sorted(set(rec.times) | {0.0, 1.0}) if write_metrics else rec.times
+    points = (seed_points(s0.mesh), seed_points(s1.mesh)) if rc.dim == 3 else None
     for mode in MODES:
         wanted = mode in rec.modes
-        if not wanted and not (write_metrics and mode in ("forw", "backw")):
+        judged = write_metrics and mode == "forw"     # the verdict checks every forward frame
+        if not (wanted or judged) and not (write_metrics and mode == "backw"):
             continue
         field = fields.MorphField(flow, g0, g1, mode)
-        ts = metric_times if wanted else [1.0 if mode == "forw" else 0.0]
+        ts = metric_times if (wanted or judged) else [0.0]
         with torch.no_grad():
             if rc.dim == 3:
-                frames[mode], topo = _mesh_frames(field, ts, rec, check=write_metrics and wanted)
+                frames[mode], topo = mesh_frames(
+                    field, ts, res=rec.res, bound=rec.bound, check=write_metrics and (wanted or judged),
+                    refine=rec.topology_refine, seeds=lambda t, field=field: fields.frame_seeds(field, t, *points))
                 if topo:
                     topology[mode] = topo
             else:
@@ -177,15 +179,28 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
             path = run.claim(f"meshes/{mode}_t{t:.2f}.ply")
             _write_frame(frames[mode][t], path, rc.dim)
             written.append(path)
-    _write_filmstrip(frames, rec, rc.dim, flow, g0, g1, run.claim("filmstrip.png"))
+    _write_filmstrip(frames, rec, rc.dim, flow, g0, g1, run.claim("filmstrip.png"), shapes=(s0, s1))
     if write_metrics:
         ckpt = load_checkpoint(ckpt_path)
         metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology)
         metrics["sdf_fit"] = {"source": s0.fit_report, "target": s1.fit_report}
+        metrics["verdict"] = _judge(rc, rec, metrics, s0, s1, g0, g1, points, ckpt).to_dict()
         _write_json(metrics, run.claim("metrics.json"))
         if s0.fit_report or s1.fit_report:
             _write_json(metrics["sdf_fit"], run.claim("sdf_fit.json"))
     return written
+
+
+def _judge(rc, rec, metrics, s0, s1, g0, g1, points, ckpt):
+    """:func:`efis_nb.morphing.verdict.judge` of a morph run: its end distances against limits from the shapes'
+    sizes and floors (g1 and g0 themselves meshed on the same grid, against S1 and S0), the forward frames'
+    checked topology against the source's."""
+    from efis_nb.morphing import verdict
+    floors, sizes = verdict.floors(g0, g1, s0, s1, res=rec.res, bound=rec.bound, points=points)
+    run = {"stop_reason": ckpt.get("stop_reason"), "steps": ckpt.get("step"), "steps_planned": rc.train.steps,
+           "preset": rc.preset, "time_budget_s": rc.train.time_budget_s, "training_time_s": ckpt.get("elapsed_s")}
+    ends = {k: metrics[k] for k in ("forw_t1_vs_target", "backw_t0_vs_source")}
+    return verdict.judge(ends, floors, sizes, metrics["topology"]["forw"], verdict.expected_topology(s0), run=run)
 
 
 def _landmark_metrics(rc, flow) -> dict | None:
@@ -220,13 +235,14 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
         "flow_parameters": flow.num_parameters(),
         "E_inv": metrics.inversion_error(flow, n=5000), "E_group": metrics.group_error(flow, n=5000),
         "chamfer_definition": "distances.chamfer_distance: mean squared nearest distance, both ways summed",
-        "forw_t1_vs_target": _distances(frames["forw"][1.0], s1, rc.dim),
-        "backw_t0_vs_source": _distances(frames["backw"][0.0], s0, rc.dim),
+        "forw_t1_vs_target": distances_to(frames["forw"][1.0], s1),
+        "backw_t0_vs_source": distances_to(frames["backw"][0.0], s0),
         "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times,
                            "topology_refine": rec.topology_refine},
         "landmarks": _landmark_metrics(rc, flow),
-        "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or _topology(fr, rc.dim))}
-                            for t, fr in sorted(frames[mode].items())] for mode in rec.modes},
+        "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or mesh_topology(fr, rc.dim))}
+                            for t, fr in sorted(frames[mode].items())]
+                     for mode in [*rec.modes, *(["forw"] if "forw" not in rec.modes else [])]},
     }
 
 
@@ -285,6 +301,7 @@ def _reconstruct_edit(run: RunFolder, ec, rec, write_metrics: bool) -> list[Path
     import torch
 
     from efis_nb.edit.task import EditField
+    from efis_nb.morphing import fields
     from efis_nb.surfaces.spec import _implicit_on
     from efis_nb.training.checkpoint import load_checkpoint, load_flow
     from efis_nb.util.device import check_device, default_device
@@ -297,7 +314,9 @@ def _reconstruct_edit(run: RunFolder, ec, rec, write_metrics: bool) -> list[Path
     run.claim("meshes", folder=True)
     times = sorted(set(rec.times) | {0.0, 1.0}) if write_metrics else rec.times
     with torch.no_grad():
-        frames, topology = _mesh_frames(EditField(flow, g), times, rec, check=write_metrics)
+        points = seed_points(shape.mesh)    # S~_t = phi((S, 0), t): S carried by the flow seeds each grid
+        frames, topology = mesh_frames(EditField(flow, g), times, res=rec.res, bound=rec.bound, check=write_metrics,
+                                       refine=rec.topology_refine, seeds=lambda t: fields.advect(points, flow, t, 0.0))
     written = []
     for t in rec.times:
         path = run.claim(f"meshes/edit_t{t:.2f}.ply")
@@ -347,7 +366,7 @@ def _edit_metrics(ec, rec, flow, shape, frames, topology, ckpt) -> dict:
                 "definition": "thin_shell.editing_energies at t = 1: means over fresh samples y of S of the "
                               "per-point bending (Eq. A7) and stretching (Eq. A8) of S~_1 at x = D^-1(y), "
                               "times the exact area ratio (weighting='area'), whatever the training used"}
-    topo = [{"t": t, **(topology.get(t) or _topology(fr, 3))} for t, fr in sorted(frames.items())]
+    topo = [{"t": t, **(topology.get(t) or mesh_topology(fr, 3))} for t, fr in sorted(frames.items())]
     seen = {(f.get("components_checked", f.get("components")), str(f.get("genus_checked", f.get("genus"))))
             for f in topo}
 
@@ -396,12 +415,14 @@ def _train_in_folder(run_dir: Path, resolved: dict, *, force: bool, build, claim
             raise
         if state == "done":
             print(f"{run_dir}: this run is complete; nothing to do (--force trains it again)")
+            _print_verdict(run_dir)
             return run_dir
         if state == "remesh":
             print(f"{run_dir}: this run is complete but its meshes or metrics.json are missing or unreadable; "
                   "meshing it again")
             paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
             print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
+            _print_verdict(run_dir)
             return run_dir
         ckpt_path = run.path / "checkpoint.pt"
         try:
@@ -433,4 +454,26 @@ def _train_in_folder(run_dir: Path, resolved: dict, *, force: bool, build, claim
             raise RunInterrupted(f"{run_dir}: {how}", 143 if by_term else 130)
         paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
         print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
+    _print_verdict(run_dir)
     return run_dir
+
+
+def read_verdict(run_dir) -> dict | None:
+    """The ``verdict`` block of a morph run's metrics.json (:mod:`efis_nb.morphing.verdict`), or None (an edit
+    run, or no readable metrics.json)."""
+    import json
+    try:
+        data = json.loads((Path(run_dir) / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    v = data.get("verdict") if isinstance(data, dict) else None
+    return v if isinstance(v, dict) and "passed" in v else None
+
+
+def _print_verdict(run_dir) -> None:
+    """The run's verdict as the command's last line (with what to try when it failed)."""
+    v = read_verdict(run_dir)
+    if v is None:
+        return
+    tips = "" if v["passed"] or not v.get("advice") else "; try: " + "; ".join(v["advice"])
+    print(f"{run_dir}: {v['message']}{tips}")

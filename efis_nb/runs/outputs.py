@@ -1,19 +1,17 @@
 """What runs write: meshes of fields at times, filmstrips, JSON, and the distances and topology of frames.
 
-Shared by morph and edit runs (:mod:`efis_nb.runs.jobs`, :mod:`efis_nb.runs.jobs`).
+Shared by morph and edit runs (:mod:`efis_nb.runs.jobs`); the frames, distances and topology they report
+are :mod:`efis_nb.morphing.verdict`'s.
 """
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from pathlib import Path
 
 import numpy as np
 
 from efis_nb.runs.folder import RunFolderError
-from efis_nb.surfaces import distances
-from efis_nb.surfaces.topology import field_topology, surface_topology
 from efis_nb.util.atomic import atomic_write
 from efis_nb.viz import stills3d
 
@@ -39,35 +37,24 @@ def _run_shape(spec, sdf: dict, sdf_file: Path):
                         description=f"mesh file {path} ({fit['method']} SDF of the run)", fit_report=fit)
 
 
-def _mesh_frames(field, times, rec, check: bool):
-    """3D frames of ``field`` at ``times`` (marching cubes at ``rec.res``) and, with ``check``, the topology
-    of each (:func:`efis_nb.surfaces.topology.field_topology` from the same grid, refined ``rec.topology_refine``
-    times in a narrow band, small pieces checked 8x finer)."""
-    from tqdm.auto import tqdm
-
-    from efis_nb.surfaces import meshing
-    from efis_nb.util.device import progress_disabled
-    frames, topology = {}, {}
-    for t in tqdm(list(times), desc="meshing" + (" + topology" if check else ""), unit="frame", leave=False,
-                  disable=progress_disabled()):
-        at = field.at(float(t))
-        grid = meshing.evaluate_grid(at, rec.res, rec.bound, progress=False)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")       # an empty frame is reported in metrics.json
-            frames[t] = meshing.extract_mesh(grid, bound=rec.bound, allow_empty=True)
-        if check:
-            topology[t] = field_topology(at, grid, bound=rec.bound, refine=rec.topology_refine)
-    return frames, topology
+#: Panels per row of a run's 3D filmstrip (11 frames: two rows).
+FILMSTRIP_COLUMNS = 6
 
 
-def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path) -> None:
-    """One PNG of the first reconstruction mode at the reconstruction times (3D: the meshes made)."""
+def _write_filmstrip(frames, rec, dim, flow, g0, g1, path: Path, shapes=None) -> None:
+    """One PNG of the first reconstruction mode at the reconstruction times (3D: the meshes made, large,
+    :data:`FILMSTRIP_COLUMNS` to a row, seen along the principal axes of source and target together
+    (:func:`efis_nb.viz.stills3d.principal_view`) and framed tightly around them)."""
     from efis_nb.morphing import fields
     from efis_nb.viz import view2d
     mode = rec.modes[0]
     if dim == 3:
-        fig = stills3d.show_meshes([frames[mode][t] for t in rec.times], [f"{mode}, t = {t:.2f}" for t in rec.times],
-                                bound=rec.bound)
+        meshes = [frames[mode][t] for t in rec.times]
+        ref = [s.mesh for s in shapes if s is not None and s.mesh is not None] if shapes else []
+        R = stills3d.principal_view(*(ref or meshes)) if any(len(m.vertices) for m in ref or meshes) else None
+        fig = stills3d.show_meshes(meshes, [f"{mode}, t = {t:.2f}" for t in rec.times], bound=rec.bound,
+                                   size=3.2, ncols=FILMSTRIP_COLUMNS, rotation=R, centre=True,
+                                   view=(12.0, -78.0) if R is not None else (20.0, -60.0))
     else:
         fig = view2d.filmstrip(fields.MorphField(flow, g0, g1, mode), rec.times, res=rec.res, bound=rec.bound)
     _save_figure(fig, path)
@@ -120,41 +107,6 @@ def _write_json(data: dict, path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------- reports
-def _surface_points(shape) -> np.ndarray:
-    """Points of a shape's explicit surface (3D: the mesh, sampled by the metrics; 2D: the contours)."""
-    if shape.dim == 3:
-        return shape.mesh
-    return np.concatenate([np.asarray(c) for c in shape.polyline])
-
-
-def _frame_points(frame, dim):
-    if dim == 3:
-        return frame if len(frame.faces) else None
-    return np.concatenate([np.asarray(c) for c in frame]) if frame else None
-
-
-def _distances(frame, shape, dim) -> dict:
-    pred = _frame_points(frame, dim)
-    if pred is None:
-        return {"chamfer": math.nan, "hausdorff": math.nan, "note": "empty reconstruction"}
-    ref = _surface_points(shape)
-    return {"chamfer": distances.chamfer_distance(pred, ref, n_samples=30000),
-            "hausdorff": distances.hausdorff_distance(pred, ref, n_samples=30000)}
-
-
-def _topology(frame, dim) -> dict:
-    """3D: components with the genus of each; 2D: (solid regions, holes) from the orientation of closed contours."""
-    if dim == 3:   # per component: {"components": n, "genus": [one per component], "boundary_edges": ...}
-        return surface_topology(frame)
-    solids = holes = 0
-    for c in frame:
-        c = np.asarray(c)
-        if len(c) > 2 and np.allclose(c[0], c[-1]):
-            area = 0.5 * np.sum(c[:-1, 0] * c[1:, 1] - c[1:, 0] * c[:-1, 1])
-            solids, holes = (solids + 1, holes) if area > 0 else (solids, holes + 1)
-    return {"solids": solids, "holes": holes}
-
-
 def _check_mesh_shape(spec, sdf: dict) -> None:
     """Load and check the mesh of a mesh-file or prepared shape (ValueError / OSError when unusable)."""
     from efis_nb.surfaces.spec import _check_sdf_options, _source_mesh, shape_identity

@@ -43,6 +43,7 @@ __all__ = [
     "extract_mesh",
     "grid_coordinates",
     "refine_grid",
+    "seeded_grid",
 ]
 
 Field = Callable[[torch.Tensor], torch.Tensor]
@@ -235,6 +236,113 @@ def refine_grid(field: Field, grid, bound: float = 1.2, levels: int = 1, *, band
                       f"the band (band = {band:g} cells) provably holds every zero-level piece: raise band",
                       stacklevel=2)
     return G, stats
+
+
+def seeded_grid(field: Field, seeds, res: int, bound: float = 1.2, *, radius: int = 2, level: float = 0.0,
+                chunk: int = 8192, max_rounds: int = 6, device=None, dtype=None):
+    """The grid of :func:`evaluate_grid`, with ``field`` evaluated only near points known to lie on its level set.
+
+    When points on the level set are known beforehand (the frame of a morph's forward field at time t is
+    the source surface carried by the flow, phi((S0, 0), t), so advecting samples of S0 gives them,
+    :func:`efis_nb.morphing.fields.frame_seeds`), the field is evaluated at the nodes within ``radius`` cells
+    of the cells that hold a seed, not at all res^3 nodes. Every other node gets the sign of its region:
+
+    1. the nodes not evaluated form regions (6-connected); each region's sign is read from the evaluated
+       nodes next to it;
+    2. a region next to evaluated nodes of *both* signs is crossed by the level set away from the seeds (a
+       gap between seeds, or a piece they miss): the band is widened there by ``radius`` cells and step 1
+       is repeated, at most ``max_rounds`` times, after which such regions are evaluated in full;
+    3. a region with no evaluated neighbour (no seed at all) is evaluated in full.
+
+    So every grid edge that the level set crosses has exact values at both ends, and marching cubes gives
+    the mesh of the full grid, unless a closed piece of the level set lies wholly inside a region that
+    no seed comes near (a bubble the seeds do not know of: for a morph's frame, a spurious zero of the
+    fitted g0 away from its mesh, which the fit's own check looks for). The value written at the nodes
+    not evaluated is their region's sign times a magnitude larger than any evaluated one.
+
+    Parameters
+    ----------
+    field : callable x (N, 3) -> (N,)
+    seeds : (M, 3) points on or near the level set (those outside the box are ignored)
+    res, bound : the grid, as for :func:`evaluate_grid`
+    radius : band half-width in cells around the seeds' cells
+    level : the iso-value
+    chunk, device, dtype : as for :func:`evaluate_grid` (small chunks are faster for a flow on a CPU)
+    max_rounds : widenings of the band before the regions still crossed are evaluated in full
+
+    Returns
+    -------
+    grid : (res, res, res) ndarray
+    stats : dict with ``evaluated`` (field evaluations), ``fraction`` (of res^3) and ``rounds``
+    """
+    from scipy import ndimage
+    res = _check_res(res)
+    bound = _check_bound(bound)
+    seeds = np.asarray(seeds, dtype=np.float64)
+    if seeds.ndim != 2 or seeds.shape[1] != 3:
+        raise ValueError(f"seeded_grid: expected seeds of shape (M, 3), got {seeds.shape}")
+    if not np.isfinite(seeds).all():
+        raise ValueError(f"seeded_grid: {int((~np.isfinite(seeds)).any(1).sum())} seeds are NaN or infinite")
+    if isinstance(radius, bool) or int(radius) != radius or radius < 0:
+        raise ValueError(f"seeded_grid: radius must be an int >= 0 (cells), got {radius!r}")
+    device, dtype = _resolve_device_dtype(field, device, dtype)
+    h = 2.0 * bound / (res - 1)
+    axis = torch.as_tensor(grid_coordinates(res, bound), dtype=dtype, device=device)
+    G = np.zeros((res,) * 3, dtype=np.float64 if dtype == torch.float64 else np.float32)
+    exact = np.zeros(G.shape, dtype=bool)
+    cube = ndimage.generate_binary_structure(3, 3)
+    inside = seeds[np.all(np.abs(seeds) <= bound, axis=1)]
+    cells = np.clip(np.floor((inside + bound) / h).astype(np.int64), 0, res - 2)
+    todo = np.zeros(G.shape, dtype=bool)
+    for off in np.ndindex(2, 2, 2):                    # the 8 corners of every seed's cell
+        todo[tuple((cells + np.asarray(off)).T)] = True
+    if radius and todo.any():
+        todo = ndimage.binary_dilation(todo, cube, iterations=int(radius))
+    count = 0
+
+    def evaluate(mask):
+        nonlocal count
+        idx = np.argwhere(mask & ~exact)
+        with torch.no_grad():
+            for s in range(0, len(idx), chunk):
+                part = torch.as_tensor(idx[s:s + chunk], device=device)
+                v = field_values(field, axis[part])
+                G[tuple(idx[s:s + chunk].T)] = v.detach().to("cpu", torch.float64).numpy()
+        exact[tuple(idx.T)] = True
+        count += len(idx)
+
+    rounds = 0
+    while True:
+        evaluate(todo)
+        rounds += 1
+        free = ~exact
+        if not free.any():
+            break
+        labels, n = ndimage.label(free)
+        pos, neg = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
+        for a in range(3):                             # the evaluated neighbours of every free node
+            for lo, hi in ((slice(0, -1), slice(1, None)), (slice(1, None), slice(0, -1))):
+                sa = tuple(lo if b == a else slice(None) for b in range(3))
+                sb = tuple(hi if b == a else slice(None) for b in range(3))
+                pair = (labels[sa] > 0) & exact[sb]
+                lab, val = labels[sa][pair], G[sb][pair]
+                pos += np.bincount(lab[val >= level], minlength=n + 1)
+                neg += np.bincount(lab[val < level], minlength=n + 1)
+        crossed = (pos > 0) & (neg > 0)
+        unknown = (pos == 0) & (neg == 0)
+        crossed[0] = unknown[0] = False
+        if not crossed.any() and not unknown.any():
+            fill = max(float(np.abs(G[exact] - level).max()) if exact.any() else 0.0, (radius + 1) * h)
+            sign = np.where(pos > 0, 1.0, -1.0)
+            G[free] = level + sign[labels[free]] * fill
+            break
+        full = np.isin(labels, np.flatnonzero(unknown | (crossed if rounds >= max_rounds else False)))
+        grow = np.isin(labels, np.flatnonzero(crossed)) if rounds < max_rounds else np.zeros_like(full)
+        if grow.any():
+            grow &= ndimage.binary_dilation(exact, cube, iterations=max(int(radius), 1))
+        todo = full | grow
+    _check_finite(G, res, bound)
+    return G, {"evaluated": int(count), "fraction": count / res ** 3, "rounds": rounds}
 
 
 def field_values(field: Field, x: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ['LIMITS', 'TrainConfig', 'TRAIN_PRESETS', 'train_config']
+__all__ = ['LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig', 'train_config']
 
 #: Upper bounds of the work one config may ask for (about 20 and 50 times the paper's 45001 steps and
 #: batch 20000): a typo such as ``steps: 100000000000`` is refused instead of training until killed.
@@ -38,8 +38,9 @@ class TrainConfig:
     lr : float                  Adam learning rate (paper: 5e-5).
     weight_decay : float        Adam's L2 weight decay (paper: 1e-5).
     grad_clip : float | None    global gradient-norm clip (paper: 1.0); None disables it.
-    restart_at : float | None   fraction of ``steps`` at which the best weights are reloaded and Adam is
-                                re-created at ``lr * restart_lr_factor`` (paper: 0.8); None disables it.
+    restart_at : float | None   fraction of ``steps`` (or of ``time_budget_s``, when that comes first) at
+                                which the best weights are reloaded and Adam is re-created at
+                                ``lr * restart_lr_factor`` (paper: 0.8); None disables it.
     restart_lr_factor : float   (paper: 0.1).
     restart_below : float | None  also restart (once) as soon as the best total loss is below this
                                 (authors: 1.0, their "sufficient quality ... switching to overfitting").
@@ -214,16 +215,39 @@ TRAIN_PRESETS: dict[str, dict] = {
 }
 
 
-def train_config(preset: str = "laptop", **overrides) -> TrainConfig:
+#: What a morph of real shapes (mesh files, prepared shapes) gets on top of its preset, for the settings the
+#: user did not give. Two unrelated real shapes need far more than the 200 steps that morph the built-in
+#: shapes: the laptop preset trains until the schedule's early stop (converged) or ``time_budget_s``, sized
+#: so that the whole ``python -m efis_nb morph`` (two fits, training, meshing and checking 11 frames) fits
+#: in 10 minutes on a 2-core CPU (BENCHMARKS.md, "Real pairs"); the restart of the schedule comes at 80 % of
+#: the budget. ``steps`` and ``time_budget_s`` go together: a config that gives either keeps its own.
+REAL_SHAPE_TRAINING: dict[str, dict] = {
+    "laptop": dict(steps=50000, time_budget_s=360.0),
+}
+
+
+def train_config(preset: str = "laptop", *, real_shapes: bool = False, **overrides) -> TrainConfig:
     """The :class:`TrainConfig` of a preset (``"paper"``, ``"laptop"``, ``"ci"``) with overrides.
+
+    ``real_shapes``: the morph has a shape from a mesh file: :data:`REAL_SHAPE_TRAINING` applies to the
+    settings not in ``overrides``.
 
     >>> train_config("ci", steps=20).steps
     20
+    >>> train_config("laptop", real_shapes=True).time_budget_s
+    360.0
     """
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown training preset {preset!r}; expected one of {sorted(TRAIN_PRESETS)}")
     _check_known(overrides, TrainConfig, "TrainConfig")
-    return TrainConfig(**{**TRAIN_PRESETS[preset], **overrides})
+    base = dict(TRAIN_PRESETS[preset])
+    if real_shapes:
+        extra = dict(REAL_SHAPE_TRAINING.get(preset, {}))
+        if {"steps", "time_budget_s"} & set(overrides):
+            extra.pop("steps", None)
+            extra.pop("time_budget_s", None)
+        base.update(extra)
+    return TrainConfig(**{**base, **overrides})
 
 
 def _check_known(overrides: dict, cls, what: str) -> None:

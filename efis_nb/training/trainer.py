@@ -288,9 +288,12 @@ class Trainer:
         restart_step = None if cfg.restart_at is None else round(cfg.restart_at * cfg.steps)
         start = time.perf_counter()
         elapsed0 = self.elapsed_s
-        bar = tqdm(total=cfg.steps, initial=self.step, desc="train", leave=True, dynamic_ncols=True,
+        # a time budget that ends before the steps do: the bar counts its seconds (the postfix gives the step)
+        timed = cfg.time_budget_s is not None and cfg.steps - self.step > 1000
+        bar = tqdm(total=round(cfg.time_budget_s) if timed else cfg.steps, initial=0 if timed else self.step,
+                   desc="train", unit="s" if timed else "it", leave=True, dynamic_ncols=True,
                    disable=progress_disabled())
-        postfix_every = max(1, cfg.steps // 200)
+        postfix_every = 10 if timed else max(1, cfg.steps // 200)
         threads = torch.get_num_threads()
         if cfg.num_threads is not None:
             torch.set_num_threads(cfg.num_threads)
@@ -312,19 +315,25 @@ class Trainer:
                                         f"{self.step} of {cfg.steps} steps")
                     self._event("stop", self.stop_reason)
                     break
-                if restart_step is not None and not self.restarted and self.step >= restart_step:
-                    self._restart()
+                if restart_step is not None and not self.restarted and (
+                        self.step >= restart_step or (cfg.time_budget_s is not None and time.perf_counter() - start
+                                                      >= cfg.restart_at * cfg.time_budget_s)):
+                    self._restart()     # at restart_at of the steps, or of the time budget if that comes first
                 self.elapsed_s = elapsed0 + time.perf_counter() - start
                 self._one_step()
                 stop = self.schedule.after_step(self)          # Schedule: restart, reload, early stops
                 self.step += 1
-                bar.update(1)
+                if timed:
+                    bar.update(min(round(time.perf_counter() - start), bar.total) - bar.n)
+                else:
+                    bar.update(1)
                 if stop is not None:                           # Schedule: early stop
                     self.stop_reason = stop
                     self._event("stop", stop)
                     break
                 if self.history and (self.step % postfix_every == 0 or self.step == cfg.steps):
-                    bar.set_postfix(_postfix(self.history[-1]), refresh=False)
+                    bar.set_postfix({**({"step": self.step} if timed else {}), **_postfix(self.history[-1])},
+                                    refresh=False)
                 if self.checkpoint_path is not None and self.step < cfg.steps and (
                         (cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0)
                         or (cfg.checkpoint_every_s is not None

@@ -15,7 +15,7 @@ from efis_nb.util.device import progress_disabled
 from efis_nb.viz.frames3d import COLORS, _check_field, _check_times, _with_mode, mesh_frames
 from efis_nb.viz.poster import figure_png
 
-__all__ = ['compare_modes', 'filmstrip', 'show_meshes']
+__all__ = ['compare_modes', 'filmstrip', 'principal_view', 'show_meshes']
 
 
 def _poster_png(meshes, titles, bound, lines=None, points=None, color=None) -> bytes:
@@ -46,10 +46,35 @@ def _hex(c: int) -> str:
     return f"#{c:06x}"
 
 
+def principal_view(*meshes) -> np.ndarray:
+    """A rotation (3, 3) that shows meshes along their principal axes, upright where possible.
+
+    The camera looks along the axis of least extent of all the meshes' vertices together (principal
+    component analysis), so their largest extents lie in the picture. Up in the picture is the input's
+    y axis (the convention of OBJ and PLY files, and of this package's shapes) made perpendicular to the
+    viewing direction, or z, then x, when y is nearly the viewing direction. Rows of the result: the
+    picture's right, depth and up directions, i.e. ``vertices @ R.T`` gives coordinates (x right, y into
+    the picture, z up) for :func:`show_meshes` with ``view=(0, -90)``.
+    """
+    pts = np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in meshes if len(m.vertices)])
+    centred = pts - pts.mean(0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    depth = vt[2]                                               # least extent: along the camera
+    for axis in (1, 2, 0):
+        up = np.eye(3)[axis]
+        if abs(up @ depth) < 0.8:
+            break
+    up = up - (up @ depth) * depth
+    up /= np.linalg.norm(up)
+    right = np.cross(depth, up)
+    return np.stack([right, depth, up])
+
+
 def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None = None, *, bound: float = 1.2,
                 colors=None, view: tuple[float, float] = (20.0, -60.0), size: float = 2.4, lines=None,
                 points=None, values=None, cmap: str = "viridis", vmax: float | None = None,
-                value_label: str = "", title: str | None = None):
+                value_label: str = "", title: str | None = None, ncols: int | None = None,
+                rotation=None, centre: bool = False):
     """Matplotlib renders of meshes side by side (flat Lambert shading, painter's order).
 
     Parameters
@@ -66,6 +91,9 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         Colours those meshes by value (a face gets the mean of its vertices) with ``cmap`` over
         [0, ``vmax``] (default: the largest value), and adds a colour bar labelled ``value_label``.
     title : a title over the whole row, optional (room is made for it above the panels' titles)
+    ncols : panels per row (default: all in one row); more panels wrap onto further rows
+    rotation : (3, 3) applied to everything drawn (``p @ rotation.T``), e.g. :func:`principal_view`
+    centre : frame the common box around the centre of what is drawn, not around the origin (tighter)
 
     Returns
     -------
@@ -95,17 +123,35 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         top = max((float(v.max()) for v in values if v is not None and v.size), default=1.0)
         norm = Normalize(0.0, float(vmax) if vmax is not None else (top if top > 0 else 1.0))
         colormap = plt.get_cmap(cmap)
+    if rotation is not None:
+        R = np.asarray(rotation, dtype=np.float64)
+        if R.shape != (3, 3):
+            raise ValueError(f"rotation must be a (3, 3) matrix, got shape {R.shape}")
+        meshes = [trimesh.Trimesh(np.asarray(m.vertices) @ R.T, m.faces, process=False) if len(m.faces) else m
+                  for m in meshes]
+        if lines is not None:
+            lines = np.asarray(lines) @ R.T
+        if points is not None:
+            points = ([np.asarray(p) @ R.T for p in points] if isinstance(points, list)
+                      else np.asarray(points) @ R.T)
+    n = len(meshes)
+    ncols = n if ncols is None else max(1, min(int(ncols), n))
+    nrows = -(-n // ncols)
     head = 0.3 if title else 0.0                      # inches above the panels for the row's title
-    fig = plt.figure(figsize=(size * len(meshes) + (1.1 if values is not None else 0.0), size * 1.05 + head))
+    fig = plt.figure(figsize=(size * ncols + (1.1 if values is not None else 0.0), (size * 1.05) * nrows + head))
     # one common cube around everything drawn (the box [-bound, bound]^3 leaves the shapes small)
     pts = [np.asarray(m.vertices) for m in meshes if len(m.vertices)]
     if lines is not None:
         pts.append(np.asarray(lines).reshape(-1, 3))
-    extent = min(float(bound), 1.05 * max((float(np.abs(p).max()) for p in pts), default=float(bound)))
+    mid = np.zeros(3)
+    if centre and pts:
+        allp = np.concatenate(pts)
+        mid = (allp.max(0) + allp.min(0)) / 2
+    extent = min(float(bound), 1.05 * max((float(np.abs(p - mid).max()) for p in pts), default=float(bound)))
     for k, m in enumerate(meshes):
         if not isinstance(m, trimesh.Trimesh):
             raise TypeError(f"meshes[{k}] must be a trimesh.Trimesh, got {type(m).__name__}")
-        ax = fig.add_subplot(1, len(meshes), k + 1, projection="3d")
+        ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
         # painter's order within the mesh only; lines and points are drawn over it (else mostly hidden)
         ax.computed_zorder = False
         if len(m.faces):
@@ -123,7 +169,8 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
         if points is not None:
             p = np.asarray(points[k] if isinstance(points, list) else points)
             ax.scatter(p[:, 0], p[:, 1], p[:, 2], color=_hex(COLORS["point"]), s=6, depthshade=False, zorder=3)
-        ax.set(xlim=(-extent, extent), ylim=(-extent, extent), zlim=(-extent, extent))
+        ax.set(xlim=(mid[0] - extent, mid[0] + extent), ylim=(mid[1] - extent, mid[1] + extent),
+               zlim=(mid[2] - extent, mid[2] + extent))
         ax.set_box_aspect((1, 1, 1), zoom=1.25)
         ax.view_init(elev=view[0], azim=view[1])
         ax.set_axis_off()
@@ -136,7 +183,7 @@ def show_meshes(meshes: Sequence[trimesh.Trimesh], titles: Sequence[str] | None 
     top = 1.0 - (0.08 * size * 1.05 + head) / fig.get_figheight()
     if title:
         fig.suptitle(title, fontsize=11, y=1.0 - 0.05 / fig.get_figheight(), va="top")
-    fig.subplots_adjust(left=0, right=right, bottom=0, top=top, wspace=0)
+    fig.subplots_adjust(left=0, right=right, bottom=0, top=top, wspace=0, hspace=0.1 if nrows > 1 else 0.0)
     return fig
 
 
