@@ -1,0 +1,297 @@
+"""The morphing methods EFIS is measured against, under one interface (Fig. 6, Fig. 22, Tables 1 and 4).
+
+:func:`fit_peer` trains one method on a pair of shapes, like :func:`efis_nb.morphing.task.morph` trains EFIS,
+and returns a :class:`PeerResult`: ``result.field()`` is the morph's space-time implicit f(x, t), a
+:class:`~efis_nb.morphing.fields.SpaceTimeField` that :func:`efis_nb.morphing.fields.mesh_sequence`, the metrics on
+its meshes and the 2D filmstrips and scrubbers take as they take EFIS's; ``result.trajectories(points,
+times)`` carries points where the method has a map; ``result.elapsed_s`` and ``result.history`` as for EFIS.
+
+======================  ==========================================================  ============  ============
+method                  what is trained (module)                                    f(x, t)       trajectories
+======================  ==========================================================  ============  ============
+``"neural_flow"``       NeuralFlow* (Fig. 6, App. E): the Neural Flow backbone       MorphField    yes (a flow)
+                        with EFIS's losses (:mod:`~efis_nb.baselines.flow_peers`)
+``"node"``              NODE morph (Fig. 22), EFIS's losses, 2D and 3D              MorphField    yes (ODE)
+``"ncf"``               NCF morph (Fig. 22), EFIS's losses, even dimensions (2D)    MorphField    yes (a flow)
+``"lipmlp"``            LipMLP (Liu et al. 2022) (:mod:`~efis_nb.baselines.lipmlp`)  the network   no
+``"nise"``              NISE, vanilla (Novello et al. 2023) (:mod:`~efis_nb.baselines.nise`)  the network   no
+======================  ==========================================================  ============  ============
+
+The flow methods are built exactly as :func:`efis_nb.morphing.task.morph` builds EFIS
+(:func:`efis_nb.morphing.task.build_morph_trainer`: the same shapes, volume equalisation, loss weights,
+batches from the same seed, optimiser and the authors' schedule), with the backbone in place of the EFIS
+flow; the backbone is initialised from the same seed. Their fields are
+:class:`~efis_nb.morphing.fields.MorphField` s (modes ``forw``, ``backw``, ``meanw``, Sec. 5.2).
+LipMLP and NISE train their own space-time network with their own losses on the same shapes and the same
+training preset (steps, batch, learning rate, seed; at ``paper`` their authors' settings), without EFIS's
+schedule; their field is the network itself (one mode).
+
+Not built: INSD (Sang et al. 2025) and ADADIV (Buonomo et al. 2025). :data:`NOT_BUILT` says why and what
+is missing; ``fit_peer("insd", ...)`` raises ``NotImplementedError`` with that text.
+
+Checkpoints and resuming are not supported for peers (the package's checkpoint format describes EFIS
+flows); everything else of the :class:`~efis_nb.training.trainer.Trainer` (guards, best weights, time
+budget, Ctrl-C) applies.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from efis_nb.baselines.flow_peers import FLOW_BACKBONES, morph_backbone
+from efis_nb.morphing.fields import MODES, MorphField
+from efis_nb.training.trainer import Callback, Trainer
+
+__all__ = ["NOT_BUILT", "PEERS", "PeerResult", "end_chamfer", "fit_peer"]
+
+#: The methods :func:`fit_peer` trains.
+PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise")
+
+#: Methods of the paper's comparisons that are not built here, and why.
+NOT_BUILT = {
+    "insd": ("INSD (Sang et al. 2025) is not built: a faithful version needs its paper's exact objective "
+             "(the velocity network and implicit network architectures, the modified level-set equation it "
+             "trains, the weight and form of the divergence penalty, how correspondences are integrated along "
+             "the velocity and at which times, its sampling and schedule), which this package has not "
+             "transcribed from a description it could check; a guess would not be the method the paper's "
+             "Table 4 and Fig. 12 report."),
+    "adadiv": ("ADADIV (Buonomo et al. 2025) is not built: the adaptive-divergence weighting (how the "
+               "divergence target is adapted over space and time against the Eikonal property), its velocity "
+               "and implicit networks and its loss weights have not been transcribed from a description this "
+               "package could check; without them a version would not be the method of the paper's Fig. 6 "
+               "and Tables 1 and 4."),
+}
+
+#: Training-setting overrides per method at the ``paper`` preset (the authors' own settings).
+_PAPER_SETTINGS = {"lipmlp": {"steps": 200_000, "batch_size": 512, "lr": 1e-4},
+                   "nise": {"lr": 1e-4}}
+
+#: The field methods train with plain Adam: none of EFIS's schedule, weight decay or clipping.
+_PLAIN_ADAM = {"restart_at": None, "restart_below": None, "best_improvement": 0.0, "reload_factor": None,
+                   "stop_dirichlet": None, "stop_time": None, "min_lr": None, "weight_decay": 0.0, "grad_clip": None}
+
+_FLOW_OPTIONS = {"neural_flow": ("time_embedding",), "ncf": (), "node": ("node_solver", "node_steps")}
+_FIELD_OPTIONS = {"lipmlp": ("hidden", "layers", "alpha", "box", "activation"),
+                  "nise": ("hidden", "layers", "w0", "speed", "time_range", "box")}
+
+
+@dataclass
+class PeerResult:
+    """What :func:`fit_peer` returns.
+
+    Attributes
+    ----------
+    method : str             one of :data:`PEERS`.
+    model : nn.Module        the trained network (best weights): a flow (flow methods) or the field itself.
+    history, config, best_loss, best_step, stop_reason, interrupted, elapsed_s, events, trainer
+                             as in :class:`efis_nb.morphing.task.MorphResult`.
+    source, target : Shape   the two shapes as trained (after volume equalisation, when on).
+    g0, g1                   their implicits on the training device.
+    options : dict           the method's resolved options (see its module).
+    weights                  the EFIS loss weights (flow methods) or None.
+
+    ``result.flow`` exists only for the flow methods (``hasattr(result, "flow")`` is False otherwise), so
+    :func:`efis_nb.viz.view2d.filmstrip` and ``scrub`` treat a flow peer's result as a morph result (with
+    trajectories and reference shapes) and take a field peer's ``result.field()`` as a plain field.
+    """
+
+    method: str
+    model: nn.Module
+    history: list
+    config: Any
+    best_loss: float
+    best_step: int | None
+    stop_reason: str
+    interrupted: bool
+    elapsed_s: float
+    events: list
+    source: Any
+    target: Any
+    g0: Any = field(repr=False)
+    g1: Any = field(repr=False)
+    options: dict = field(default_factory=dict)
+    weights: Any = None
+    trainer: Trainer = field(default=None, repr=False)
+
+    @property
+    def is_flow(self) -> bool:
+        """True for the methods with a map x(t) (trajectories, group law): NeuralFlow*, NODE, NCF."""
+        return self.method in FLOW_BACKBONES
+
+    @property
+    def flow(self) -> nn.Module:
+        """The trained flow phi (flow methods only; AttributeError otherwise)."""
+        if not self.is_flow:
+            raise AttributeError(f"{self.method!r} has no flow: it trains a space-time field f(x, t) directly "
+                                 "(use result.field())")
+        return self.model
+
+    def field(self, mode: str | None = "meanw"):
+        """The morph's space-time implicit f(x, t): x (N, d), t -> (N,), with ``.at(t)`` and ``.dim``.
+
+        Flow methods: a :class:`~efis_nb.morphing.fields.MorphField` of ``mode`` (``"forw"``: f0, Eq. 18;
+        ``"backw"``: f1, Eq. 19; ``"meanw"``: the blend). Field methods have one field: ``mode`` must be
+        ``"meanw"`` (the default, accepted so that code written for EFIS runs) or None.
+        """
+        if self.is_flow:
+            return MorphField(self.model, self.g0, self.g1, "meanw" if mode is None else mode)
+        if mode not in (None, "meanw"):
+            if mode in MODES:
+                raise ValueError(f"{self.method!r} trains one field f(x, t); the modes 'forw' and 'backw' "
+                                 "(Eq. 18, 19) exist only for the flow methods")
+            raise ValueError(f"mode must be one of {MODES} or None, got {mode!r}")
+        return self.model
+
+    @property
+    def dim(self) -> int:
+        """The dimension d of the morph."""
+        return self.source.dim
+
+    def at(self, t: float):
+        """The slice x -> f(x, t) of :meth:`field` (so a result can be passed where a field is expected)."""
+        return self.field().at(t)
+
+    def trajectories(self, points, times: Sequence[float], t0: float = 0.0):
+        """Positions (T, N, d) of points given at time t0, at each of ``times`` (flow methods only).
+
+        See :func:`efis_nb.morphing.fields.trajectories`; LipMLP and NISE have no map and raise
+        ``TypeError``."""
+        if not self.is_flow:
+            raise TypeError(f"{self.method!r} has no trajectories: it learns f(x, t) without a map x(t) "
+                            "(the paper, Sec. 2: its trajectories are not explicit)")
+        from efis_nb.morphing.fields import trajectories
+        return trajectories(points, self.model, times, t0)
+
+
+def fit_peer(method: str, source, target, preset: str = "laptop", *, options: dict | None = None,
+             weights=None, callbacks: Sequence[Callback] = (), topology: str = "auto", sdf: dict | None = None,
+             **overrides) -> PeerResult:
+    """Train morphing method ``method`` from ``source`` (S0, t = 0) to ``target`` (S1, t = 1).
+
+    Parameters
+    ----------
+    method : str
+        One of :data:`PEERS` (``"neural_flow"``, ``"node"``, ``"ncf"``, ``"lipmlp"``, ``"nise"``).
+    source, target : str or Shape
+        As for :func:`efis_nb.morphing.task.morph` (built-in names, mesh paths, Shape objects).
+    preset : ``"ci"``, ``"laptop"`` (default) or ``"paper"``
+        The training preset (:data:`efis_nb.training.settings.TRAIN_PRESETS`); the flow backbones match
+        the size of the preset's EFIS flow; LipMLP and NISE take their own sizes per preset and, at
+        ``paper``, their authors' training settings.
+    options : dict, optional
+        The method's options: NeuralFlow* ``time_embedding``; NODE ``node_solver``, ``node_steps``;
+        LipMLP ``hidden``, ``layers``, ``alpha``, ``box``, ``activation``; NISE ``hidden``, ``layers``,
+        ``w0``, ``speed``, ``time_range``, ``box`` (see each module's docstring).
+    weights : LossWeights or dict, optional
+        EFIS's loss weights, for the flow methods (default the paper's).
+    callbacks : sequence of ``fn(step, trainer)``
+    topology, sdf : as for :func:`efis_nb.morphing.task.morph`.
+    **overrides
+        :class:`~efis_nb.training.settings.TrainConfig` fields (``steps=``, ``seed=``, ``lr=``...).
+
+    Returns
+    -------
+    PeerResult
+
+    Examples
+    --------
+    >>> res = fit_peer("lipmlp", "circle", "star", preset="ci")                    # doctest: +SKIP
+    >>> fields.mesh_sequence(res.field(), [0, 0.5, 1], res=64)                      # doctest: +SKIP
+    """
+    from efis_nb.morphing.task import build_morph_trainer
+
+    if not isinstance(method, str):
+        raise TypeError(f"method must be a str, one of {PEERS}, got {type(method).__name__}")
+    key = method.lower()
+    if key in NOT_BUILT:
+        raise NotImplementedError(NOT_BUILT[key])
+    if key not in PEERS:
+        raise ValueError(f"unknown morphing method {method!r}; expected one of {PEERS} "
+                         f"(not built: {sorted(NOT_BUILT)})")
+    options = dict(options or {})
+    allowed = _FLOW_OPTIONS.get(key) or _FIELD_OPTIONS.get(key, ())
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise TypeError(f"unknown option(s) {unknown} for {key!r}; its options: {list(allowed)}")
+    is_flow = key in FLOW_BACKBONES
+    if not is_flow and weights is not None:
+        raise ValueError(f"weights are EFIS's loss weights, for the flow methods {FLOW_BACKBONES}; "
+                         f"{key!r} has its own loss (see its options)")
+    settings = dict(_PAPER_SETTINGS.get(key, {})) if preset == "paper" else {}
+    if not is_flow:
+        settings.update(_PLAIN_ADAM)
+    settings.update(overrides)
+    trainer0, shape0, shape1, w = build_morph_trainer(source, target, preset, weights=weights, sdf=sdf,
+                                                      topology=topology, **settings)
+    cfg, g0, g1 = trainer0.config, trainer0.g0, trainer0.g1
+    meta = {"task": "peer", "method": key, "source": trainer0.meta["source"], "target": trainer0.meta["target"],
+            "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()}}
+    if is_flow:
+        with torch.random.fork_rng(devices=[]):          # initialised like efis_nb.morph's flow, from the seed
+            torch.manual_seed(cfg.seed)
+            model = morph_backbone(key, shape0.dim, cfg.flow_preset, **options)
+        loss_fn, resolved = trainer0.loss_fn, dict(options)
+    elif key == "lipmlp":
+        from efis_nb.baselines.lipmlp import build_lipmlp
+        model, loss_fn, resolved = build_lipmlp(shape0.dim, g0, g1, cfg, preset=preset, **options)
+    else:
+        from efis_nb.baselines.nise import build_nise
+        model, loss_fn, resolved = build_nise(shape0, shape1, g0, g1, cfg, preset=preset, **options)
+    trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, meta=meta)
+    if is_flow:
+        trainer.schedule.weights = w.as_dict()            # the authors' early stop, as for EFIS
+    trainer.source, trainer.target, trainer.g0, trainer.g1 = shape0, shape1, g0, g1
+    res = trainer.fit()
+    return PeerResult(method=key, model=res.model, history=res.history, config=cfg, best_loss=res.best_loss,
+                      best_step=res.best_step, stop_reason=res.stop_reason, interrupted=res.interrupted,
+                      elapsed_s=res.elapsed_s, events=res.events, source=shape0, target=shape1, g0=g0, g1=g1,
+                      options=resolved, weights=w if is_flow else None, trainer=trainer)
+
+
+def end_chamfer(result, *, res: int = 128, bound: float = 1.2, n_samples: int = 10000) -> dict:
+    """Chamfer distances of a morph's own ends to the shapes: ``chamfer0`` at t = 0 against S0, ``chamfer1``
+    at t = 1 against S1, for a :class:`PeerResult` or an EFIS :class:`~efis_nb.morphing.task.MorphResult`.
+
+    What is compared is what the method itself produces at each end. A flow's blended field equals g0 and
+    g1 at the ends by construction, so for flows (EFIS and the flow peers) the end shapes are those the flow
+    carries: f1 = g1(phi((x, 0), 1)) at t = 0 (S1 carried back, ``backw``) and f0 = g0(phi((x, 1), -1))
+    at t = 1 (S0 carried forward, ``forw``). LipMLP and NISE have one field, fitted at both ends.
+    Zero sets by :func:`efis_nb.morphing.fields.mesh_sequence` (contours in 2D, meshes in 3D), distances by
+    :func:`efis_nb.surfaces.distances.chamfer_distance` against the shapes' polylines (2D) or meshes (3D);
+    an end with no zero set gives inf.
+
+    Returns
+    -------
+    dict with ``chamfer0``, ``chamfer1`` (floats).
+    """
+    from efis_nb.morphing.fields import mesh_sequence
+    from efis_nb.surfaces import distances
+
+    flow_like = getattr(result, "is_flow", None)
+    flow_like = hasattr(result, "flow") if flow_like is None else flow_like
+    f_start, f_end = (result.field("backw"), result.field("forw")) if flow_like else (result.field(),) * 2
+    out = {}
+    for k, (f, t, shape) in enumerate(((f_start, 0.0, result.source), (f_end, 1.0, result.target))):
+        frame = mesh_sequence(f, [t], res=res, bound=bound, progress=False, allow_empty=True)[0]
+        pts = _frame_points(frame)
+        out[f"chamfer{k}"] = (float("inf") if pts is None or len(pts) == 0
+                              else distances.chamfer_distance(pts, _shape_points(shape), n_samples=n_samples))
+    return out
+
+
+def _frame_points(frame):
+    if isinstance(frame, list):                     # 2D: a list of (M, 2) curves
+        return np.concatenate(frame) if frame else None
+    return frame if len(frame.vertices) else None   # 3D: a mesh (sampled by chamfer_distance)
+
+
+def _shape_points(shape):
+    if shape.dim == 2:
+        return np.concatenate([np.asarray(c) for c in shape.polyline])
+    return shape.mesh
+

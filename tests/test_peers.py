@@ -1,0 +1,243 @@
+"""The morphing peers of efis_nb.baselines.peers: each reaches its target on circle -> star, its field has the
+interface of EFIS's MorphField (slices, meshing, filmstrips, scrubbers), seeds reproduce, bad inputs are refused.
+
+Targets: the Chamfer distance of a method's own ends (efis_nb.baselines.peers.end_chamfer: the flow's
+transported shapes for flows, the field's zero sets for LipMLP and NISE) against circle (t = 0) and star
+(t = 1). The identity flow gives 0.0194 at t = 0 and 0.0176 at t = 1 on this pair (measured), and each
+test checks that its method before training is above its threshold, so every threshold can fail. Sizes are
+the ci preset's with fewer steps and smaller batches; no test has a time limit.
+"""
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from efis_nb.baselines.flow_peers import PsiView, morph_backbone
+from efis_nb.baselines.lipmlp import LipMLPField, LipschitzLinear
+from efis_nb.baselines.ncf import NeuralConjugateFlow
+from efis_nb.baselines.node import NODEFlow
+from efis_nb.baselines.peers import NOT_BUILT, PEERS, end_chamfer, fit_peer
+from efis_nb.morphing import fields, metrics
+from efis_nb.morphing.fields import MorphField, SpaceTimeField
+from efis_nb.surfaces import meshing
+
+PAIR = ("circle", "star")
+
+# An untrained field has no zero set in the box (inf Chamfer, which the targets test wants), and a
+# briefly trained NISE field is still negative on the box's edge at in-between times: meshing says so.
+pytestmark = [pytest.mark.filterwarnings("ignore:level 0.0 is not crossed:UserWarning"),
+              pytest.mark.filterwarnings("ignore:the surface is cut by the grid box:UserWarning")]
+
+#: method -> (training overrides, options, Chamfer threshold at each end)
+TARGETS = {
+    "lipmlp": ({"steps": 300}, {}, 0.012),
+    "nise": ({"steps": 200}, {}, 2e-3),
+    "neural_flow": ({"steps": 60, "batch_size": 200}, {}, 1e-3),
+    "ncf": ({"steps": 60, "batch_size": 200}, {}, 0.014),
+    "node": ({"steps": 30, "batch_size": 100}, {"node_steps": 4}, 0.01),
+}
+SLOW = {"ncf", "node"}
+
+
+@functools.cache
+def trained(method):
+    overrides, options, _ = TARGETS[method]
+    return fit_peer(method, *PAIR, preset="ci", options=options, **overrides)
+
+
+@functools.cache
+def untrained(method):
+    overrides, options, _ = TARGETS[method]
+    return fit_peer(method, *PAIR, preset="ci", options=options, **{**overrides, "steps": 1, "lr": 1e-12})
+
+
+def _params(methods):
+    return [pytest.param(m, marks=pytest.mark.slow) if m in SLOW else m for m in methods]
+
+
+# ------------------------------------------------------------------------------------------ targets
+@pytest.mark.parametrize("method", _params(PEERS))
+def test_each_method_reaches_its_target_which_an_untrained_model_misses(method):
+    thr = TARGETS[method][2]
+    before = end_chamfer(untrained(method), res=96)
+    after = end_chamfer(trained(method), res=96)
+    assert max(before.values()) > thr, (method, before)
+    assert after["chamfer0"] < thr and after["chamfer1"] < thr, (method, after)
+    res = trained(method)
+    assert res.elapsed_s > 0 and len(res.history) == TARGETS[method][0]["steps"]
+    assert res.history[-1]["total"] < res.history[0]["total"]
+
+
+def test_efis_measured_the_same_way_reaches_the_flow_threshold():
+    from efis_nb.morphing.task import morph
+    res = morph(*PAIR, preset="ci", steps=60, batch_size=200)
+    q = end_chamfer(res, res=96)
+    assert q["chamfer0"] < TARGETS["neural_flow"][2] and q["chamfer1"] < TARGETS["neural_flow"][2], q
+
+
+# ------------------------------------------------------------------------------------------ interface
+@pytest.mark.parametrize("method", _params(PEERS))
+def test_field_has_the_morph_field_interface(method):
+    from efis_nb.viz import view2d
+
+    res = trained(method)
+    f = res.field()
+    assert isinstance(f, SpaceTimeField) and f.dim == 2
+    x = torch.rand(50, 2) * 2 - 1
+    with torch.no_grad():
+        v = f(x, 0.5)
+        vt = f(x, torch.full((50,), 0.5))
+        vc = f(x, torch.full((50, 1), 0.5))
+        va = f.at(0.5)(x)
+    assert v.shape == (50,) and torch.isfinite(v).all()
+    torch.testing.assert_close(vt, v, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(vc, v, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(va, v, rtol=0, atol=0)
+    frames = fields.mesh_sequence(f, [0.0, 0.5, 1.0], res=48, progress=False)
+    assert len(frames) == 3 and all(isinstance(c, list) and len(c) >= 1 for c in frames)
+    contours = meshing.extract_contours(f.at(0.25), res=48)
+    assert contours and all(c.shape[1] == 2 for c in contours)
+    for subject in (res, f):                   # the result itself (as a MorphResult) and its field
+        fig = view2d.filmstrip(subject, (0.0, 0.5, 1.0), res=24)
+        assert fig.frames.shape == (3, 24, 24) and np.isfinite(fig.frames).all()
+    import matplotlib.pyplot as plt
+    plt.close("all")
+    w = view2d.scrub(f, times=[0.0, 0.5, 1.0], res=16, size=64, progress=False, show_shapes=False)
+    assert w.frames.shape == (3, 16, 16)
+
+
+@pytest.mark.parametrize("method", _params(["neural_flow", "ncf", "node"]))
+def test_flow_methods_have_trajectories_flow_laws_and_modes(method):
+    res = trained(method)
+    assert res.is_flow and hasattr(res, "flow")
+    pts = res.source.polyline[0][:40]
+    traj = res.trajectories(pts, [0.0, 0.5, 1.0])
+    assert traj.shape == (3, 40, 2)
+    np.testing.assert_array_equal(traj[0], pts.astype(np.float32).astype(traj.dtype))   # exactly, in float32
+    with torch.no_grad():           # S0 carried to t = 1 lies near S1
+        d1 = res.g1(torch.as_tensor(traj[2], dtype=torch.float32)).abs().mean()
+    assert float(d1) < 0.05, float(d1)
+    assert isinstance(res.field("forw"), MorphField) and res.field("backw").mode == "backw"
+    e_inv = metrics.inversion_error(res.flow, n=200, dim=2)
+    e_group = metrics.group_error(res.flow, n=200, dim=2)
+    tol = 1e-8 if method != "node" else 1e-3       # NODE: up to its fixed-step solver
+    assert e_inv < tol and e_group < tol, (e_inv, e_group)
+
+
+@pytest.mark.parametrize("method", ["lipmlp", "nise"])
+def test_field_methods_have_one_field_and_no_trajectories(method):
+    res = trained(method)
+    assert not res.is_flow and not hasattr(res, "flow")
+    assert res.field() is res.field(None) is res.model
+    with pytest.raises(ValueError, match="forw"):
+        res.field("forw")
+    with pytest.raises(TypeError, match="no trajectories"):
+        res.trajectories(np.zeros((3, 2)), [0.0, 1.0])
+
+
+@pytest.mark.slow
+def test_neural_flow_star_morphs_in_3d():
+    res = fit_peer("neural_flow", "sphere", "rounded_box", preset="ci", steps=3, batch_size=100)
+    f = res.field()
+    assert f.dim == 3
+    meshes = fields.mesh_sequence(f, [0.0, 0.5], res=16, progress=False)
+    assert len(meshes) == 2 and len(meshes[1].faces) > 0
+    assert res.trajectories(np.zeros((4, 3)), [0.0, 1.0]).shape == (2, 4, 3)
+
+
+# ------------------------------------------------------------------------------------------ pieces
+@pytest.mark.parametrize("make, inv_tol", [(lambda: NeuralConjugateFlow(2, "ci"), 1e-10),   # a flow exactly
+                                           # fixed steps (the morph's solver): each point's solve is
+                                           # independent of the batch, so per-point Jacobians compare
+                                           (lambda: NODEFlow(2, "ci", method="rk4", options={"step_size": 0.125}),
+                                            2e-3)],          # RK4 error at 8 steps: 4.7e-4 measured
+                         ids=["ncf", "node"])
+def test_psi_view_is_the_backbones_flow_with_exact_derivatives(make, inv_tol):
+    torch.manual_seed(0)
+    backbone = make().double().perturb_(0.3, torch.Generator().manual_seed(1))
+    view = PsiView(backbone)
+    x = torch.rand(6, 2, dtype=torch.float64) * 2 - 1
+    t = torch.rand(6, dtype=torch.float64)
+    y = view.psi(x, t)[0]
+    torch.testing.assert_close(y, backbone(x, 0.0, t))
+    torch.testing.assert_close(view.psi_inv(y, t)[0], x, rtol=0, atol=inv_tol)
+    assert (y - x).abs().max() > 1e-3                      # it moves points
+    _y2, logdet, J, dt = view.psi_derivatives(x, t)
+    for i in range(6):
+        ti = t[i:i + 1]
+        Ji = torch.autograd.functional.jacobian(lambda p, ti=ti: backbone(p[None], 0.0, ti)[0], x[i])
+        torch.testing.assert_close(J[i], Ji, rtol=1e-6, atol=1e-8)
+        torch.testing.assert_close(logdet[i], torch.linalg.slogdet(Ji)[1], rtol=1e-6, atol=1e-8)
+        h = 1e-5
+        fd = (backbone(x[i:i + 1], 0.0, t[i:i + 1] + h) - backbone(x[i:i + 1], 0.0, t[i:i + 1] - h))[0] / (2 * h)
+        torch.testing.assert_close(dt[i], fd, rtol=1e-4, atol=1e-6)
+
+
+def test_lipschitz_layers_bound_the_field():
+    gen = torch.Generator().manual_seed(0)
+    lin = LipschitzLinear(5, 7, gen)
+    with torch.no_grad():
+        lin.c.fill_(0.3)
+        W, bound = lin.normalised_weight(), float(lin.lipschitz_bound())
+    assert float(W.abs().sum(1).max()) <= bound * (1 + 1e-6)
+    assert float(W.abs().sum(1).max()) > 0.99 * bound                  # the bound is attained
+    f = LipMLPField(2, hidden=16, layers=3, generator=gen)
+    with torch.no_grad():
+        for layer in f.linears:
+            layer.c.fill_(0.5)
+        a, b = torch.rand(500, 3, generator=gen) * 2 - 1, torch.rand(500, 3, generator=gen) * 2 - 1
+        ratio = (f(a[:, :2], a[:, 2]) - f(b[:, :2], b[:, 2])).abs() / (a - b).abs().max(1).values
+        bound = float(f.lipschitz_bound())
+    assert math.isclose(bound, float(torch.nn.functional.softplus(torch.tensor(0.5))) ** 4, rel_tol=1e-6)
+    assert float(ratio.max()) <= bound * (1 + 1e-5)
+
+
+# ------------------------------------------------------------------------------------------ seeds
+@pytest.mark.parametrize("method, kw", [("lipmlp", {"steps": 15}), ("nise", {"steps": 10}),
+                                        ("neural_flow", {"steps": 3, "batch_size": 100})])
+def test_seeds_reproduce(method, kw):
+    a = fit_peer(method, *PAIR, preset="ci", seed=3, **kw)
+    b = fit_peer(method, *PAIR, preset="ci", seed=3, **kw)
+    c = fit_peer(method, *PAIR, preset="ci", seed=4, **kw)
+    assert [h["total"] for h in a.history] == [h["total"] for h in b.history]
+    x = torch.rand(64, 2, generator=torch.Generator().manual_seed(9)) * 2 - 1
+    with torch.no_grad():
+        va, vb, vc = (r.field()(x, 0.4) for r in (a, b, c))
+    torch.testing.assert_close(va, vb, rtol=0, atol=0)
+    assert (va - vc).abs().max() > 1e-6
+
+
+# ------------------------------------------------------------------------------------------ errors
+def test_bad_inputs_give_clear_errors():
+    with pytest.raises(ValueError, match="unknown morphing method 'efis2'"):
+        fit_peer("efis2", *PAIR, preset="ci", steps=1)
+    for name in NOT_BUILT:
+        with pytest.raises(NotImplementedError, match=name.upper()):
+            fit_peer(name, *PAIR, preset="ci", steps=1)
+    with pytest.raises(TypeError, match="method must be a str"):
+        fit_peer(3, *PAIR)
+    with pytest.raises(TypeError, match=r"unknown option\(s\) \['w0'\] for 'lipmlp'"):
+        fit_peer("lipmlp", *PAIR, preset="ci", steps=1, options={"w0": 3})
+    with pytest.raises(ValueError, match="weights are EFIS's loss weights"):
+        fit_peer("nise", *PAIR, preset="ci", steps=1, weights={"iso": 0.0})
+    with pytest.raises(ValueError, match="alpha must be a finite number >= 0"):
+        fit_peer("lipmlp", *PAIR, preset="ci", steps=1, options={"alpha": -1.0})
+    with pytest.raises(ValueError, match="time_range"):
+        fit_peer("nise", *PAIR, preset="ci", steps=1, options={"time_range": (0.5, 0.2)})
+    with pytest.raises(ValueError, match="even dimension"):
+        morph_backbone("ncf", 3, "ci")
+    with pytest.raises(ValueError, match="node_solver"):
+        morph_backbone("node", 2, "ci", node_solver="euler")
+    with pytest.raises(ValueError, match="node_steps"):
+        morph_backbone("node", 2, "ci", node_steps=0)
+    with pytest.raises(ValueError, match="unknown training preset"):
+        fit_peer("lipmlp", *PAIR, preset="fast", steps=1)
+    f = LipMLPField(2, 8, 2)
+    with pytest.raises(ValueError, match=r"\(N, 2\) tensor"):
+        f(torch.zeros(4, 3), 0.5)
+    with pytest.raises(ValueError, match=r"t must be a scalar or have shape \(4,\)"):
+        f(torch.zeros(4, 2), torch.zeros(5))
+    with pytest.raises(ValueError, match="activation"):
+        LipMLPField(2, 8, 2, activation="gelu")
