@@ -63,7 +63,7 @@ def test_each_method_reaches_its_target_which_an_untrained_model_misses(method):
     thr = TARGETS[method][2]
     before = end_chamfer(untrained(method), res=96)
     after = end_chamfer(trained(method), res=96)
-    assert max(before.values()) > thr, (method, before)
+    assert max(before["chamfer0"], before["chamfer1"]) > thr, (method, before)
     assert after["chamfer0"] < thr and after["chamfer1"] < thr, (method, after)
     res = trained(method)
     assert res.elapsed_s > 0 and len(res.history) == TARGETS[method][0]["steps"]

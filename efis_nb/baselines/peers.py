@@ -254,8 +254,9 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
 
 
 def end_chamfer(result, *, res: int = 128, bound: float = 1.2, n_samples: int = 10000) -> dict:
-    """Chamfer distances of a morph's own ends to the shapes: ``chamfer0`` at t = 0 against S0, ``chamfer1``
-    at t = 1 against S1, for a :class:`PeerResult` or an EFIS :class:`~efis_nb.morphing.task.MorphResult`.
+    """Chamfer and Hausdorff distances of a morph's own ends to the shapes: ``chamfer0``, ``hausdorff0`` at
+    t = 0 against S0, ``chamfer1``, ``hausdorff1`` at t = 1 against S1, for a :class:`PeerResult` or an EFIS
+    :class:`~efis_nb.morphing.task.MorphResult`.
 
     What is compared is what the method itself produces at each end. A flow's blended field equals g0 and
     g1 at the ends by construction, so for flows (EFIS and the flow peers) the end shapes are those the flow
@@ -267,7 +268,7 @@ def end_chamfer(result, *, res: int = 128, bound: float = 1.2, n_samples: int = 
 
     Returns
     -------
-    dict with ``chamfer0``, ``chamfer1`` (floats).
+    dict with ``chamfer0``, ``chamfer1``, ``hausdorff0``, ``hausdorff1`` (floats).
     """
     from efis_nb.morphing.fields import mesh_sequence
     from efis_nb.surfaces import distances
@@ -279,9 +280,11 @@ def end_chamfer(result, *, res: int = 128, bound: float = 1.2, n_samples: int = 
     for k, (f, t, shape) in enumerate(((f_start, 0.0, result.source), (f_end, 1.0, result.target))):
         frame = mesh_sequence(f, [t], res=res, bound=bound, progress=False, allow_empty=True)[0]
         pts = _frame_points(frame)
-        out[f"chamfer{k}"] = (float("inf") if pts is None or len(pts) == 0
-                              else distances.chamfer_distance(pts, _shape_points(shape), n_samples=n_samples))
-    return out
+        empty = pts is None or (not hasattr(pts, "vertices") and len(pts) == 0)
+        ref = _shape_points(shape)
+        out[f"chamfer{k}"] = float("inf") if empty else distances.chamfer_distance(pts, ref, n_samples=n_samples)
+        out[f"hausdorff{k}"] = float("inf") if empty else distances.hausdorff_distance(pts, ref, n_samples=n_samples)
+    return {k: out[k] for k in ("chamfer0", "chamfer1", "hausdorff0", "hausdorff1")}
 
 
 def _frame_points(frame):
