@@ -56,6 +56,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_morph_quality.py
 	$(BIN)/python benchmarks/bench_sdf_fit.py --siren-steps 100
 	$(BIN)/python benchmarks/bench_editing.py
+	$(BIN)/python benchmarks/bench_peers.py --preset ci --steps 150
 
 # Re-execute the notebooks in place with the laptop preset and strip widget state (what is committed).
 notebooks: $(STAMP)

@@ -70,11 +70,39 @@ def test_each_method_reaches_its_target_which_an_untrained_model_misses(method):
     assert res.history[-1]["total"] < res.history[0]["total"]
 
 
-def test_efis_measured_the_same_way_reaches_the_flow_threshold():
+@functools.cache
+def efis():
     from efis_nb.morphing.task import morph
-    res = morph(*PAIR, preset="ci", steps=60, batch_size=200)
-    q = end_chamfer(res, res=96)
+    return morph(*PAIR, preset="ci", **TARGETS["neural_flow"][0])
+
+
+def test_efis_measured_the_same_way_reaches_the_flow_threshold():
+    q = end_chamfer(efis(), res=96)
     assert q["chamfer0"] < TARGETS["neural_flow"][2] and q["chamfer1"] < TARGETS["neural_flow"][2], q
+
+
+def test_neural_flow_star_is_notebook_01s_recipe_and_lags_behind_efis():
+    """fit_peer("neural_flow") is the recipe of notebook 01 (the Neural Flow under the EFIS morph's own loss
+    closure, initialised from the seed); and its motion is held back near t = 0 (Sec. 6.1, Fig. 6)."""
+    from efis_nb.baselines.neural_flow import NeuralFlow
+    from efis_nb.morphing.task import morph
+    from efis_nb.training.trainer import Trainer
+    from efis_nb.viz import view2d
+
+    ref = morph(*PAIR, preset="ci", steps=3, batch_size=100)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(ref.config.seed)
+        nf = NeuralFlow(dim=2, preset=ref.config.flow_preset)
+    recipe = Trainer(nf, ref.trainer.loss_fn, ref.config).fit()
+    peer = fit_peer("neural_flow", *PAIR, preset="ci", steps=3, batch_size=100)
+    assert [h["total"] for h in peer.history] == [h["total"] for h in recipe.history]
+    times = np.linspace(0.0, 1.0, 21)
+    curve = trained("neural_flow").source.polyline[0][:-1]
+    half = {}
+    for name, flow in (("nf", trained("neural_flow").flow), ("efis", efis().flow)):
+        m = view2d.motion_profile(fields.trajectories(curve, flow, times))
+        half[name] = float(np.interp(0.5, times, m))
+    assert half["nf"] < 0.4 and half["nf"] < half["efis"] - 0.1, half
 
 
 # ------------------------------------------------------------------------------------------ interface

@@ -41,9 +41,16 @@ prints under ours.
 Measuring (:func:`efis_nb.baselines.table2.compare_backbones`, :func:`format_table`): Monte Carlo E_inv, E_group as Eq. (20, 21),
 forward and auto-diff times, and the memory that reverse-mode differentiation needs.
 
+Morphing peers (issue 28, Fig. 6, Fig. 22): :func:`efis_nb.baselines.peers.fit_peer` trains NeuralFlow*,
+NODE or NCF with EFIS's losses (:mod:`~efis_nb.baselines.flow_peers`), LipMLP
+(:mod:`~efis_nb.baselines.lipmlp`) or NISE (:mod:`~efis_nb.baselines.nise`) on a pair of shapes and returns a
+result whose ``field()`` the package's meshing, metrics and 2D views take as they take EFIS's.
+
 Modules: :mod:`~efis_nb.baselines.backbone` (the shared interface), :mod:`~efis_nb.baselines.neural_flow`,
 :mod:`~efis_nb.baselines.node`, :mod:`~efis_nb.baselines.iresnet`, :mod:`~efis_nb.baselines.ncf`,
 :mod:`~efis_nb.baselines.table2` (Table 2: models of similar size and their measurements),
-:mod:`~efis_nb.baselines.table4` (Table 4: keyframes against end poses and ARAP).
+:mod:`~efis_nb.baselines.table4` (Table 4: keyframes against end poses and ARAP), :mod:`~efis_nb.baselines.peers`
+(the morphing peers), :mod:`~efis_nb.baselines.flow_peers`, :mod:`~efis_nb.baselines.lipmlp`,
+:mod:`~efis_nb.baselines.nise`.
 
 """

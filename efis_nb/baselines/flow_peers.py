@@ -1,5 +1,32 @@
 """Flow backbones as morphs trained with EFIS's losses: NeuralFlow* (Fig. 6), NODE and NCF (Fig. 22).
 
+What is trained (the paper, Sec. 6.1: "we adapt their architecture ... and optimize it using our supervision
+and regularization losses"; Sec. 9 / Fig. 22 for NODE and NCF)
+----------------------------------------------------------------------------------------------------
+A backbone phi is trained exactly as EFIS is (:func:`efis_nb.morphing.task.build_morph_trainer`, whose
+loss closure takes any model): on each fresh batch, with the paper's weights,
+
+    L = 1e4 L_D + 1e2 L_N + 1e2 L_S + 1e1 L_iso + 1 L_vol + 1e1 L_T                        (Eq. 11-17)
+
+    L_D   = mean g1(phi((x0, 0), 1))^2 + mean g0(phi((x1, 1), -1))^2                     Dirichlet (11)
+    L_N   = mean 1 - |cos(n0, grad_x g1(phi((x, 0), 1)))| + the same from S1               Neumann (12)
+    L_S   = BCE(sigma(g1(phi((x, 0), 1))), sigma(g0(x))) + the same from S1, sigma = sigmoid(5 .)   (13)
+    L_iso = mean ((J_psi_t J_psi_t^T - I)_ij)^2,  L_vol = mean (log det J_psi_t)^2,
+    L_T   = mean |d psi_t / dt|^2                                                          (15, 16, 17)
+
+(reductions and samples as :mod:`efis_nb.losses.terms` documents), and evaluated like EFIS:
+phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)) (Eq. 4), the field f = (1 - t) f0 + t f1 (Eq. 18, 19).
+
+* **NeuralFlow\*** (Bilos et al. 2021; paper App. E, Eq. A10): psi_t = F(., t), coupling layers
+  F(x, t) = (x_I, exp(s(x_I, t) u(t)) x_J + u(t) v(x_I, t)) with u(t) = t (the paper's; ``time_embedding=
+  "tanh"`` gives Bilos et al.'s tanh(alpha t)), so psi_0 = id. u(0) = 0 is what the paper blames for the
+  motion's inertia near t = 0. This is notebook 01's recipe (the Neural Flow under the EFIS morph's own
+  loss closure, initialised from the seed), made a method; 2D and 3D.
+* **NODE**: psi_t(x) = x(t), dx/dt = v(x, t), v the authors' SIREN velocity (6 sine layers, w0 = 30; width
+  matched to the EFIS preset's parameter count, :class:`efis_nb.baselines.node.NODEFlow`). 2D and 3D.
+* **NCF** (Bizzi et al. 2024): psi_t = H^{-1} exp(t A) H, H a static RealNVP, A an affine generator
+  (:class:`efis_nb.baselines.ncf.NeuralConjugateFlow`). Even dimensions only (2D), as the paper runs it.
+
 The losses of :func:`efis_nb.losses.terms.morph_losses` (Eq. 11-17) evaluate a flow through its
 time-parameterised diffeomorphism psi_t, phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)) (Eq. 4):
 
