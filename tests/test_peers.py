@@ -222,6 +222,42 @@ def test_lipschitz_layers_bound_the_field():
     assert float(ratio.max()) <= bound * (1 + 1e-5)
 
 
+def test_nise_loss_is_the_level_set_equation_with_the_interpolation_velocity():
+    """f(x, s) = g1(x) + a s: df/ds = a, grad_x f = grad g1, so the LSE residual is
+    a - 0.5 (g1 - f) exp(-f^2) |grad g1| = a + 0.5 a s exp(-f^2) |grad g1|; with a = 0 it vanishes."""
+    from efis_nb.baselines.nise import NISEField, nise_loss
+    from efis_nb.surfaces import shapes
+
+    g0, g1 = shapes.get("circle").implicit, shapes.get("star").implicit
+
+    class Exact(NISEField):
+        a = 0.0
+
+        def net(self, x, s):
+            return g1(x) + self.a * s + 0.0 * self.linears[0].bias.sum()
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(64, 2, generator=gen) * 2 - 1
+    s = torch.cat([torch.full((16,), -1.0), torch.full((16,), 1.0), torch.rand(32, generator=gen) * 2 - 1])
+    which = torch.cat([torch.zeros(16, dtype=torch.long), torch.ones(16, dtype=torch.long),
+                       torch.full((32,), -1, dtype=torch.long)])
+    f = Exact(2, 4, 1)
+    _, terms = nise_loss(f, g0, g1, x, s, which, speed=0.5)
+    assert float(terms["lse"].detach()) == 0.0
+    on0 = which == 0
+    with torch.no_grad():
+        expected_data = ((g1(x) - g0(x)).pow(2) * on0).mean()        # only S0's points miss their target
+    torch.testing.assert_close(terms["data"], expected_data, rtol=1e-6, atol=1e-9)
+    f.a = 0.1
+    _, terms = nise_loss(f, g0, g1, x, s, which, speed=0.5)
+    xg = x.clone().requires_grad_(True)
+    grad = torch.autograd.grad(g1(xg).sum(), xg)[0].norm(dim=-1)
+    with torch.no_grad():
+        fv = g1(x) + 0.1 * s
+        expected = (0.1 + 0.5 * 0.1 * s * torch.exp(-fv ** 2) * grad).pow(2).mean()
+    torch.testing.assert_close(terms["lse"], expected, rtol=1e-5, atol=1e-9)
+
+
 # ------------------------------------------------------------------------------------------ seeds
 @pytest.mark.parametrize("method, kw", [("lipmlp", {"steps": 15}), ("nise", {"steps": 10}),
                                         ("neural_flow", {"steps": 3, "batch_size": 100})])

@@ -17,7 +17,7 @@ loss closure takes any model): on each fresh batch, with the paper's weights,
 (reductions and samples as :mod:`efis_nb.losses.terms` documents), and evaluated like EFIS:
 phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)) (Eq. 4), the field f = (1 - t) f0 + t f1 (Eq. 18, 19).
 
-* **NeuralFlow\*** (Bilos et al. 2021; paper App. E, Eq. A10): psi_t = F(., t), coupling layers
+* **NeuralFlow*** (Bilos et al. 2021; paper App. E, Eq. A10): psi_t = F(., t), coupling layers
   F(x, t) = (x_I, exp(s(x_I, t) u(t)) x_J + u(t) v(x_I, t)) with u(t) = t (the paper's; ``time_embedding=
   "tanh"`` gives Bilos et al.'s tanh(alpha t)), so psi_0 = id. u(0) = 0 is what the paper blames for the
   motion's inertia near t = 0. This is notebook 01's recipe (the Neural Flow under the EFIS morph's own

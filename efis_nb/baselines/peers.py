@@ -235,7 +235,9 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
         with torch.random.fork_rng(devices=[]):          # initialised like efis_nb.morph's flow, from the seed
             torch.manual_seed(cfg.seed)
             model = morph_backbone(key, shape0.dim, cfg.flow_preset, **options)
-        loss_fn, resolved = trainer0.loss_fn, dict(options)
+        defaults = {"neural_flow": {"time_embedding": "linear"}, "ncf": {},
+                    "node": {"node_solver": "rk4", "node_steps": 8}}[key]
+        loss_fn, resolved = trainer0.loss_fn, {**defaults, **options}
     elif key == "lipmlp":
         from efis_nb.baselines.lipmlp import build_lipmlp
         model, loss_fn, resolved = build_lipmlp(shape0.dim, g0, g1, cfg, preset=preset, **options)
