@@ -3,9 +3,9 @@
 Trains EFIS (``efis_nb.morph``) and every method of :func:`efis_nb.baselines.peers.fit_peer` on the same pair
 (default circle -> star) at the same preset, steps, batch and seed, and measures for each:
 
-* training time (the Trainer's ``elapsed_s``), as a ratio to EFIS's: EFIS is trained twice, first and
-  last, and the ratio is taken to the mean of its two times (this machine's speed drifts within minutes;
-  both EFIS times are printed);
+* training time (``elapsed_s``), as a ratio to EFIS's: EFIS is trained again right before each method
+  (the same deterministic run) and the ratio is taken to that run's time, so that each ratio compares two
+  runs made minutes apart (this machine's speed drifts by up to 4x within minutes; every EFIS time is kept);
 * end quality (:func:`efis_nb.baselines.peers.end_chamfer`, contours at res 128): Chamfer and Hausdorff of the
   method's own t = 0 and t = 1 shapes against S0 and S1 (for flows the shapes they carry, f1(., 0) and
   f0(., 1); for LipMLP and NISE their field's zero sets);
@@ -47,7 +47,8 @@ def main():
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--pair", nargs=2, default=("circle", "star"))
-    ap.add_argument("--methods", nargs="*", default=list(PEERS))
+    ap.add_argument("--methods", nargs="*", default=[*PEERS, "adadiv@5e-5"],
+                    help="methods of fit_peer; 'name@lr' trains it at that learning rate")
     args = ap.parse_args()
     torch.set_num_threads(1)
     over = {"seed": args.seed}
@@ -67,23 +68,26 @@ def main():
         print(tag, rows[tag], flush=True)
         return r
 
-    first = efis_run("EFIS (first)")
     ident = fit_peer("neural_flow", *args.pair, preset=args.preset, **{**over, "steps": 1, "lr": 1e-12})
     rows["identity flow"] = dict(end_chamfer(ident))
-    for m in args.methods:
+    first = None
+    for spec in args.methods:               # EFIS is trained again right before each method: same conditions
+        m, _, lr = spec.partition("@")
+        first = efis_run(f"EFIS (before {spec})")
+        kw = {**over, **({"lr": float(lr)} if lr else {})}
         t = time.perf_counter()
-        r = fit_peer(m, *args.pair, preset=args.preset, **over)
+        r = fit_peer(m, *args.pair, preset=args.preset, **kw)
         wall = time.perf_counter() - t
-        rows[m] = dict(elapsed_s=r.elapsed_s, wall_s=wall, steps=len(r.history), stop=r.stop_reason,
-                       **end_chamfer(r), motion_half=motion_half(r) if r.is_flow else None)
-        print(m, rows[m], flush=True)
-    efis_run("EFIS (last)")
-    efis_s = 0.5 * (rows["EFIS (first)"]["elapsed_s"] + rows["EFIS (last)"]["elapsed_s"])
+        efis_s = rows[f"EFIS (before {spec})"]["elapsed_s"]
+        rows[spec] = dict(elapsed_s=r.elapsed_s, wall_s=wall, steps=len(r.history), stop=r.stop_reason,
+                          **end_chamfer(r), motion_half=motion_half(r) if r.is_flow else None,
+                          time_ratio=r.elapsed_s / efis_s, lr=r.config.lr)
+        print(spec, rows[spec], flush=True)
     for k, row in rows.items():
-        if "elapsed_s" in row:
-            row["time_ratio"] = row["elapsed_s"] / efis_s
-    payload = dict(machine=machine_info(), preset=args.preset, overrides=over, pair=list(args.pair),
-                   config=dataclass_dict(first.config), rows=rows)
+        if k.startswith("EFIS"):
+            row["time_ratio"] = 1.0
+    payload = {"machine": machine_info(), "preset": args.preset, "overrides": over, "pair": list(args.pair),
+                   "config": dataclass_dict(first.config), "rows": rows}
     path = save("peers", payload)
     print(f"\n{args.pair[0]} -> {args.pair[1]}, preset {args.preset}, overrides {over}\n")
     print("| method | steps | training time | x EFIS | Chamfer t=0 | Chamfer t=1 | Hausdorff t=0 | Hausdorff t=1 "

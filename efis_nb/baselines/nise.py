@@ -51,7 +51,7 @@ from torch import nn
 from efis_nb.baselines.lipmlp import _check_points, _time_column
 from efis_nb.morphing.fields import SpaceTimeField
 
-__all__ = ["NISE_PRESETS", "NISEField", "build_nise", "nise_loss"]
+__all__ = ["NISE_PRESETS", "NISEField", "build_nise", "nise_loss", "spacetime_batch"]
 
 #: Network and loss settings per preset (``paper``: the authors' morphing configs).
 NISE_PRESETS = {
@@ -158,7 +158,6 @@ def build_nise(shape0, shape1, g0, g1, cfg, *, preset: str = "laptop", hidden: i
     -------
     (field, loss_fn, options)
     """
-    from efis_nb.surfaces import sampling
     from efis_nb.training.settings import _DTYPES
 
     base = NISE_PRESETS[preset]
@@ -175,21 +174,44 @@ def build_nise(shape0, shape1, g0, g1, cfg, *, preset: str = "laptop", hidden: i
         raise ValueError(f"NISE needs batch_size >= 16 (four kinds of points), got {cfg.batch_size}")
     gen = torch.Generator().manual_seed(cfg.seed)
     field = NISEField(shape0.dim, opts["hidden"], opts["layers"], opts["w0"], generator=gen)
-    dtype, d, n = _DTYPES[cfg.dtype], shape0.dim, cfg.batch_size
-    n_on, n_off = math.ceil(0.25 * n) // 2, math.floor(0.25 * n) // 2
-    n_int = n - 2 * n_on - 2 * n_off
+    dtype = _DTYPES[cfg.dtype]
 
     def loss_fn(model, step, generator):
-        kw = {"dtype": dtype, "device": "cpu"}
-        x0 = sampling.sample_surface(shape0, n_on, generator, **kw)[0]
-        x1 = sampling.sample_surface(shape1, n_on, generator, **kw)[0]
-        xb = sampling.sample_volume(2 * n_off + n_int, d, box, generator, **kw)
-        si = lo + (hi - lo) * torch.rand(n_int, generator=generator, dtype=dtype)
-        x = torch.cat([x0, xb[:n_off], x1, xb[n_off:2 * n_off], xb[2 * n_off:]])
-        which = torch.cat([torch.zeros(n_on + n_off, dtype=torch.long), torch.ones(n_on + n_off, dtype=torch.long),
-                           torch.full((n_int,), -1, dtype=torch.long)])
-        s = torch.cat([torch.full((n_on + n_off,), -1.0, dtype=dtype), torch.full((n_on + n_off,), 1.0, dtype=dtype), si])
+        x, s, which = spacetime_batch(shape0, shape1, cfg.batch_size, generator, dtype=dtype, box=box,
+                                      time_range=(lo, hi))
         dev = next(model.parameters()).device
         return nise_loss(model, g0, g1, x.to(dev), s.to(dev), which.to(dev), float(opts["speed"]))
 
     return field, loss_fn, opts
+
+
+def spacetime_batch(shape0, shape1, n: int, generator: torch.Generator, *, dtype=torch.float32, box: float = 1.0,
+                    time_range=(-1.0, 1.0), times=(-1.0, 1.0)):
+    """The authors' space-time batch of n points (``SpaceTimePointCloudNI``), drawn on the CPU.
+
+    1/4 on the surfaces (half on S0 at its time ``times[0]``, half on S1 at ``times[1]``; NISE: -1 and 1),
+    1/4 uniform in [-box, box]^d at those two times (half each), the rest uniform in the box at times uniform
+    in ``time_range``.
+
+    Returns
+    -------
+    x (n', d), s (n',) NISE times, which (n',) long: 0 / 1 for the points of S0's / S1's time, -1 for the
+    intermediate ones (n' = n up to the rounding of the halves).
+    """
+    from efis_nb.surfaces import sampling
+
+    lo, hi = time_range
+    d = shape0.dim
+    n_on, n_off = math.ceil(0.25 * n) // 2, math.floor(0.25 * n) // 2
+    n_int = n - 2 * n_on - 2 * n_off
+    kw = {"dtype": dtype, "device": "cpu"}
+    x0 = sampling.sample_surface(shape0, n_on, generator, **kw)[0]
+    x1 = sampling.sample_surface(shape1, n_on, generator, **kw)[0]
+    xb = sampling.sample_volume(2 * n_off + n_int, d, box, generator, **kw)
+    si = lo + (hi - lo) * torch.rand(n_int, generator=generator, dtype=dtype)
+    x = torch.cat([x0, xb[:n_off], x1, xb[n_off:2 * n_off], xb[2 * n_off:]])
+    which = torch.cat([torch.zeros(n_on + n_off, dtype=torch.long), torch.ones(n_on + n_off, dtype=torch.long),
+                       torch.full((n_int,), -1, dtype=torch.long)])
+    s = torch.cat([torch.full((n_on + n_off,), float(times[0]), dtype=dtype),
+                   torch.full((n_on + n_off,), float(times[1]), dtype=dtype), si])
+    return x, s, which

@@ -15,6 +15,7 @@ method                  what is trained (module)                                
 ``"ncf"``               NCF morph (Fig. 22), EFIS's losses, even dimensions (2D)    MorphField    yes (a flow)
 ``"lipmlp"``            LipMLP (Liu et al. 2022) (:mod:`~efis_nb.baselines.lipmlp`)  the network   no
 ``"nise"``              NISE, vanilla (Novello et al. 2023) (:mod:`~efis_nb.baselines.nise`)  the network   no
+``"adadiv"``            ADADIV (Buonomo et al. 2025) (:mod:`~efis_nb.baselines.adadiv`)  the implicit  no
 ======================  ==========================================================  ============  ============
 
 The flow methods are built exactly as :func:`efis_nb.morphing.task.morph` builds EFIS
@@ -22,12 +23,13 @@ The flow methods are built exactly as :func:`efis_nb.morphing.task.morph` builds
 batches from the same seed, optimiser and the authors' schedule), with the backbone in place of the EFIS
 flow; the backbone is initialised from the same seed. Their fields are
 :class:`~efis_nb.morphing.fields.MorphField` s (modes ``forw``, ``backw``, ``meanw``, Sec. 5.2).
-LipMLP and NISE train their own space-time network with their own losses on the same shapes and the same
-training preset (steps, batch, learning rate, seed; at ``paper`` their authors' settings), without EFIS's
-schedule; their field is the network itself (one mode).
+LipMLP, NISE and ADADIV train their own space-time networks with their own losses on the same shapes and
+the same training preset (steps, batch, learning rate, seed; at ``paper`` their authors' settings), without
+EFIS's schedule; their field is the implicit network itself (one mode). ADADIV equalises the two shapes'
+volumes first, as its authors do (``equalise_volumes=False`` overrides it).
 
-Not built: INSD (Sang et al. 2025) and ADADIV (Buonomo et al. 2025). :data:`NOT_BUILT` says why and what
-is missing; ``fit_peer("insd", ...)`` raises ``NotImplementedError`` with that text.
+Not built: INSD (Sang et al. 2025). :data:`NOT_BUILT` says why and what is missing;
+``fit_peer("insd", ...)`` raises ``NotImplementedError`` with that text.
 
 Checkpoints and resuming are not supported for peers (the package's checkpoint format describes EFIS
 flows); everything else of the :class:`~efis_nb.training.trainer.Trainer` (guards, best weights, time
@@ -50,26 +52,25 @@ from efis_nb.training.trainer import Callback, Trainer
 __all__ = ["NOT_BUILT", "PEERS", "PeerResult", "end_chamfer", "fit_peer"]
 
 #: The methods :func:`fit_peer` trains.
-PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise")
+PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise", "adadiv")
 
 #: Methods of the paper's comparisons that are not built here, and why.
 NOT_BUILT = {
-    "insd": ("INSD (Sang et al. 2025) is not built: a faithful version needs its paper's exact objective "
-             "(the velocity network and implicit network architectures, the modified level-set equation it "
-             "trains, the weight and form of the divergence penalty, how correspondences are integrated along "
-             "the velocity and at which times, its sampling and schedule), which this package has not "
-             "transcribed from a description it could check; a guess would not be the method the paper's "
-             "Table 4 and Fig. 12 report."),
-    "adadiv": ("ADADIV (Buonomo et al. 2025) is not built: the adaptive-divergence weighting (how the "
-               "divergence target is adapted over space and time against the Eikonal property), its velocity "
-               "and implicit networks and its loss weights have not been transcribed from a description this "
-               "package could check; without them a version would not be the method of the paper's Fig. 6 "
-               "and Tables 1 and 4."),
+    "insd": ("INSD (Sang et al. 2025) is not built. Its released code (read for this note) trains an implicit "
+             "f(x, t) and a velocity network V(x) together: points of S0 moved by T = 8 explicit Euler steps "
+             "x <- x + V(x), a level-set term df/dt + <grad f, V> = 0 along the moved points, a matching term "
+             "(weight 200) between the moved source vertices and their corresponding target vertices, a "
+             "divergence penalty (10) and a Laplacian smoothing V - 0.05 lap V (10, Hessians of V), Eikonal, "
+             "surface and normal terms, and a two-phase schedule (velocity first, then both). What is missing "
+             "for a faithful version here: (1) its matching term needs per-vertex correspondences between the "
+             "two shapes, which the built-in 2D pairs of the tests do not have (the paper uses 1% to 50% "
+             "landmarks on FAUST); (2) the time to transcribe, run and check the two-phase schedule and the "
+             "Hessian-based smoothing in this session. A version without correspondences would not be INSD."),
 }
 
 #: Training-setting overrides per method at the ``paper`` preset (the authors' own settings).
 _PAPER_SETTINGS = {"lipmlp": {"steps": 200_000, "batch_size": 512, "lr": 1e-4},
-                   "nise": {"lr": 1e-4}}
+                   "nise": {"lr": 1e-4}, "adadiv": {"lr": 5e-5}}
 
 #: The field methods train with plain Adam: none of EFIS's schedule, weight decay or clipping.
 _PLAIN_ADAM = {"restart_at": None, "restart_below": None, "best_improvement": 0.0, "reload_factor": None,
@@ -77,7 +78,8 @@ _PLAIN_ADAM = {"restart_at": None, "restart_below": None, "best_improvement": 0.
 
 _FLOW_OPTIONS = {"neural_flow": ("time_embedding",), "ncf": (), "node": ("node_solver", "node_steps")}
 _FIELD_OPTIONS = {"lipmlp": ("hidden", "layers", "alpha", "box", "activation"),
-                  "nise": ("hidden", "layers", "w0", "speed", "time_range", "box")}
+                  "nise": ("hidden", "layers", "w0", "speed", "time_range", "box"),
+                  "adadiv": ("hidden", "layers", "w0", "band", "time_range", "box", "warm_start")}
 
 
 @dataclass
@@ -225,6 +227,8 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
     settings = dict(_PAPER_SETTINGS.get(key, {})) if preset == "paper" else {}
     if not is_flow:
         settings.update(_PLAIN_ADAM)
+    if key == "adadiv":                    # the authors rescale the shapes to equal volumes before ADADIV
+        settings["equalise_volumes"] = True
     settings.update(overrides)
     trainer0, shape0, shape1, w = build_morph_trainer(source, target, preset, weights=weights, sdf=sdf,
                                                       topology=topology, **settings)
@@ -241,17 +245,21 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
     elif key == "lipmlp":
         from efis_nb.baselines.lipmlp import build_lipmlp
         model, loss_fn, resolved = build_lipmlp(shape0.dim, g0, g1, cfg, preset=preset, **options)
-    else:
+    elif key == "nise":
         from efis_nb.baselines.nise import build_nise
         model, loss_fn, resolved = build_nise(shape0, shape1, g0, g1, cfg, preset=preset, **options)
+    else:
+        from efis_nb.baselines.adadiv import build_adadiv
+        model, loss_fn, resolved = build_adadiv(shape0, shape1, g0, g1, cfg, preset=preset, **options)
     trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, meta=meta)
     if is_flow:
         trainer.schedule.weights = w.as_dict()            # the authors' early stop, as for EFIS
     trainer.source, trainer.target, trainer.g0, trainer.g1 = shape0, shape1, g0, g1
     res = trainer.fit()
+    elapsed = res.elapsed_s + float(getattr(model, "warm_start_s", 0.0))     # ADADIV's start as the source
     return PeerResult(method=key, model=res.model, history=res.history, config=cfg, best_loss=res.best_loss,
                       best_step=res.best_step, stop_reason=res.stop_reason, interrupted=res.interrupted,
-                      elapsed_s=res.elapsed_s, events=res.events, source=shape0, target=shape1, g0=g0, g1=g1,
+                      elapsed_s=elapsed, events=res.events, source=shape0, target=shape1, g0=g0, g1=g1,
                       options=resolved, weights=w if is_flow else None, trainer=trainer)
 
 
