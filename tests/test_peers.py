@@ -37,6 +37,9 @@ TARGETS = {
     "neural_flow": ({"steps": 60, "batch_size": 200}, {}, 1e-3),
     "ncf": ({"steps": 60, "batch_size": 200}, {}, 0.014),
     "node": ({"steps": 30, "batch_size": 100}, {"node_steps": 4}, 0.01),
+    # ADADIV does not reach a target at test sizes (benchmarks/bench_peers.py: no zero set after 150 steps at
+    # the ci rate, Chamfer above the identity's at the authors' 5e-5): only its interface and its maths here
+    "adadiv": ({"steps": 30, "lr": 5e-5}, {"warm_start": 100}, None),
 }
 SLOW = {"ncf", "node"}
 
@@ -58,7 +61,7 @@ def _params(methods):
 
 
 # ------------------------------------------------------------------------------------------ targets
-@pytest.mark.parametrize("method", _params(PEERS))
+@pytest.mark.parametrize("method", _params([m for m in PEERS if TARGETS[m][2] is not None]))
 def test_each_method_reaches_its_target_which_an_untrained_model_misses(method):
     thr = TARGETS[method][2]
     before = end_chamfer(untrained(method), res=96)
@@ -154,7 +157,7 @@ def test_flow_methods_have_trajectories_flow_laws_and_modes(method):
     assert e_inv < tol and e_group < tol, (e_inv, e_group)
 
 
-@pytest.mark.parametrize("method", ["lipmlp", "nise"])
+@pytest.mark.parametrize("method", ["lipmlp", "nise", "adadiv"])
 def test_field_methods_have_one_field_and_no_trajectories(method):
     res = trained(method)
     assert not res.is_flow and not hasattr(res, "flow")
@@ -258,9 +261,38 @@ def test_nise_loss_is_the_level_set_equation_with_the_interpolation_velocity():
     torch.testing.assert_close(terms["lse"], expected, rtol=1e-5, atol=1e-9)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_adadiv_velocity_is_divergence_free_on_the_zero_set(dim):
+    """V = curl D + (1 - exp(-a f^2)) grad G: where f = 0 only the curl is left, and div curl = 0."""
+    from efis_nb.baselines.adadiv import ADADIVField
+
+    field = ADADIVField(dim, hidden=16, layers=2, w0=3.0, generator=torch.Generator().manual_seed(0)).double()
+    x = (torch.rand(20, dim, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 2 - 1)
+    t = torch.rand(20, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+
+    def divergence(f_values):
+        xg = x.clone().requires_grad_(True)
+        V = field.velocity(xg, t, f_values)
+        return sum(torch.autograd.grad(V[:, k].sum(), xg, retain_graph=True)[0][:, k] for k in range(dim))
+
+    on_surface = divergence(torch.zeros(20, dtype=torch.float64))
+    far = divergence(torch.full((20,), 10.0, dtype=torch.float64))        # band factor 1: grad G counts fully
+    assert float(on_surface.abs().max()) < 1e-10
+    assert float(far.abs().max()) > 1e-3
+
+
+def test_adadiv_starts_as_the_source_and_equalises_volumes():
+    res = fit_peer("adadiv", *PAIR, preset="ci", steps=1, lr=1e-12)
+    assert res.config.equalise_volumes and res.options["warm_start"] == 500
+    q = end_chamfer(res, res=96)
+    assert q["chamfer0"] < 5e-3, q                    # f(., 0) is the source after the warm start ...
+    assert q["chamfer1"] > 5 * q["chamfer0"], q        # ... and so is f(., 1), before any training
+
+
 # ------------------------------------------------------------------------------------------ seeds
 @pytest.mark.parametrize("method, kw", [("lipmlp", {"steps": 15}), ("nise", {"steps": 10}),
-                                        ("neural_flow", {"steps": 3, "batch_size": 100})])
+                                        ("neural_flow", {"steps": 3, "batch_size": 100}),
+                                        ("adadiv", {"steps": 3, "options": {"warm_start": 5}})])
 def test_seeds_reproduce(method, kw):
     a = fit_peer(method, *PAIR, preset="ci", seed=3, **kw)
     b = fit_peer(method, *PAIR, preset="ci", seed=3, **kw)

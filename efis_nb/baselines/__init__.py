@@ -43,7 +43,8 @@ forward and auto-diff times, and the memory that reverse-mode differentiation ne
 
 Morphing peers (issue 28, Fig. 6, Fig. 22): :func:`efis_nb.baselines.peers.fit_peer` trains NeuralFlow*,
 NODE or NCF with EFIS's losses (:mod:`~efis_nb.baselines.flow_peers`), LipMLP
-(:mod:`~efis_nb.baselines.lipmlp`) or NISE (:mod:`~efis_nb.baselines.nise`) on a pair of shapes and returns a
+(:mod:`~efis_nb.baselines.lipmlp`), NISE (:mod:`~efis_nb.baselines.nise`) or ADADIV
+(:mod:`~efis_nb.baselines.adadiv`) on a pair of shapes and returns a
 result whose ``field()`` the package's meshing, metrics and 2D views take as they take EFIS's.
 
 Modules: :mod:`~efis_nb.baselines.backbone` (the shared interface), :mod:`~efis_nb.baselines.neural_flow`,
@@ -51,6 +52,6 @@ Modules: :mod:`~efis_nb.baselines.backbone` (the shared interface), :mod:`~efis_
 :mod:`~efis_nb.baselines.table2` (Table 2: models of similar size and their measurements),
 :mod:`~efis_nb.baselines.table4` (Table 4: keyframes against end poses and ARAP), :mod:`~efis_nb.baselines.peers`
 (the morphing peers), :mod:`~efis_nb.baselines.flow_peers`, :mod:`~efis_nb.baselines.lipmlp`,
-:mod:`~efis_nb.baselines.nise`.
+:mod:`~efis_nb.baselines.nise`, :mod:`~efis_nb.baselines.adadiv`.
 
 """

@@ -32,9 +32,10 @@ returned (the velocity could be integrated; the paper: "the trajectories of poin
 
 Deliberate differences, each an option of :func:`build_adadiv` / ``fit_peer("adadiv", ..., options=...)``
 ------------------------------------------------------------------------------------------------------
-* Start as the source (``warm_start`` steps, default 200): the package's shapes are analytic, not SIRENs
+* Start as the source (``warm_start`` steps, default 500): the package's shapes are analytic, not SIRENs
   of f's architecture, so instead of copying g0's weights into f, f is first fitted to g0 at uniform
-  (x, t) (mean squared error, Adam at 1e-3, on the CPU), which gives the same start up to the fit error.
+  (x, t) in [-1.25 box, 1.25 box]^d (mean squared error, Adam at 1e-3, on the CPU; the margin covers the
+  meshing box [-1.2, 1.2]^d, where an unfitted SIREN has spurious zeros), the same start up to the fit error.
   Its time is added to ``elapsed_s``; its steps are not in the history.
 * 2D: a stream function in place of the vector potential (the authors' code is 3D only).
 * ``hidden`` / ``layers`` / ``w0``, training length and learning rate at ``ci`` and ``laptop`` (smaller
@@ -176,7 +177,7 @@ def adadiv_loss(field: ADADIVField, g0, g1, x: torch.Tensor, s: torch.Tensor, wh
 
 def build_adadiv(shape0, shape1, g0, g1, cfg, *, preset: str = "laptop", hidden: int | None = None,
                  layers: int | None = None, w0: float | None = None, band: float | None = None,
-                 time_range=(0.0, 1.0), box: float = 1.0, warm_start: int = 200):
+                 time_range=(0.0, 1.0), box: float = 1.0, warm_start: int = 500):
     """The ADADIV field (both networks initialised from ``cfg.seed``) and its loss closure for the Trainer.
 
     Returns (field, loss_fn, options); arguments as :func:`efis_nb.baselines.nise.build_nise`, ``band`` the
@@ -199,7 +200,7 @@ def build_adadiv(shape0, shape1, g0, g1, cfg, *, preset: str = "laptop", hidden:
     gen = torch.Generator().manual_seed(cfg.seed)
     field = ADADIVField(shape0.dim, opts["hidden"], opts["layers"], opts["w0"], opts["band"], generator=gen)
     dtype = _DTYPES[cfg.dtype]
-    field.warm_start_s = _start_as_source(field, shape0.implicit, warm_start, cfg.batch_size, box, dtype, gen)
+    field.warm_start_s = _start_as_source(field, shape0.implicit, warm_start, cfg.batch_size, 1.25 * box, dtype, gen)
 
     def loss_fn(model, step, generator):
         x, s, which = spacetime_batch(shape0, shape1, cfg.batch_size, generator, dtype=dtype, box=box,

@@ -1,16 +1,16 @@
 """LipMLP (Liu et al. 2022, "Learning smooth neural functions via Lipschitz regularization"): a morph as
 one space-time network f(x, t) with Lipschitz-bounded layers.
 
-The method (their Sec. 4, and the authors' 2D interpolation demo, jaxgptoolbox ``demos/lipschitz_mlp``)
--------------------------------------------------------------------------------------------------
+The method (as the authors' 2D interpolation demo has it, jaxgptoolbox ``demos/lipschitz_mlp``, read for this)
+----------------------------------------------------------------------------------------------------------
 Layers y_{i+1} = sigma(W^_i y_i + b_i), y_0 = (x, t), sigma = ReLU, no activation after the last layer,
-with the weight normalisation (their Eq. 9, the l-infinity operator norm)
+with their weight normalisation (for the l-infinity operator norm)
 
     W^_i = normalization(W_i, softplus(c_i)),   row j of W^_i = W_i[j] * min(1, softplus(c_i) / sum_k |W_i[j, k]|)
 
 so that ||W^_i||_inf <= softplus(c_i) and Lip(f) <= prod_i softplus(c_i) (ReLU is 1-Lipschitz). Each
 layer has one trainable bound c_i, initialised to the largest absolute row sum of its initial W_i.
-The interpolation loss (their Eq. 11 with the latent code t in {0, 1}):
+The interpolation loss (the latent code is the time, t in {0, 1}):
 
     L = mean_x (f(x, 0) - g0(x))^2 + mean_x (f(x, 1) - g1(x))^2 + alpha prod_i softplus(c_i)
 
@@ -54,7 +54,7 @@ LIPMLP_PRESETS = {
 
 
 class LipschitzLinear(nn.Module):
-    """y = W^ x + b with W^ = normalization(W, softplus(c)) (Liu et al. Eq. 9): ||W^||_inf <= softplus(c).
+    """y = W^ x + b with W^ = normalization(W, softplus(c)) (Liu et al.): ||W^||_inf <= softplus(c).
 
     Parameters
     ----------

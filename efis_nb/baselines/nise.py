@@ -2,7 +2,8 @@
 trained with the level-set equation and NISE's interpolation velocity, the vanilla version the EFIS
 paper compares with (Fig. 6, Tables 1 and 4).
 
-The method (their Sec. 4 and the authors' ``nise/loss.py``, ``LossMorphingNI``; NISE's own time s)
+The method (as the authors' released code has it, ``nise/loss.py``, ``LossMorphingNI``, read for this;
+NISE's own time s)
 -------------------------------------------------------------------------------------------------
 A SIREN f(x, s) on space-time, s in [s0, s1] = [-1, 1] (their morphing configs put S0 at s = -1 and
 S1 at s = 1; here t = (s + 1) / 2, so ``field(x, t)`` = f(x, 2 t - 1)). The level-set equation (LSE)
