@@ -305,6 +305,24 @@ def test_seeds_reproduce(method, kw):
     assert (va - vc).abs().max() > 1e-6
 
 
+@pytest.mark.slow
+def test_bench_peers_runs_end_to_end(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    env = {**os.environ, "EFIS_BENCH_RESULTS": str(tmp_path), "EFIS_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "bench_peers.py", "--steps", "2", "--batch", "100", "--methods", "lipmlp",
+                    "nise@1e-4"], cwd=bench, env=env, check=True, capture_output=True)
+    rows = json.loads((tmp_path / "peers.json").read_text())["rows"]
+    assert {"identity flow", "EFIS (before lipmlp)", "lipmlp", "nise@1e-4"} <= set(rows)
+    assert rows["nise@1e-4"]["lr"] == 1e-4 and rows["lipmlp"]["steps"] == 2
+    assert rows["lipmlp"]["time_ratio"] > 0
+
+
 # ------------------------------------------------------------------------------------------ errors
 def test_bad_inputs_give_clear_errors():
     with pytest.raises(ValueError, match="unknown morphing method 'efis2'"):

@@ -30,6 +30,12 @@ volume preservation needs equal volumes). SIRENs: their configs' 6 hidden layers
 source's neural SDF copied into f, so f(., t) = g0 at every t before training). No trajectories are
 returned (the velocity could be integrated; the paper: "the trajectories of points are not explicit").
 
+Status (measured, BENCHMARKS.md): on circle -> star at the ``ci`` size, 150 to 1000 steps, this transcription
+does not produce a morph (at lr 1e-3 the level-set term flattens f and no zero set is left; at the authors'
+5e-5 the start is lost and not recovered). Whether the cause is the set-up (their SIREN-copy start, 6 x 128
+networks at w0 = 60, thousands of epochs) or this transcription is not settled; the tests check its
+velocity's divergence, its start and its interface, not a morph.
+
 Deliberate differences, each an option of :func:`build_adadiv` / ``fit_peer("adadiv", ..., options=...)``
 ------------------------------------------------------------------------------------------------------
 * Start as the source (``warm_start`` steps, default 500): the package's shapes are analytic, not SIRENs
