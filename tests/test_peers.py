@@ -178,6 +178,15 @@ def test_neural_flow_star_morphs_in_3d():
     assert res.trajectories(np.zeros((4, 3)), [0.0, 1.0]).shape == (2, 4, 3)
 
 
+@pytest.mark.slow
+def test_neural_flow_star_reaches_its_target_in_3d():
+    """sphere -> rounded box, ci preset, 100 steps: Chamfer 2.9e-4 at both ends measured (EFIS the same),
+    the identity flow 2.2e-2."""
+    res = fit_peer("neural_flow", "sphere", "rounded_box", preset="ci", steps=100)
+    q = end_chamfer(res, res=64)
+    assert q["chamfer0"] < 2e-3 and q["chamfer1"] < 2e-3, q
+
+
 # ------------------------------------------------------------------------------------------ pieces
 @pytest.mark.parametrize("make, inv_tol", [(lambda: NeuralConjugateFlow(2, "ci"), 1e-10),   # a flow exactly
                                            # fixed steps (the morph's solver): each point's solve is
