@@ -178,17 +178,18 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
     Parameters
     ----------
     method : str
-        One of :data:`PEERS` (``"neural_flow"``, ``"node"``, ``"ncf"``, ``"lipmlp"``, ``"nise"``).
+        One of :data:`PEERS` (``"neural_flow"``, ``"node"``, ``"ncf"``, ``"lipmlp"``, ``"nise"``, ``"adadiv"``).
     source, target : str or Shape
         As for :func:`efis_nb.morphing.task.morph` (built-in names, mesh paths, Shape objects).
     preset : ``"ci"``, ``"laptop"`` (default) or ``"paper"``
         The training preset (:data:`efis_nb.training.settings.TRAIN_PRESETS`); the flow backbones match
-        the size of the preset's EFIS flow; LipMLP and NISE take their own sizes per preset and, at
-        ``paper``, their authors' training settings.
+        the size of the preset's EFIS flow; LipMLP, NISE and ADADIV take their own sizes per preset and,
+        at ``paper``, their authors' networks and learning rates (LipMLP also its steps and batch).
     options : dict, optional
         The method's options: NeuralFlow* ``time_embedding``; NODE ``node_solver``, ``node_steps``;
         LipMLP ``hidden``, ``layers``, ``alpha``, ``box``, ``activation``; NISE ``hidden``, ``layers``,
-        ``w0``, ``speed``, ``time_range``, ``box`` (see each module's docstring).
+        ``w0``, ``speed``, ``time_range``, ``box``; ADADIV ``hidden``, ``layers``, ``w0``, ``band``,
+        ``time_range``, ``box``, ``warm_start`` (see each module's docstring).
     weights : LossWeights or dict, optional
         EFIS's loss weights, for the flow methods (default the paper's).
     callbacks : sequence of ``fn(step, trainer)``
