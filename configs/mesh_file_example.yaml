@@ -8,7 +8,10 @@
 # by mesh and options outside the run folder (EFIS_CACHE, else the user cache folder), so a rerun or
 # --force does not refit; its report
 # (time, surface error, sign accuracy, topology of the zero set over [-1.2, 1.2]^3) is in
-# RUN/sdf_fit.json and metrics.json. See README.md, "Your own meshes".
+# RUN/sdf_fit.json and metrics.json. With a mesh file the laptop preset trains until the schedule says
+# converged or for at most 6 minutes (train.time_budget_s: 360, lr 3e-4; give train.steps or
+# train.time_budget_s to choose), and the last line printed is the morph's verdict (--strict: exit 3 when
+# it fails). See README.md, "Your own meshes".
 name: sphere_to_mesh_file
 source: sphere
 target: meshes/blob.ply

@@ -167,13 +167,14 @@ def test_seeded_grid_grows_where_seeds_miss_and_evaluates_all_without_seeds():
 
 def test_frame_topology_check_on_a_seeded_grid_matches_the_full_one():
     s0, s1 = shapes.get("torus", res=48), shapes.get("torus", res=48)
-    flow = random_flow(seed=1, scale=0.6)
+    flow = random_flow(seed=1, scale=0.15)
     field = fields.MorphField(flow, s0.implicit.double(), s1.implicit.double(), "forw")
     p = verdict.seed_points(s0.mesh, 3000)
     frames_seeded, topo_seeded = verdict.mesh_frames(field, [0.5], res=40, bound=1.2, check=True,
                                                      seeds=lambda t: fields.frame_seeds(field, t, p, p))
     at = field.at(0.5)
-    full = field_topology(at, meshing.evaluate_grid(at, 40, 1.2, progress=False), bound=1.2)
+    full = field_topology(at, meshing.evaluate_grid(at, 40, 1.2, progress=False), bound=1.2, max_separate=2)
+    assert full["pieces_checked"] >= 5            # a crumpled frame: pieces thinner than a cell, resampled
     assert topo_seeded[0.5]["components_checked"] == full["components_checked"]
     assert topo_seeded[0.5]["genus_checked"] == full["genus_checked"]
 

@@ -289,8 +289,8 @@ def mesh_frames(field, times, *, res: int, bound: float, check: bool, refine: in
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")       # an empty frame is reported by its topology and distances
             frames[t] = meshing.extract_mesh(grid, bound=bound, allow_empty=True)
-        if check:
-            topology[t] = field_topology(at, grid, bound=bound, refine=refine)
+        if check:   # two pieces that stay separate settle a frame: the others are not resampled (seconds each)
+            topology[t] = field_topology(at, grid, bound=bound, refine=refine, max_separate=2)
     return frames, topology
 
 

@@ -63,7 +63,8 @@ def surface_topology(mesh: trimesh.Trimesh) -> dict:
 
 
 def field_topology(field, grid=None, *, res: int = 64, bound: float = 1.2, refine: int = 0, band: float = 3.0,
-                   verify: int = 8, max_piece_faces: int = 200, level: float = 0.0) -> dict:
+                   verify: int = 8, max_piece_faces: int = 200, level: float = 0.0,
+                   max_separate: int | None = None) -> dict:
     """The topology of the zero set of a 3D field, with sampling artifacts told from real pieces.
 
     Marching cubes sees a part of the surface thinner than a grid cell (a thin sheet, or a narrow gap
@@ -91,6 +92,9 @@ def field_topology(field, grid=None, *, res: int = 64, bound: float = 1.2, refin
     refine, band : narrow-band halvings and band width in cells (``meshing.refine_grid``)
     verify : how many times finer the pieces are sampled (0: no check)
     max_piece_faces, level : the largest piece checked; the iso-value
+    max_separate : stop checking pieces once this many stayed separate (the frame's topology is wrong
+        whatever the others do); the pieces left are kept as components, unchecked (``pieces_unchecked``).
+        None: check them all. Each separate piece costs the finest, widest window (seconds at res 96).
 
     Returns
     -------
@@ -115,13 +119,16 @@ def field_topology(field, grid=None, *, res: int = 64, bound: float = 1.2, refin
         warnings.simplefilter("ignore")      # an empty or cut frame is reported by its topology
         mesh = meshing.extract_mesh(grid, bound=bound, level=level, allow_empty=True)
     out = {**surface_topology(mesh), "res": int(R), **extra}
-    joined, checked, keep = [], 0, list(range(out["components"]))
+    joined, checked, unchecked, keep = [], 0, 0, list(range(out["components"]))
     if verify and out["components"] > 1:
         m = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=True)
         comps = sorted(m.split(only_watertight=False, repair=False), key=lambda c: len(c.faces), reverse=True)
-        labels = {}
+        labels, separate = {}, 0
         for k, c in enumerate(comps[1:], start=1):
             if len(c.faces) > max_piece_faces or not c.is_watertight:
+                continue
+            if max_separate is not None and separate >= max_separate:
+                unchecked += 1
                 continue
             checked += 1
             inside = bool(c.volume > 0)              # outward normals: a positive volume encloses inside nodes
@@ -136,8 +143,12 @@ def field_topology(field, grid=None, *, res: int = 64, bound: float = 1.2, refin
                 joined.append({"faces": int(len(c.faces)), "inside": inside,
                                "at": [round(float(x), 4) for x in np.asarray(c.vertices).mean(0)]})
                 keep.remove(k)
+            else:
+                separate += 1
     out.update(pieces_checked=checked, pieces_joined=joined, components_checked=len(keep),
                genus_checked=[out["genus"][k] for k in keep])
+    if max_separate is not None:
+        out["pieces_unchecked"] = unchecked
     return out
 
 
@@ -158,11 +169,15 @@ def _enclosed_nodes(grid, vertices, bound, h, level, inside) -> np.ndarray:
 
 def _piece_joins(field, labels, main, seeds, bound, h, verify, level, inside) -> bool:
     """Whether ``seeds`` connect to ``main``-set nodes through same-sign samples ``verify`` times finer, in
-    a window of 2, then 4 cells around them."""
+    a window of 2, then 4 cells around them. With ``verify`` a multiple of 4 above it, the samplings 4 times
+    finer (whose nodes are among those ``verify`` times finer) are tried first: most pieces join there, at
+    an eighth of the cost."""
     if (labels[tuple(seeds.T)] == main).any():
         return True                                                  # already connected on the grid itself
-    return any(_joins_in_window(field, labels, main, seeds, bound, h, verify, level, inside, cells)
-               for cells in (2, 4))
+    tries = [(verify, 2), (verify, 4)]
+    if verify > 4 and verify % 4 == 0:   # 4x in 2 cells, 4x in 4 cells, then ``verify``x in 2 and 4 cells
+        tries = [(4, 2), (4, 4), *tries]
+    return any(_joins_in_window(field, labels, main, seeds, bound, h, v, level, inside, cells) for v, cells in tries)
 
 
 def _joins_in_window(field, labels, main, seeds, bound, h, verify, level, inside, cells) -> bool:

@@ -221,8 +221,10 @@ TRAIN_PRESETS: dict[str, dict] = {
 #: so that the whole ``python -m efis_nb morph`` (two fits, training, meshing and checking 11 frames) fits
 #: in 10 minutes on a 2-core CPU (BENCHMARKS.md, "Real pairs"); the restart of the schedule comes at 80 % of
 #: the budget. ``steps`` and ``time_budget_s`` go together: a config that gives either keeps its own.
+#: ``lr`` 3e-4 instead of the built-in shapes' 1e-3: on fandisk -> homer at 1500 steps it gave Chamfer
+#: 2.7e-4 / 6.0e-4 and Hausdorff 0.081 / 0.133 against 4.8e-4 / 7.0e-4 and 0.114 / 0.133 (BENCHMARKS.md).
 REAL_SHAPE_TRAINING: dict[str, dict] = {
-    "laptop": dict(steps=50000, time_budget_s=360.0),
+    "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4),
 }
 
 
