@@ -289,6 +289,28 @@ def test_paper_preset_parameter_count():
     assert default_masks(2, 4) == ((0,), (1,), (0,), (1,))
 
 
+def test_the_authors_layout_rebuilds_table_2s_count():
+    # Their coupling layer: s and v nets each (masked x, t) -> d values, SIRENs 2 x 128, plus two frozen
+    # mask tensors of d + 1 entries held as parameters; 12 layers. 421,032 = Table 2's 421,302, two digits
+    # swapped (efis_nb/flow/efis_flow.py, PRESETS).
+    from torch import nn
+
+    class AuthorsLayer(nn.Module):
+        def __init__(self, d=3, w=128):
+            super().__init__()
+            self.s = nn.Sequential(nn.Linear(d + 1, w), nn.Linear(w, w), nn.Linear(w, d))
+            self.v = nn.Sequential(nn.Linear(d + 1, w), nn.Linear(w, w), nn.Linear(w, d))
+            self.mask = nn.Parameter(torch.zeros(d + 1), requires_grad=False)
+            self.mask_inv = nn.Parameter(torch.ones(d + 1), requires_grad=False)
+
+    layers = nn.ModuleList(AuthorsLayer() for _ in range(12))
+    total = sum(p.numel() for p in layers.parameters())
+    trainable = sum(p.numel() for p in layers.parameters() if p.requires_grad)
+    assert (trainable, total) == (420_936, 421_032)
+    assert sorted(str(total)) == sorted("421302") and total != 421_302
+    assert trainable - EFISFlow(dim=3, preset="paper").num_parameters() == 9_252
+
+
 def test_analytic_count_formula():
     # Each s or v net: (|I|+1 -> W) + (depth-1) x (W -> W) + (W -> |J|), weights and biases.
     for dim, preset in [(2, "laptop"), (3, "ci"), (4, "ci")]:

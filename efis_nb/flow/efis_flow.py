@@ -81,8 +81,10 @@ class FlowConfig:
 #: against 421,302 in Table 2: each of our s and v networks takes (x_I, t) and returns |J| values, whereas
 #: the authors' code feeds the masked full position (x with x_J zeroed, d inputs) and returns d values
 #: masked to J. The extra weights multiply zeros or produce discarded outputs (9,252 of them in 3D, which
-#: gives 420,936); the remaining 366 of Table 2 we cannot account for. The maps the two can represent
-#: are the same. ``laptop`` and ``ci`` are smaller flows for a 2-core CPU.
+#: gives 420,936). Each of the authors' layers also holds two frozen mask tensors of d + 1 = 4 entries as
+#: parameters, which a count over ``parameters()`` includes: 12 x 2 x 4 = 96 more, 421,032, Table 2's
+#: 421,302 with two digits swapped (tests/test_flow.py rebuilds it). The maps the two can represent are
+#: the same. ``laptop`` and ``ci`` are smaller flows for a 2-core CPU.
 PRESETS = {
     "paper": dict(n_layers=12, width=128, depth=2, w0=60.0),
     "laptop": dict(n_layers=6, width=64, depth=2, w0=30.0),
