@@ -4,7 +4,8 @@ seeded by the flow (efis_nb.surfaces.meshing.seeded_grid), side by side.
 For a trained run folder (``RUN``, a 3D morph; default: a laptop-size flow with random weights between the
 built-in torus and rounded box, which deforms space as a trained flow does), the forward field f0 is meshed
 at 11 times at ``--res`` (96) both ways, and each frame's topology is checked
-(efis_nb.surfaces.topology.field_topology) on the grid made:
+(efis_nb.surfaces.topology.field_topology with the verdict's settings, efis_nb.morphing.verdict.FRAME_VERIFY
+and FRAME_MAX_SEPARATE) on the grid made:
 
 * ``full``: the field at all res^3 nodes (``meshing.evaluate_grid``, chunks of 8192): what runs did before;
 * ``seeded``: samples of S0 carried by the flow to t (``fields.frame_seeds``) seed the band where the field
@@ -57,7 +58,7 @@ def frame(at, grid, res):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         mesh = meshing.extract_mesh(grid, bound=1.2, allow_empty=True)
-    topo = field_topology(at, grid, bound=1.2)
+    topo = field_topology(at, grid, bound=1.2, verify=verdict.FRAME_VERIFY, max_separate=verdict.FRAME_MAX_SEPARATE)
     return mesh, (topo["components_checked"], topo["genus_checked"])
 
 

@@ -170,10 +170,11 @@ def test_frame_topology_check_on_a_seeded_grid_matches_the_full_one():
     flow = random_flow(seed=1, scale=0.15)
     field = fields.MorphField(flow, s0.implicit.double(), s1.implicit.double(), "forw")
     p = verdict.seed_points(s0.mesh, 3000)
-    frames_seeded, topo_seeded = verdict.mesh_frames(field, [0.5], res=40, bound=1.2, check=True,
-                                                     seeds=lambda t: fields.frame_seeds(field, t, p, p))
+    _, topo_seeded = verdict.mesh_frames(field, [0.5], res=40, bound=1.2, check=True,
+                                         seeds=lambda t: fields.frame_seeds(field, t, p, p))
     at = field.at(0.5)
-    full = field_topology(at, meshing.evaluate_grid(at, 40, 1.2, progress=False), bound=1.2, max_separate=2)
+    full = field_topology(at, meshing.evaluate_grid(at, 40, 1.2, progress=False), bound=1.2,
+                          verify=verdict.FRAME_VERIFY, max_separate=verdict.FRAME_MAX_SEPARATE)
     assert full["pieces_checked"] >= 5            # a crumpled frame: pieces thinner than a cell, resampled
     assert topo_seeded[0.5]["components_checked"] == full["components_checked"]
     assert topo_seeded[0.5]["genus_checked"] == full["genus_checked"]

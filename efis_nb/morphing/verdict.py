@@ -31,8 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['CHAMFER_REL', 'FLOOR_SHARE', 'HAUSDORFF_REL', 'STRICT_EXIT', 'Verdict', 'assess', 'distances_to',
-           'expected_topology', 'floors', 'frame_topology', 'judge', 'mesh_frames', 'mesh_topology', 'seed_points']
+__all__ = ['CHAMFER_REL', 'FLOOR_SHARE', 'FRAME_MAX_SEPARATE', 'FRAME_VERIFY', 'HAUSDORFF_REL', 'STRICT_EXIT',
+           'Verdict', 'assess', 'distances_to', 'expected_topology', 'floors', 'frame_topology', 'judge', 'mesh_frames',
+           'mesh_topology', 'seed_points']
 
 #: Chamfer limit (squared distance) is (CHAMFER_REL * L)^2: 1e-3 for L = 2.5.
 CHAMFER_REL = 0.01265
@@ -41,6 +42,14 @@ HAUSDORFF_REL = 0.02
 #: A limit is never below the floor (the shape's own implicit meshed on the same grid) plus this share of
 #: the size tolerance.
 FLOOR_SHARE = 0.5
+#: The frames' topology check (:func:`efis_nb.surfaces.topology.field_topology`): an extra small piece is
+#: resampled this many times finer around it (a quarter of a cell: parts down to about a third of a cell
+#: thick join; cheburashka's ears are three quarters of a res-96 cell), and a frame's check stops once this
+#: many pieces stayed separate (its topology is wrong whatever the others do). Both bound the check's cost,
+#: which is the flow at the resampled points: 8 times finer and every piece cost 15-20 s for one crumpled
+#: frame at res 96 on this CPU, against 2-3 s (BENCHMARKS.md, "A user's own pair of meshes").
+FRAME_VERIFY = 4
+FRAME_MAX_SEPARATE = 2
 #: Exit status of ``python -m efis_nb morph --strict`` (and ``reconstruct --strict``) when the verdict fails.
 STRICT_EXIT = 3
 
@@ -289,8 +298,9 @@ def mesh_frames(field, times, *, res: int, bound: float, check: bool, refine: in
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")       # an empty frame is reported by its topology and distances
             frames[t] = meshing.extract_mesh(grid, bound=bound, allow_empty=True)
-        if check:   # two pieces that stay separate settle a frame: the others are not resampled (seconds each)
-            topology[t] = field_topology(at, grid, bound=bound, refine=refine, max_separate=2)
+        if check:
+            topology[t] = field_topology(at, grid, bound=bound, refine=refine, verify=FRAME_VERIFY,
+                                         max_separate=FRAME_MAX_SEPARATE)
     return frames, topology
 
 
@@ -383,6 +393,10 @@ def assess(flow, shape0, shape1, *, times=None, res: int = 96, bound: float = 1.
     g1 = _implicit_on(shape1.implicit if g1 is None else g1, ref.device)
     ts = sorted({round(0.1 * k, 10) for k in range(11)} if times is None else set(map(float, times)) | {0.0, 1.0})
     dim = shape0.dim
+    for who, shape in (("source", shape0), ("target", shape1)):
+        if (shape.mesh if dim == 3 else shape.polyline) is None:
+            raise ValueError(f"verdict: the {who} shape {getattr(shape, 'name', '')!r} has no explicit surface "
+                             f"({'mesh' if dim == 3 else 'polyline'}) to measure the morph against")
     points = (seed_points(shape0.mesh), seed_points(shape1.mesh)) if dim == 3 else None
     out = {}
     with torch.no_grad():
