@@ -225,3 +225,13 @@ def test_a_grid_too_coarse_for_the_shapes_is_named():
     assert not v.passed and "this grid cannot resolve the shapes' topology (g1 itself meshes as 1 component " \
                             "of genus 2)" in v.message
     assert "reconstruction: {res: 128}" in v.advice[0]
+
+
+def test_many_wrong_frames_still_make_one_short_line():
+    bad = [{"t": round(0.1 * k, 1), "components": 1 + 10 * k, "genus": [k] + [0] * (10 * k),
+            "components_checked": 1 + 10 * k, "genus_checked": [k] + [0] * (10 * k)} for k in range(1, 11)]
+    v = verdict.judge(ENDS_OK, FLOORS, SIZES, [{"t": 0.0, "components": 1, "genus": [1]}, *bad],
+                      {"components": 1, "genus": [1]})
+    assert not v.passed and len(v.message) < 300, v.message
+    assert "t = 0.1-1 is 11 components (10 of genus 0, the others of genus 1) or 21 components" in v.message
+    assert "or 8 other kinds (source: 1 component of genus 1)" in v.message

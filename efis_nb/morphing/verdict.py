@@ -145,6 +145,10 @@ def _describe(topo: dict) -> str:
     g = topo["genus"]
     if topo["components"] == 1:
         return f"1 component of genus {g[0]}"
+    if topo["components"] > 3:         # many pieces: the largest genus and how many are spheres
+        spheres = sum(1 for x in g if x == 0)
+        return f"{topo['components']} components ({spheres} of genus 0, the others of genus " \
+               f"{', '.join(str(x) for x in sorted((x for x in g if x), reverse=True)) or '-'})"
     return f"{topo['components']} components of genus {', '.join(str(x) for x in g) or '-'}"
 
 
@@ -216,8 +220,9 @@ def judge(ends: dict, floors: dict, sizes: dict, frames: list, expected: dict, *
         if not ok:
             bad.append((float(rec["t"]), topo))
     if bad:
-        kinds = sorted({_describe(t) for _, t in bad})
-        failed.append(f"checked topology at t = {_times([t for t, _ in bad])} is {' or '.join(kinds)} "
+        kinds = list(dict.fromkeys(_describe(t) for _, t in bad))        # in time order, each once
+        shown = " or ".join(kinds[:2]) + (f" or {len(kinds) - 2} other kinds" if len(kinds) > 2 else "")
+        failed.append(f"checked topology at t = {_times([t for t, _ in bad])} is {shown} "
                       f"(source: {_describe(expected)})")
     passed = not failed
     n_frames = len(frames)
