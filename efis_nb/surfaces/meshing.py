@@ -258,7 +258,8 @@ def seeded_grid(field: Field, seeds, res: int, bound: float = 1.2, *, radius: in
     the mesh of the full grid, unless a closed piece of the level set lies wholly inside a region that
     no seed comes near (a bubble the seeds do not know of: for a morph's frame, a spurious zero of the
     fitted g0 away from its mesh, which the fit's own check looks for). The value written at the nodes
-    not evaluated is their region's sign times a magnitude larger than any evaluated one.
+    not evaluated is their region's sign times (|value| at the nearest evaluated node + the distance to it):
+    an SDF-like value, so that neighbouring values differ by about a cell.
 
     Parameters
     ----------
@@ -332,9 +333,13 @@ def seeded_grid(field: Field, seeds, res: int, bound: float = 1.2, *, radius: in
         unknown = (pos == 0) & (neg == 0)
         crossed[0] = unknown[0] = False
         if not crossed.any() and not unknown.any():
-            fill = max(float(np.abs(G[exact] - level).max()) if exact.any() else 0.0, (radius + 1) * h)
+            # each node not evaluated: its region's sign times (|f| at the nearest evaluated node + its
+            # distance to it) -- SDF-like, so that neighbouring values differ by about a cell (refine_grid
+            # checks the slopes)
             sign = np.where(pos > 0, 1.0, -1.0)
-            G[free] = level + sign[labels[free]] * fill
+            dist, nearest = ndimage.distance_transform_edt(free, return_indices=True)
+            base = np.abs(G[tuple(idx[free] for idx in nearest)] - level)
+            G[free] = level + sign[labels[free]] * (base + dist[free] * h)
             break
         full = np.isin(labels, np.flatnonzero(unknown | (crossed if rounds >= max_rounds else False)))
         grow = np.isin(labels, np.flatnonzero(crossed)) if rounds < max_rounds else np.zeros_like(full)
