@@ -231,9 +231,12 @@ def test_scrubber_renders_at_its_display_size_with_a_static_poster():
     assert picture is w.image and w.slider in controls.children and controls.layout.width == "300px"
     bundle = w._repr_mimebundle_()
     assert bundle["text/plain"] == STATIC_LINE
-    assert base64.b64decode(bundle["image/png"]) == w.images[0]
+    # the poster is a contact sheet of the first, middle and last frames (the current one framed), at half
+    # size, with the line written under them: wider than one frame, and it follows the slider
+    sheet = Image.open(io.BytesIO(base64.b64decode(bundle["image/png"])))
+    assert sheet.size[0] > 3 * 150 and sheet.size[1] > 150
     w.show(2)
-    assert base64.b64decode(w._repr_mimebundle_()["image/png"]) == w.images[2]
+    assert w._repr_mimebundle_()["image/png"] != bundle["image/png"]
     with pytest.raises(ValueError, match="pixels"):
         view2d.scrub(_field(), [0.0, 1.0], res=9, size=10, progress=False)
 

@@ -25,9 +25,9 @@ from efis_nb.viz.frames3d import (
     _with_mode,
     pad_mesh,
 )
-from efis_nb.viz.poster import StaticFallback
+from efis_nb.viz.poster import StaticFallback, caption_figure, figure_png
 from efis_nb.viz.scrub3d import _end_meshes, _k3d, _new_plot, _send_geometry
-from efis_nb.viz.stills3d import _poster_png
+from efis_nb.viz.stills3d import show_meshes
 
 __all__ = ['LiveView', 'default_live_res', 'live']
 
@@ -109,7 +109,7 @@ class LiveView(StaticFallback, _widgets.VBox):
         if isinstance(field, _fields.MorphField):
             self.modes = _widgets.ToggleButtons(options=list(_fields.MODES), value=self.field.mode,
                                                 tooltips=["f0 (Eq. 18)", "f1 (Eq. 19)", "blend (Sec. 5.2)"],
-                                                style={"button_width": "4.5em"},
+                                                style={"button_width": "6.5em"},
                                                 layout=_widgets.Layout(flex="0 0 auto", width="auto"))
             self.modes.observe(self._on_mode, names="value")
         self.info = _widgets.HTML()
@@ -237,7 +237,9 @@ class LiveView(StaticFallback, _widgets.VBox):
     def poster(self) -> bytes:
         """PNG of the mesh shown now, with the faint source and target (the widget's static fallback)."""
         t = float(self.slider.value)
-        return _poster_png([self.last_mesh], [f"live view, t = {t:.3f}"], self.bound)
+        fig = show_meshes([self.last_mesh], [f"live view, t = {t:.3f}"], bound=self.bound, size=4.0)
+        caption_figure(fig, "live widget: run the notebook to move t")
+        return figure_png(fig, dpi=80)
 
 
 def live(field, t: float = 0.5, *, res: int | None = None, bound: float = 1.2, mode: str | None = "meanw",

@@ -67,8 +67,8 @@ from efis_nb.viz.frames3d import (
     mesh_keyframes,
     time_key,
 )
-from efis_nb.viz.poster import StaticFallback, figure_png
-from efis_nb.viz.stills3d import _hex, _poster_png, show_meshes
+from efis_nb.viz.poster import StaticFallback, caption_figure, figure_png, sheet_frames
+from efis_nb.viz.stills3d import _hex, show_meshes
 
 __all__ = ['Scrubber', 'save_snapshot', 'scrub']
 
@@ -94,17 +94,40 @@ def _k3d():
     return k3d
 
 
-def _camera(bound: float) -> list[float]:
+#: Which axis is drawn up: "z" (the package's shapes, and matplotlib's default) or "y" (the articulated
+#: figure stands along y). For "y" the posters turn the geometry by :data:`Y_UP` (y -> z) for matplotlib.
+UPS = ("z", "y")
+Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _check_up(up: str) -> str:
+    if up not in UPS:
+        raise ValueError(f"up must be one of {UPS}, got {up!r}")
+    return up
+
+
+def _camera(bound: float, up: str = "z") -> list[float]:
     s = float(bound) / 1.2
+    if _check_up(up) == "y":     # the same view as "z" turned by Y_UP: the figure stands upright
+        return [1.55 * s, 1.3 * s, 1.9 * s, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]   # eye, target, up (y)
     return [1.55 * s, -1.9 * s, 1.3 * s, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]     # eye, target, up (z)
 
 
-def _new_plot(bound: float, height: int, menu: bool):
+def _upright(x, up: str):
+    """Points (..., 3), or a mesh, as matplotlib (z up) should draw them for a plot with ``up``."""
+    if up == "z" or x is None:
+        return x
+    if isinstance(x, trimesh.Trimesh):
+        return trimesh.Trimesh(np.asarray(x.vertices) @ Y_UP.T, x.faces, process=False)
+    return np.asarray(x) @ Y_UP.T
+
+
+def _new_plot(bound: float, height: int, menu: bool, up: str = "z"):
     k3d = _k3d()
     plot = k3d.plot(time_interpolation=False, camera_auto_fit=False, grid_auto_fit=False, grid_visible=False,
                     axes_helper=0.0, height=int(height), menu_visibility=bool(menu),
                     grid=(-bound, -bound, -bound, bound, bound, bound))
-    plot.camera = _camera(bound)
+    plot.camera = _camera(bound, up)
     return plot
 
 
@@ -150,8 +173,8 @@ class Scrubber(StaticFallback, _widgets.VBox):
     precompute_s : float, seconds spent meshing (and advecting)
     """
 
-    def __init__(self, plot, times, meshes, keyframes, payload_bytes, precompute_s, res, bound):
-        self.plot, self.times, self.meshes = plot, times, meshes
+    def __init__(self, plot, times, meshes, keyframes, payload_bytes, precompute_s, res, bound, up="z"):
+        self.plot, self.times, self.meshes, self.up = plot, times, meshes, _check_up(up)
         self.keyframes, self.payload_bytes, self.precompute_s = keyframes, payload_bytes, precompute_s
         step = float(np.min(np.diff(times))) if len(times) > 1 else 1.0
         uniform = len(times) > 1 and np.allclose(np.diff(times), step, rtol=1e-6, atol=1e-9)
@@ -179,25 +202,42 @@ class Scrubber(StaticFallback, _widgets.VBox):
         return int(np.argmin(np.abs(self.times - float(self.slider.value))))
 
     def poster(self) -> bytes:
-        """PNG of the frame shown now (the widget's static fallback): the morph's mesh, else the advected
-        mesh, with the trajectories and moving points when there are some."""
-        k = self.frame_index()
-        key = time_key(self.times[k])
+        """PNG of a contact sheet (the widget's static fallback): the first, middle and last frames and the
+        one shown now (its title says so), each with the morph's mesh, else the advected mesh, the
+        trajectories and moving points, the landmarks and their targets, when there are some; the line
+        "live widget: run the notebook to scrub" is written under the panels."""
+        current = self.frame_index()
         color = _hex(COLORS["morph"])
-        if self.meshes is not None:
-            mesh = self.meshes[k]
-        elif "advected" in self.keyframes:
-            kf = self.keyframes["advected"]
-            mesh, color = trimesh.Trimesh(kf.vertices[key], kf.indices, process=False), _hex(COLORS["advected"])
-        else:
-            mesh = trimesh.Trimesh()
-        lines = points = None
+        picks = sheet_frames(len(self.times), current)
+        meshes, titles, points = [], [], []
+        lines = None
         if "trajectory points" in self.keyframes:
             pos = self.keyframes["trajectory points"].vertices
-            lines = np.stack([pos[time_key(t)] for t in self.times])            # (T, N, 3)
-            points = pos[key]
-        return _poster_png([mesh], [f"t = {self.times[k]:.3f} (frame {k + 1} of {len(self.times)})"],
-                           self.bound, lines=lines, points=points, color=color)
+            lines = _upright(np.stack([pos[time_key(t)] for t in self.times]), self.up)     # (T, N, 3)
+        targets = self.keyframes.get("landmark targets")
+        for k in picks:
+            key = time_key(self.times[k])
+            if self.meshes is not None:
+                mesh = self.meshes[k]
+            elif "advected" in self.keyframes:
+                kf = self.keyframes["advected"]
+                mesh, color = trimesh.Trimesh(kf.vertices[key], kf.indices, process=False), _hex(COLORS["advected"])
+            else:
+                mesh = trimesh.Trimesh()
+            meshes.append(_upright(mesh, self.up))
+            titles.append(f"t = {self.times[k]:.2f}" + (" (slider)" if k == current else ""))
+            pts = [self.keyframes[name].vertices[key] for name in ("trajectory points", "landmarks")
+                   if name in self.keyframes]
+            if targets is not None:
+                pts.append(targets)
+            points.append(_upright(np.concatenate(pts), self.up) if pts else None)
+        if all(p is None for p in points):
+            points = None
+        else:
+            points = [np.zeros((0, 3)) if p is None else p for p in points]
+        fig = show_meshes(meshes, titles, bound=self.bound, size=2.6, lines=lines, points=points, colors=color)
+        caption_figure(fig)
+        return figure_png(fig, dpi=80)
 
     def _on_play(self, change) -> None:
         if change["new"]:
@@ -212,7 +252,7 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
           trajectories=None, landmarks=None, show_shapes: bool = True, progress: bool = True,
           advected_mesh: trimesh.Trimesh | None = None, show_field: bool = True, flow=None, t0: float = 0.0,
           height: int = 420, menu: bool = True, time_speed: float = 0.25, band: bool = True,
-          num_threads: int | None = None) -> Scrubber:
+          num_threads: int | None = None, up: str = "z") -> Scrubber:
     """A k3d time scrubber of a 3D morph: meshes precomputed at ``times``, scrubbed in the browser.
 
     Parameters
@@ -242,6 +282,8 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
         Lipschitz fields, several times faster); False: the dense grid of :func:`efis_nb.morphing.fields.mesh_sequence`
     num_threads : int, optional, torch CPU threads while precomputing (None: unchanged; one is much faster
         on a small shared CPU, see ``TrainConfig.num_threads``)
+    up : "z" (default) or "y": the axis drawn up, in k3d and in the poster ("y" for the articulated figure,
+        which stands along y)
 
     Returns
     -------
@@ -251,7 +293,7 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
     times = _check_times(np.linspace(0.0, 1.0, 21) if times is None else times)
     field = _with_mode(field, mode)
     flow = _flow_of(field, flow)
-    plot = _new_plot(bound, height, menu)
+    plot = _new_plot(bound, height, menu, _check_up(up))
     plot.time_speed = float(time_speed)
     plot.time = float(times[0])
     k3d = _k3d()
@@ -287,7 +329,7 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
         extra_bytes += _add_landmarks(plot, landmarks, flow, times, t0, keyframes)
     precompute_s = time.perf_counter() - start
     payload = extra_bytes + sum(kf.nbytes for kf in keyframes.values())
-    return Scrubber(plot, times, meshes, keyframes, payload, precompute_s, res, bound)
+    return Scrubber(plot, times, meshes, keyframes, payload, precompute_s, res, bound, up)
 
 
 def _add_trajectories(plot, trajectories, flow, times, t0, keyframes) -> int:
@@ -338,6 +380,7 @@ def _add_landmarks(plot, landmarks, flow, times, t0, keyframes) -> int:
                            name="landmarks")
         n += x0.size * 4
     if x1 is not None:
+        keyframes["landmark targets"] = x1                 # fixed points (the poster draws them)
         plot += k3d.points(x1.astype(np.float32), color=COLORS["landmark1"], point_size=0.05, shader="3d",
                            name="landmark targets")
         n += x1.size * 4
@@ -351,21 +394,23 @@ class ValueView(StaticFallback, _widgets.VBox):
     ``label``. Its static fallback is the same colouring rendered by :func:`show_meshes`.
     """
 
-    def __init__(self, plot, mesh, values, vmax, label, bound):
+    def __init__(self, plot, mesh, values, vmax, label, bound, up="z"):
         self.plot, self.mesh, self.values, self.vmax, self.label = plot, mesh, values, vmax, label
+        self.up = _check_up(up)
         self.bound = float(bound)
         legend = _widgets.HTML(f"colour: {label or 'value'} from 0 (dark) to {vmax:.3g} (yellow), viridis; "
                                f"mean {values.mean():.3g}, max {values.max():.3g}")
         super().__init__([plot, legend])
 
     def poster(self) -> bytes:
-        fig = show_meshes([self.mesh], [self.label], bound=self.bound, size=4.0, values=[self.values],
-                          vmax=self.vmax, value_label=self.label)
+        fig = show_meshes([_upright(self.mesh, self.up)], [self.label], bound=self.bound, size=4.0,
+                          values=[self.values], vmax=self.vmax, value_label=self.label)
+        caption_figure(fig)
         return figure_png(fig, dpi=80)
 
 
 def show_values(mesh: trimesh.Trimesh, values, *, label: str = "", vmax: float | None = None,
-                bound: float = 1.2, height: int = 380, menu: bool = False) -> ValueView:
+                bound: float = 1.2, height: int = 380, menu: bool = False, up: str = "z") -> ValueView:
     """A k3d view of ``mesh`` coloured by one value per vertex (e.g. a correspondence error, Fig. 11).
 
     Parameters
@@ -374,7 +419,7 @@ def show_values(mesh: trimesh.Trimesh, values, *, label: str = "", vmax: float |
     values : (V,) finite array, one value per vertex
     label : what the values are (legend and poster title)
     vmax : top of the colour range [0, vmax] (default: the largest value)
-    bound, height, menu : as :func:`scrub`
+    bound, height, menu, up : as :func:`scrub`
 
     Returns
     -------
@@ -391,11 +436,11 @@ def show_values(mesh: trimesh.Trimesh, values, *, label: str = "", vmax: float |
     top = float(v.max()) if vmax is None else float(vmax)
     if not top > 0:
         top = 1.0
-    plot = _new_plot(bound, height, menu)
+    plot = _new_plot(bound, height, menu, _check_up(up))
     plot += k3d.mesh(np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32),
                      attribute=v.astype(np.float32), color_map=k3d.colormaps.matplotlib_color_maps.Viridis,
                      color_range=[0.0, top], flat_shading=False, name=label or "values")
-    return ValueView(plot, mesh, v, top, label, bound)
+    return ValueView(plot, mesh, v, top, label, bound, up)
 
 
 # ---------------------------------------------------------------------------------------- snapshots

@@ -39,7 +39,7 @@ import torch
 from tqdm.auto import tqdm
 
 from efis_nb.util.device import progress_disabled
-from efis_nb.viz.poster import StaticFallback, figure_png
+from efis_nb.viz.poster import StaticFallback, figure_png, png_sheet, sheet_frames
 
 __all__ = [
     "Scrubber",
@@ -47,6 +47,7 @@ __all__ = [
     "filmstrip",
     "motion_profile",
     "plot_advected_curves",
+    "plot_coupling_layer",
     "plot_grid_deformation",
     "plot_lifting",
     "plot_motion_profiles",
@@ -343,6 +344,63 @@ def plot_grid_deformation(transform, times: Sequence[float], *, kind: str = "phi
         ax.set_yticks([])
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_coupling_layer(transform, t: float = 0.5, *, kept=(0,), bound: float = 1.0, panel_size: float = 2.8):
+    """The paper's Fig. 3, a coupling layer as a diagram, beside what one layer does to a grid in 2D.
+
+    Parameters
+    ----------
+    transform : callable ``transform(x, t)``, x an (N, 2) float64 tensor, t a float, returning (N, 2):
+        one coupling layer at time t (for instance a layer written out from Eq. 8).
+    t : the time at which the grid is deformed.
+    kept : the kept block I of that layer, (0,) (x kept, y changed) or (1,); labels the diagram.
+    bound, panel_size : the grid's extent [-bound, bound]^2 and the panels' size in inches.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import FancyBboxPatch
+
+    kept = tuple(int(i) for i in kept)
+    if kept not in ((0,), (1,)):
+        raise ValueError(f"kept must be (0,) or (1,) for a 2D layer, got {kept}")
+    xi, xj = ("x", "y") if kept == (0,) else ("y", "x")
+    fig, (ax, ax_grid) = plt.subplots(1, 2, figsize=(2.2 * panel_size, panel_size + 0.3),
+                                      gridspec_kw={"width_ratios": [1.45, 1.0]})
+    ax.set(xlim=(0, 10), ylim=(0, 6))
+    ax.axis("off")
+
+    def box(x, y, w, h, text, color):
+        ax.add_patch(FancyBboxPatch((x, y), w, h, boxstyle="round,pad=0.1", fc=color, ec="0.3", lw=0.8))
+        ax.text(x + w / 2, y + h / 2, text, ha="center", va="center", fontsize=9)
+
+    def arrow(x0, y0, x1, y1, text=None):
+        ax.annotate("", xy=(x1, y1), xytext=(x0, y0), arrowprops={"arrowstyle": "->", "lw": 1.0, "color": "0.2"})
+        if text:
+            ax.text((x0 + x1) / 2, (y0 + y1) / 2 + 0.2, text, ha="center", fontsize=8)
+
+    box(0.2, 4.3, 1.6, 0.9, f"$x_I = {xi}$", "#dbe9f6")
+    box(0.2, 0.8, 1.6, 0.9, f"$x_J = {xj}$", "#fde3c8")
+    box(0.2, 2.6, 1.6, 0.9, "$t$", "#eeeeee")
+    box(3.3, 3.3, 2.2, 1.0, "$s(x_I, t)$\nSIREN", "#e4f2e4")
+    box(3.3, 1.7, 2.2, 1.0, "$v(x_I, t)$\nSIREN", "#e4f2e4")
+    box(7.2, 4.3, 2.6, 0.9, "$y_I = x_I$", "#dbe9f6")
+    box(6.6, 0.8, 3.2, 0.9, "$y_J = e^{s} \\odot x_J + v$", "#fde3c8")
+    arrow(1.9, 4.75, 7.1, 4.75)
+    for y_net in (3.8, 2.2):
+        arrow(1.9, 4.5, 3.2, y_net)
+        arrow(1.9, 3.05, 3.2, y_net)
+    arrow(5.6, 3.8, 7.4, 1.8, "scale")
+    arrow(5.6, 2.2, 7.0, 1.75, "shift")
+    arrow(1.9, 1.25, 6.5, 1.25)
+    ax.set_title("one coupling layer (Eq. 8; Fig. 3)", fontsize=10)
+    plot_grid_deformation(transform, [t], axes=[ax_grid], bound=bound, color="C1")
+    ax_grid.set_title(f"t = {t:g}: points move along {xj} only", fontsize=9)
     fig.tight_layout()
     return fig
 
@@ -746,8 +804,11 @@ class Scrubber(StaticFallback, widgets.VBox):
                 f"{self.mode!r}, {res}x{res} grid over [-{self.bound:g}, {self.bound:g}]^2, {n} trajectories)")
 
     def poster(self) -> bytes:
-        """PNG of the frame shown now (the static fallback of the widget's output)."""
-        return self.images[int(self.slider.value)]
+        """PNG of a contact sheet (the static fallback of the widget's output): the first, middle and last
+        frames and the one shown now (framed in orange), at half size, with "live widget: run the notebook
+        to scrub" written under them."""
+        picks = sheet_frames(len(self.images), int(self.slider.value))
+        return png_sheet([self.images[k] for k in picks], marked=picks.index(int(self.slider.value)))
 
     def _label(self, k: int) -> str:
         return f"t = {self.times[k]:.3f}"
