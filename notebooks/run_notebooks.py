@@ -21,7 +21,10 @@ What it does, per notebook:
 5. records that wall time, for the notebook and the preset, in the runtime table of notebooks/README.md
    (between the ``<!-- runtimes -->`` markers; ``--runtimes PATH`` for another file, ``--no-runtimes`` to
    leave it alone). A ``--check`` run is timed and recorded too; a failed run records nothing. The
-   notebooks state their runtime by pointing at that table, never by a typed number.
+   notebooks state their runtime by pointing at that table, never by a typed number;
+6. copies that notebook's rows of the table (every preset measured so far) into the notebook it wrote,
+   between the :data:`NB_RUNTIMES_BEGIN` and :data:`RUNTIMES_END` lines of a markdown cell, so that the
+   reader sees them in the notebook's first cell.
 
 The executor knows nothing about any particular notebook; every notebook of the project uses it.
 """
@@ -208,6 +211,29 @@ def record_runtime(readme: Path, notebook: str, preset: str, seconds: float, *, 
     return table
 
 
+NB_RUNTIMES_BEGIN = "<!-- runtimes of this notebook: written by notebooks/run_notebooks.py -->"
+
+
+def fill_notebook_runtimes(path: Path, table: str) -> bool:
+    """Copy the rows of ``table`` (a runtime table's text) that name the notebook at ``path`` into its
+    markdown cell that holds :data:`NB_RUNTIMES_BEGIN` ... :data:`RUNTIMES_END`. Returns whether the
+    notebook had such a block (and was rewritten)."""
+    path = Path(path)
+    nb = nbformat.read(path, as_version=4)
+    rows = [line for line in table.splitlines() if line.startswith(f"| {path.name} |")]
+    lines = ["| preset | wall time | measured on | date |", "|---|---|---|---|"]
+    lines += ["| " + " | ".join(c.strip() for c in row.strip().strip("|").split("|")[1:]) + " |" for row in rows]
+    for cell in nb.cells:
+        src = cell.source
+        if cell.cell_type == "markdown" and NB_RUNTIMES_BEGIN in src and RUNTIMES_END in src.split(NB_RUNTIMES_BEGIN, 1)[1]:
+            head, rest = src.split(NB_RUNTIMES_BEGIN, 1)
+            tail = rest.split(RUNTIMES_END, 1)[1]
+            cell.source = f"{head}{NB_RUNTIMES_BEGIN}\n" + "\n".join(lines) + f"\n{RUNTIMES_END}{tail}"
+            nbformat.write(nb, path)
+            return True
+    return False
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("notebooks", nargs="+", type=Path, help=".ipynb files to execute")
@@ -231,8 +257,10 @@ def main(argv=None) -> int:
         print(f"[run_notebooks] {action}: {info['seconds']:.1f} s, {info['bytes'] / 1e6:.2f} MB; "
               f"stripped {r['widget_outputs']} widget outputs, widget state: {r['state']}", flush=True)
         if not args.no_runtimes:
-            record_runtime(args.runtimes, Path(nb_path).name, args.preset, info["seconds"])
+            table = record_runtime(args.runtimes, Path(nb_path).name, args.preset, info["seconds"])
             print(f"[run_notebooks] recorded {info['seconds']:.0f} s ({args.preset}) in {args.runtimes}", flush=True)
+            if not args.check and fill_notebook_runtimes(Path(info["path"]), table):
+                print(f"[run_notebooks] copied its runtimes into {info['path']}", flush=True)
     return 0
 
 

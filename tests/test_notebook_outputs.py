@@ -135,3 +135,40 @@ def test_the_executor_keeps_a_widgets_picture_and_drops_its_view():
     first, second = (o["data"] for o in nb.cells[0].outputs)
     assert first == {"image/png": "iVBORw0KGgo=", "text/plain": "live widget: run the notebook to scrub"}
     assert second == {"text/plain": ex.WIDGET_NOTE}
+
+
+def test_the_executor_copies_a_notebooks_runtimes_into_it(tmp_path):
+    import nbformat
+
+    ex = _executor()
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{ex.RUNTIMES_BEGIN}\n{ex.RUNTIMES_END}\n")
+    ex.record_runtime(readme, "01_a.ipynb", "ci", 30.0, on="2-core CPU", date="2026-01-02")
+    ex.record_runtime(readme, "02_b.ipynb", "laptop", 200.0, on="2-core CPU", date="2026-01-02")
+    table = ex.record_runtime(readme, "01_a.ipynb", "laptop", 120.0, on="2-core CPU", date="2026-01-03")
+    first = f"# A\n\nRuntimes:\n\n{ex.NB_RUNTIMES_BEGIN}\n| stale |\n{ex.RUNTIMES_END}\n\nmore"
+    path = tmp_path / "01_a.ipynb"
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell(first)]), path)
+    assert ex.fill_notebook_runtimes(path, table)
+    text = nbformat.read(path, as_version=4).cells[0].source
+    assert text.startswith("# A\n\nRuntimes:\n\n") and text.endswith(f"{ex.RUNTIMES_END}\n\nmore")
+    assert "| ci | 30 s | 2-core CPU | 2026-01-02 |" in text and "| laptop | 2.0 min (120 s) | 2-core CPU | 2026-01-03 |" in text
+    assert "stale" not in text and "02_b" not in text and "200 s" not in text
+    other = tmp_path / "03_c.ipynb"
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("# C")]), other)
+    assert not ex.fill_notebook_runtimes(other, table)            # no block: the notebook is left alone
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_each_notebook_is_a_lesson(path):
+    """Prerequisites and the executor's runtimes first; a from-scratch cell; a summary and exercises with
+    their expected outcomes at the end."""
+    ex = _executor()
+    md = ["".join(c["source"]) for c in _load(path)["cells"] if c["cell_type"] == "markdown"]
+    assert "**Prerequisites**" in md[0] and ex.NB_RUNTIMES_BEGIN in md[0] and ex.RUNTIMES_END in md[0]
+    rows = md[0].split(ex.NB_RUNTIMES_BEGIN, 1)[1].split(ex.RUNTIMES_END, 1)[0].strip().splitlines()
+    assert any(r.startswith("| laptop |") for r in rows), "no laptop runtime copied in by the executor"
+    assert any("From scratch" in m for m in md), "no from-scratch cell"
+    assert any(m.startswith("## Summary") for m in md)
+    exercises = [m for m in md if m.startswith("## Exercises")]
+    assert len(exercises) == 1 and exercises[0].count("Expected outcome") >= 2

@@ -284,12 +284,14 @@ def _measure(model, dim: int, n: int, seed: int, repeats: int) -> dict:
             "device": str(device), "dtype": str(dtype).replace("torch.", "")}
 
 
-def format_table(rows: list[dict], *, paper: bool = False) -> str:
+def format_table(rows: list[dict], *, paper: bool = False, markdown: bool = False) -> str:
     """A plain-text table of :func:`compare_backbones` rows (one line per model), aligned with spaces.
 
     With ``paper=True`` every model of :data:`PAPER_TABLE2` gets a second line, ``  paper (V100)``, with the
     paper's numbers in the same units (errors converted from its 1e-8 units; its memory in the memory
-    column, against our saved-for-backward MB on a CPU or peak MB on CUDA).
+    column, against our saved-for-backward MB on a CPU or peak MB on CUDA). With ``markdown=True`` the
+    same cells as a Markdown table (``IPython.display.Markdown`` draws it as a table that fits the page),
+    the paper's lines in italics.
     """
     if not rows:
         raise ValueError("format_table needs at least one row")
@@ -327,6 +329,15 @@ def format_table(rows: list[dict], *, paper: bool = False) -> str:
         body.append([cell(r, key, fmt) for key, _, fmt in cols])
         if paper and r["model"] in PAPER_TABLE2:
             body.append(paper_line(r["model"]))
+    if markdown:
+        def md_line(cells):
+            paper_row = cells[0].strip() == "paper (V100)"
+            cells = [c.strip() for c in cells]
+            if paper_row:
+                cells = [f"*{c}*" if c else "" for c in cells]
+            return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+        align = "|" + "|".join(":---" if i == 0 else "---:" for i in range(len(cols))) + "|"
+        return "\n".join([md_line(header), align] + [md_line(b) for b in body])
     widths = [max(len(row[i]) for row in [header] + body) for i in range(len(cols))]
 
     def fmt_line(cells):
