@@ -49,6 +49,7 @@ PROGRESS_NOTE = "[progress bar: shown live while the notebook runs]"
 _MAX_WIDGET_TEXT = 300  # widget text reprs longer than this are replaced by WIDGET_NOTE
 _ADDRESS = re.compile(r" object at 0x[0-9a-fA-F]+")  # a default repr: a memory address, noise to a reader
 _TQDM_TEXT = re.compile(r"^[^\n|]*?\d+%\|")  # tqdm's text repr at display time: "desc:   0%|..."
+_PROGRESS_NOTES = re.compile(r"\[(\d+) progress bars: shown live while the notebook runs\]")
 
 
 def strip_widget_state(nb: nbformat.NotebookNode) -> dict:
@@ -91,8 +92,38 @@ def strip_widget_state(nb: nbformat.NotebookNode) -> dict:
                 data["text/plain"] = WIDGET_NOTE
             # keep other rich representations (images, html) that some widgets also provide
             kept.append(out)
-        cell.outputs = kept
+        cell.outputs = _merge_progress_notes(kept)
     return removed
+
+
+def _is_progress_note(out) -> bool:
+    data = out.get("data") or {}
+    text = data.get("text/plain", "")
+    text = "".join(text) if isinstance(text, list) else text
+    return set(data) == {"text/plain"} and (text == PROGRESS_NOTE or bool(_PROGRESS_NOTES.fullmatch(text)))
+
+
+def _merge_progress_notes(outputs: list) -> list:
+    """Consecutive progress-bar notes of a cell as one line ("[3 progress bars: ...]"): a cell that trains
+    a dozen morphs would otherwise show a dozen identical lines."""
+    merged, run = [], []
+
+    def flush():
+        if len(run) > 1:
+            run[0]["data"]["text/plain"] = f"[{len(run)} progress bars: shown live while the notebook runs]"
+        if run:
+            merged.append(run[0])
+        run.clear()
+
+    for out in outputs:
+        if _is_progress_note(out):        # a note that already stands for n bars counts n times
+            m = _PROGRESS_NOTES.fullmatch("".join(out["data"]["text/plain"]))
+            run.extend([out] * (int(m.group(1)) if m else 1))
+            continue
+        flush()
+        merged.append(out)
+    flush()
+    return merged
 
 
 def run_notebook(path: Path, *, preset: str, timeout: int = 1200, output_dir: Path | None = None,

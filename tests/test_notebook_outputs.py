@@ -172,3 +172,20 @@ def test_each_notebook_is_a_lesson(path):
     assert any(m.startswith("## Summary") for m in md)
     exercises = [m for m in md if m.startswith("## Exercises")]
     assert len(exercises) == 1 and exercises[0].count("Expected outcome") >= 2
+
+
+def test_the_executor_merges_a_cells_consecutive_progress_notes():
+    import nbformat
+
+    ex = _executor()
+    bar = {"application/vnd.jupyter.widget-view+json": {"model_id": "x"}, "text/plain": "step:   0%|  | 0/5"}
+    outs = [nbformat.v4.new_output("display_data", data=dict(bar)) for _ in range(3)]
+    outs.insert(2, nbformat.v4.new_output("stream", name="stdout", text="between\n"))
+    outs += [nbformat.v4.new_output("display_data", data=dict(bar)) for _ in range(2)]
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("x", outputs=outs)])
+    ex.strip_widget_state(nb)
+    texts = [o.get("text") or o["data"]["text/plain"] for o in nb.cells[0].outputs]
+    assert texts == ["[2 progress bars: shown live while the notebook runs]", "between\n",
+                     "[3 progress bars: shown live while the notebook runs]"]
+    ex.strip_widget_state(nb)                                       # running it again changes nothing
+    assert [o.get("text") or o["data"]["text/plain"] for o in nb.cells[0].outputs] == texts
