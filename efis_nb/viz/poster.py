@@ -62,15 +62,16 @@ def caption_figure(fig, line: str = STATIC_LINE) -> None:
 def caption_png(png: bytes, line: str = STATIC_LINE) -> bytes:
     """PNG bytes with ``line`` written in a white band under the picture (a widget's poster on GitHub,
     where the ``text/plain`` beside the picture is not shown)."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     image = Image.open(io.BytesIO(png)).convert("RGB")
-    band = 22
+    band = 24
     out = Image.new("RGB", (image.width, image.height + band), "white")
     out.paste(image, (0, 0))
     draw = ImageDraw.Draw(out)
-    width = draw.textlength(line)
-    draw.text((max(2, (image.width - width) / 2), image.height + 5), line, fill=(64, 64, 64))
+    font = ImageFont.load_default(size=13)
+    width = draw.textlength(line, font=font)
+    draw.text((max(2, (image.width - width) / 2), image.height + 4), line, fill=(64, 64, 64), font=font)
     buf = io.BytesIO()
     out.quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(buf, format="png")
     return buf.getvalue()
