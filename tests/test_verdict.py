@@ -170,10 +170,11 @@ def test_frame_topology_check_on_a_seeded_grid_matches_the_full_one():
     flow = random_flow(seed=1, scale=0.15)
     field = fields.MorphField(flow, s0.implicit.double(), s1.implicit.double(), "forw")
     p = verdict.seed_points(s0.mesh, 3000)
-    frames_seeded, topo_seeded = verdict.mesh_frames(field, [0.5], res=40, bound=1.2, check=True,
-                                                     seeds=lambda t: fields.frame_seeds(field, t, p, p))
+    _, topo_seeded = verdict.mesh_frames(field, [0.5], res=40, bound=1.2, check=True,
+                                         seeds=lambda t: fields.frame_seeds(field, t, p, p))
     at = field.at(0.5)
-    full = field_topology(at, meshing.evaluate_grid(at, 40, 1.2, progress=False), bound=1.2, max_separate=2)
+    full = field_topology(at, meshing.evaluate_grid(at, 40, 1.2, progress=False), bound=1.2,
+                          verify=verdict.FRAME_VERIFY, max_separate=verdict.FRAME_MAX_SEPARATE)
     assert full["pieces_checked"] >= 5            # a crumpled frame: pieces thinner than a cell, resampled
     assert topo_seeded[0.5]["components_checked"] == full["components_checked"]
     assert topo_seeded[0.5]["genus_checked"] == full["genus_checked"]
@@ -224,3 +225,13 @@ def test_a_grid_too_coarse_for_the_shapes_is_named():
     assert not v.passed and "this grid cannot resolve the shapes' topology (g1 itself meshes as 1 component " \
                             "of genus 2)" in v.message
     assert "reconstruction: {res: 128}" in v.advice[0]
+
+
+def test_many_wrong_frames_still_make_one_short_line():
+    bad = [{"t": round(0.1 * k, 1), "components": 1 + 10 * k, "genus": [k] + [0] * (10 * k),
+            "components_checked": 1 + 10 * k, "genus_checked": [k] + [0] * (10 * k)} for k in range(1, 11)]
+    v = verdict.judge(ENDS_OK, FLOORS, SIZES, [{"t": 0.0, "components": 1, "genus": [1]}, *bad],
+                      {"components": 1, "genus": [1]})
+    assert not v.passed and len(v.message) < 300, v.message
+    assert "t = 0.1-1 is 11 components (10 of genus 0, the others of genus 1) or 21 components" in v.message
+    assert "or 8 other kinds (source: 1 component of genus 1)" in v.message
