@@ -21,7 +21,10 @@ What it does, per notebook:
 5. records that wall time, for the notebook and the preset, in the runtime table of notebooks/README.md
    (between the ``<!-- runtimes -->`` markers; ``--runtimes PATH`` for another file, ``--no-runtimes`` to
    leave it alone). A ``--check`` run is timed and recorded too; a failed run records nothing. The
-   notebooks state their runtime by pointing at that table, never by a typed number.
+   notebooks state their runtime by pointing at that table, never by a typed number;
+6. copies that notebook's rows of the table (every preset measured so far) into the notebook it wrote,
+   between the :data:`NB_RUNTIMES_BEGIN` and :data:`RUNTIMES_END` lines of a markdown cell, so that the
+   reader sees them in the notebook's first cell.
 
 The executor knows nothing about any particular notebook; every notebook of the project uses it.
 """
@@ -46,6 +49,7 @@ PROGRESS_NOTE = "[progress bar: shown live while the notebook runs]"
 _MAX_WIDGET_TEXT = 300  # widget text reprs longer than this are replaced by WIDGET_NOTE
 _ADDRESS = re.compile(r" object at 0x[0-9a-fA-F]+")  # a default repr: a memory address, noise to a reader
 _TQDM_TEXT = re.compile(r"^[^\n|]*?\d+%\|")  # tqdm's text repr at display time: "desc:   0%|..."
+_PROGRESS_NOTES = re.compile(r"\[(\d+) progress bars: shown live while the notebook runs\]")
 
 
 def strip_widget_state(nb: nbformat.NotebookNode) -> dict:
@@ -88,8 +92,38 @@ def strip_widget_state(nb: nbformat.NotebookNode) -> dict:
                 data["text/plain"] = WIDGET_NOTE
             # keep other rich representations (images, html) that some widgets also provide
             kept.append(out)
-        cell.outputs = kept
+        cell.outputs = _merge_progress_notes(kept)
     return removed
+
+
+def _is_progress_note(out) -> bool:
+    data = out.get("data") or {}
+    text = data.get("text/plain", "")
+    text = "".join(text) if isinstance(text, list) else text
+    return set(data) == {"text/plain"} and (text == PROGRESS_NOTE or bool(_PROGRESS_NOTES.fullmatch(text)))
+
+
+def _merge_progress_notes(outputs: list) -> list:
+    """Consecutive progress-bar notes of a cell as one line ("[3 progress bars: ...]"): a cell that trains
+    a dozen morphs would otherwise show a dozen identical lines."""
+    merged, run = [], []
+
+    def flush():
+        if len(run) > 1:
+            run[0]["data"]["text/plain"] = f"[{len(run)} progress bars: shown live while the notebook runs]"
+        if run:
+            merged.append(run[0])
+        run.clear()
+
+    for out in outputs:
+        if _is_progress_note(out):        # a note that already stands for n bars counts n times
+            m = _PROGRESS_NOTES.fullmatch("".join(out["data"]["text/plain"]))
+            run.extend([out] * (int(m.group(1)) if m else 1))
+            continue
+        flush()
+        merged.append(out)
+    flush()
+    return merged
 
 
 def run_notebook(path: Path, *, preset: str, timeout: int = 1200, output_dir: Path | None = None,
@@ -208,6 +242,29 @@ def record_runtime(readme: Path, notebook: str, preset: str, seconds: float, *, 
     return table
 
 
+NB_RUNTIMES_BEGIN = "<!-- runtimes of this notebook: written by notebooks/run_notebooks.py -->"
+
+
+def fill_notebook_runtimes(path: Path, table: str) -> bool:
+    """Copy the rows of ``table`` (a runtime table's text) that name the notebook at ``path`` into its
+    markdown cell that holds :data:`NB_RUNTIMES_BEGIN` ... :data:`RUNTIMES_END`. Returns whether the
+    notebook had such a block (and was rewritten)."""
+    path = Path(path)
+    nb = nbformat.read(path, as_version=4)
+    rows = [line for line in table.splitlines() if line.startswith(f"| {path.name} |")]
+    lines = ["| preset | wall time | measured on | date |", "|---|---|---|---|"]
+    lines += ["| " + " | ".join(c.strip() for c in row.strip().strip("|").split("|")[1:]) + " |" for row in rows]
+    for cell in nb.cells:
+        src = cell.source
+        if cell.cell_type == "markdown" and NB_RUNTIMES_BEGIN in src and RUNTIMES_END in src.split(NB_RUNTIMES_BEGIN, 1)[1]:
+            head, rest = src.split(NB_RUNTIMES_BEGIN, 1)
+            tail = rest.split(RUNTIMES_END, 1)[1]
+            cell.source = f"{head}{NB_RUNTIMES_BEGIN}\n" + "\n".join(lines) + f"\n{RUNTIMES_END}{tail}"
+            nbformat.write(nb, path)
+            return True
+    return False
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("notebooks", nargs="+", type=Path, help=".ipynb files to execute")
@@ -231,8 +288,10 @@ def main(argv=None) -> int:
         print(f"[run_notebooks] {action}: {info['seconds']:.1f} s, {info['bytes'] / 1e6:.2f} MB; "
               f"stripped {r['widget_outputs']} widget outputs, widget state: {r['state']}", flush=True)
         if not args.no_runtimes:
-            record_runtime(args.runtimes, Path(nb_path).name, args.preset, info["seconds"])
+            table = record_runtime(args.runtimes, Path(nb_path).name, args.preset, info["seconds"])
             print(f"[run_notebooks] recorded {info['seconds']:.0f} s ({args.preset}) in {args.runtimes}", flush=True)
+            if not args.check and fill_notebook_runtimes(Path(info["path"]), table):
+                print(f"[run_notebooks] copied its runtimes into {info['path']}", flush=True)
     return 0
 
 
