@@ -53,7 +53,6 @@ Deliberate differences, each an option of :func:`build_adadiv` / ``fit_peer("ada
 from __future__ import annotations
 
 import itertools
-import math
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +61,7 @@ from torch import nn
 from efis_nb.baselines.lipmlp import _check_points, _time_column
 from efis_nb.baselines.nise import NISEField, spacetime_batch
 from efis_nb.morphing.fields import SpaceTimeField
+from efis_nb.surfaces.siren import siren_init_
 
 __all__ = ["ADADIV_PRESETS", "ADADIVField", "adadiv_loss", "build_adadiv"]
 
@@ -140,12 +140,7 @@ class _Siren(nn.Module):
         self.w0 = float(w0)
         sizes = [n_in] + [int(hidden)] * int(layers) + [n_out]
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(sizes))
-        with torch.no_grad():
-            for i, lin in enumerate(self.linears):
-                n = lin.in_features
-                bound = 1.0 / n if i == 0 else math.sqrt(6.0 / n) / self.w0
-                lin.weight.uniform_(-bound, bound, generator=generator)
-                lin.bias.uniform_(-1 / math.sqrt(n), 1 / math.sqrt(n), generator=generator)
+        siren_init_(self.linears, self.w0, generator)
 
     def forward(self, h):
         for lin in self.linears[:-1]:

@@ -51,6 +51,7 @@ from torch import nn
 
 from efis_nb.baselines.lipmlp import _check_points, _time_column
 from efis_nb.morphing.fields import SpaceTimeField
+from efis_nb.surfaces.siren import siren_init_
 
 __all__ = ["NISE_PRESETS", "NISEField", "build_nise", "nise_loss", "spacetime_batch"]
 
@@ -89,12 +90,7 @@ class NISEField(SpaceTimeField):
         self.dim, self.w0 = int(dim), float(w0)
         sizes = [self.dim + 1] + [int(hidden)] * int(layers) + [1]
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(sizes))
-        with torch.no_grad():
-            for i, lin in enumerate(self.linears):
-                n = lin.in_features
-                bound = 1.0 / n if i == 0 else math.sqrt(6.0 / n) / self.w0
-                lin.weight.uniform_(-bound, bound, generator=generator)
-                lin.bias.uniform_(-1 / math.sqrt(n), 1 / math.sqrt(n), generator=generator)
+        siren_init_(self.linears, self.w0, generator)
 
     def net(self, x: torch.Tensor, s) -> torch.Tensor:
         """f at NISE's time s (scalar or (N,) / (N, 1)): (N,)."""

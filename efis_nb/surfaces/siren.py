@@ -19,7 +19,19 @@ from efis_nb.surfaces.implicit import Implicit, MeshSDF, _check_points, _positiv
 from efis_nb.util.atomic import atomic_write
 from efis_nb.util.device import default_device, progress_disabled
 
-__all__ = ["SirenSDF", "fit_siren_sdf", "load_siren", "save_siren"]
+__all__ = ["SirenSDF", "fit_siren_sdf", "load_siren", "save_siren", "siren_init_"]
+
+
+def siren_init_(linears, w0: float, generator=None) -> None:
+    """SIREN initialisation (Sitzmann et al. 2020), in place: the first layer's weights uniform in
+    +-1 / fan_in, the others in +-sqrt(6 / fan_in) / w0, biases in +-1 / sqrt(fan_in). Shared by
+    :class:`SirenSDF` and the space-time SIRENs of the morphing peers (NISE, ADADIV)."""
+    with torch.no_grad():
+        for i, lin in enumerate(linears):
+            n = lin.in_features
+            bound = 1.0 / n if i == 0 else math.sqrt(6.0 / n) / w0
+            lin.weight.uniform_(-bound, bound, generator=generator)
+            lin.bias.uniform_(-1 / math.sqrt(n), 1 / math.sqrt(n), generator=generator)
 
 
 class SirenSDF(Implicit):
@@ -50,12 +62,7 @@ class SirenSDF(Implicit):
         self.dim, self.hidden, self.layers, self.w0 = int(dim), int(hidden), int(layers), _positive(w0, "w0")
         sizes = [self.dim] + [self.hidden] * self.layers + [1]
         self.linears = nn.ModuleList(nn.Linear(m, n) for m, n in itertools.pairwise(sizes))
-        with torch.no_grad():
-            for i, lin in enumerate(self.linears):
-                n = lin.in_features
-                bound = 1.0 / n if i == 0 else math.sqrt(6.0 / n) / self.w0
-                lin.weight.uniform_(-bound, bound, generator=generator)
-                lin.bias.uniform_(-1 / math.sqrt(n), 1 / math.sqrt(n), generator=generator)
+        siren_init_(self.linears, self.w0, generator)
         self.register_buffer("norm_centre", _vector(np.zeros(self.dim) if centre is None else centre,
                                                     self.dim, "centre"))
         self.register_buffer("norm_scale", torch.tensor(_positive(scale, "scale"), dtype=torch.float64))
