@@ -69,7 +69,7 @@ def test_collection_on_a_local_cluster_with_a_bad_shape_and_a_killed_worker(tmp_
     # the bad shape is refused cleanly: no run folder, a message that says why, the others went on
     assert tasks["torus"]["state"] == "refused" and "genus" in tasks["torus"]["error"]
     assert tasks["torus"]["run"] is None and not (out / "sphere_to_torus").exists()
-    assert index["failed"] == ["sphere_to_torus"]
+    assert index["failed"] == ["sphere_to_torus"] and index["pending"] == []
     # the killed worker's task was rescheduled and resumed from its checkpoint in another process
     assert "pid" in killed, "the test did not manage to kill the worker mid-task"
     blob = tasks["blob"]
@@ -166,3 +166,72 @@ def test_index_run_paths_outside_the_collection_are_refused(tmp_path, capsys, ru
     index["tasks"][1].update(state="refused", error="RunError: genus differs")
     (col / "index.json").write_text(json.dumps(index))
     assert collection.load_collection(col).names == ["blob"]
+
+
+def _wait_for(paths, proc, seconds=300):
+    """The first of ``paths`` to appear while ``proc`` runs."""
+    deadline = time.monotonic() + seconds
+    while not any(p.is_file() for p in paths):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, f"none of {paths} appeared"
+        time.sleep(0.05)
+    return next(p for p in paths if p.is_file())
+
+
+@pytest.mark.slow
+def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path):
+    """SIGTERM of the driver (a real process): the running flow saves its checkpoint, the queued ones do not
+    start, index.json lists them all as pending (none failed), one line says how to resume, exit 143 and no
+    traceback or engine noise; a second driver on the same folder meanwhile gets the lock error; the same
+    command then resumes the stopped flow from its step and completes the collection."""
+    import subprocess
+    import sys
+
+    from tests._cli import cli_env
+    cfg = {"name": "stop", "canonical": "sphere", "shapes": ["rounded_box", "blob"], "preset": "ci",
+           "train": {"steps": 200, "checkpoint_every": 10, "stop_dirichlet": None},
+           "reconstruction": {"times": [0.0, 1.0], "res": 16, "modes": ["forw"]}}
+    cfg_file = tmp_path / "stop.yaml"
+    cfg_file.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "efis_nb", "collection", str(cfg_file), "--out", str(out), "--workers", "1"]
+    env = {**cli_env(), "OMP_NUM_THREADS": "1"}
+    driver = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = _wait_for([out / f"sphere_to_{s}" / "checkpoint.pt" for s in cfg["shapes"]], driver).parent.name
+        queued = next(f"sphere_to_{s}" for s in cfg["shapes"] if f"sphere_to_{s}" != first)   # one worker
+        second = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2, second
+        assert second.stderr.splitlines() == [
+            f"efis-nb: error: {out} is locked by pid {driver.pid}, another efis_nb process working in this "
+            "collection folder; wait for it to finish (or stop it), or choose another --out"]
+        driver.send_signal(signal.SIGTERM)
+        stdout, stderr = driver.communicate(timeout=200)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == 143, (stdout, stderr)
+    for noise in ("Traceback", "leaked semaphore", "distributed.", "Nanny", "WARNING"):
+        assert noise not in stderr, stderr
+    assert stderr.strip().splitlines()[-1] == ("stop: stopping on SIGTERM: the running flows save their checkpoints "
+                                               "(at most 120 s; a second signal stops at once)")
+    lines = stdout.strip().splitlines()
+    assert lines[-1] == (f"stop: stopped by SIGTERM: 0 of 2 flows done, 2 pending; run the same command to resume "
+                         f"(index {out / collection.INDEX})")
+    index = json.loads((out / collection.INDEX).read_text())
+    assert index["failed"] == [] and index["pending"] == [f"sphere_to_{s}" for s in cfg["shapes"]]
+    tasks = {t["name"]: t for t in index["tasks"]}
+    stopped = tasks[first]["stopped_at_step"]
+    assert 10 <= stopped < 200, tasks[first]
+    assert f"stop: {first}: pending (stopped at step {stopped}, checkpoint saved)" in lines
+    assert f"stop: {queued}: pending (not started)" in lines
+    assert not (out / queued).exists() and not (out / collection.STOP_FILE).exists()
+    assert not (out / ".efis_nb.lock").exists()
+    # the same command resumes: the stopped flow from its step, the others from the start
+    again = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again
+    index = json.loads((out / collection.INDEX).read_text())
+    tasks = {t["name"]: t for t in index["tasks"]}
+    assert index["failed"] == [] and index["pending"] == []
+    assert tasks[first]["resumed_from_step"] == stopped and tasks[queued]["resumed_from_step"] is None
+    assert all(t["state"] == "done" and t["metrics"]["steps"] == 200 for t in tasks.values()), tasks

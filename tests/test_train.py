@@ -232,6 +232,52 @@ def test_sigterm_stops_between_steps_and_resumes_exactly(tmp_path):
         assert torch.equal(v, resumed.state_dict()["model_state"][k]), k
 
 
+def test_a_stop_request_stops_a_fit_in_another_thread_and_resumes_exactly(tmp_path, monkeypatch):
+    """stop_requests (what a collection's Dask tasks use, where SIGTERM cannot reach): the fit of a worker
+    thread stops between two steps once the check returns a signal, saves its checkpoint, resumes exactly."""
+    import signal
+    import threading
+
+    from efis_nb.training import trainer as trainer_module
+    monkeypatch.setattr(trainer_module, "STOP_POLL_S", 0.0)        # poll before every step
+    asked = {}
+
+    def ask(step, trainer):
+        if step == 5:
+            asked["now"] = True
+
+    path, out = tmp_path / "w.pt", {}
+
+    def work():
+        with trainer_module.stop_requests(lambda: signal.SIGTERM if asked else None):
+            t = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15, callback_every=1), callbacks=[ask],
+                        checkpoint_path=path)
+            out["result"], out["trainer"] = t.fit(), t
+        with trainer_module.stop_requests(lambda: signal.SIGINT):     # already asked: not one step
+            t2 = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15))
+            out["second"] = (t2.fit(), t2)
+        out["left"] = list(trainer_module._STOP_CHECKS.stack)         # the block's checks are gone
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    worker.join(timeout=120)
+    result, trainer = out["result"], out["trainer"]
+    assert result.interrupted and result.steps == 5 and trainer.terminated_by == signal.SIGTERM
+    assert load_checkpoint(path)["stop_reason"] == "stopped by SIGTERM after 5 of 15 steps"
+    second, t2 = out["second"]
+    assert second.steps == 0 and t2.terminated_by == signal.SIGINT
+    assert out["left"] == []
+    resumed = Trainer(tiny_flow(seed=3), dirichlet_loss, cfg(steps=15)).resume(path)
+    resumed.fit()
+    full = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15))
+    full.fit()
+    for k, v in full.state_dict()["model_state"].items():
+        assert torch.equal(v, resumed.state_dict()["model_state"][k]), k
+    with pytest.raises(TypeError, match="expected a callable"):
+        with trainer_module.stop_requests(3):
+            pass
+
+
 def test_divergence_writes_the_checkpoint_with_the_best_weights(tmp_path):
     def loss_fn(model, step, generator):
         total, terms = dirichlet_loss(model, step, generator)

@@ -28,6 +28,16 @@ canonical) or fails is reported and does not stop the others. ``out/<name>/index
 its run folder, state (``done``, ``refused``, ``failed``), metrics and volume scale; it is rewritten
 atomically after each task, and :func:`load_collection` (the notebook) and ``python -m efis_nb reconstruct
 out/<name>/index.json`` read it.
+
+One driver at a time: :func:`run_collection` holds the collection folder's lock (``.efis_nb.lock``,
+:class:`efis_nb.runs.folder.FolderLock`), so a second ``collection`` command on the same folder gets the
+lock error at once. Stopping: SIGTERM or Ctrl-C (SIGINT) of the driver writes the stop request
+``out/<name>/.efis_nb.stop``; every task polls it between two training steps
+(:func:`efis_nb.training.trainer.stop_requests`), saves its checkpoint and returns as ``pending``, and a task
+not yet started returns ``pending`` without starting. The driver waits for them (at most
+:data:`STOP_GRACE_S` seconds; a second signal stops at once), writes the index with those flows under
+``pending``, closes the cluster, says in one line how to resume (run the same command) and exits with
+128 + the signal's number (143, 130), as a morph does.
 """
 from __future__ import annotations
 
@@ -35,16 +45,25 @@ import contextlib
 import dataclasses
 import io
 import json
+import logging
 import os
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 
+from efis_nb.runs.folder import FolderLock
 from efis_nb.util.atomic import atomic_write
 
 __all__ = ["CollectionConfig", "Collection", "COLLECTION_KEYS", "INDEX", "load_collection_config",
            "run_collection", "load_collection", "reconstruct_collection", "local_cluster"]
 
 INDEX = "index.json"
+#: The stop request a stopped driver writes into the collection folder (the signal's name); tasks poll it.
+STOP_FILE = ".efis_nb.stop"
+#: Seconds a stopped driver waits for the running flows to save their checkpoints and return.
+STOP_GRACE_S = 120.0
 _INDEX_FORMAT = "efis_nb.runs.collection"
 #: Top-level keys of a collection config.
 COLLECTION_KEYS = ("name", "canonical", "shapes", "preset", "train", "flow", "weights", "sdf", "landmarks",
@@ -124,19 +143,34 @@ def load_collection_config(path_or_dict, *, base_dir=None, preset: str | None = 
 
 
 # ------------------------------------------------------------------------------------------------ the task
-def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | None) -> dict:
+def _stop_signal(stop_file: Path) -> int | None:
+    """The signal number a stopped driver wrote into ``stop_file`` (SIGTERM when unreadable), or None."""
+    try:
+        name = stop_file.read_text().strip()
+    except FileNotFoundError:
+        return None
+    except OSError:
+        return int(signal.SIGTERM)
+    return int(getattr(signal, name, signal.SIGTERM)) if name.startswith("SIG") else int(signal.SIGTERM)
+
+
+def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | None,
+                stop_file: str | None = None) -> dict:
     """One flow, on a Dask worker: run_morph into ``out`` (resuming a checkpoint a killed worker left).
 
     Returns the task's index entry; errors of the shape (refused pair, divergence...) are caught and
     returned as state ``refused`` / ``failed`` so that Dask does not retry a task that would fail again.
+    Once ``stop_file`` exists (the driver was stopped), training stops between two steps with its
+    checkpoint saved, and a task that has not started does not start: both return state ``pending``.
     """
     os.environ["EFIS_PROGRESS"] = "0"          # one progress bar, the client's (tasks counted)
     import torch
 
     from efis_nb.runs.config import RunConfig
-    from efis_nb.runs.folder import RunError
+    from efis_nb.runs.folder import RunError, RunInterrupted
     from efis_nb.runs.jobs import run_morph
     from efis_nb.training.checkpoint import load_checkpoint
+    from efis_nb.training.trainer import stop_requests
 
     if threads:
         torch.set_num_threads(int(threads))
@@ -146,17 +180,29 @@ def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | No
              "state": "failed", "error": None, "resumed_from_step": None, "worker_pid": os.getpid()}
     t0 = time.perf_counter()
     log = io.StringIO()
+    stop_path = Path(stop_file) if stop_file else None
+    ckpt_path = out_path / "checkpoint.pt"
+
+    def stopped_at() -> int | None:
+        try:
+            return int(load_checkpoint(ckpt_path)["step"]) if ckpt_path.is_file() else None
+        except (ValueError, OSError, KeyError):
+            return None
+
+    if stop_path is not None and _stop_signal(stop_path) is not None:   # stopped before it started
+        entry.update(state="pending", stopped_at_step=stopped_at(), wall_s=0.0, log="")
+        if not out_path.exists():
+            entry["run"] = None
+        return entry
     try:
-        ckpt_path = out_path / "checkpoint.pt"
-        if ckpt_path.is_file():
-            try:
-                entry["resumed_from_step"] = int(load_checkpoint(ckpt_path)["step"])
-            except ValueError:
-                pass
+        entry["resumed_from_step"] = stopped_at()
         rc = RunConfig.from_dict(run, base_dir=base_dir, where=f"shape {run['target']!r}")
-        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):   # returned, not printed
-            run_morph(rc, out_path)
+        check = (lambda: _stop_signal(stop_path)) if stop_path is not None else (lambda: None)
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log), stop_requests(check):
+            run_morph(rc, out_path)                                          # (output returned, not printed)
         entry["state"] = "done"
+    except RunInterrupted:   # the driver was stopped: the checkpoint is saved, the next command resumes it
+        entry["state"], entry["stopped_at_step"] = "pending", stopped_at()
     except (RunError, ValueError, TypeError, OSError) as e:   # the shape's problem: reported, not retried
         # refused: nothing was trained (the pair or a file was refused before any folder); failed: later
         entry["state"] = "refused" if not (out_path / "checkpoint.pt").is_file() else "failed"
@@ -248,15 +294,101 @@ def run_collection(config, out=None, *, scheduler: str | None = None, workers: i
     Returns
     -------
     dict, the index: ``{"name", "canonical", "tasks": [{name, run, state, error, metrics, ...}], ...}``;
-    ``index["failed"]`` lists the tasks that did not complete.
+    ``index["failed"]`` lists the tasks that failed or were refused, ``index["pending"]`` those not run to
+    the end because the driver was stopped (then :class:`efis_nb.runs.folder.RunInterrupted` is raised, after
+    the index is written; run again to resume them).
+
+    Raises
+    ------
+    RunLocked : another driver holds the collection folder
+    RunInterrupted : stopped by SIGTERM / SIGINT (``exit_code`` 143 / 130), the index written
     """
-    from tqdm.auto import tqdm
-
-    from efis_nb.util.device import progress_disabled
-
     cc = config if isinstance(config, CollectionConfig) else load_collection_config(config, preset=preset)
     root = Path(out) if out is not None else Path("out") / cc.name
     root.mkdir(parents=True, exist_ok=True)
+    with FolderLock(root, "collection folder"):      # one driver per collection folder
+        return _drive(cc, root, scheduler=scheduler, workers=workers, client=client, progress=progress,
+                      retries=retries)
+
+
+class _StopRequest:
+    """SIGTERM / SIGINT of the driver (main thread only): the first writes :data:`STOP_FILE` (the tasks
+    poll it) and is remembered; a second one means "stop waiting"."""
+
+    def __init__(self, root: Path):
+        self.file = root / STOP_FILE
+        self.signum: int | None = None
+        self.count = 0
+        self._previous: dict = {}
+
+    def __enter__(self) -> _StopRequest:
+        with contextlib.suppress(FileNotFoundError):
+            self.file.unlink()                         # a request left by a driver that was killed
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGTERM, signal.SIGINT):
+                self._previous[s] = signal.signal(s, self._handler)
+        return self
+
+    def _handler(self, signum, frame) -> None:
+        self.count += 1
+        if self.signum is None:
+            self.signum = signum
+            atomic_write(self.file, lambda f: f.write(signal.Signals(signum).name + "\n"), binary=False)
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        with contextlib.suppress(FileNotFoundError):
+            self.file.unlink()
+
+
+@contextlib.contextmanager
+def _quiet_engine():
+    """Dask's own log lines (nanny restarts, workers closing, a lost worker) off stderr while it runs: the
+    outcome of every task is in the index and in the summary lines."""
+    loggers = [logging.getLogger(n) for n in ("distributed", "distributed.nanny", "distributed.worker",
+                                              "distributed.scheduler", "distributed.core")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for lg, lv in zip(loggers, levels):
+            lg.setLevel(lv)
+
+
+def _ignore_stop_signals() -> None:
+    """In a worker of our own LocalCluster: leave SIGINT / SIGTERM to the driver. A Ctrl-C in a terminal
+    reaches the whole process group, and a worker killed by it loses its task's steps since the last
+    checkpoint; the driver asks the tasks to stop instead (:class:`_StopRequest`). A worker still exits when
+    the driver goes away (Dask's workers watch their parent)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _worker_plugin():
+    from distributed import WorkerPlugin
+
+    class IgnoreStopSignals(WorkerPlugin):
+        """:func:`_ignore_stop_signals` on every worker, restarted ones included."""
+        name = "efis-nb-ignore-stop-signals"
+
+        def setup(self, worker):
+            _ignore_stop_signals()
+
+    return IgnoreStopSignals()
+
+
+def _drive(cc: CollectionConfig, root: Path, *, scheduler, workers, client, progress, retries) -> dict:
+    """:func:`run_collection` within the folder's lock."""
+    from distributed import Client
+    from tqdm.auto import tqdm
+
+    from efis_nb.runs.folder import RunInterrupted
+    from efis_nb.util.device import progress_disabled
+
     entries = {t: {"name": t, "source": cc.canonical, "target": r["target"], "run": t, "state": "pending",
                    "error": None} for t, r in cc.tasks.items()}
     for t, msg in cc.refused.items():
@@ -269,53 +401,79 @@ def run_collection(config, out=None, *, scheduler: str | None = None, workers: i
         index = {"format": _INDEX_FORMAT, "version": 1, "name": cc.name, "canonical": cc.canonical,
                  "config": str(cc.path) if cc.path else None, "wall_s": time.perf_counter() - t_start,
                  "tasks": [entries[t] for t in order],
-                 "failed": [t for t in order if entries[t]["state"] != "done"]}
+                 "failed": [t for t in order if entries[t]["state"] not in ("done", "pending")],
+                 "pending": [t for t in order if entries[t]["state"] == "pending"]}
         atomic_write(root / INDEX, lambda f: f.write(json.dumps(index, indent=2, default=str)), binary=False)
         return index
 
     write_index()
     own_client = own_cluster = None
-    if client is None:
-        from distributed import Client
-        if scheduler is not None:
-            own_client = client = Client(scheduler)
-        else:
-            own_cluster = local_cluster(workers)
-            own_client = client = Client(own_cluster)
-    try:
-        futures = {}
-        for t, run in cc.tasks.items():
-            fut = client.submit(_train_task, t, run, str(cc.base_dir), str((root / t).resolve()), 1,
-                                key=f"efis-{cc.name}-{t}-{time.time_ns()}", retries=retries, pure=False)
-            futures[fut] = t
-        from distributed import as_completed
-        bar = tqdm(total=len(order), desc=f"collection {cc.name}", unit="flow",
-                   disable=(not progress) or progress_disabled())
-        bar.update(len(cc.refused))
-        for fut in as_completed(list(futures)):
-            t = futures[fut]
-            try:
-                entries[t] = fut.result()
-            except Exception as e:   # KilledWorker after too many deaths, a lost scheduler...
-                entries[t] = {**entries[t], "state": "failed", "error": f"{type(e).__name__}: {e}",
-                              **_run_summary(root / t)}
-            bar.update(1)
-            bar.set_postfix(done=sum(e["state"] == "done" for e in entries.values()),
-                            failed=sum(e["state"] in ("failed", "refused") for e in entries.values()))
-            write_index()
-        bar.close()
-    finally:
-        if own_client is not None:
-            own_client.close()
-        if own_cluster is not None:
-            own_cluster.close()
+    with _StopRequest(root) as stop, _quiet_engine():
+        try:
+            if client is None:
+                if scheduler is not None:
+                    own_client = client = Client(scheduler)
+                else:
+                    own_cluster = local_cluster(workers)
+                    own_client = client = Client(own_cluster)
+                    client.register_plugin(_worker_plugin())
+            futures = {}
+            for t, run in cc.tasks.items():
+                fut = client.submit(_train_task, t, run, str(cc.base_dir), str((root / t).resolve()), 1,
+                                    str(stop.file.resolve()), key=f"efis-{cc.name}-{t}-{time.time_ns()}",
+                                    retries=retries, pure=False)
+                futures[fut] = t
+            bar = tqdm(total=len(order), desc=f"collection {cc.name}", unit="flow",
+                       disable=(not progress) or progress_disabled())
+            bar.update(len(cc.refused))
+            remaining, deadline = set(futures), None
+            while remaining:
+                finished = [f for f in remaining if f.done()]
+                for fut in finished:
+                    remaining.discard(fut)
+                    t = futures[fut]
+                    try:
+                        entries[t] = fut.result()
+                    except Exception as e:   # KilledWorker after too many deaths, a lost scheduler...
+                        entries[t] = {**entries[t], "state": "failed", "error": f"{type(e).__name__}: {e}",
+                                      **_run_summary(root / t)}
+                    bar.update(1)
+                    bar.set_postfix(done=sum(e["state"] == "done" for e in entries.values()),
+                                    failed=sum(e["state"] in ("failed", "refused") for e in entries.values()))
+                    write_index()
+                if stop.signum is not None:
+                    if deadline is None:   # the tasks see the request within a step; the queued ones do not start
+                        deadline = time.monotonic() + STOP_GRACE_S
+                        bar.clear()
+                        print(f"{cc.name}: stopping on {signal.Signals(stop.signum).name}: the running flows save "
+                              f"their checkpoints (at most {STOP_GRACE_S:g} s; a second signal stops at once)",
+                              file=sys.stderr, flush=True)
+                    if stop.count > 1 or time.monotonic() > deadline:
+                        break
+                if not finished:
+                    time.sleep(0.05)
+            bar.close()
+        finally:
+            if own_client is not None:
+                own_client.close()
+            if own_cluster is not None:
+                own_cluster.close()
     index = write_index()
     for t in order:
         e = entries[t]
         summary = [ln for ln in (e.get("log") or "").splitlines() if " steps in " in ln or "complete" in ln]
         detail = e["error"] or (summary[-1].split(": ", 1)[-1] if summary else "")
+        if e["state"] == "pending" and stop.signum is not None:
+            step = e.get("stopped_at_step")
+            detail = "not started" if step is None else f"stopped at step {step}, checkpoint saved"
         print(f"{cc.name}: {t}: {e['state']}" + (f" ({detail})" if detail else ""))
-    print(f"{cc.name}: {len(order) - len(index['failed'])} of {len(order)} flows done; index {root / INDEX}")
+    n_done = sum(entries[t]["state"] == "done" for t in order)
+    if stop.signum is not None:
+        name = signal.Signals(stop.signum).name
+        print(f"{cc.name}: stopped by {name}: {n_done} of {len(order)} flows done, {len(index['pending'])} "
+              f"pending; run the same command to resume (index {root / INDEX})")
+        raise RunInterrupted(f"{cc.name}: stopped by {name}", 128 + int(stop.signum))
+    print(f"{cc.name}: {n_done} of {len(order)} flows done; index {root / INDEX}")
     return index
 
 

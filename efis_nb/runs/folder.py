@@ -38,7 +38,8 @@ from pathlib import Path
 
 from efis_nb.util.atomic import atomic_write
 
-__all__ = ['RunFolder', 'RunError', 'RunFolderError', 'RunLocked', 'RunInterrupted', 'safe_name', 'check_grid']
+__all__ = ['FolderLock', 'RunFolder', 'RunError', 'RunFolderError', 'RunLocked', 'RunInterrupted', 'safe_name',
+           'check_grid']
 
 
 
@@ -136,6 +137,72 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+class FolderLock:
+    """The exclusive lock of a folder (``.efis_nb.lock``: ``fcntl.flock`` and the holder's pid), taken by a
+    run folder (:class:`RunFolder`) and by a collection folder (:func:`efis_nb.runs.collection.run_collection`).
+    A second process gets :class:`RunLocked`, naming the holder's pid; the lock of a process that died is
+    free (the kernel drops it) and is taken over with a one-line note."""
+
+    def __init__(self, path, what: str = "run folder"):
+        self.path = Path(path)
+        self.what = what
+        self.fd: int | None = None
+
+    def __enter__(self) -> FolderLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def acquire(self) -> FolderLock:
+        import fcntl
+        path = self.path / LOCK
+        if path.is_symlink():
+            raise RunFolderError(f"{path} is a symbolic link; remove it (efis_nb never writes through links)")
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = ""
+                for _ in range(100):   # the holder writes its pid right after locking
+                    holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+                    if holder:
+                        break
+                    time.sleep(0.01)
+                os.close(fd)
+                holder = holder or "?"
+                raise RunLocked(f"{self.path} is locked by pid {holder}, another efis_nb process working "
+                                f"in this {self.what}; wait for it to finish (or stop it), or choose another "
+                                "--out") from None
+            try:   # the file we locked must still be the one at the path (a releaser may have removed it)
+                same = os.path.samestat(os.fstat(fd), os.stat(path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        old = os.read(fd, 64).decode(errors="replace").strip()
+        if old.isdigit() and int(old) != os.getpid():
+            alive = _pid_alive(int(old))
+            print(f"{self.path}: took over the lock of pid {old}, "
+                  f"{'which no longer holds it' if alive else 'which is no longer running'}", file=sys.stderr)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        """Remove the lock file and unlock (idempotent)."""
+        if self.fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path / LOCK)
+        os.close(self.fd)
+        self.fd = None
+
+
 class RunFolder:
     """A run folder: create it, lock it, and write, resume and delete only what it lists as ours.
 
@@ -178,50 +245,14 @@ class RunFolder:
         self.release()
 
     def _lock(self) -> None:
-        import fcntl
-        path = self.path / LOCK
-        if path.is_symlink():
-            raise RunFolderError(f"{path} is a symbolic link; remove it (efis_nb never writes through links)")
-        while True:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = ""
-                for _ in range(100):   # the holder writes its pid right after locking
-                    holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
-                    if holder:
-                        break
-                    time.sleep(0.01)
-                os.close(fd)
-                holder = holder or "?"
-                raise RunLocked(f"{self.path} is locked by pid {holder}, another efis_nb process working "
-                                "in this run folder; wait for it to finish (or stop it), or choose another "
-                                "--out") from None
-            try:   # the file we locked must still be the one at the path (a releaser may have removed it)
-                same = os.path.samestat(os.fstat(fd), os.stat(path))
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        old = os.read(fd, 64).decode(errors="replace").strip()
-        if old.isdigit() and int(old) != os.getpid():
-            alive = _pid_alive(int(old))
-            print(f"{self.path}: took over the lock of pid {old}, "
-                  f"{'which no longer holds it' if alive else 'which is no longer running'}", file=sys.stderr)
-        os.lseek(fd, 0, os.SEEK_SET)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self._lock_fd = fd
+        self._folder_lock = FolderLock(self.path, "run folder").acquire()
+        self._lock_fd = self._folder_lock.fd
 
     def release(self) -> None:
         """Remove the lock file and unlock (idempotent)."""
         if self._lock_fd is None:
             return
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path / LOCK)
-        os.close(self._lock_fd)
+        self._folder_lock.release()
         self._lock_fd = None
 
     # ------------------------------------------------------------------ manifest

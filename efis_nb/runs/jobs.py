@@ -10,6 +10,7 @@ reconstruction times (``meshes/<mode>_t<t>.ply``), an edit the edited shape S~_t
 """
 from __future__ import annotations
 
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -447,11 +448,11 @@ def _train_in_folder(run_dir: Path, resolved: dict, *, force: bool, build, claim
         if progress_disabled():   # otherwise the trainer has printed it under its progress bar
             print(f"{run_dir}: {trainer.summary}")
         if result.interrupted or trainer.terminated_by is not None:
-            by_term = trainer.terminated_by is not None
-            how = "stopped by SIGTERM" if by_term else "interrupted"
+            by = trainer.terminated_by
+            how = f"stopped by {signal.Signals(by).name}" if by is not None else "interrupted"
             print(f"{run_dir}: {how} at step {trainer.step} of {steps}; the checkpoint is saved, "
                   "run the same command to resume")
-            raise RunInterrupted(f"{run_dir}: {how}", 143 if by_term else 130)
+            raise RunInterrupted(f"{run_dir}: {how}", 128 + int(by) if by is not None else 130)
         paths = reconstruct_run(run_dir, write_metrics=True, allow_large_grid=allow_large_grid, _run=run)
         print(f"{run_dir}: wrote {len(paths)} meshes into {run_dir / 'meshes'}, filmstrip.png and metrics.json")
     _print_verdict(run_dir)

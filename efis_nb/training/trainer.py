@@ -33,9 +33,15 @@ atomically and always loadable on a CPU. With a checkpoint path, :meth:`Trainer.
 ``checkpoint_every_s`` seconds of training (60 in every preset, about 25 ms for the laptop flow and 50 ms
 for the paper flow measured here), every ``checkpoint_every`` steps when set, and when it stops for any
 reason: end, time budget, Ctrl-C, SIGTERM (handled between two steps) or divergence.
+
+Stop requests. SIGTERM reaches :meth:`Trainer.fit` only in the main thread. Code that trains in another
+thread (a Dask worker's task, :mod:`efis_nb.runs.collection`) asks for the same clean stop with
+:func:`stop_requests`: ``with stop_requests(check):`` makes every ``fit`` of that thread call ``check()``
+between two steps (at most every 0.2 s) and stop as on that signal once it returns a signal number.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import signal
@@ -68,7 +74,7 @@ from efis_nb.training.settings import _DTYPES, TrainConfig, train_config
 from efis_nb.util.device import check_device, default_device, progress_disabled
 from efis_nb.util.version import __version__
 
-__all__ = ['Trainer', 'TrainResult', 'TrainingWarning', 'TrainingDiverged', 'history_arrays']
+__all__ = ['Trainer', 'TrainResult', 'TrainingWarning', 'TrainingDiverged', 'history_arrays', 'stop_requests']
 
 
 LossFn = Callable[[nn.Module, int, torch.Generator], "tuple[torch.Tensor, dict]"]
@@ -81,6 +87,38 @@ class TrainingWarning(RuntimeWarning):
 
 class TrainingDiverged(RuntimeError):
     """Training kept failing after ``max_rollbacks`` rollbacks."""
+
+
+#: The stop checks of each thread (:func:`stop_requests`), polled by :meth:`Trainer.fit`.
+_STOP_CHECKS = threading.local()
+#: Seconds between two polls of the stop checks.
+STOP_POLL_S = 0.2
+
+
+@contextlib.contextmanager
+def stop_requests(check: Callable[[], int | None]):
+    """Within the block, every :meth:`Trainer.fit` of this thread stops between two steps, as on a signal,
+    once ``check()`` returns that signal's number (e.g. ``signal.SIGTERM``): the checkpoint is written,
+    ``terminated_by`` is the signal and the run resumes bit for bit. ``check`` is polled at most every
+    :data:`STOP_POLL_S` seconds (it may read a file: :mod:`efis_nb.runs.collection` stops its workers so)."""
+    if not callable(check):
+        raise TypeError(f"stop_requests: expected a callable returning a signal number or None, got {check!r}")
+    stack = getattr(_STOP_CHECKS, "stack", None)
+    if stack is None:
+        stack = _STOP_CHECKS.stack = []
+    stack.append(check)
+    try:
+        yield
+    finally:
+        stack.remove(check)
+
+
+def _requested_stop() -> int | None:
+    for check in list(getattr(_STOP_CHECKS, "stack", ())):
+        signum = check()
+        if signum:
+            return int(signum)
+    return None
 
 
 # ---------------------------------------------------------------------------------------------------- schedule
@@ -301,9 +339,15 @@ class Trainer:
         on_term = threading.current_thread() is threading.main_thread()
         if on_term:   # SIGTERM stops between two steps, like the time budget, so resuming stays exact
             previous_handler = signal.signal(signal.SIGTERM, lambda signum, frame: signals.append(signum))
-        last_save = time.perf_counter()
+        last_save, last_poll = time.perf_counter(), -math.inf   # a stop already requested: no step
+        polled = bool(getattr(_STOP_CHECKS, "stack", None))
         try:
             while self.step < cfg.steps:
+                if polled and not signals and time.perf_counter() - last_poll >= STOP_POLL_S:
+                    last_poll = time.perf_counter()
+                    requested = _requested_stop()
+                    if requested:
+                        signals.append(requested)
                 if signals:
                     self.terminated_by, self.interrupted = signals[0], True
                     self.stop_reason = (f"stopped by {signal.Signals(signals[0]).name} after {self.step} of "
