@@ -185,3 +185,61 @@ def test_cache_entry_of_another_mesh_or_options_is_not_used():
     torch.save(p, path)
     with pytest.warns(fitting.FitWarning, match="other fitting options"):
         assert not fitting.cached_fit(mesh, o, progress=False)[1]["cached"]
+
+
+# ------------------------------------------------------------------------- two processes, one cache entry
+def _morph_cmd(tmp_path, name):
+    import sys
+
+    import yaml
+    cfg = tmp_path / f"{name}.yaml"
+    cfg.write_text(yaml.safe_dump({"source": "ball.ply", "target": "sphere", "preset": "ci", "train": {"steps": 3},
+                                   "sdf": {"res": 96}, "reconstruction": {"times": [1.0], "res": 16}}))
+    return [sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(tmp_path / name)]
+
+
+def _fit_of(run_dir):
+    import json
+    return json.loads((run_dir / "sdf_fit.json").read_text())["source"]
+
+
+@pytest.mark.slow
+def test_two_morphs_of_one_mesh_fit_it_once_and_share_a_sound_entry(tmp_path):
+    """Two morph processes started together on one mesh and one cache: both succeed, exactly one fits (the
+    other waits for the entry), and the entry is whole (it loads, checksum and all). Then a process that
+    finds the entry being fitted (its lock held) waits, and uses the entry written meanwhile."""
+    import fcntl
+    import os
+    import subprocess
+
+    from tests._cli import cli_env
+    trimesh.creation.icosphere(subdivisions=5, radius=0.6).export(tmp_path / "ball.ply")
+    env = {**cli_env(), "EFIS_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen(_morph_cmd(tmp_path, n), cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for n in ("a", "b")]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    fits = [_fit_of(tmp_path / n) for n in ("a", "b")]
+    assert sorted(f["cached"] for f in fits) == [False, True], fits          # fitted once, reused once
+    entries = sorted((tmp_path / "cache" / "sdf").glob("*.pt"))
+    assert len(entries) == 1 and fits[0]["cache"] == fits[1]["cache"] == str(entries[0])
+    fitting.load_sdf(entries[0])                                             # whole: it loads and checks
+    assert not list((tmp_path / "cache" / "sdf").glob(".*.tmp"))            # no temporary file left
+
+    # the entry is being fitted elsewhere (lock held here): the new process waits, then uses that entry
+    entry = entries[0]
+    saved = entry.read_bytes()
+    entry.unlink()
+    fd = os.open(entry.parent / f".{entry.name}.lock", os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        waiting = subprocess.Popen(_morph_cmd(tmp_path, "c"), cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True)
+        line = waiting.stderr.readline()
+        assert "another process is fitting this mesh's SDF" in line and "waiting for it" in line, line
+        entry.write_bytes(saved)                                             # what the other process wrote
+    finally:
+        os.close(fd)
+    out, err = waiting.communicate(timeout=600)
+    assert waiting.returncode == 0, (out, err)
+    assert _fit_of(tmp_path / "c")["cached"] is True

@@ -34,9 +34,11 @@ file) and replaces the entry atomically.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -419,21 +421,60 @@ def cached_fit(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: st
     opts = _options(options, preset)
     path = cache_dir() / f"{cache_key(mesh, opts)}.pt"
     want_mesh, want_options = mesh_hash(mesh), json.dumps(_fit_options(opts), sort_keys=True)
-    if cache and (path.exists() or path.is_symlink()):
+
+    def cached():
+        if not (path.exists() or path.is_symlink()):
+            return None
         try:
             g, report = _load_entry(path, want_mesh, want_options)
         except (OSError, ValueError) as err:
             why = " ".join(str(err).split()).removeprefix("load_sdf: ")
             warnings.warn(f"{name}: the fit cache entry {path} is bad and is not used; refitting and replacing "
-                          f"it ({why[:300]})", FitWarning, stacklevel=2)
-        else:
-            report.update(cached=True, cache=str(path))
-            return g, report
-    g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)
-    if cache:
+                          f"it ({why[:300]})", FitWarning, stacklevel=3)
+            return None
+        report.update(cached=True, cache=str(path))
+        return g, report
+
+    if not cache:
+        g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)
+        report.update(cached=False, cache=None)
+        return g, report
+    hit = cached()
+    if hit is not None:
+        return hit
+    # one fit per entry: processes that miss the same entry at once take turns, and the later ones use the
+    # entry the first one wrote (a fit of a big mesh is minutes; two at once would both fit)
+    with _fit_lock(path, name):
+        hit = cached()
+        if hit is not None:
+            return hit
+        g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)
         if path.is_symlink() or path.is_dir():
             raise ValueError(f"{path}: expected a fit cache file, found a "
                              f"{'symbolic link' if path.is_symlink() else 'folder'}; remove it")
         save_sdf(g, report, path, mesh_hash=want_mesh, options=opts)
-    report.update(cached=False, cache=str(path) if cache else None)
+    report.update(cached=False, cache=str(path))
     return g, report
+
+
+@contextlib.contextmanager
+def _fit_lock(path: Path, name: str):
+    """An exclusive ``fcntl.flock`` on ``.<entry>.lock`` next to a cache entry while it is fitted and written
+    (no lock where fcntl is missing: concurrent fits then both write whole entries atomically)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.parent / f".{path.name}.lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"{name}: another process is fitting this mesh's SDF ({path.name}); waiting for it",
+                  file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)          # closing releases the lock
