@@ -231,6 +231,12 @@ def _open_box(path: Path) -> str:
     ({**TINY, "handles": [[0.8, 0.0, 0.0]], "targets": [[0.9, 0.0, float("nan")]]}, r"targets must be .*finite"),
     ({**TINY, "handles": [[0.8, 0.0, 0.0], [0.8, 0.05, 0.0]], "targets": [[0.9, 0.0, 0.0]]},
      r"same number of points \(pairs\), got 2 and 1"),
+    ({**TINY, "handles": [[float("nan"), 0.0, 0.0]], "targets": [[0.9, 0.0, 0.0]]}, r"handles must be .*finite"),
+    ({**TINY, "handles": [[0.8, 0.0, 0.0]], "targets": [[50.0, 0.0, 0.0]]},
+     r"1 target\(s\) lie outside the box \[-1.2, 1.2\]\^3 where the edited shape is trained and meshed, e.g. "
+     r"target 0 at \[50.0, 0.0, 0.0\]"),
+    ({**TINY, "handles": [[0.8, 0.0, 0.0], [0.0, 3.0, 0.0]], "targets": [[0.8, 0.0, 0.0], [0.0, 0.5, 0.0]]},
+     r"1 handle\(s\) lie outside the box .*handle 1 at \[0.0, 3.0, 0.0\]"),
     ({**TINY, "handles": [[0.8, 0.0, 0.0]]}, r"missing 'targets'"),
     ({**TINY, "handles": {"kind": "twirl"}}, r"handles: kind must be 'twist' or 'bend'"),
     ({**TINY, "handles": {"kind": "twist", "angle": 400}}, r"handles: angle must be in \(0, 180\]"),

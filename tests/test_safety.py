@@ -158,3 +158,42 @@ def test_out_of_memory_with_autograd_says_how_to_avoid_it():
     flow.layers[2].forward = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("shape mismatch"))
     with pytest.raises(RuntimeError, match="shape mismatch"):   # other errors pass through unchanged
         flow(torch.zeros(10, 2), 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- meshes no solid can come from
+def test_meshes_that_bound_no_solid_are_refused_with_what_is_wrong(tmp_path, monkeypatch):
+    """Open sheets, faces without area, an outward-facing sphere inside another, and too many faces are
+    refused with what is wrong; quads load as triangles and a hollow ball (inward cavity) is a valid solid."""
+    import numpy as np
+    import trimesh
+
+    from efis_nb.surfaces import mesh_io
+    box = trimesh.creation.box()
+    trimesh.Trimesh(box.vertices, box.faces[2:]).export(tmp_path / "open.ply")
+    with pytest.raises(mesh_io.MeshError, match=r"is not watertight \(4 boundary edges"):
+        mesh_io.check_mesh(mesh_io.load_mesh(tmp_path / "open.ply"), "open")
+    (tmp_path / "degen.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 0 0 0\nf 1 2 3\nf 1 2 4\nf 2 3 1\n")
+    with pytest.raises(ValueError, match=r"has no face with a non-zero area \(3 faces, all degenerate"):
+        mesh_io.load_mesh(tmp_path / "degen.obj")
+    outer, inner = trimesh.creation.icosphere(2, radius=0.8), trimesh.creation.icosphere(2, radius=0.4)
+    w = mesh_io.winding_numbers(outer, np.array([[0.0, 0, 0], [0.5, 0.1, 0], [0.0, 0, 0.9], [2.0, 0, 0]]))
+    np.testing.assert_allclose(w, [1, 1, 0, 0], atol=1e-9)
+    nested = trimesh.util.concatenate([outer, inner])
+    with pytest.raises(mesh_io.MeshError, match=r"component 2 of 2 \(162 vertices\) has winding number 2 just "
+                                                r"inside and 1 just outside"):
+        mesh_io.check_mesh(nested, "nested")
+    cavity = inner.copy()
+    cavity.invert()
+    with pytest.warns(UserWarning, match="2 connected components"):
+        report = mesh_io.check_mesh(trimesh.util.concatenate([outer, cavity]), "hollow")
+    assert report.n_components == 2 and report.component_genus == [0, 0]
+    (tmp_path / "quads.obj").write_text("v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\n"
+                                        "v -1 1 1\nf 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n")
+    quads = mesh_io.load_mesh(tmp_path / "quads.obj")
+    assert len(quads.faces) == 12 and mesh_io.check_mesh(quads, "quads").genus == 0
+    monkeypatch.setattr(mesh_io, "MAX_FACES", 100)
+    outer.export(tmp_path / "many.ply")
+    with pytest.raises(ValueError, match=r"many.ply' has 320 faces; expected at most 100 \(checking and fitting"):
+        mesh_io.load_mesh(tmp_path / "many.ply")
+    monkeypatch.setenv("EFIS_ALLOW_LARGE", "1")
+    assert len(mesh_io.load_mesh(tmp_path / "many.ply").faces) == 320

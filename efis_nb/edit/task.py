@@ -245,7 +245,24 @@ def _handle_pairs(handles, targets, dim: int):
         raise ValueError(f"targets must have the handles' shape {a.shape}, given {b.shape}")
     if not (np.isfinite(a).all() and np.isfinite(b).all()):
         raise ValueError("handles or targets contain NaN or infinite values")
+    check_handle_box(a, b)
     return a, b
+
+
+def check_handle_box(handles, targets) -> None:
+    """A ValueError when a handle x0 or target x1 ((K, d) arrays) lies outside the reconstruction box
+    [-RECON_BOUND, RECON_BOUND]^d (:mod:`efis_nb.surfaces.boxes`), where the edited shape is trained and meshed."""
+    from efis_nb.surfaces.boxes import RECON_BOUND
+    a, b = np.asarray(handles, dtype=np.float64), np.asarray(targets, dtype=np.float64)
+    dim, box = a.shape[1], f"[-{RECON_BOUND:g}, {RECON_BOUND:g}]"
+    for what, pts in (("handle", a), ("target", b)):
+        far = np.flatnonzero(np.abs(pts).max(axis=1) > RECON_BOUND)
+        if len(far):
+            k = int(far[0])
+            raise ValueError(f"{len(far)} {what}(s) lie outside the box {box}^{dim} where "
+                             f"the edited shape is trained and meshed, e.g. {what} {k} at "
+                             f"{np.round(pts[k], 4).tolist()}; shapes lie in [-0.9, 0.9]^{dim} (a mesh file is "
+                             "normalised into it): give the points in those coordinates")
 
 
 def sample_edit_batch(shape, handles, targets, n: int, config: EditConfig | None = None, *,

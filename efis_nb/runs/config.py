@@ -547,6 +547,11 @@ def _handle_pairs(data: dict, shape: dict, base: Path, where: str) -> tuple[list
     if len(a) != len(b):
         raise ValueError(f"{where}: handles and targets must list the same number of points (pairs), got "
                          f"{len(a)} and {len(b)}")
+    from efis_nb.edit.task import check_handle_box
+    try:
+        check_handle_box(a, b)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
     return a, b
 
 

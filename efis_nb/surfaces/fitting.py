@@ -439,13 +439,21 @@ def cached_fit(mesh: trimesh.Trimesh, options: dict | None = None, *, preset: st
         g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)
         report.update(cached=False, cache=None)
         return g, report
+    def stamp():
+        try:
+            st = path.stat()
+        except OSError:
+            return None
+        return st.st_ino, st.st_size, st.st_mtime_ns
+
+    seen = stamp()
     hit = cached()
     if hit is not None:
         return hit
     # one fit per entry: processes that miss the same entry at once take turns, and the later ones use the
     # entry the first one wrote (a fit of a big mesh is minutes; two at once would both fit)
     with _fit_lock(path, name):
-        hit = cached()
+        hit = cached() if stamp() not in (None, seen) else None     # written meanwhile: checked afresh
         if hit is not None:
             return hit
         g, report = fit_mesh_sdf(mesh, opts, progress=progress, name=name, mesh_topology=mesh_topology)

@@ -100,6 +100,13 @@ class MeshReport:
 
 _FORMATS = (".ply", ".obj", ".off", ".stl")
 
+#: The most faces :func:`load_mesh` accepts unless ``EFIS_ALLOW_LARGE=1``
+#: (:func:`efis_nb.util.device.allow_large`). Above it the checks and the SDF fit take many minutes and GBs
+#: on a laptop (measured: a 4-million-face sphere loads in 6 s, then its check alone takes 45 s and the
+#: run was not done after 5 min and 4.5 GB); EFIS learns a smooth implicit whose detail a few hundred
+#: thousand faces already carry.
+MAX_FACES = 1_000_000
+
 #: Repairs :func:`repair_mesh` offers (none is ever applied by default).
 REPAIRS = ("fill_holes", "watertight")
 
@@ -137,13 +144,31 @@ def load_mesh(path, process: bool | None = None, clean: bool = True) -> trimesh.
         raise ValueError(f"could not read {path!r} as a {ext} mesh: {type(err).__name__}: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{path!r} holds no triangles (an empty mesh or a point cloud)")
+    from efis_nb.util.device import allow_large
+    if len(mesh.faces) > MAX_FACES and not allow_large():
+        raise ValueError(f"{path!r} has {len(mesh.faces):_} faces; expected at most {MAX_FACES:_} (checking and "
+                         "fitting it would take many minutes and GBs). Simplify it first (e.g. MeshLab's Quadric "
+                         "Edge Collapse Decimation, or Blender's Decimate modifier), or set EFIS_ALLOW_LARGE=1")
     bad = int((~np.isfinite(np.asarray(mesh.vertices))).any(axis=1).sum())
     if bad:
         raise ValueError(f"{path!r}: {bad} of {len(mesh.vertices)} vertices have NaN/inf coordinates; "
                          "expected finite numbers (fix or remove them in a mesh editor)")
     if clean:
         mesh, _ = clean_mesh(mesh)
+    _check_faces_have_area(mesh, repr(path))
     return mesh
+
+
+def _check_faces_have_area(mesh: trimesh.Trimesh, name: str) -> None:
+    """A ValueError for a mesh none of whose faces has an area (collinear or repeated corners): it has no
+    surface, whatever else is wrong with it."""
+    n = len(mesh.faces)
+    diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0))) if len(mesh.vertices) else 0.0
+    if n == 0 or not (np.asarray(mesh.area_faces) > 1e-12 * max(diag, 1e-300) ** 2).any():
+        cleaning = mesh.metadata.get("cleaning") if isinstance(mesh.metadata, dict) else None
+        removed = (cleaning or {}).get("removed_faces", 0)
+        raise ValueError(f"{name} has no face with a non-zero area ({n + removed} faces, all degenerate: their "
+                         "corners repeat or lie on one line), so no surface; expected a closed triangle mesh")
 
 
 #: :func:`load_checked`'s results in this process: (path, size, mtime, inode, repair) -> (mesh, report, repair).
@@ -342,6 +367,7 @@ def check_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> MeshReport:
     _check_trimesh(mesh, name)
     if not np.isfinite(mesh.vertices).all():
         raise ValueError(f"{name} has NaN/inf vertex coordinates")
+    _check_faces_have_area(mesh, name)
     V, F = len(mesh.vertices), len(mesh.faces)
     edges = np.sort(mesh.edges, axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
@@ -374,6 +400,8 @@ def check_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> MeshReport:
         comp_genus.append(int((2 - chi_c) // 2))
     n_comp = len(comp_genus)
     chi = V - E + F
+    if n_comp > 1 and mesh.is_winding_consistent:
+        _check_nesting(mesh, sorted(labels, key=len, reverse=True), name)
     if n_comp > 1:
         warnings.warn(f"{name} has {n_comp} connected components (genus {comp_genus}); a flow maps each to "
                       f"itself, so the other shape needs the same components", stacklevel=2)
@@ -386,6 +414,52 @@ def check_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> MeshReport:
                       f"mesh.invert()", stacklevel=2)
     return MeshReport(V, F, n_comp, True, int(chi), int(sum(comp_genus)), volume, comp_genus,
                       None if cleaning is None else dict(cleaning))
+
+
+def winding_numbers(mesh: trimesh.Trimesh, points) -> np.ndarray:
+    """The generalised winding number of a closed mesh at ``points`` (P, 3): the solid angle its triangles
+    subtend, over 4 pi (Van Oosterom and Strackee's formula): 1 inside an outward-oriented surface, 0 outside,
+    2 inside two nested outward ones."""
+    tri = np.asarray(mesh.triangles, dtype=np.float64)                       # (F, 3, 3)
+    out = np.empty(len(points))
+    for i, p in enumerate(np.asarray(points, dtype=np.float64)):
+        a, b, c = (tri[:, k] - p for k in range(3))
+        la, lb, lc = (np.linalg.norm(v, axis=1) for v in (a, b, c))
+        num = np.einsum("ij,ij->i", a, np.cross(b, c))
+        den = la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", a, c) * lb \
+            + np.einsum("ij,ij->i", b, c) * la
+        out[i] = 2.0 * np.arctan2(num, den).sum() / (4.0 * np.pi)
+    return out
+
+
+#: The components :func:`_check_nesting` probes (the largest ones; the rest are not checked).
+_NESTING_PROBES = 32
+
+
+def _check_nesting(mesh: trimesh.Trimesh, components: list, name: str) -> None:
+    """A MeshError when the winding number next to a component is not 1 just inside it and 0 just outside:
+    the component lies inside another one with the same orientation (a cavity that faces outward, or two
+    overlapping bodies), so the mesh bounds no single solid and its SDF's sign is wrong there. A mesh
+    turned inside out as a whole (0 / -1) is left to the inward-normals warning."""
+    faces = np.asarray(mesh.faces)
+    areas, normals, centres = mesh.area_faces, mesh.face_normals, mesh.triangles_center
+    probes, sides = [], []
+    for comp in components[:_NESTING_PROBES]:
+        f = comp[int(np.argmax(areas[comp]))]                                 # its largest face
+        size = float(np.sqrt(areas[f]))
+        probes += [centres[f] - 1e-3 * size * normals[f], centres[f] + 1e-3 * size * normals[f]]
+        sides.append(f)
+    w = np.rint(winding_numbers(mesh, np.asarray(probes))).astype(int).reshape(-1, 2)
+    if (w == [[0, -1]]).all(axis=1).all():
+        return
+    for k, ((w_in, w_out), f) in enumerate(zip(w, sides)):
+        if (w_in, w_out) != (1, 0):
+            n_vert = len(np.unique(faces[components[k]]))
+            raise MeshError(f"{name}: component {k + 1} of {len(components)} ({n_vert} vertices) has winding number "
+                            f"{w_in} just inside and {w_out} just outside it (expected 1 and 0): it lies inside "
+                            "another component with the same orientation, so the mesh bounds no single solid. A "
+                            "cavity must face inward (invert that component's faces); overlapping bodies must be "
+                            "merged (repair_mesh(mesh, 'watertight'))")
 
 
 def _fans(faces: np.ndarray):
