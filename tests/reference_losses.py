@@ -56,10 +56,20 @@ def authors_loss(flow, g0, g1, b, w):
                            torch.sigmoid(5 * g0(flow(b.xu1, 1.0, -1.0)))])
     terms["sign"] = bce(pred_sign, torch.sigmoid(5 * gt_sign))
 
-    # landmarks (Eq. 14): mean over coordinates, both directions (their intended reduction)
+    # landmarks (Eq. 14), as their (crashing) morphing line and their editing handle term are written:
+    # lms are (K, d + 1) space-time tensors, lms[0] = (a, 0) and lms[1] = (c, 1); their flow maps (x, t0)
+    # by t to (phi((x, t0), t), t0 + t); the loss is ((flow(lms[0], 1) - lms[1])**2).mean() plus
+    # ((flow(lms[1], -1) - lms[0])**2).mean(), a mean over all K x (d + 1) entries
     if b.landmarks is not None:
         a, c = b.landmarks
-        terms["landmarks"] = ((flow(a, 0.0, 1.0) - c) ** 2).mean() + ((flow(c, 1.0, -1.0) - a) ** 2).mean()
+        lm0 = torch.cat([a, torch.zeros_like(a[:, :1])], -1)
+        lm1 = torch.cat([c, torch.ones_like(c[:, :1])], -1)
+
+        def flot(x, t):                                        # their RealNVP.forward's "model_out"
+            x_, t0 = x[:, :-1], x[:, -1:]
+            return torch.cat([flow(x_, t0[:, 0], t), t0 + t], -1)
+
+        terms["landmarks"] = ((flot(lm0, 1.0) - lm1) ** 2).mean() + ((flot(lm1, -1.0) - lm0) ** 2).mean()
 
     # time (Eq. 17) and volume (Eq. 16) at the random-time points: d psi_t(x)/dt and log det of psi_t
     t = b.tr[:, None].clone().requires_grad_(True)

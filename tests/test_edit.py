@@ -36,9 +36,10 @@ def test_handle_loss_is_eq14_both_ways():
     cfg = E.EditConfig(bending=0, stretching=0, time_weight=0)
     total, terms = E.edit_losses(flow, implicit.Torus(0.5, 0.2), _batch(_torus_points(4), x0, x1), cfg)
     assert set(terms) == {"handles"}
-    with torch.no_grad():
-        fw = ((flow(x0, 0.0, 1.0) - x1) ** 2).mean()
-        bw = ((flow(x1, 1.0, -1.0) - x0) ** 2).mean()
+    with torch.no_grad():        # the authors' (K, 4) space-time handles: (x0, 0) -> (x1, 1) and back, mean over K x 4
+        ones = torch.ones(len(x0), 1, dtype=DT)
+        fw = ((torch.cat([flow(x0, 0.0, 1.0), ones], 1) - torch.cat([x1, ones], 1)) ** 2).mean()
+        bw = ((torch.cat([flow(x1, 1.0, -1.0), 0 * ones], 1) - torch.cat([x0, 0 * ones], 1)) ** 2).mean()
     assert fw > 1e-4 and bw > 1e-4 and abs(float(fw - bw)) > 1e-6          # two different directions
     assert torch.allclose(terms["handles"], fw + bw, rtol=1e-12, atol=0)
     assert torch.allclose(total, 1e4 * (fw + bw), rtol=1e-12, atol=0)

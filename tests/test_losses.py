@@ -127,13 +127,17 @@ def test_shared_passes_equal_per_term_evaluation():
 
 
 def test_reductions_are_the_authors():
-    """Landmarks: a mean over coordinates; isometry: a mean over the d x d entries; sign: one mean over
-    both halves. Checked against the per-element sums on a perturbed flow."""
+    """Landmarks: a mean over the K x (d + 1) space-time entries (the authors' (K, d + 1) tensors, time
+    column included); isometry: a mean over the d x d entries; sign: one mean over both halves. Checked
+    against the per-element sums on a perturbed flow."""
     flow, g0, g1, b = shifted_case()
     a, c = b.landmarks
     k, d = a.shape
     per_pair = ((flow(a, 0.0, 1.0) - c).pow(2).sum(1) + (flow(c, 1.0, -1.0) - a).pow(2).sum(1)).mean()
-    assert torch.allclose(landmark_loss(flow, a, c), per_pair / d, rtol=1e-12)
+    assert per_pair > 1e-4
+    assert torch.allclose(landmark_loss(flow, a, c), per_pair / (d + 1), rtol=1e-12)
+    # not the K x d mean (4/3 of it in 3D), which this test would tell apart
+    assert not torch.allclose(landmark_loss(flow, a, c), per_pair / d, rtol=1e-3)
     J = flow.jacobian(b.xr, b.tr)
     frob = (J.transpose(1, 2) @ J - torch.eye(d, dtype=D)).pow(2).sum((1, 2)).mean()
     assert torch.allclose(isometry_loss(flow, b.xr, b.tr), frob / d**2, rtol=1e-12)
@@ -354,9 +358,10 @@ def test_keyframe_loss_matches_pairwise_sum():
     flow, times, pts = _keyframe_case(F=4)
     F_ = len(times)
     pairs = [(i, j) for i in range(F_) for j in range(i + 1, F_)]
+    d = pts.shape[2]             # means over the K x (d + 1) space-time entries: the K x d mean times d / (d + 1)
     both = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean()
-               + ((flow(pts[j], times[j], times[i] - times[j]) - pts[i]) ** 2).mean() for i, j in pairs)
-    one = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean() for i, j in pairs)
+               + ((flow(pts[j], times[j], times[i] - times[j]) - pts[i]) ** 2).mean() for i, j in pairs) * d / (d + 1)
+    one = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean() for i, j in pairs) * d / (d + 1)
     assert torch.allclose(keyframe_loss(flow, times, pts), both / len(pairs), rtol=1e-10, atol=0)
     assert torch.allclose(keyframe_loss(flow, times, pts, both_ways=False), one / len(pairs), rtol=1e-10, atol=0)
 

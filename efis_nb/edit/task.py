@@ -6,7 +6,9 @@ trains an :class:`~efis_nb.flow.efis_flow.EFISFlow` phi with
     L = lambda_lm L_lm + lambda_bend L_bend + lambda_stretch L_stretch + lambda_T L_T
 
 * L_lm, Eq. (14), both directions: phi((x0, 0), 1) = x1 and phi((x1, 1), -1) = x0
-  (:func:`efis_nb.losses.terms.landmark_loss`: a mean over the K x d coordinates, the authors' reduction);
+  (:func:`efis_nb.losses.terms.landmark_loss`: a mean over K x (d + 1) entries, the authors' reduction:
+  their handles are (K, d + 1) space-time tensors, time 0 for x0 and 1 for x1, whose time column's
+  difference is 0 after advection, so the term is d / (d + 1) of a mean over the K x d coordinates);
 * L_bend (Eq. A7) and L_stretch (Eq. A8) of :mod:`efis_nb.losses.thin_shell`, with the weight w of Eq. (A9),
   at samples y of S, at t = 1 or at a uniform time per sample (Fig. 21, :attr:`EditConfig.energy_times`);
 * L_T, Eq. (17): mean |d psi_t(x) / dt|^2 at uniform (x, t) in [-1, 1]^d x [0, 1]

@@ -17,6 +17,7 @@ key             Eq.    integrand                                                
 ``neumann``     (12)   1 - |cos(n_x, grad_x g1(phi((x,0),1)))|  ; the same from S1   mean + mean  x0 ; x1
 ``sign``        (13)   BCE(sigma(g1(phi((x,0),1))), sigma(g0(x))) ; the same back    one mean     xu0 ; xu1
 ``landmarks``   (14)   (phi((a,0),1) - b)_k^2  ;  (phi((b,1),-1) - a)_k^2            mean + mean  pairs
+                       (k over the d coordinates and the time column, see below)
 ``keyframes``   (14')  (phi((x_i,t_i),t_j-t_i) - x_j)_k^2, both ways, pairs i < j     mean per pair  keyframes
 ``bending``     (A7)   w |P (H_g~ - J_D^T H_g J_D) P|_F^2 from S0 ; the same from S1  mean + mean  x0 ; x1
 ``stretching``  (A8)   w |P (I - J_D^T J_D) P|_F^2 from S0 ; the same from S1          mean + mean  x0 ; x1
@@ -27,7 +28,11 @@ key             Eq.    integrand                                                
 
 sigma(g) = sigmoid(5 g) (Sec. 5). "mean + mean": a mean over each of the two sample sets, summed. "one
 mean": a single mean over both halves together (half the strength of mean + mean at equal sizes).
-Landmarks: a mean over the K x d coordinates (not over pairs of squared norms, d times stronger).
+Landmarks: a mean over K x (d + 1) entries, the authors' reduction: their landmark tensors are space-time
+points (x, t), with the time column 0 for a and 1 for b, and their flow returns (phi, t0 + t), so the
+time column's difference is exactly 0 after advection but it counts in the mean. That is d / (d + 1) of
+a mean over the K x d coordinates (3/4 in 3D, 2/3 in 2D) and (d + 1) times weaker than a mean over pairs
+of squared norms (the paper's sum).
 Isometry: a mean over the d x d entries (not their Frobenius sum, d^2 times stronger), at the random-time
 points (xr, tr) plus, as a second mean, at "adv": the surface samples of both shapes carried along the
 flow to a random time, phi((x0, 0), ts0) at ts0 and phi((x1, 1), ts1 - 1) at ts1 (the authors take
@@ -42,8 +47,10 @@ Where the authors' code decides and we follow it (the paper is silent or differs
   advected point itself, psi_t at x_t); time and volume at the box points only (their ``"V"`` and
   ``"T"`` branch); Neumann up to the normal's sign (``orientation_agnostic``, see :func:`neumann_loss`);
 * the landmark term: their morphing landmark loss crashes (it names undefined variables), so we take
-  the reduction it was written with, a mean over coordinates of both directions, weighted by lambda_lm
-  (theirs reuses lambda_D = 1e4, the same value).
+  the reduction it was written with, which is also the one their editing handle term runs
+  (``src/losses/loss_edition.py``): ``((lms[1] - flot(lms[0], 1)["model_out"])**2).mean()`` plus the same
+  back, on (K, d + 1) space-time tensors, i.e. a mean over K x (d + 1) entries of both directions,
+  weighted by lambda_lm (theirs reuses lambda_D = 1e4, the same value).
 
 Bending-stretching as morphing regularisers (Table 3, "Bend.-Stretch." columns)
 --------------------------------------------------------------------------------
@@ -64,8 +71,9 @@ With K tracked points x_i at F keyframe times t_1 < ... < t_F, the term is
 
     L_kf = 1/P sum_{i<j} [ mean_k (phi((x_i, t_i), t_j - t_i) - x_j)_k^2 + mean_k (phi((x_j, t_j), t_i - t_j) - x_i)_k^2 ]
 
-with P = F (F - 1) / 2 pairs and the means over the K x d coordinates, as in the landmark term: for two
-keyframes at t = 0 and 1 it *is* Eq. (14) as reduced here (tests check it). The second (backward) half is
+with P = F (F - 1) / 2 pairs and the means over K x (d + 1) entries (the d coordinates and the zero
+time column), as in the landmark term: for two keyframes at t = 0 and 1 it *is* Eq. (14) as reduced here
+(tests check it). The second (backward) half is
 what Eq. (14) has and the issue's one-way sum leaves out; ``both_ways=False`` in :func:`keyframe_loss`
 gives the one-way sum. By the group law every pair (i, j) constrains the same psi's, so the term needs
 psi_{t_i}^{-1} once per keyframe and psi_{t_j} once per ordered pair.
@@ -451,11 +459,14 @@ def sign_loss(flow, g0: Implicit, g1: Implicit, xu0: torch.Tensor, xu1: torch.Te
 
 
 def landmark_loss(flow, x0_lm: torch.Tensor, x1_lm: torch.Tensor) -> torch.Tensor:
-    """Landmark loss, Eq. (14): mean over coordinates of (phi((a, 0), 1) - b)^2, plus the same for
-    (phi((b, 1), -1) - a)^2.
+    """Landmark loss, Eq. (14): mean of (phi((a, 0), 1) - b)^2 over the K x (d + 1) space-time entries,
+    plus the same for (phi((b, 1), -1) - a)^2.
 
-    The paper sums squared norms over pairs; the authors' (crashing) landmark code takes the mean over
-    the K x d coordinates, which keeps lambda_lm independent of K and is what we follow.
+    The paper sums squared norms over pairs. The authors take a mean over their (K, d + 1) space-time
+    tensors (points with their time column; the advected time t0 + t equals the target's, so that
+    column's difference is 0): sum_k |phi((a_k, 0), 1) - b_k|^2 / (K (d + 1)) per direction. This keeps
+    lambda_lm independent of K and is what we follow: d / (d + 1) of a mean over the K x d coordinates
+    (3/4 in 3D, 2/3 in 2D). The same reduction is the handle term of :mod:`efis_nb.edit.task`.
 
     Parameters
     ----------
@@ -474,8 +485,8 @@ def keyframe_loss(flow, times, points, *, both_ways: bool = True) -> torch.Tenso
 
     1/P sum_{i<j} [ mean (phi((x_i, t_i), t_j - t_i) - x_j)^2 + mean (phi((x_j, t_j), t_i - t_j) - x_i)^2 ]
 
-    over the K x d coordinates, P = F (F - 1) / 2 (see the module docstring). Two keyframes at t = 0 and 1
-    give :func:`landmark_loss` exactly.
+    over the K x (d + 1) space-time entries (the time column contributes 0), P = F (F - 1) / 2 (see the
+    module docstring). Two keyframes at t = 0 and 1 give :func:`landmark_loss` exactly.
 
     Evaluated in two batched calls: z_i = psi_{t_i}^{-1}(x_i) for every keyframe (F K points), then
     psi_{t_j}(z_i) for every ordered pair i != j (F (F - 1) K points): phi((x, t_i), t_j - t_i) =
@@ -923,8 +934,14 @@ def _sign(pred0: torch.Tensor, pred1: torch.Tensor, target0: torch.Tensor, targe
     return bce
 
 
+def _space_time_mean(diff: torch.Tensor) -> torch.Tensor:
+    """Mean of diff^2 over N x (d + 1) entries, diff (N, d) the spatial part of a space-time difference whose
+    time column is 0 (the authors' reduction of their (N, d + 1) landmark tensors)."""
+    return diff.pow(2).sum() / (diff.shape[0] * (diff.shape[1] + 1))
+
+
 def _landmarks(y0: torch.Tensor, y1: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (y0 - b).pow(2).mean() + (y1 - a).pow(2).mean()          # means over the K x d coordinates
+    return _space_time_mean(y0 - b) + _space_time_mean(y1 - a)      # means over the K x (d + 1) entries
 
 
 def _keyframes(flow, times: torch.Tensor, points: torch.Tensor, both_ways: bool) -> torch.Tensor:
@@ -936,7 +953,7 @@ def _keyframes(flow, times: torch.Tensor, points: torch.Tensor, both_ways: bool)
         i, j = torch.cat([i, j]), torch.cat([j, i])
     y = flow.psi(z[i].reshape(-1, d), times[j].repeat_interleave(K))[0]    # psi_{t_j}(psi_{t_i}^{-1}(x_i))
     n_pairs = F_ * (F_ - 1) / 2
-    return (y - points[j].reshape(-1, d)).pow(2).mean() * (len(i) / n_pairs)
+    return _space_time_mean(y - points[j].reshape(-1, d)) * (len(i) / n_pairs)
 
 
 def _isometry(J: torch.Tensor) -> torch.Tensor:
