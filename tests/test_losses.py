@@ -440,7 +440,7 @@ def test_bend_stretch_sides_match_editing_and_a_direct_stretching():
     stretching of D(x) = phi((x, t), 1 - t) at x = phi((x1, 1), t - 1) computed here by plain autograd."""
     flow, g0, g1, b = _bend_case()
     n = 6
-    both = bend_stretch_terms(flow, g0, g1, b, n_points=n, weighting="none")
+    both = bend_stretch_terms(flow, g0, g1, b, n_points=n, weighting="none", reduction="frobenius")
     e0 = thin_shell.editing_energies(flow, g0, b.x0[:n], b.ts0[:n], weighting="none")
     direct = []
     for y, t in zip(b.x1[:n], b.ts1[:n]):
@@ -456,3 +456,30 @@ def test_bend_stretch_sides_match_editing_and_a_direct_stretching():
     assert torch.allclose(both["stretching"], e0["stretching_mean"] + s1, rtol=1e-8)
     with pytest.raises(ValueError, match="n_points"):
         bend_stretch_terms(flow, g0, g1, b, n_points=0)
+
+
+def test_bend_stretch_reduced_as_editing():
+    """One convention in morphing and editing, the authors': a mean over the N x d x d entries, i.e. the
+    per-point squared Frobenius norm over d^2; ``reduction="frobenius"`` is the per-point norm (9x in 3D)."""
+    flow, g0, g1, b = _bend_case()
+    n = 6
+    entries = bend_stretch_terms(flow, g0, g1, b, n_points=n)
+    frob = bend_stretch_terms(flow, g0, g1, b, n_points=n, reduction="frobenius")
+    # the authors' ((w M)**2).mean() over (N, 3, 3) matrices, from S0's side, written out here
+    geom = thin_shell.edit_geometry(flow, g0, b.x0[:n], b.ts0[:n], "advected")
+    w = thin_shell.change_of_variables_weight(geom, "paper")
+    P = geom.P
+    M = P @ (torch.eye(3, dtype=D) - geom.J_D.transpose(1, 2) @ geom.J_D) @ P          # (N, 3, 3)
+    side0 = (w[:, None, None] * M.pow(2)).mean()                                         # w L, mean over entries
+    assert side0 > 1e-8 and entries["stretching"] - side0 > 1e-8                         # both sides count
+    for k in ("bending", "stretching"):
+        assert entries[k] > 1e-10
+        assert torch.allclose(frob[k], 9.0 * entries[k], rtol=1e-12)
+    # S1's side equals the time-reversed S0 formula; S0's side is the written-out entries mean
+    s0_frob = thin_shell.editing_energies(flow, g0, b.x0[:n], b.ts0[:n])["stretching_mean"]
+    assert torch.allclose(side0, s0_frob / 9.0, rtol=1e-8)
+    # and the editing loss's convention is the same
+    from efis_nb.edit.task import EditConfig
+    assert EditConfig().reduction == "entries"
+    with pytest.raises(ValueError, match="reduction"):
+        bend_stretch_terms(flow, g0, g1, b, n_points=n, reduction="sum")

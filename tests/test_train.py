@@ -456,3 +456,5 @@ def test_morph_with_bend_stretch_regularisers_trains():
     assert np.isfinite(h["bending"]).all() and np.isfinite(h["stretching"]).all()
     with pytest.raises(ValueError, match="bend_stretch_weighting"):
         morph("circle", "disc", preset="ci", steps=1, bend_stretch_weighting="nope")
+    with pytest.raises(ValueError, match="bend_stretch_reduction"):
+        morph("circle", "disc", preset="ci", steps=1, bend_stretch_reduction="sum")

@@ -40,7 +40,9 @@ a named option:
 * **Reduction.** App. C writes ||.||_F^2; the authors take the mean over the d x d entries of the
   matrices, ((w M)^2).mean(), i.e. ||.||_F^2 / d^2, and the weights 0.1 and 10 were tuned with it. As in
   :mod:`efis_nb.losses.terms` (isometry), we keep the authors' reduction so the paper's weights have the
-  paper's effect (``reduction="entries"``, default); ``"frobenius"`` is the plain ||.||_F^2 mean.
+  paper's effect (``reduction="entries"``, default); ``"frobenius"`` is the plain ||.||_F^2 mean. The
+  bending-stretching morphing regulariser (:func:`efis_nb.losses.terms.bend_stretch_terms`) uses the same
+  convention and the same weights (:data:`efis_nb.losses.thin_shell.REDUCTIONS`).
 * **How many samples.** The authors' edit batch of B points (B = 3000 in their configs) has B/2 surface
   samples, of which the energies use the first half (B/4), and B/2 uniform space-time points for
   Eq. (17) in [-1, 1]^3 x [0, 1] (their ``size: 1``). We draw exactly those counts (:func:`sample_edit_batch`),
@@ -100,7 +102,7 @@ class EditWarning(UserWarning):
 #: lambda_T of the time term (Eq. 17) in an edit: the paper's Sec. 8 value and the authors' configs'.
 TIME_WEIGHTS = {"paper": 10.0, "authors": 1.0}
 ENERGY_TIMES = ("all", "final")
-REDUCTIONS = ("entries", "frobenius")
+REDUCTIONS = thin_shell.REDUCTIONS
 
 #: Training presets of an edit (overrides of :class:`efis_nb.training.settings.TrainConfig`), the authors' schedule
 #: in each. ``paper``: the authors' editing configs (paper flow, batch 3000, lr 5e-5, 45001 steps).
@@ -290,7 +292,7 @@ def edit_losses(flow, g, batch: EditBatch, config: EditConfig | None = None) -> 
     total = cfg.handles * terms["handles"]
     if cfg.bending > 0 or cfg.stretching > 0:
         e = thin_shell.editing_energies(flow, g, batch.y, batch.t, weighting=cfg.weighting, points=cfg.points)
-        scale = 1.0 / flow.dim ** 2 if cfg.reduction == "entries" else 1.0
+        scale = thin_shell.reduction_scale(flow.dim, cfg.reduction)
         for key, lam in (("bending", cfg.bending), ("stretching", cfg.stretching)):
             if lam > 0:
                 terms[key] = scale * e[f"{key}_mean"]

@@ -64,6 +64,10 @@ view of the flow, :class:`_TimeReversed`, which losses/thin_shell.py evaluates u
 its points (the first ``bend_stretch_points`` of each, the energies cost d + 1 reverse passes through g
 and d through the flow's forward-mode gradient), with the change-of-variables weight of Eq. (A9)
 (``bend_stretch_weighting``, default the paper's). Editing weights of the paper: bending 0.1, stretching 10.
+Reduction: the authors' editing one, a mean over the N x d x d matrix entries (the per-point ||.||_F^2
+divided by d^2), the same as :mod:`efis_nb.edit.task` so that the same weights mean the same thing in both
+places (``bend_stretch_reduction="entries"``, default); ``"frobenius"`` keeps the per-point ||.||_F^2
+(9x in 3D, what this module used before issue 26).
 
 Keyframes (a generalisation of Eq. 14 to a sequence, Table 4)
 --------------------------------------------------------------
@@ -565,8 +569,8 @@ def time_loss(flow, x: torch.Tensor, t) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------- all terms, shared passes
 def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: LossWeights | None = None, *,
                  orientation_agnostic: bool = True, sharpness: float = SIGN_SHARPNESS, sign_kl: bool = False,
-                 bend_stretch_points: int | None = None, bend_stretch_weighting: str = "paper"
-                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                 bend_stretch_points: int | None = None, bend_stretch_weighting: str = "paper",
+                 bend_stretch_reduction: str = "entries") -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The morphing loss sum_k lambda_k L_k (Sec. 5, 5.1) with the network passes shared.
 
     The terms and their reductions are those of the module docstring (the authors' effective
@@ -595,6 +599,9 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
     bend_stretch_weighting : str
         The change-of-variables weight of Eq. (A9), one of :data:`efis_nb.losses.thin_shell.WEIGHTINGS` (default
         ``"paper"``).
+    bend_stretch_reduction : str
+        ``"entries"`` (default, the authors' mean over the d x d entries, as in editing) or ``"frobenius"``
+        (:data:`efis_nb.losses.thin_shell.REDUCTIONS`).
 
     Returns
     -------
@@ -630,7 +637,7 @@ def morph_losses(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, weights: L
         terms["keyframes"] = _keyframes(flow, *batch.keyframes, True)
     if shell["bending"] or shell["stretching"]:
         terms.update(bend_stretch_terms(flow, g0, g1, batch, n_points=bend_stretch_points,
-                                        weighting=bend_stretch_weighting,
+                                        weighting=bend_stretch_weighting, reduction=bend_stretch_reduction,
                                         which=tuple(k for k in ("bending", "stretching") if shell[k])))
 
     wd = w.as_dict()
@@ -798,18 +805,22 @@ def _neg(t):
 
 
 def bend_stretch_terms(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, *, n_points: int | None = None,
-                       weighting: str = "paper", which=("bending", "stretching")) -> dict[str, torch.Tensor]:
+                       weighting: str = "paper", reduction: str = "entries",
+                       which=("bending", "stretching")) -> dict[str, torch.Tensor]:
     """Bending (Eq. A7) and stretching (Eq. A8) of App. C as morphing regularisers (module docstring).
 
     From S0: :func:`efis_nb.losses.thin_shell.editing_energies` (flow, g0) at the samples x0 and their times ts0
     (``points="advected"``: x = phi((x0, 0), ts0)); from S1: the same for the time-reversed flow, g1, the
-    samples x1 and times 1 - ts1. Each side's mean over its points, summed ("mean + mean").
+    samples x1 and times 1 - ts1. Each side's mean over its points, summed ("mean + mean"), reduced as
+    ``reduction`` says (default ``"entries"``: the authors' mean over the N x d x d entries, the per-point
+    ||.||_F^2 / d^2, as the editing loss).
 
     Parameters
     ----------
     flow : EFISFlow;  g0, g1 : implicits (twice differentiable);  batch : MorphBatch with ts0, ts1
     n_points : int, optional   the first this many samples of each shape (default: all)
     weighting : str            Eq. (A9)'s weight, :data:`efis_nb.losses.thin_shell.WEIGHTINGS`
+    reduction : str            :data:`efis_nb.losses.thin_shell.REDUCTIONS` (``"entries"`` or ``"frobenius"``)
     which : tuple              the terms to return, among ``"bending"``, ``"stretching"``
 
     Returns
@@ -822,12 +833,13 @@ def bend_stretch_terms(flow, g0: Implicit, g1: Implicit, batch: MorphBatch, *, n
     if n_points is not None and (isinstance(n_points, bool) or int(n_points) != n_points or n_points < 1):
         raise ValueError(f"n_points must be a positive int or None, got {n_points!r}")
     k = slice(None) if n_points is None else slice(0, int(n_points))
+    scale = thin_shell.reduction_scale(flow.dim, reduction)
     out = {name: 0.0 for name in which}
     for f, g, y, t in ((flow, g0, batch.x0[k], batch.ts0[k]), (_TimeReversed(flow), g1, batch.x1[k],
                                                                1.0 - batch.ts1[k])):
         e = thin_shell.editing_energies(f, g, y, t, weighting=weighting, points="advected")
         for name in which:
-            out[name] = out[name] + e[f"{name}_mean"]
+            out[name] = out[name] + scale * e[f"{name}_mean"]
     return out
 
 

@@ -78,12 +78,26 @@ import torch
 
 from efis_nb.surfaces.derivatives import _grad_hessian, _jacobian_rows
 
-__all__ = ['EditGeometry', 'WEIGHTINGS', 'bending', 'change_of_variables_weight', 'edit_geometry', 'editing_energies', 'stretching']
+__all__ = ['REDUCTIONS', 'EditGeometry', 'WEIGHTINGS', 'bending', 'change_of_variables_weight', 'edit_geometry', 'editing_energies', 'reduction_scale', 'stretching']
 
 
 #: How the change-of-variables weight w of Eq. (A9) enters the per-point energy L (see module docstring).
 WEIGHTINGS = ("paper", "area", "authors", "none")
 POINTS = ("advected", "rest")
+
+#: How the per-point energies are reduced (editing and the morphing regulariser alike): ``"entries"``, the
+#: authors' mean over the N x d x d entries of the matrices (``((w M)**2).mean()`` in their
+#: src/losses/loss_edition.py), i.e. the per-point squared Frobenius norm divided by d^2, with which the
+#: paper's weights 0.1 and 10 were tuned; ``"frobenius"``, the plain ||.||_F^2 of App. C as written
+#: (d^2 = 9 times stronger in 3D at the same weights).
+REDUCTIONS = ("entries", "frobenius")
+
+
+def reduction_scale(dim: int, reduction: str) -> float:
+    """The factor that turns a mean of per-point ||.||_F^2 into the given reduction (:data:`REDUCTIONS`)."""
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {REDUCTIONS}, given {reduction!r}")
+    return 1.0 / dim ** 2 if reduction == "entries" else 1.0
 
 
 @dataclass

@@ -46,8 +46,9 @@ PAPER_TABLE3: dict[str, dict[str, tuple[float, float]]] = {
 
 #: The columns of Table 3: loss-weight overrides (of :class:`efis_nb.losses.terms.LossWeights`) and whether
 #: landmarks are trained on. "Bend.-Stretch." replaces the isometry term (Eq. 15) by the App. C energies
-#: with the paper's editing weights (bending 0.1, stretching 10); our reading of the table, whose
-#: morphing variant the authors' released code does not have.
+#: with the paper's editing weights (bending 0.1, stretching 10) and the editing loss's reduction (the
+#: authors' mean over the d x d entries, :func:`efis_nb.losses.terms.bend_stretch_terms`); our reading of the
+#: table, whose morphing variant the authors' released code does not have.
 TABLE3_COLUMNS: dict[str, dict] = {
     "isometry": {"weights": {}, "landmarks": False},
     "isometry + landmarks": {"weights": {}, "landmarks": True},

@@ -256,7 +256,8 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         # floor is 0 instead of the batch's target entropy (0.39 nats x weight 1e2 for the demo shapes),
         # which would otherwise drown the other terms in the total that best-weights tracking and the guard compare
         return morph_losses(model, g0, g1, batch, w, sign_kl=True, bend_stretch_points=cfg.bend_stretch_points,
-                            bend_stretch_weighting=cfg.bend_stretch_weighting)
+                            bend_stretch_weighting=cfg.bend_stretch_weighting,
+                            bend_stretch_reduction=cfg.bend_stretch_reduction)
 
     meta = {"task": "morph", "source": ident0, "target": ident1,
             "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),

@@ -63,6 +63,8 @@ class TrainConfig:
                                 Default 128: they cost d + 1 reverse passes through g and d through the flow.
     bend_stretch_weighting : str  the change-of-variables weight of Eq. (A9) for them
                                 (:data:`efis_nb.losses.thin_shell.WEIGHTINGS`; default "paper").
+    bend_stretch_reduction : str  their reduction (:data:`efis_nb.losses.thin_shell.REDUCTIONS`): "entries"
+                                (default, the authors' mean over the d x d entries, as editing) or "frobenius".
     equalise_volumes : bool     before a morph, rescale the larger shape about the origin until both
                                 insides have the same volume (:func:`equalise_volumes`; the authors always do
                                 it for morphing, ``util.scale_volume``).
@@ -107,6 +109,7 @@ class TrainConfig:
     regulariser_bound: float = 1.0
     bend_stretch_points: int | None = 128
     bend_stretch_weighting: str = "paper"
+    bend_stretch_reduction: str = "entries"
     equalise_volumes: bool = False
     seed: int = 0
     flow_preset: str = "laptop"
@@ -159,10 +162,13 @@ class TrainConfig:
                              f"{self.guard_warmup} and {self.max_rollbacks}")
         if self.bend_stretch_points is not None and self.bend_stretch_points < 1:
             raise ValueError(f"TrainConfig.bend_stretch_points must be >= 1 or None, got {self.bend_stretch_points}")
-        from efis_nb.losses.thin_shell import WEIGHTINGS
+        from efis_nb.losses.thin_shell import REDUCTIONS, WEIGHTINGS
         if self.bend_stretch_weighting not in WEIGHTINGS:
             raise ValueError(f"TrainConfig.bend_stretch_weighting must be one of {list(WEIGHTINGS)}, "
                              f"got {self.bend_stretch_weighting!r}")
+        if self.bend_stretch_reduction not in REDUCTIONS:
+            raise ValueError(f"TrainConfig.bend_stretch_reduction must be one of {list(REDUCTIONS)}, "
+                             f"got {self.bend_stretch_reduction!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"TrainConfig.dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
         from efis_nb.flow.efis_flow import PRESETS as _FLOW_PRESETS
