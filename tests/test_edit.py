@@ -128,6 +128,31 @@ def test_sample_edit_batch_counts_and_ranges():
     assert final.t == 1.0 and final.y.shape == (10, 3)
 
 
+def test_edit_batch_splits_follow_the_authors_code():
+    """The two named splits, counted here from the authors' code: train.py's ``dataset[e]`` is
+    ``_create_training_data(n, fraction_on_surface=0.45, fraction_off_surface=0.45)`` with one mesh,
+    n_on = ceil(0.45 n), n_off = floor(0.45 n), n_int = n - n_on - n_off, and the closure's energies take
+    ``trainingpts[:int(n_on / 2)]``; ``sample_edition`` is the same with 0.5 and 0."""
+    import math
+    for n in (3000, 400, 1001, 77):
+        n_on, n_off = math.ceil(n * 0.45), math.floor(n * 0.45)
+        assert E.edit_batch_counts(n, E.EditConfig(batch_split="authors")) == (int(n_on / 2), n - n_on - n_off)
+        n_on = math.ceil(n * 0.5)
+        assert E.edit_batch_counts(n, E.EditConfig()) == (int(n_on / 2), n - n_on)
+    assert E.edit_batch_counts(3000, {"batch_split": "authors"}) == (675, 300)          # 0.225 B and 0.1 B
+    assert E.edit_batch_counts(3000) == (750, 1500)                                      # B / 4 and B / 2
+    assert E.edit_batch_counts(1000, {"energy_share": 0.3, "time_share": 0.2}) == (300, 200)
+    shape = shapes.get("bar")
+    h = shapes.editing_handles("bar", "twist", 90)
+    b = E.sample_edit_batch(shape, h["handles"], h["targets"], 400, E.EditConfig(batch_split="authors"),
+                            device="cpu")
+    assert b.y.shape == (90, 3) and b.t.shape == (90,) and b.xr.shape == (40, 3) and b.tr.shape == (40,)
+    with pytest.raises(ValueError, match="batch_split"):
+        E.EditConfig(batch_split="dataset")
+    with pytest.raises(ValueError, match="together"):
+        E.EditConfig(energy_share=0.2)
+
+
 @pytest.mark.slow
 def test_tiny_edit_converges_ci():
     """The ci preset's bar twist (90 degrees): handles, which move by up to 0.087, reached both ways to

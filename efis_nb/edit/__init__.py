@@ -7,6 +7,7 @@ The energies are :mod:`efis_nb.losses.thin_shell`. The names of the task are re-
 ``efis_nb.edit.edit(shape, handles)`` is the one call.
 """
 from efis_nb.edit.task import (
+    EDIT_BATCH_SPLITS,
     EDIT_PRESETS,
     TIME_WEIGHTS,
     AffineFlow,
@@ -17,12 +18,13 @@ from efis_nb.edit.task import (
     EditWarning,
     build_edit_trainer,
     edit,
+    edit_batch_counts,
     edit_config,
     edit_losses,
     handle_errors,
     sample_edit_batch,
 )
 
-__all__ = ["AffineFlow", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "EditWarning",
-           "TIME_WEIGHTS", "build_edit_trainer", "edit", "edit_config", "edit_losses", "handle_errors",
-           "sample_edit_batch"]
+__all__ = ["AffineFlow", "EDIT_BATCH_SPLITS", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult",
+           "EditWarning", "TIME_WEIGHTS", "build_edit_trainer", "edit", "edit_batch_counts", "edit_config",
+           "edit_losses", "handle_errors", "sample_edit_batch"]

@@ -43,10 +43,24 @@ a named option:
   paper's effect (``reduction="entries"``, default); ``"frobenius"`` is the plain ||.||_F^2 mean. The
   bending-stretching morphing regulariser (:func:`efis_nb.losses.terms.bend_stretch_terms`) uses the same
   convention and the same weights (:data:`efis_nb.losses.thin_shell.REDUCTIONS`).
-* **How many samples.** The authors' edit batch of B points (B = 3000 in their configs) has B/2 surface
-  samples, of which the energies use the first half (B/4), and B/2 uniform space-time points for
-  Eq. (17) in [-1, 1]^3 x [0, 1] (their ``size: 1``). We draw exactly those counts (:func:`sample_edit_batch`),
-  surface samples uniform by area (theirs concentrate towards face centroids, see :mod:`efis_nb.losses.terms`).
+* **How many samples** (:attr:`EditConfig.batch_split`, :func:`edit_batch_counts`). The authors' train.py
+  never calls their ``dataset.sample_edition``: every step draws ``dataset[e]``, the morphing batch of
+  ``SpaceTimePointCloudNI`` with its defaults ``fraction_on_surface = fraction_off_surface = 0.45``. Of a
+  batch of B points (B = 3000 in their edit configs) that is ceil(0.45 B) surface samples, of which the
+  closure passes the first half to the energies (0.225 B: 675), floor(0.45 B) box points that the
+  editing loss ignores, and the remaining B - ceil(0.45 B) - floor(0.45 B) (0.1 B: 300) uniform
+  space-time points for Eq. (17) in [-1, 1]^3 x [0, 1] (their ``size: 1``): ``batch_split="authors"``.
+  Default ``"sample_edition"``: the split of their (unused) ``sample_edition``, half the batch on S, of
+  which the energies take half (0.25 B), and the other half (0.5 B) for Eq. (17): the same energy
+  samples for a batch of the same size and 5x the time term's points (a lower-variance Eq. 17 for the
+  same number of energy evaluations, which are the expensive part). Measured (ci preset bar twist, 90
+  degrees, batch 400, 100 steps, one seed): handles reached to a mean / max of 1.40e-3 / 2.31e-3 with
+  ``"sample_edition"`` and 1.83e-3 / 3.09e-3 with ``"authors"``, bending at t = 1 6.67 and 6.64,
+  stretching 0.090 and 0.091, 7.8 s and 7.5 s of training: close, the default slightly better on the
+  handles, so it stays (not measured at the paper preset). Before issue 26 this docstring
+  called that split the authors'; it is not what their training ran. ``energy_share`` /
+  ``time_share`` override either split. Surface samples are uniform by area (theirs concentrate towards
+  face centroids, see :mod:`efis_nb.losses.terms`).
 * **Training.** Adam with the authors' schedule (:class:`efis_nb.training.trainer.Schedule`: best weights on a
   2.5 % gain, restart at lr/10 at 80 % or once the best loss is below 1, reload on a 20x explosion;
   no early stop, which their editing loss never triggers since it has no Dirichlet term); paper preset:
@@ -88,8 +102,10 @@ from efis_nb.training.settings import AUTHORS_SCHEDULE, TrainConfig, _check_know
 from efis_nb.training.trainer import Trainer
 from efis_nb.util.device import check_device, default_device
 
-__all__ = ["AffineFlow", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult", "EditWarning", "TIME_WEIGHTS",
-           "build_edit_trainer", "edit", "edit_config", "edit_losses", "handle_errors", "sample_edit_batch"]
+__all__ = ["AffineFlow", "EDIT_BATCH_SPLITS", "EDIT_PRESETS", "EditBatch", "EditConfig", "EditField", "EditResult",
+           "EditWarning", "TIME_WEIGHTS",
+           "build_edit_trainer", "edit", "edit_batch_counts", "edit_config", "edit_losses", "handle_errors",
+           "sample_edit_batch"]
 
 #: |g(x0)| above which a handle is reported as off the surface (an :class:`EditWarning`).
 HANDLE_OFF_SURFACE = 0.02
@@ -103,6 +119,8 @@ class EditWarning(UserWarning):
 TIME_WEIGHTS = {"paper": 10.0, "authors": 1.0}
 ENERGY_TIMES = ("all", "final")
 REDUCTIONS = thin_shell.REDUCTIONS
+#: The named edit batch splits (:attr:`EditConfig.batch_split`, :func:`edit_batch_counts`).
+EDIT_BATCH_SPLITS = ("sample_edition", "authors")
 
 #: Training presets of an edit (overrides of :class:`efis_nb.training.settings.TrainConfig`), the authors' schedule
 #: in each. ``paper``: the authors' editing configs (paper flow, batch 3000, lr 5e-5, 45001 steps).
@@ -145,8 +163,13 @@ class EditConfig:
     points : str           ``"advected"`` (Eq. A9, default) or ``"rest"`` (the authors' code).
     reduction : str        ``"entries"`` (the authors' mean over the d x d entries, default) or
                            ``"frobenius"`` (||.||_F^2 per point, App. C as written).
-    energy_share, time_share : float  shares of the batch for the energy samples on S and for the time
-                           term's uniform points (authors: 1/4 and 1/2).
+    batch_split : str      how a batch of B points is shared (:data:`EDIT_BATCH_SPLITS`, module docstring):
+                           ``"sample_edition"`` (default: B/4 energy samples on S, B/2 time-term points, the
+                           split of the authors' unused ``sample_edition``) or ``"authors"`` (what their
+                           train.py draws: ceil(0.45 B) // 2 = 0.225 B energy samples and
+                           B - ceil(0.45 B) - floor(0.45 B) = 0.1 B time-term points).
+    energy_share, time_share : float | None  explicit shares of the batch for the energy samples on S and
+                           for the time term's uniform points (rounded); None (default): ``batch_split``'s.
     time_bound : float     half-width of the box of the time term's points (authors' edit configs: 1).
     """
 
@@ -158,13 +181,16 @@ class EditConfig:
     weighting: str = "paper"
     points: str = "advected"
     reduction: str = "entries"
-    energy_share: float = 0.25
-    time_share: float = 0.5
+    batch_split: str = "sample_edition"
+    energy_share: float | None = None
+    time_share: float | None = None
     time_bound: float = 1.0
 
     def __post_init__(self):
         for name in ("handles", "bending", "stretching", "energy_share", "time_share", "time_bound"):
             v = getattr(self, name)
+            if v is None and name in ("energy_share", "time_share"):
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"EditConfig.{name} must be a finite number >= 0, given {v!r}")
             setattr(self, name, float(v))
@@ -172,10 +198,15 @@ class EditConfig:
             raise ValueError("EditConfig.handles must be > 0: without the handle term (Eq. 14) nothing is edited")
         self.lambda_T                                      # validates time_weight
         for name, allowed in (("energy_times", ENERGY_TIMES), ("weighting", thin_shell.WEIGHTINGS),
-                              ("points", thin_shell.POINTS), ("reduction", REDUCTIONS)):
+                              ("points", thin_shell.POINTS), ("reduction", REDUCTIONS),
+                              ("batch_split", EDIT_BATCH_SPLITS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EditConfig.{name} must be one of {allowed}, given {getattr(self, name)!r}")
-        if not (0 < self.energy_share and 0 < self.time_share and self.energy_share + self.time_share <= 1):
+        if (self.energy_share is None) != (self.time_share is None):
+            raise ValueError("EditConfig.energy_share and time_share are given together (or neither, for "
+                             f"batch_split's), given {self.energy_share} and {self.time_share}")
+        if self.energy_share is not None and not (0 < self.energy_share and 0 < self.time_share
+                                                  and self.energy_share + self.time_share <= 1):
             raise ValueError(f"EditConfig.energy_share and time_share must be > 0 and sum to at most 1, given "
                              f"{self.energy_share} and {self.time_share}")
         if not self.time_bound > 0:
@@ -252,10 +283,33 @@ def _handle_pairs(handles, targets, dim: int):
     return a, b
 
 
+def edit_batch_counts(n: int, config: EditConfig | None = None) -> tuple[int, int]:
+    """(energy samples on S, time-term points) of an edit batch of ``n`` points (:attr:`EditConfig.batch_split`).
+
+    ``"authors"``: their train.py's counts, ceil(0.45 n) // 2 and n - ceil(0.45 n) - floor(0.45 n)
+    (``_create_training_data`` with one mesh, then the closure's first half of the surface samples);
+    ``"sample_edition"``: their ``sample_edition``'s, ceil(n / 2) // 2 and n - ceil(n / 2); explicit
+    ``energy_share`` / ``time_share``: their rounded products with n. Each count at least 1.
+    """
+    cfg = _edit_config(config)
+    if isinstance(n, bool) or int(n) != n or n < 4:
+        raise ValueError(f"n must be an integer >= 4 (energy samples and time points), given {n!r}")
+    n = int(n)
+    if cfg.energy_share is not None:
+        n_e, n_t = round(cfg.energy_share * n), round(cfg.time_share * n)
+    elif cfg.batch_split == "authors":
+        n_on, n_off = math.ceil(0.45 * n), math.floor(0.45 * n)
+        n_e, n_t = n_on // 2, n - n_on - n_off
+    else:
+        n_on = math.ceil(0.5 * n)
+        n_e, n_t = n_on // 2, n - n_on
+    return max(1, n_e), max(1, n_t)
+
+
 def sample_edit_batch(shape, handles, targets, n: int, config: EditConfig | None = None, *,
                       generator: torch.Generator | None = None, dtype=torch.float32, device=None) -> EditBatch:
-    """Draw the samples of one edit step: ``round(energy_share n)`` points uniform by area on S with
-    their edit times, ``round(time_share n)`` uniform space-time points, and the handle pairs.
+    """Draw the samples of one edit step: points uniform by area on S with their edit times, uniform
+    space-time points, as many as :func:`edit_batch_counts` says, and the handle pairs.
 
     ``shape``: a Shape with a mesh (3D) or polyline (2D); ``handles``, ``targets``: (K, d) arrays;
     ``generator``: a CPU generator advanced in place (default: seed 0).
@@ -264,9 +318,7 @@ def sample_edit_batch(shape, handles, targets, n: int, config: EditConfig | None
 
     cfg = _edit_config(config)
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
-    if isinstance(n, bool) or int(n) != n or n < 4:
-        raise ValueError(f"n must be an integer >= 4 (energy samples and time points), given {n!r}")
-    n_e, n_t = max(1, round(cfg.energy_share * n)), max(1, round(cfg.time_share * n))
+    n_e, n_t = edit_batch_counts(n, cfg)
     kw = {"dtype": dtype, "device": device}
     y, _ = sampling.sample_surface(shape, n_e, gen, **kw)
     d = y.shape[1]
