@@ -11,6 +11,9 @@ Mapping of their tensors to a MorphBatch ``b``: pc_for = b.x0 (time 0), pc_bac =
 n_for / n_bac = b.n0 / b.n1, sign_for = b.xu0 (time 0), sign_bac = b.xu1 (time 1),
 gt_sign = [g0(sign_for); g1(sign_bac)], timepts = (b.xr, b.tr), mid_surf_time = b.ts0 (and b.ts1 = 1 - b.ts0
 for the S1 points, which they send to time 1 - m), lms = b.landmarks.
+
+:func:`authors_batch_layout` is their batch construction (counts, boxes, times of each closure tensor),
+for the test to hold efis_nb.losses.terms.sample_morph_batch against.
 """
 import torch
 
@@ -92,3 +95,36 @@ def authors_loss(flow, g0, g1, b, w):
     weights = w.as_dict()
     total = sum(weights[k] * v for k, v in terms.items())
     return total, terms
+
+
+def authors_batch_layout(batchsize, size=1.0, fraction_on_surface=0.45, fraction_off_surface=0.45):
+    """The morph batch the authors' train.py builds, per tensor of its closure: {name: (count, box, time)}.
+
+    Transcribed from their src/dataset.py ``_create_training_data`` (two meshes) and train.py's closure,
+    not from efis_nb's sampler:
+
+    * n_on = ceil(B f_on), n_off = floor(B f_off), n_int = B - (n_on + n_off), then n_on and n_off are
+      divided (//) by the number of meshes, 2, and each mesh gives n_on surface and n_off box points;
+    * ``pc_for`` / ``pc_bac`` are the first and second halves (int(N / 2)) of the 2 n_on surface points:
+      mesh 0's at its time 0 and mesh 1's at time 1; ``sign_for`` / ``sign_bac`` the same of the box
+      points, ``torch.rand(n, 3) * 2 - 1`` (the box [-1, 1]^3 whatever ``size``) at each mesh's time;
+    * ``timepts`` (``int_times``): n_int points of Uniform(-size, size)^3 with times Uniform(0, 1);
+    * ``mid_surf_time``: one U(0, 1) time per ``pc_for`` point; ``pc_bac`` goes by -mid_surf_time, so
+      point i of S1 is carried to 1 - m_i.
+
+    box: the half-width of the uniform box (None: on the surface); time: the fixed time, or "U(0,1)".
+    """
+    import math
+    n_on = math.ceil(batchsize * fraction_on_surface)
+    n_off = math.floor(batchsize * fraction_off_surface)
+    n_int = batchsize - (n_on + n_off)
+    n_on, n_off = n_on // 2, n_off // 2
+    on_surf, off_surf = 2 * n_on, 2 * n_off
+    return {
+        "pc_for": (int(on_surf / 2), None, 0.0),
+        "pc_bac": (on_surf - int(on_surf / 2), None, 1.0),
+        "sign_for": (int(off_surf / 2), 1.0, 0.0),
+        "sign_bac": (off_surf - int(off_surf / 2), 1.0, 1.0),
+        "timepts": (n_int, float(size), "U(0,1)"),
+        "mid_surf_time": (int(on_surf / 2), None, "U(0,1)"),
+    }

@@ -1,8 +1,10 @@
 """morph_losses is the authors' objective: the same values and gradients as the plain transcription of
-their loss (tests/reference_losses.py) on one fixed batch, in float64, on a flow that really deforms."""
+their loss (tests/reference_losses.py) on one fixed batch, in float64, on a flow that really deforms; and
+the morph batch is theirs: counts, boxes and times against reference_losses.authors_batch_layout, written
+from their src/dataset.py and train.py, not from efis_nb's sampler."""
 import pytest
 import torch
-from reference_losses import authors_loss
+from reference_losses import authors_batch_layout, authors_loss
 
 from efis_nb import EFISFlow
 from efis_nb.baselines.neural_flow import NeuralFlow
@@ -66,3 +68,45 @@ def test_the_near_surface_samples_are_detached():
     g_moving = torch.autograd.grad(isometry_loss(flow, pts, ts), params)
     norm = lambda gs: sum(float(g.pow(2).sum()) for g in gs) ** 0.5               # noqa: E731
     assert norm([a - c for a, c in zip(g_fixed, g_moving)]) > 0.5 * norm(g_moving)      # measured: 0.99
+
+
+# ------------------------------------------------------------------ the batch (issue 26 item 9)
+@pytest.mark.parametrize("n", [20000, 3000, 1001, 333, 50])
+def test_morph_batch_counts_are_the_authors(n):
+    s0, s1 = shapes.get("sphere"), shapes.get("rounded_box")
+    b = sample_morph_batch(s0, s1, n, seed=2, reg_bound=3.0, dtype=D, device="cpu")
+    ref = authors_batch_layout(n, size=3.0)
+    ours = {"pc_for": b.x0, "pc_bac": b.x1, "sign_for": b.xu0, "sign_bac": b.xu1, "timepts": b.xr,
+            "mid_surf_time": b.ts0}
+    for name, (count, _, _) in ref.items():
+        assert len(ours[name]) == count, (name, len(ours[name]), count)
+    assert b.n0.shape == b.x0.shape and b.n1.shape == b.x1.shape and b.tr.shape == (ref["timepts"][0],)
+    assert b.ts1.shape == b.ts0.shape
+    assert sum(ref[k][0] for k in ("pc_for", "pc_bac", "sign_for", "sign_bac", "timepts")) <= n
+
+
+def test_morph_batch_boxes_and_times_are_the_authors():
+    """Large enough for the statistics: uniform boxes of the authors' half-widths (moments of U(-h, h):
+    mean 0, variance h^2 / 3), uniform times in [0, 1], surface points on their shapes, and S1's point i
+    carried to 1 - m_i where S0's point i goes to m_i."""
+    n, size = 20000, 3.0
+    s0, s1 = shapes.get("sphere"), shapes.get("rounded_box")
+    b = sample_morph_batch(s0, s1, n, seed=3, reg_bound=size, dtype=D, device="cpu")
+    ref = authors_batch_layout(n, size=size)
+    for name, x in (("sign_for", b.xu0), ("sign_bac", b.xu1), ("timepts", b.xr)):
+        h = ref[name][1]
+        m = len(x)
+        assert float(x.abs().max()) <= h and float(x.abs().max()) > 0.98 * h, name
+        se_mean, se_var = h / (3 * m) ** 0.5, h**2 * (4 / 45 / m) ** 0.5      # standard errors of U(-h, h)
+        assert float(x.mean(0).abs().max()) < 5 * se_mean, name
+        assert float((x.pow(2).mean(0) - h**2 / 3).abs().max()) < 5 * se_var, name
+    for t in (b.tr, b.ts0):                                                     # U(0, 1) times
+        m = len(t)
+        assert 0.0 <= float(t.min()) and float(t.max()) <= 1.0
+        assert abs(float(t.mean()) - 0.5) < 5 * (1 / 12 / m) ** 0.5
+        assert abs(float(t.var()) - 1 / 12) < 5 * (1 / 180 / m) ** 0.5
+    assert torch.equal(b.ts1, 1.0 - b.ts0)                                      # their pc_bac by -mid_surf_time
+    assert float(s0.implicit(b.x0).abs().max()) < 2e-3 and float(s1.implicit(b.x1).abs().max()) < 2e-3  # meshes
+    assert float(s1.implicit(b.x0).abs().mean()) > 1e-2                         # each side on its own shape
+    # the sign points do not follow the regulariser box: the authors draw them in [-1, 1]^3 at any size
+    assert ref["sign_for"][1] == 1.0 and float(b.xu0.abs().max()) <= 1.0
