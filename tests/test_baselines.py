@@ -228,13 +228,46 @@ def test_iresnet_errors_decrease_with_fixed_point_iterations():
 
 
 def test_iresnet_authors_settings():
-    """The authors' iResNet: 6 blocks, 2 hidden layers of 256, a 5-frequency Lipschitz-bounded encoding of
-    (x, t), 15 fixed-point iterations; the encoding is 1-Lipschitz, so the blocks stay contractions."""
+    """The authors' iResNet (src/models/iResNet.py): 6 blocks of spectral-normalised Linear(44, 256),
+    Linear(256, 256), Linear(256, 3) on a 5-frequency encoding of (x, t), no gain factor (an untrained
+    random draw, not the identity), one power iteration per layer evaluation from random vectors (the
+    legacy ``nn.utils.spectral_norm`` hook in training mode), exactly 15 fixed-point iterations."""
+    torch.manual_seed(0)
     m = IResNetFlow.authors(3)
     assert (len(m.blocks), m.width, m.depth, m.pos_enc_freq, m.n_iter, m.tol) == (6, 256, 2, 5, 15, 0.0)
-    assert m.blocks[0].linears[0].in_features == 4 * 11
-    assert m.num_parameters() == 6 * (45 * 256 + 257 * 256 + 256 * 3 + 3 + 1)
-    small = IResNetFlow.authors(2, "ci", width=12).double().perturb_(2.0, gen(0)).eval()
+    assert (m.gain, m.power_iteration, m.coeff, m.authors_draw) == (False, "per_call", 1.0, True)
+    assert [tuple(lin.weight.shape) for lin in m.blocks[0].linears] == [(256, 44), (256, 256), (3, 256)]
+    assert m.num_parameters() == 6 * (44 * 256 + 256 + 256 * 256 + 256 + 256 * 3 + 3) == 468_498
+    small = IResNetFlow.authors(2, "ci", width=12).double()
+    assert small.perturb_(2.0, gen(0)) is small                          # nothing to perturb: a draw
+    x = points(2, n=16)
+    sn = small.blocks[0].linears[1].parametrizations.weight[0]
+    u0 = sn._u.clone()
+    y = small(x, 0.0, 0.6)
+    assert small.fixed_point_iterations == [15] * 6 and sq(y, x) > 1e-6          # not the identity
+    assert not torch.equal(sn._u, u0)                                    # the power iteration advanced
+    # random start, one step per evaluation: sigma is underestimated at first, then converges
+    W = small.blocks[0].linears[1].parametrizations.weight.original.detach()
+    sigma = float(torch.linalg.matrix_norm(W, ord=2))
+    fresh = IResNetFlow.authors(2, "ci", width=12).double()
+    lin = fresh.blocks[0].linears[1]
+    with torch.no_grad():
+        lin.parametrizations.weight.original.copy_(W)
+        first = float(torch.linalg.matrix_norm(lin.weight, ord=2))       # after one step
+        for _ in range(200):
+            last = float(torch.linalg.matrix_norm(lin.weight, ord=2))
+    assert first > last * (1 + 1e-6) and abs(last - 1.0) < 1e-6 and sigma > 0
+    cached = IResNetFlow.authors(2, "ci", width=12, gain=True, power_iteration="cached")
+    assert cached.num_parameters() == small.num_parameters() + 6 and not cached.authors_draw
+    with pytest.raises(ValueError, match="power_iteration"):
+        IResNetFlow(2, "ci", power_iteration="twice")
+
+
+def test_iresnet_with_gains_is_contractive():
+    """The gained, cached reading (settings="perturbed" of Table 2): 1-Lipschitz encoding and exact spectral
+    norms, so the perturbed blocks stay contractions."""
+    small = IResNetFlow.authors(2, "ci", width=12, gain=True, power_iteration="cached").double()
+    small = small.perturb_(2.0, gen(0)).eval()
     x = points(2, n=16)
     t = torch.full((16, 1), 0.3, dtype=torch.float64)
     for block, bound in zip(small.blocks, small.lipschitz_bounds()):
@@ -264,6 +297,62 @@ def test_neural_conjugate_flow_is_a_flow_of_conjugate_affine_motions():
     assert torch.allclose(m.H_inv(hx), x, atol=1e-13)
 
 
+def test_neural_conjugate_flow_authors_settings():
+    """The authors' NCF (src/models/NCF.py, StaticRealNVP.py): H a static RealNVP of 12 couplings whose two
+    SIRENs take the masked position (fan-in 3, 3 outputs, w0 60, every layer SIREN-drawn) in their mask
+    order xz; y; yz; x; xy; z, and A = [[M, b], [0, 0]], M = xavier_normal / (10 d), b = N(0, 1) / 10: a
+    random draw and still a flow exactly."""
+    torch.manual_seed(0)
+    m = NeuralConjugateFlow.authors(3)
+    assert m.authors_draw and m.num_parameters() == 12 * 2 * (4 * 128 + 129 * 128 + 129 * 3) + 12 == 417_876
+    assert [layer.kept for layer in m.layers[:6]] == [(0, 2), (1,), (1, 2), (0,), (0, 1), (2,)]
+    assert [tuple(float(v) for v in layer.mask) for layer in m.layers[:2]] == [(1.0, 0.0, 1.0), (0.0, 1.0, 0.0)]
+    lay = m.layers[0]
+    assert (lay.s[0].in_features, lay.s[-1].out_features, lay.w0) == (3, 3, 60.0)
+    w_in, b_in, w_out = (p.detach() for p in (lay.s[0].weight, lay.s[0].bias, lay.s[-1].weight))
+    assert float(w_in.abs().max()) <= 1 / 3 and float(b_in.abs().max()) <= 3 ** -0.5
+    bound = math.sqrt(6 / 128) / 60
+    assert bound / 2 < float(w_out.abs().max()) <= bound                 # the last layer drawn too
+    Ms = torch.stack([NeuralConjugateFlow.authors(3, "ci").M.detach() for _ in range(200)])
+    assert abs(float(Ms.std()) - math.sqrt(2 / 6) / 30) < 0.1 * math.sqrt(2 / 6) / 30  # xavier std / (10 d)
+    d = m.double()
+    x = points(3)
+    t, s = times_ts()
+    assert d.perturb_(0.5, gen(0)) is d
+    y = d(x, 0.0, t)
+    assert (y - x).norm(dim=1).mean() > 0.01                             # not the identity
+    assert sq(d(d(x, 0.0, t), t, s), d(x, 0.0, t + s)) < 1e-24 and sq(d.inverse(y, 0.0, t), x) < 1e-24
+    assert torch.allclose(d.H_inv(d.H(x)), x, atol=1e-13)
+    with pytest.raises(ValueError, match="H must be"):
+        NeuralConjugateFlow(3, "ci", H="static")
+
+
+def test_node_authors_integrate_every_point_to_the_first_points_time():
+    """The authors' NODE.forward: the state (x, t0), d/ds = (v, 1), over [0, t_1] for every point, t_1 the
+    first point's time; so it equals the per-point NODE given t_1 everywhere, and the inverse from the
+    time the output is at (t0 + t_1) undoes it."""
+    auth = NODEFlow.authors(2, width=16, depth=2, activation="tanh", rtol=1e-10, atol=1e-10).double()
+    auth.perturb_(1.0, gen(0))
+    per = NODEFlow(2, width=16, depth=2, activation="tanh", rtol=1e-10, atol=1e-10).double()
+    per.load_state_dict(auth.state_dict())
+    assert (auth.adjoint, auth.times, per.times) == (True, "first_point", "per_point")
+    x = points(2, n=16)
+    g = gen(5)
+    t0 = torch.rand(16, generator=g, dtype=torch.float64)
+    t = torch.rand(16, generator=g, dtype=torch.float64)
+    y = auth(x, t0, t)
+    assert torch.allclose(y, per(x, t0, torch.full_like(t, float(t[0]))), atol=1e-8)
+    assert (y - per(x, t0, t)).norm(dim=1).max() > 1e-3                  # not each point's own time
+    assert sq(auth.inverse(y, t0, t), x) < 1e-16
+    assert torch.equal(auth(x, 0.3, torch.zeros(16, dtype=torch.float64)), x)   # their t = 0 branch
+    direct = NODEFlow.authors(2, width=16, depth=2, activation="tanh", rtol=1e-10, atol=1e-10,
+                              adjoint=False).double()
+    direct.load_state_dict(auth.state_dict())
+    assert torch.allclose(direct(x, t0, t), y, atol=1e-12)
+    with pytest.raises(ValueError, match="times"):
+        NODEFlow(2, "ci", times="own")
+
+
 # ---------------------------------------------------------------------------------------------- sizes, table
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("preset", ["ci", "laptop"])
@@ -274,11 +363,23 @@ def test_similar_size_models_match_efis_parameter_count(dim, preset):
     for name, m in models.items():
         assert m.dim == dim
         assert abs(m.num_parameters() - n_ref) <= 0.1 * n_ref, (name, m.num_parameters(), n_ref)
-        # identity initialisation: every model starts as the identity map
+        # the authors' iResNet and NCF are random draws; the others start as the identity map
         x = points(dim, n=8).float()
-        assert torch.allclose(m(x, 0.0, 0.7), x, atol=1e-6), name
+        y = m(x, 0.0, 0.7).detach()
+        if name in ("iResNet", "NCF"):
+            assert float((y - x).abs().max()) > 1e-4, name
+        else:
+            assert torch.allclose(y, x, atol=1e-6), name
+        assert getattr(m, "authors_draw", False) == (name in ("iResNet", "NCF")), name
     node, adj = models["NODE"], models["Adjoint-NODE"]
     assert (node.rtol, node.atol, node.method, adj.adjoint, node.adjoint) == (1e-7, 1e-9, "dopri5", True, False)
+    assert node.times == adj.times == "first_point"
+    old = similar_size_models(dim, preset, settings="perturbed")
+    for name, m in old.items():
+        assert torch.allclose(m(x, 0.0, 0.7), x, atol=1e-6), name          # every model the identity
+    assert old["NODE"].times == "per_point" and old["iResNet"].gain
+    with pytest.raises(ValueError, match="settings"):
+        similar_size_models(dim, preset, settings="paper")
     assert node.velocity.activation == "sine" and len(node.velocity.hidden) == 6 and node.velocity.w0 == 30
     assert models["iResNet"].pos_enc_freq == 5 and models["iResNet"].n_iter == 15
 

@@ -25,17 +25,22 @@ not satisfy the flow laws of Definition 1:
     inverse integrates back. A true flow, but group law and inverse hold only up to the solver tolerance,
     at the cost of many velocity evaluations (``model.nfe`` counts them). ``adjoint=True`` is Table 2's
     Adjoint-NODE: the same ODE, gradients by a backward solve (no stored activations).
+    :meth:`NODEFlow.authors`: their class, the adjoint solver, every point integrated to the first
+    point's time (``times="first_point"``).
 ``IResNetFlow`` (Behrmann et al. 2019)
     The EFIS construction of Eq. (4), phi((x, t0), t) = psi_{t0+t}(psi_{t0}^{-1}(x)), with psi_t a stack
     of residual blocks x + g(x, t), Lip(g) < 1 by spectral normalisation. psi_t is exact, psi_t^{-1}
     is a fixed-point iteration, so both E_inv and E_group equal the fixed-point error, which
-    decreases geometrically with the number of iterations (:meth:`IResNetFlow.authors`: 15).
+    decreases geometrically with the number of iterations (:meth:`IResNetFlow.authors`: 15, no gain
+    factor, one power iteration per layer evaluation, as the authors' blocks).
 ``NeuralConjugateFlow`` (Bizzi et al. 2024)
     H^{-1}(exp(t A) H(x)) with H a static RealNVP and A an affine generator: a flow exactly (up to
-    round-off), every motion conjugate to one affine flow.
+    round-off), every motion conjugate to one affine flow. :meth:`NeuralConjugateFlow.authors`: their H
+    (fan-in-3 SIRENs on the masked position) and their draws of A, b.
 
 :func:`similar_size_models` builds the six columns of Table 2 (EFIS, iResNet, Neural Flow, NCF, NODE,
-Adjoint-NODE); :data:`PAPER_TABLE2` holds the paper's numbers, which ``format_table(rows, paper=True)``
+Adjoint-NODE; ``settings="authors"`` by default, ``"perturbed"`` the identity-start readings before issue
+26); :data:`PAPER_TABLE2` holds the paper's numbers, which ``format_table(rows, paper=True)``
 prints under ours.
 
 Measuring (:func:`efis_nb.baselines.table2.compare_backbones`, :func:`format_table`): Monte Carlo E_inv, E_group as Eq. (20, 21),

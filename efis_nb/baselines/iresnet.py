@@ -5,6 +5,7 @@ exact and psi_t^{-1} a fixed-point iteration per block, so E_inv and E_group equ
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 
@@ -16,12 +17,15 @@ from torch.nn.utils.parametrizations import spectral_norm
 from efis_nb.baselines.backbone import _Backbone, _closest_width, _efis_parameters
 from efis_nb.flow.efis_flow import make_config
 
-__all__ = ['IResNetFlow']
+__all__ = ['POWER_ITERATIONS', 'IResNetFlow']
 
 
 # ---------------------------------------------------------------------------------------------- iResNet
 class _ResidualBlock(nn.Module):
     """x -> x + g(x, t), g(x, t) = c tanh(gamma) MLP_sn(x, t), Lip_x(g) <= c |tanh(gamma)| < 1.
+
+    Without the gain (``gain=False``, the authors' block): g(x, t) = c MLP_sn(x, t), Lip_x(g) <= c, and the
+    block is a random draw, not the identity.
 
     Every linear layer of the MLP is spectrally normalised (``torch.nn.utils.parametrizations.spectral_norm``:
     W / sigma(W), sigma by power iteration) and the activations (ELU or tanh) are 1-Lipschitz, so the MLP
@@ -33,7 +37,7 @@ class _ResidualBlock(nn.Module):
     c_k = 2^k pi, which is 1-Lipschitz too.
     """
 
-    def __init__(self, dim, width, depth, coeff, activation, pos_enc_freq=0):
+    def __init__(self, dim, width, depth, coeff, activation, pos_enc_freq=0, gain=True):
         super().__init__()
         if activation not in ("elu", "tanh"):
             raise ValueError(f"activation must be 'elu' or 'tanh', got {activation!r}")
@@ -41,7 +45,7 @@ class _ResidualBlock(nn.Module):
         self.register_buffer("_freq", (2.0 ** torch.arange(self.pos_enc_freq)) * math.pi, persistent=False)
         sizes = [(dim + 1) * (2 * self.pos_enc_freq + 1)] + [width] * depth + [dim]
         self.linears = nn.ModuleList(spectral_norm(nn.Linear(a, b)) for a, b in itertools.pairwise(sizes))
-        self.gain = nn.Parameter(torch.zeros(()))
+        self.gain = nn.Parameter(torch.zeros(())) if gain else None
 
     def g(self, x, t):
         """The residual g(x, t): x (N, d), t (N, 1) -> (N, d)."""
@@ -54,7 +58,8 @@ class _ResidualBlock(nn.Module):
             h = h / math.sqrt(2 * self.pos_enc_freq + 1)
         for lin in self.linears[:-1]:
             h = act(lin(h))
-        return (self.coeff * torch.tanh(self.gain)) * self.linears[-1](h)
+        factor = self.coeff if self.gain is None else self.coeff * torch.tanh(self.gain)
+        return factor * self.linears[-1](h)
 
     def inverse(self, y, t, n_iter, tol):
         """Fixed point x = y - g(x, t) from x = y; returns x and the number of iterations used.
@@ -72,16 +77,22 @@ class _ResidualBlock(nn.Module):
 
     @torch.no_grad()
     def lipschitz_bound(self) -> float:
-        """c |tanh(gamma)| prod_l ||W_l||_2 with exact (SVD) spectral norms of the normalised weights."""
-        bound = self.coeff * abs(math.tanh(float(self.gain)))
+        """c |tanh(gamma)| prod_l ||W_l||_2 (c prod_l ||W_l||_2 without the gain) with exact (SVD) spectral
+        norms of the normalised weights (in training mode, reading them advances a per-call power iteration)."""
+        bound = self.coeff * (1.0 if self.gain is None else abs(math.tanh(float(self.gain))))
         for lin in self.linears:
             bound *= float(torch.linalg.matrix_norm(lin.weight, ord=2))
         return bound
 
 
-def _iresnet_parameters(dim: int, width: int, depth: int, n_blocks: int, pos_enc_freq: int = 0) -> int:
+def _iresnet_parameters(dim: int, width: int, depth: int, n_blocks: int, pos_enc_freq: int = 0,
+                        gain: bool = True) -> int:
     n_in = (dim + 1) * (2 * pos_enc_freq + 1)
-    return n_blocks * ((n_in + 1) * width + (depth - 1) * (width * width + width) + width * dim + dim + 1)
+    return n_blocks * ((n_in + 1) * width + (depth - 1) * (width * width + width) + width * dim + dim + int(gain))
+
+
+#: How the spectral norms' power iteration runs (:class:`IResNetFlow`, ``power_iteration``).
+POWER_ITERATIONS = ("cached", "per_call")
 
 
 class IResNetFlow(_Backbone):
@@ -116,6 +127,21 @@ class IResNetFlow(_Backbone):
         early stop at an update of exactly zero would depend on the CPU's floating-point reductions).
     activation : {"elu", "tanh"}
         1-Lipschitz activation (iResNet uses ELU).
+    gain : bool
+        True (default, our reading): each residual is multiplied by tanh(gamma_k), gamma_k = 0 at the start,
+        so the flow starts at the identity like EFIS and :meth:`perturb_` draws the gains. False (the
+        authors' blocks, ``src/models/iResNet.py``): no gain, g_k = c MLP_sn, an untrained random draw with
+        Lip(g_k) up to c (the fixed point converges slowly when it is near 1: Table 2's iResNet errors).
+    power_iteration : {"cached", "per_call"}
+        ``"cached"`` (default): the power-iteration vectors are set to the exact top singular vectors at
+        construction (:meth:`refresh_spectral_norms_`) and each public call evaluates the normalised
+        weights once (``parametrize.cached``), so psi_t and its fixed-point inverse see the same weights
+        and Lip(g_k) <= c holds exactly. ``"per_call"`` (the authors': ``nn.utils.spectral_norm`` with its
+        default one power iteration, a forward hook): u, v start as random unit vectors, and in training
+        mode every evaluation of a layer advances the power iteration by one step, inside the fixed-point
+        loop too, so sigma is underestimated at first (Lip(g_k) can exceed c) and the weights change from
+        one iteration to the next. (torch's parametrisation does u <- W v / |.|, then v <- W^T u / |.| per
+        step, the legacy hook v first; either is one step from a random start.)
 
     Attributes
     ----------
@@ -124,14 +150,16 @@ class IResNetFlow(_Backbone):
 
     Notes
     -----
-    In training mode ``spectral_norm`` does one power iteration per weight evaluation; every public call
-    here evaluates the weights once (``torch.nn.utils.parametrize.cached``), so psi_t and its fixed-point
-    inverse see the same normalised weights.
+    In training mode ``spectral_norm`` does one power iteration per weight evaluation; with
+    ``power_iteration="cached"`` every public call here evaluates the weights once
+    (``torch.nn.utils.parametrize.cached``), so psi_t and its fixed-point inverse see the same normalised
+    weights; with ``"per_call"`` (the authors') every layer evaluation does its own.
     """
 
     def __init__(self, dim: int = 3, preset: str = "paper", *, n_blocks: int | None = None,
                  width: int | None = None, depth: int | None = None, coeff: float = 0.9, n_iter: int = 100,
-                 tol: float | None = None, activation: str = "elu", pos_enc_freq: int = 0):
+                 tol: float | None = None, activation: str = "elu", pos_enc_freq: int = 0, gain: bool = True,
+                 power_iteration: str = "cached"):
         super().__init__()
         if int(dim) < 1:
             raise ValueError(f"IResNetFlow needs dim >= 1, got dim={dim}")
@@ -143,6 +171,8 @@ class IResNetFlow(_Backbone):
             raise ValueError(f"n_iter must be >= 1, got {n_iter}")
         if tol is not None and tol < 0:
             raise ValueError(f"tol must be >= 0 or None, got {tol}")
+        if power_iteration not in POWER_ITERATIONS:
+            raise ValueError(f"power_iteration must be one of {POWER_ITERATIONS}, got {power_iteration!r}")
         self._dim, self.preset = int(dim), preset
         cfg = make_config(self._dim, preset) if (n_blocks is None or depth is None or width is None) else None
         n_blocks = cfg.n_layers if n_blocks is None else int(n_blocks)
@@ -151,24 +181,33 @@ class IResNetFlow(_Backbone):
             raise ValueError(f"n_blocks and depth must be >= 1, got n_blocks={n_blocks}, depth={depth}")
         if width is None:
             target = _efis_parameters(self._dim, preset)
-            width = _closest_width(lambda w: _iresnet_parameters(self._dim, w, depth, n_blocks, pos_enc_freq),
-                                   target)
-        self.blocks = nn.ModuleList(_ResidualBlock(self._dim, int(width), depth, coeff, activation, pos_enc_freq)
-                                    for _ in range(n_blocks))
+            width = _closest_width(lambda w: _iresnet_parameters(self._dim, w, depth, n_blocks, pos_enc_freq,
+                                                                 bool(gain)), target)
+        self.blocks = nn.ModuleList(_ResidualBlock(self._dim, int(width), depth, coeff, activation, pos_enc_freq,
+                                                   bool(gain)) for _ in range(n_blocks))
+        self.gain, self.power_iteration = bool(gain), power_iteration
+        #: True when the untrained network is already the random draw Table 2 measures (no gain to perturb).
+        self.authors_draw = not self.gain
         self.pos_enc_freq = int(pos_enc_freq)
         self.width, self.depth, self.coeff = int(width), depth, float(coeff)
         self.n_iter, self.tol = int(n_iter), tol
         self.fixed_point_iterations: list[int] = []
-        self.refresh_spectral_norms_()
+        if power_iteration == "cached":
+            self.refresh_spectral_norms_()
+        else:
+            self._random_power_vectors_()
 
     @classmethod
     def authors(cls, dim: int = 3, preset: str = "paper", **overrides) -> IResNetFlow:
         """The authors' iResNet (``src/models/iResNet.py``): 6 blocks, MLPs of two hidden layers (width 256
         at the paper preset, else matched to EFIS's parameter count), ELU, the Lipschitz-bounded positional
-        encoding with 5 frequencies, spectral norm without coefficient, and 15 fixed-point iterations per
-        block, no tolerance (``tol=0``: always exactly 15) (468,504 parameters in 3D with our gains; Table 2 lists 407,862)."""
-        kw = dict(n_blocks=6, depth=2, pos_enc_freq=5, n_iter=15, tol=0.0, coeff=1.0,
-                  width=256 if preset == "paper" else None)
+        encoding with 5 frequencies, spectral norm without coefficient and without our gain factor
+        (``gain=False``: the untrained network is a random draw, as theirs), one power iteration per layer
+        evaluation from random vectors (``power_iteration="per_call"``, ``nn.utils.spectral_norm``'s
+        default), and 15 fixed-point iterations per block, no tolerance (``tol=0``: always exactly 15).
+        468,498 parameters in 3D (Table 2 lists 407,862)."""
+        kw = {"n_blocks": 6, "depth": 2, "pos_enc_freq": 5, "n_iter": 15, "tol": 0.0, "coeff": 1.0, "gain": False,
+              "power_iteration": "per_call", "width": 256 if preset == "paper" else None}
         return cls(dim, preset, **{**kw, **overrides})
 
     @property
@@ -193,6 +232,22 @@ class IResNetFlow(_Backbone):
                 sn._v.copy_(Vh[0])
         return self
 
+    @torch.no_grad()
+    def _random_power_vectors_(self) -> IResNetFlow:
+        """Start every power iteration from random unit vectors u, v (torch's global generator), as the
+        legacy ``nn.utils.spectral_norm`` does (the parametrisation's 15 iterations at registration undone)."""
+        for block in self.blocks:
+            for lin in block.linears:
+                sn = lin.parametrizations.weight[0]
+                for buf in (sn._u, sn._v):
+                    buf.copy_(nn.functional.normalize(torch.randn(buf.shape, dtype=buf.dtype), dim=0).to(buf.device))
+        return self
+
+    def _weights(self):
+        """The context of one public call: the normalised weights evaluated once (``"cached"``) or at every
+        layer evaluation (``"per_call"``)."""
+        return parametrize.cached() if self.power_iteration == "cached" else contextlib.nullcontext()
+
     def _tol(self, dtype) -> float:
         return 10.0 * torch.finfo(dtype).eps if self.tol is None else float(self.tol)
 
@@ -200,8 +255,12 @@ class IResNetFlow(_Backbone):
     def perturb_(self, scale: float = 0.5, generator: torch.Generator | None = None) -> IResNetFlow:
         """Draw the block gains gamma ~ N(0, scale^2) (they start at 0, psi_t = id), in place.
 
-        Each residual then has Lip(g_k) <= coeff |tanh(gamma_k)| < coeff.
+        Each residual then has Lip(g_k) <= coeff |tanh(gamma_k)| < coeff. Without gains (``gain=False``, the
+        authors' blocks) the network is already its random draw and there is nothing to perturb: returns
+        ``self`` unchanged (:func:`efis_nb.baselines.table2.similar_size_models` does not call it then).
         """
+        if not self.gain:
+            return self
         for block in self.blocks:
             block.gain.copy_((torch.randn((), generator=generator, dtype=block.gain.dtype) * scale)
                              .to(block.gain.device))
@@ -228,13 +287,13 @@ class IResNetFlow(_Backbone):
     def psi(self, x: torch.Tensor, t) -> torch.Tensor:
         """psi_t(x), exact: x (N, d), t scalar/(N,)/(N, 1) -> (N, d)."""
         x = self._check_x(x)
-        with parametrize.cached():
+        with self._weights():
             return self._psi(x, self._time(t, x.shape[0]))
 
     def psi_inv(self, y: torch.Tensor, t) -> torch.Tensor:
         """psi_t^{-1}(y) by fixed-point iterations: (N, d) -> (N, d)."""
         y = self._check_x(y, "y")
-        with parametrize.cached():
+        with self._weights():
             return self._psi_inv(y, self._time(t, y.shape[0]))
 
     def forward(self, x: torch.Tensor, t0, t) -> torch.Tensor:
@@ -242,7 +301,7 @@ class IResNetFlow(_Backbone):
         x = self._check_x(x)
         n = x.shape[0]
         t0, t = self._time(t0, n, "t0"), self._time(t, n, "t")
-        with parametrize.cached():
+        with self._weights():
             return self._psi(self._psi_inv(x, t0), t0 + t)
 
     def inverse(self, y: torch.Tensor, t0, t) -> torch.Tensor:
@@ -255,4 +314,5 @@ class IResNetFlow(_Backbone):
     def extra_repr(self) -> str:
         return (f"dim={self.dim}, n_blocks={len(self.blocks)}, width={self.width}, depth={self.depth}, "
                 f"coeff={self.coeff}, pos_enc_freq={self.pos_enc_freq}, n_iter={self.n_iter}, tol={self.tol}, "
+                f"gain={self.gain}, power_iteration={self.power_iteration!r}, "
                 f"parameters={self.num_parameters():,}")

@@ -14,7 +14,7 @@ from torch import nn
 
 from efis_nb.baselines.backbone import _Backbone, _closest_width, _efis_parameters
 
-__all__ = ['NODEFlow']
+__all__ = ['NODE_TIMES', 'NODEFlow']
 
 
 # ---------------------------------------------------------------------------------------------- NODE
@@ -55,6 +55,8 @@ def _velocity_parameters(dim: int, width: int, depth: int) -> int:
 
 #: The authors' NODE velocity network (``src/models/Node.py``): a SIREN (d + 1) -> 256 (x 6) -> d, w0 = 30.
 NODE_AUTHORS_WIDTH, NODE_AUTHORS_DEPTH, NODE_AUTHORS_W0 = 256, 6, 30.0
+#: How per-point times are integrated (:class:`NODEFlow`, ``times``).
+NODE_TIMES = ("per_point", "first_point")
 
 
 class NODEFlow(_Backbone):
@@ -86,6 +88,15 @@ class NODEFlow(_Backbone):
     adjoint : bool
         Use ``odeint_adjoint`` (constant memory in the number of steps, gradients by a backward solve).
         Gradients w.r.t. the times t0, t are then not available (an error is raised if they are asked for).
+    times : {"per_point", "first_point"}
+        ``"per_point"`` (default): every point is carried by its own duration t (the normalised time tau
+        above). ``"first_point"`` (the authors' ``NODE.forward``): the state is the space-time point
+        (x, t0), d(x, s)/ds = (v(x, s), 1), integrated over [0, t_1] for every point, t_1 the *first*
+        point's duration (their ``t.reshape(N)[0:1]``); each point keeps its own start time t0 through the
+        state's time column. With per-point durations every point but the first is carried by t_1 and ends
+        at t0 + t_1 (the time column of their output): :meth:`inverse` starts from there, as theirs would,
+        but a second call of the group law, ``model(y, t0 + t, s)``, starts each point at t0 + t_i, so
+        E_group at per-point times also measures that start-time mismatch, not only the solver.
 
     Attributes
     ----------
@@ -97,7 +108,7 @@ class NODEFlow(_Backbone):
     def __init__(self, dim: int = 3, preset: str = "paper", *, width: int | None = None,
                  depth: int = NODE_AUTHORS_DEPTH, activation: str = "sine", w0: float = NODE_AUTHORS_W0,
                  method: str = "dopri5", rtol: float = 1e-7, atol: float = 1e-9, options: dict | None = None,
-                 adjoint: bool = False):
+                 adjoint: bool = False, times: str = "per_point"):
         super().__init__()
         if int(dim) < 1:
             raise ValueError(f"NODEFlow needs dim >= 1, got dim={dim}")
@@ -105,6 +116,8 @@ class NODEFlow(_Backbone):
             raise ValueError(f"depth must be >= 1, got {depth}")
         if not (rtol > 0 and atol > 0):
             raise ValueError(f"rtol and atol must be positive, got rtol={rtol}, atol={atol}")
+        if times not in NODE_TIMES:
+            raise ValueError(f"times must be one of {NODE_TIMES}, got {times!r}")
         self._dim, self.preset = int(dim), preset
         if width is None and preset == "paper":
             width = NODE_AUTHORS_WIDTH
@@ -115,7 +128,16 @@ class NODEFlow(_Backbone):
         self.method, self.rtol, self.atol = method, float(rtol), float(atol)
         self.options = dict(options) if options else None
         self.adjoint = bool(adjoint)
+        self.times = times
         self.nfe = 0
+
+    @classmethod
+    def authors(cls, dim: int = 3, preset: str = "paper", **overrides) -> NODEFlow:
+        """The authors' NODE (``src/models/Node.py``): their SIREN velocity (the class defaults), torchdiffeq's
+        default tolerances, every point integrated to the first point's time (``times="first_point"``) and,
+        as their class imports ``odeint_adjoint as odeint``, the adjoint solver (``adjoint=True``; Table 2's
+        "NODE" column is the same with ``adjoint=False``, its memory column needs the stored activations)."""
+        return cls(dim, preset, **{"adjoint": True, "times": "first_point", **overrides})
 
     @property
     def dim(self) -> int:
@@ -140,6 +162,8 @@ class NODEFlow(_Backbone):
             raise ValueError("NODEFlow(adjoint=True) does not propagate gradients to the times t0, t; "
                              "pass times that do not require grad, or use adjoint=False")
         self.nfe = 0
+        if self.times == "first_point":
+            return self._first_point(x, t0, t, odeint_adjoint if self.adjoint else odeint)
 
         def dz_dtau(tau, z):                       # tau: 0-d tensor, z: (N, d)
             self.nfe += 1
@@ -153,15 +177,44 @@ class NODEFlow(_Backbone):
             z = odeint(dz_dtau, x, tau, **kw)
         return z[1]
 
+    def _first_point(self, x, t0, t, solve):
+        """The authors' integration: the state (x, t0) over s in [0, t_1], t_1 = t[0] for every point."""
+        d = x.shape[1]
+
+        def f(s, state):                           # d(x, tau)/ds = (v(x, tau), 1)
+            self.nfe += 1
+            return torch.cat([self.velocity(state[:, :d], state[:, d:]), torch.ones_like(state[:, d:])], dim=1)
+
+        if x.shape[0] == 0:
+            return x
+        span = torch.cat([t.new_zeros(1), t[0:1, 0]])
+        if float(span[1]) == 0.0:                  # their t = 0 branch: the points as they are
+            return x
+        state = torch.cat([x, t0], dim=1)
+        kw = {"rtol": self.rtol, "atol": self.atol, "method": self.method, "options": self.options}
+        if self.adjoint:
+            out = solve(f, state, span.detach(), adjoint_params=tuple(self.velocity.parameters()), **kw)
+        else:
+            out = solve(f, state, span, **kw)
+        return out[1][:, :d]
+
     def inverse(self, y: torch.Tensor, t0, t) -> torch.Tensor:
-        """Inverse of ``model(., t0, t)``: integrate back from t0 + t to t0, i.e. ``model(y, t0 + t, -t)``."""
+        """Inverse of ``model(., t0, t)``: integrate back from t0 + t to t0, i.e. ``model(y, t0 + t, -t)``.
+
+        With ``times="first_point"`` the forward call left every point at t0 + t_1 (the time column of the
+        authors' output), so the way back starts there: ``model(y, t0 + t_1, -t)``, their
+        ``model(model(x, t)["model_out"], -t)``.
+        """
         y = self._check_x(y, "y")
         n = y.shape[0]
         t0, t = self._time(t0, n, "t0"), self._time(t, n, "t")
+        if self.times == "first_point" and n:
+            return self.forward(y, t0 + t[0:1], -t)
         return self.forward(y, t0 + t, -t)
 
     def extra_repr(self) -> str:
         v = self.velocity
         return (f"dim={self.dim}, width={v.width}, depth={len(v.hidden)}, activation={v.activation!r}, "
                 f"method={self.method!r}, rtol={self.rtol:g}, atol={self.atol:g}, adjoint={self.adjoint}, "
+                f"times={self.times!r}, "
                 f"parameters={self.num_parameters():,}")

@@ -22,18 +22,30 @@ from efis_nb.baselines.node import NODEFlow
 from efis_nb.flow.efis_flow import EFISFlow
 from efis_nb.morphing import metrics
 
-__all__ = ['PAPER_TABLE2', 'TABLE2_MODELS', 'compare_backbones', 'format_table', 'similar_size_models']
+__all__ = ['PAPER_TABLE2', 'TABLE2_MODELS', 'TABLE2_SETTINGS', 'compare_backbones', 'format_table',
+           'similar_size_models']
 
 
 # ---------------------------------------------------------------------------------------------- sizing
 #: The models of Table 2, in the paper's column order, and how each is built here.
 TABLE2_MODELS = ("EFIS", "iResNet", "NeuralFlow", "NCF", "NODE", "Adjoint-NODE")
+#: How the baselines of Table 2 are built (:func:`similar_size_models`, ``settings``).
+TABLE2_SETTINGS = ("authors", "perturbed")
 
 
-def _table2_builders():
+def _table2_builders(settings: str = "authors"):
+    if settings == "authors":
+        return {
+            "EFIS": EFISFlow,
+            "iResNet": IResNetFlow.authors,
+            "NeuralFlow": NeuralFlow,
+            "NCF": NeuralConjugateFlow.authors,
+            "NODE": functools.partial(NODEFlow.authors, adjoint=False),
+            "Adjoint-NODE": NODEFlow.authors,
+        }
     return {
         "EFIS": EFISFlow,
-        "iResNet": IResNetFlow.authors,
+        "iResNet": functools.partial(IResNetFlow.authors, gain=True, power_iteration="cached"),
         "NeuralFlow": NeuralFlow,
         "NCF": NeuralConjugateFlow,
         "NODE": NODEFlow,
@@ -43,15 +55,23 @@ def _table2_builders():
 
 def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | dict | None = None, seed: int = 0,
                         dtype: torch.dtype | None = None, device=None, rel_tol: float = 0.25,
-                        options: dict | None = None, models=TABLE2_MODELS) -> dict[str, nn.Module]:
+                        options: dict | None = None, models=TABLE2_MODELS,
+                        settings: str = "authors") -> dict[str, nn.Module]:
     """EFIS and the baselines of Table 2 (the paper's "models of similar size"), in its column order.
 
-    ``EFIS`` (:class:`~efis_nb.flow.efis_flow.EFISFlow`), ``iResNet`` (:meth:`IResNetFlow.authors`), ``NeuralFlow``
-    (linear time factor, evaluated as a flow), ``NCF`` (:class:`NeuralConjugateFlow`), ``NODE`` and
-    ``Adjoint-NODE`` (:class:`NODEFlow`, the authors' velocity network and tolerances, the second with
-    ``adjoint=True``: the same ODE, so the same errors, other times and memory). At the ``paper`` preset
-    the baselines have the authors' sizes (NODE 331,011, iResNet 468,504 parameters in 3D, against EFIS's
-    411,684); at the other presets their widths are matched to EFIS's count.
+    ``settings="authors"`` (default): ``EFIS`` (:class:`~efis_nb.flow.efis_flow.EFISFlow`), ``iResNet``
+    (:meth:`IResNetFlow.authors`: no gain, one power iteration per layer evaluation, exactly 15 fixed-point
+    iterations), ``NeuralFlow`` (linear time factor, evaluated as a flow), ``NCF``
+    (:meth:`NeuralConjugateFlow.authors`: their static RealNVP H with fan-in-d SIRENs, A and b drawn as
+    theirs), ``NODE`` and ``Adjoint-NODE`` (:meth:`NODEFlow.authors`: their velocity network and
+    tolerances, every point integrated to the first point's time, the second with the adjoint solver as
+    their class has it, the first without: the same ODE, so the same errors, other times and memory). The
+    authors' iResNet and NCF are untrained random draws, as the paper's networks: they are not perturbed
+    (``perturb`` skips models whose ``authors_draw`` is True). ``settings="perturbed"``: the readings
+    before issue 26, every model starting at the identity and perturbed (the iResNet with our gains and
+    exact, cached spectral norms, the NCF with EFIS's couplings at t = 0, the NODE per point). At the
+    ``paper`` preset the baselines have the authors' sizes (NODE 331,011, iResNet 468,498, NCF 417,876
+    parameters in 3D, against EFIS's 411,684); at the other presets their widths are matched to EFIS's count.
 
     Parameters
     ----------
@@ -74,12 +94,16 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
         (size options that break the ``rel_tol`` match are errors).
     models : sequence of names
         Which of :data:`TABLE2_MODELS` to build (default all six).
+    settings : {"authors", "perturbed"}
+        See above (:data:`TABLE2_SETTINGS`).
 
     Returns
     -------
     dict name -> model, in the order of ``models``.
     """
-    classes = _table2_builders()
+    if settings not in TABLE2_SETTINGS:
+        raise ValueError(f"settings must be one of {TABLE2_SETTINGS}, got {settings!r}")
+    classes = _table2_builders(settings)
     unknown = [m for m in models if m not in classes]
     if unknown:
         raise KeyError(f"unknown models {unknown}; models are {list(classes)}")
@@ -108,6 +132,7 @@ def similar_size_models(dim: int, preset: str = "laptop", *, perturb: float | di
         scales = dict(perturb)
     else:
         scales = {name: perturb for name in built} if perturb is not None else {}
+    scales = {k: v for k, v in scales.items() if not getattr(built[k], "authors_draw", False)}
     gen = torch.Generator().manual_seed(seed)
     for name, m in built.items():
         m.to(dtype=dtype, device=device)
