@@ -4,6 +4,7 @@ Every check runs on flows whose zero-initialised last layers were randomised (``
 identity initialisation the identity, group-law and inverse checks would pass trivially, so each test
 also asserts that the flow moves points by a clear margin.
 """
+import dataclasses
 import math
 
 import pytest
@@ -287,6 +288,25 @@ def test_paper_preset_parameter_count():
     assert (cfg.n_layers, cfg.width, cfg.depth, cfg.w0) == (12, 128, 2, 60.0)
     assert default_masks(3, 12) == PAPER_MASKS_3D * 2
     assert default_masks(2, 4) == ((0,), (1,), (0,), (1,))
+
+
+def test_mask_order_paper_preset_follows_the_authors():
+    """The authors' archi [full, 2, 2] (RealNVP.py: masks [1,0,1,1], [0,1,0,1], [0,1,1,1], [1,0,0,1],
+    [1,1,0,1], [0,0,1,1], 1 = kept, the last entry time): xz; y; yz; x; xy; z, twice, at the paper preset;
+    the paper text's order at laptop and ci (measured the same, PRESETS); 2D is x; y either way."""
+    full = [[1, 0, 1, 1], [0, 1, 0, 1], [0, 1, 1, 1], [1, 0, 0, 1], [1, 1, 0, 1], [0, 0, 1, 1]]
+    theirs = tuple(tuple(i for i in range(3) if m[i] == 1) for m in full * 2)
+    assert tuple(layer.kept for layer in EFISFlow(3, "paper").layers) == theirs
+    assert default_masks(3, 12, "authors") == theirs
+    assert tuple(layer.kept for layer in EFISFlow(3, "laptop").layers) == PAPER_MASKS_3D
+    assert tuple(layer.kept for layer in EFISFlow(3, "ci", mask_order="authors").layers) == theirs[:6]
+    assert default_masks(2, 4, "authors") == default_masks(2, 4)
+    # a config saved before the option rebuilds in the order it was built in
+    old = dataclasses.asdict(EFISFlow(3, "paper").config)
+    del old["mask_order"]
+    assert tuple(layer.kept for layer in EFISFlow.from_config(old).layers) == PAPER_MASKS_3D * 2
+    with pytest.raises(ValueError, match="mask_order"):
+        EFISFlow(3, "ci", mask_order="random")
 
 
 def test_the_authors_layout_rebuilds_table_2s_count():

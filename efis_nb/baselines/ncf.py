@@ -10,15 +10,16 @@ import torch
 from torch import nn
 
 from efis_nb.baselines.backbone import _Backbone
-from efis_nb.flow.coupling import default_masks
+from efis_nb.flow.coupling import AUTHORS_MASKS_3D, default_masks
 from efis_nb.flow.efis_flow import coupling_layers, make_config
 from efis_nb.surfaces.siren import siren_init_
 
 __all__ = ['AUTHORS_STATIC_MASKS_3D', 'NCF_H', 'NeuralConjugateFlow']
 
 #: The kept blocks of the authors' ``StatRealNVP`` (``src/models/StaticRealNVP.py``, ``archi=["full", 2, 2]``):
-#: masks [1,0,1], [0,1,0], [0,1,1], [1,0,0], [1,1,0], [0,0,1] (1 = kept), i.e. xz; y; yz; x; xy; z, twice.
-AUTHORS_STATIC_MASKS_3D = ((0, 2), (1,), (1, 2), (0,), (0, 1), (2,))
+#: masks [1,0,1], [0,1,0], [0,1,1], [1,0,0], [1,1,0], [0,0,1] (1 = kept), i.e. xz; y; yz; x; xy; z, twice:
+#: the order of their time-dependent RealNVP (:data:`efis_nb.flow.coupling.AUTHORS_MASKS_3D`).
+AUTHORS_STATIC_MASKS_3D = AUTHORS_MASKS_3D
 #: The two readings of H (:class:`NeuralConjugateFlow`, ``H``).
 NCF_H = ("efis", "authors")
 

@@ -36,21 +36,29 @@ from torch import nn
 
 #: kept blocks I of the paper's 3D default (Sec. 4.2): x; y; z; xy; yz; xz (repeated twice for 12 layers).
 PAPER_MASKS_3D = ((0,), (1,), (2,), (0, 1), (1, 2), (0, 2))
+#: kept blocks I of the authors' code (``src/models/RealNVP.py``, ``archi: [full, 2, 2]``: masks [1,0,1],
+#: [0,1,0], [0,1,1], [1,0,0], [1,1,0], [0,0,1] with 1 = kept): xz; y; yz; x; xy; z (twice for 12 layers).
+AUTHORS_MASKS_3D = ((0, 2), (1,), (1, 2), (0,), (0, 1), (2,))
+#: The 3D layer orders :func:`default_masks` knows (:class:`efis_nb.flow.efis_flow.FlowConfig`, ``mask_order``).
+MASK_ORDERS = ("paper_text", "authors")
 
 
-def default_masks(dim: int, n_layers: int) -> tuple[tuple[int, ...], ...]:
+def default_masks(dim: int, n_layers: int, order: str = "paper_text") -> tuple[tuple[int, ...], ...]:
     """Kept blocks I for ``n_layers`` coupling layers in dimension ``dim``.
 
-    d = 2: x; y alternating. d = 3: the paper's x; y; z; xy; yz; xz, cycled. d >= 4: every single
+    d = 2: x; y alternating. d = 3: ``order="paper_text"``, the paper's x; y; z; xy; yz; xz, cycled;
+    ``order="authors"``, the authors' code's xz; y; yz; x; xy; z, cycled. d >= 4: every single
     coordinate, then every complement of a single coordinate, cycled. Every coordinate is changed by
-    some layer of each cycle, so the stack can move all of them.
+    some layer of each cycle, so the stack can move all of them. ``order`` matters in 3D only.
     """
     if dim < 2:
         raise ValueError(f"coupling flows need dim >= 2, got dim={dim}")
+    if order not in MASK_ORDERS:
+        raise ValueError(f"mask order must be one of {MASK_ORDERS}, got {order!r}")
     if dim == 2:
         cycle = ((0,), (1,))
     elif dim == 3:
-        cycle = PAPER_MASKS_3D
+        cycle = PAPER_MASKS_3D if order == "paper_text" else AUTHORS_MASKS_3D
     else:
         singles = tuple((i,) for i in range(dim))
         complements = tuple(tuple(c) for c in itertools.combinations(range(dim), dim - 1))

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from efis_nb.flow.coupling import TimeCoupling, default_masks, workspace
+from efis_nb.flow.coupling import MASK_ORDERS, TimeCoupling, default_masks, workspace
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,12 @@ class FlowConfig:
     w0 : float            SIREN frequency (paper and authors' code: 60).
     s_max : float | None  bound of a soft clamp of the log-scale per layer (see efis_nb.flow.coupling); None
                           (default): none, as in the paper and the authors' code (measured not to matter).
-    masks : tuple         kept blocks I per layer; None -> :func:`efis_nb.flow.coupling.default_masks`.
+    masks : tuple         kept blocks I per layer; None -> :func:`efis_nb.flow.coupling.default_masks` in the
+                          order ``mask_order`` names.
+    mask_order : str      3D layer order when ``masks`` is None (:data:`efis_nb.flow.coupling.MASK_ORDERS`):
+                          ``"paper_text"``, Sec. 4.2's x; y; z; xy; yz; xz, or ``"authors"``, their code's
+                          xz; y; yz; x; xy; z (``archi: [full, 2, 2]``). The paper preset follows the
+                          authors; the others keep the order measured better (:data:`PRESETS`).
     siren_init : str      fan-in n of the SIREN first-layer bound U(-1/n, 1/n): ``"authors"`` (default):
                           n = d + 1 for every layer, as in the authors' code, whose networks take the masked
                           full position (d values) and t; ``"inputs"``: n = |I| + 1, the inputs our networks
@@ -66,10 +71,11 @@ class FlowConfig:
     s_max: float | None = None
     masks: tuple | None = None
     siren_init: str = "authors"
+    mask_order: str = "paper_text"
 
     def resolved_masks(self) -> tuple[tuple[int, ...], ...]:
         if self.masks is None:
-            return default_masks(self.dim, self.n_layers)
+            return default_masks(self.dim, self.n_layers, self.mask_order)
         masks = tuple(tuple(int(i) for i in m) for m in self.masks)
         if len(masks) != self.n_layers:
             raise ValueError(f"masks must give one kept block per layer: expected {self.n_layers}, "
@@ -85,10 +91,18 @@ class FlowConfig:
 #: parameters, which a count over ``parameters()`` includes: 12 x 2 x 4 = 96 more, 421,032, Table 2's
 #: 421,302 with two digits swapped (tests/test_flow.py rebuilds it). The maps the two can represent are
 #: the same. ``laptop`` and ``ci`` are smaller flows for a 2-core CPU.
+#:
+#: Layer order (``mask_order``, issue 26 item 4, the paper's Fig. 23 right-hand ablation): ``paper`` follows
+#: the authors' code (xz; y; yz; x; xy; z); ``laptop`` and ``ci`` keep the paper text's x; y; z; xy; yz; xz,
+#: because the two orders measured the same and this one leaves every quoted laptop / ci number as it
+#: was. Demo morph sphere -> rounded box, best total loss and forward Chamfer at t = 1: ci (100 steps),
+#: seeds 0, 1, 2: paper text 0.631, 0.619, 0.755 and 9.72e-5, 9.69e-5, 9.85e-5; authors 0.714, 0.640,
+#: 0.618 and 9.70e-5, 9.73e-5, 9.74e-5. laptop (200 steps, seed 0): paper text 0.521, 9.57e-5 (Hausdorff
+#: 0.0221); authors 0.514, 9.43e-5 (0.0225). Every morph passed its verdict.
 PRESETS = {
-    "paper": dict(n_layers=12, width=128, depth=2, w0=60.0),
-    "laptop": dict(n_layers=6, width=64, depth=2, w0=30.0),
-    "ci": dict(n_layers=6, width=32, depth=2, w0=30.0),
+    "paper": {"n_layers": 12, "width": 128, "depth": 2, "w0": 60.0, "mask_order": "authors"},
+    "laptop": {"n_layers": 6, "width": 64, "depth": 2, "w0": 30.0, "mask_order": "paper_text"},
+    "ci": {"n_layers": 6, "width": 32, "depth": 2, "w0": 30.0, "mask_order": "paper_text"},
 }
 
 
@@ -123,6 +137,8 @@ def make_config(dim: int = 3, preset: str = "paper", **overrides) -> FlowConfig:
     cfg = dataclasses.replace(cfg, dim=int(cfg.dim), n_layers=int(cfg.n_layers), width=int(cfg.width),
                               depth=int(cfg.depth), w0=float(cfg.w0),
                               s_max=None if cfg.s_max is None else float(cfg.s_max))
+    if cfg.mask_order not in MASK_ORDERS:
+        raise ValueError(f"mask_order must be one of {MASK_ORDERS}, got {cfg.mask_order!r}")
     cfg.resolved_masks()  # validate now
     if cfg.siren_init not in ("authors", "inputs"):
         raise ValueError(f"siren_init must be 'authors' or 'inputs', got {cfg.siren_init!r}")
@@ -216,6 +232,7 @@ class EFISFlow(FlowInputs):
     def from_config(cls, config: FlowConfig | dict) -> "EFISFlow":
         """Rebuild a flow from a :class:`FlowConfig` (or its ``dataclasses.asdict``)."""
         d = dataclasses.asdict(config) if isinstance(config, FlowConfig) else dict(config)
+        d.setdefault("mask_order", "paper_text")      # configs saved before the option: built in that order
         dim = d.pop("dim")
         return cls(dim=dim, preset="paper", **d)
 
