@@ -458,3 +458,57 @@ def test_morph_with_bend_stretch_regularisers_trains():
         morph("circle", "disc", preset="ci", steps=1, bend_stretch_weighting="nope")
     with pytest.raises(ValueError, match="bend_stretch_reduction"):
         morph("circle", "disc", preset="ci", steps=1, bend_stretch_reduction="sum")
+
+
+# ------------------------------------------------------------------------------ the start (issue 26 item 1)
+def test_authors_identity_warmup():
+    """The authors' init_id (loss_morphing.py): from a SIREN draw of every layer (psi_t far from the identity),
+    Adam at lr 1e-4, weight decay 0.1, on fresh x ~ U[-3, 3]^3, t0 ~ U[0, 1], t ~ U[-1, 2], minimising their
+    mean over the (N, 4) space-time entries of (phi, t0 + t) - (x, t0) plus mean log-det^2: phi is pulled to
+    the identity, psi_t is not. The paper preset starts this way, laptop and ci exactly at the identity."""
+    from efis_nb.training.settings import train_config
+    from efis_nb.training.warmup import identity_warmup_
+
+    torch.manual_seed(0)
+    flow = EFISFlow(3, "ci").double()
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(300, 3, generator=g, dtype=torch.float64) * 2 - 1
+    t0, t = torch.rand(300, generator=g, dtype=torch.float64), torch.rand(300, generator=g, dtype=torch.float64)
+    drawn = identity_warmup_(flow, "morph", steps=0, generator=torch.Generator().manual_seed(1))
+    assert drawn["steps"] == 0
+    with torch.no_grad():
+        before = float((flow(x, t0, t) - x).norm(dim=1).mean())
+    assert before > 1e-2                                                 # the SIREN draw is no identity
+    # one step's loss, written from their formula on the same draws
+    gen = torch.Generator().manual_seed(7)
+    probe = torch.Generator().manual_seed(7)
+    px = torch.rand(50, 3, generator=probe, dtype=torch.float64) * 6 - 3
+    pt0 = torch.rand(50, generator=probe, dtype=torch.float64)
+    pt = torch.rand(50, generator=probe, dtype=torch.float64) * 3 - 1
+    with torch.no_grad():
+        y, logdet = flow.phi(px, pt0, pt, with_logdet=True)
+        pc = torch.cat([px, pt0[:, None]], 1)
+        pred = torch.cat([y, (pt0 + pt)[:, None]], 1)
+        theirs = float(((pred - pc) ** 2).mean() + (logdet ** 2).mean())
+    copy = EFISFlow(3, "ci").double()
+    copy.load_state_dict(flow.state_dict())
+    one = identity_warmup_(copy, "morph", steps=1, n=50, lr=0.0, weight_decay=0.0, generator=gen,
+                           draw_output=False)
+    assert abs(one["loss"] - theirs) < 1e-12 * max(1.0, theirs)
+    out = identity_warmup_(flow, "morph", steps=150, n=200, lr=1e-3, generator=torch.Generator().manual_seed(2),
+                           draw_output=False)
+    with torch.no_grad():
+        after = float((flow(x, t0, t) - x).norm(dim=1).mean())
+        psi_off = float((flow.psi(x, t)[0] - x).norm(dim=1).mean())
+    assert after < 0.2 * before and psi_off > 10 * after, (before, after, psi_off)
+    assert out["loss"] > 0.2                       # the time column's constant, mean t^2 / 4 = 0.25 for U[-1, 2]
+    assert train_config("paper").flow_init == "authors" and train_config("ci").flow_init == "exact"
+    with pytest.raises(ValueError, match="flow_init"):
+        train_config("ci", flow_init="zero")
+    with pytest.raises(ValueError, match="task"):
+        identity_warmup_(flow, "keyframes")
+
+
+def test_morph_with_the_authors_start_trains():
+    result = morph("circle", "star", preset="ci", steps=3, batch_size=100, flow_init="authors", restart_at=None)
+    assert result.config.flow_init == "authors" and len(result.history) == 3

@@ -65,7 +65,9 @@ a named option:
   2.5 % gain, restart at lr/10 at 80 % or once the best loss is below 1, reload on a 20x explosion;
   no early stop, which their editing loss never triggers since it has no Dirichlet term); paper preset:
   batch 3000, lr 5e-5, 45001 steps (their tube config; the bar config's ``n_epochs: 45`` reads as a
-  typo). No identity warm-up (the flow starts at the identity exactly, see :mod:`efis_nb.flow.efis_flow`) and no
+  typo). The paper preset starts as the authors' (``flow_init="authors"``: a SIREN draw and their edit
+  ``init_id``, :mod:`efis_nb.training.warmup`); laptop and ci start at the identity exactly (the choice
+  measured on morphs, :class:`~efis_nb.training.settings.TrainConfig` ``flow_init``; not measured on edits); no
   jitter of the surface samples (theirs: N(0, (0.002 / (step + 1))^2), below 2e-5 after 100 steps).
 * **Their t = 1 branch.** Without the time term their code evaluates phi((y, 0), -1) (time 0 to -1),
   not D = phi((x, 1), -1); their configs always have the time term, so that branch never ran. Our
@@ -131,7 +133,7 @@ EDIT_BATCH_SPLITS = ("sample_edition", "authors")
 #: gave 1.7e-3 in 20 s on a quiet machine).
 EDIT_PRESETS: dict[str, dict] = {
     "paper": dict(AUTHORS_SCHEDULE, steps=45001, batch_size=3000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
-                  flow_preset="paper", callback_every=500, checkpoint_every=1000),
+                  flow_preset="paper", callback_every=500, checkpoint_every=1000, flow_init="authors"),
     "laptop": dict(AUTHORS_SCHEDULE, steps=200, batch_size=1000, lr=1e-3, flow_preset="laptop", num_threads=1),
     "ci": dict(AUTHORS_SCHEDULE, steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25,
                num_threads=1),
@@ -521,6 +523,10 @@ def build_edit_trainer(shape, handles, targets=None, preset: str = "laptop", *, 
         model = EFISFlow(dim=src.dim, preset=cfg.flow_preset, **(flow or {}))
     device = check_device(cfg.device, "train.device") if cfg.device else default_device()
     dtype = _DTYPES[cfg.dtype]
+    if cfg.flow_init == "authors":             # their SIREN draw and 500-step init_id (edit variant)
+        from efis_nb.training.warmup import identity_warmup_
+        model = model.to(device=device, dtype=dtype)
+        identity_warmup_(model, "edit", generator=torch.Generator().manual_seed(cfg.seed))
     g = _implicit_on(src.implicit, device)
 
     def loss_fn(model, step, generator):

@@ -264,6 +264,17 @@ class TimeCoupling(nn.Module):
         self.b_out.zero_()
 
     @torch.no_grad()
+    def siren_output_(self, generator: torch.Generator | None = None):
+        """Draw the last layers as the authors' SIREN does every layer (``sine_init`` on the weights,
+        U(+-sqrt(6 / width) / w0), torch's default U(+-1 / sqrt(width)) on the biases) instead of zeros:
+        psi~_t is then a random map, which the authors' ``init_id`` warm-up drives towards the identity."""
+        bound = math.sqrt(6.0 / self.width) / self.w0
+        for p, b in ((self.w_out, bound), (self.b_out, 1.0 / math.sqrt(self.width))):
+            noise = (torch.rand(p.shape, generator=generator, dtype=p.dtype, device="cpu") * 2 - 1) * b
+            p.copy_(noise.to(p.device))
+        return self
+
+    @torch.no_grad()
     def perturb_(self, scale: float = 0.1, generator: torch.Generator | None = None):
         """Give the zero-initialised last layers random weights N(0, scale^2 / width): psi~_t != id."""
         std = scale / math.sqrt(self.width)

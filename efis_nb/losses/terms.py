@@ -100,8 +100,10 @@ Deliberate deviations, each with its reason
   sampler draws faces by area but barycentric weights w / sum(w), w ~ U(0, 1)^3, which concentrates
   points towards face centroids (their own comment: "not an uniform mesh sampler"). They also jitter the
   surface points (and their times) by N(0, (0.002 / (step + 1))^2), below 2e-5 after 100 steps; we do not.
-* No 500-step identity warm-up: the flow starts at the identity exactly (zero last layers, see
-  :mod:`efis_nb.flow.efis_flow`).
+* The start: at the laptop and ci presets the flow starts at the identity exactly (zero last layers, see
+  :mod:`efis_nb.flow.efis_flow`), measured better than the authors' start; the paper preset runs theirs,
+  a SIREN draw of every layer followed by their 500-step identity warm-up ``init_id``
+  (``TrainConfig.flow_init``, :mod:`efis_nb.training.warmup`).
 
 The public per-term functions (:func:`dirichlet_loss` ...) take the flow and evaluate it the plain
 way, one term at a time.

@@ -245,6 +245,10 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         model = EFISFlow(dim=shape0.dim, preset=cfg.flow_preset, **(flow or {}))
     trainer_device = check_device(cfg.device, "train.device") if cfg.device else default_device()
     dtype = _DTYPES[cfg.dtype]
+    if cfg.flow_init == "authors":             # their SIREN draw and 500-step init_id (a resume overwrites it)
+        from efis_nb.training.warmup import identity_warmup_
+        model = model.to(device=trainer_device, dtype=dtype)
+        identity_warmup_(model, "morph", generator=torch.Generator().manual_seed(cfg.seed))
     g0, g1 = _implicit_on(shape0.implicit, trainer_device), _implicit_on(shape1.implicit, trainer_device)
 
     def loss_fn(model, step, generator):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ['LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig', 'train_config']
+__all__ = ['FLOW_INITS', 'LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig', 'train_config']
 
 #: Upper bounds of the work one config may ask for (about 20 and 50 times the paper's 45001 steps and
 #: batch 20000): a typo such as ``steps: 100000000000`` is refused instead of training until killed.
@@ -25,6 +25,10 @@ LIMITS = {"steps": 1_000_000, "batch_size": 1_000_000}
 
 
 # ---------------------------------------------------------------------------------------------------- config
+#: How a flow starts (:attr:`TrainConfig.flow_init`).
+FLOW_INITS = ("exact", "authors")
+
+
 @dataclass
 class TrainConfig:
     """Every knob of a training run; the defaults are the ``laptop`` preset (but ``num_threads``).
@@ -65,6 +69,19 @@ class TrainConfig:
                                 (:data:`efis_nb.losses.thin_shell.WEIGHTINGS`; default "paper").
     bend_stretch_reduction : str  their reduction (:data:`efis_nb.losses.thin_shell.REDUCTIONS`): "entries"
                                 (default, the authors' mean over the d x d entries, as editing) or "frobenius".
+    flow_init : str             how the flow starts (:data:`FLOW_INITS`): ``"exact"``, zero last layers, psi_t = id
+                                exactly; ``"authors"``, their start, a SIREN draw of every layer followed by
+                                their 500-step identity warm-up ``init_id``
+                                (:func:`efis_nb.training.warmup.identity_warmup_`). Paper preset: "authors";
+                                laptop and ci: "exact", measured better (issue 26 item 1) on the demo morph
+                                sphere -> rounded box, best total loss and forward Chamfer at t = 1: ci (100
+                                steps) seeds 0, 1, 2: exact 0.631, 0.619, 0.755 and 9.72e-5, 9.69e-5,
+                                9.85e-5; authors 0.824, 0.861, 0.876 and 9.88e-5, 1.02e-4, 1.01e-4 (final
+                                isometry 0.011 against 0.018 at seed 0); laptop (200 steps, seed 0): exact
+                                0.521 at step 163, 9.57e-5, Hausdorff 0.0221; authors 0.556 at step 190,
+                                9.41e-5, 0.0221; all passed their verdicts. The warm-up itself: 7.5 s (ci)
+                                and 12.6 s (laptop flow) on this CPU; after it mean |phi - x| = 5.7e-5 and
+                                3.2e-5 but mean |psi_t - x| = 0.22 and 0.21 (ci, laptop flows, seed 0).
     equalise_volumes : bool     before a morph, rescale the larger shape about the origin until both
                                 insides have the same volume (:func:`equalise_volumes`; the authors always do
                                 it for morphing, ``util.scale_volume``).
@@ -110,6 +127,7 @@ class TrainConfig:
     bend_stretch_points: int | None = 128
     bend_stretch_weighting: str = "paper"
     bend_stretch_reduction: str = "entries"
+    flow_init: str = "exact"
     equalise_volumes: bool = False
     seed: int = 0
     flow_preset: str = "laptop"
@@ -166,6 +184,8 @@ class TrainConfig:
         if self.bend_stretch_weighting not in WEIGHTINGS:
             raise ValueError(f"TrainConfig.bend_stretch_weighting must be one of {list(WEIGHTINGS)}, "
                              f"got {self.bend_stretch_weighting!r}")
+        if self.flow_init not in FLOW_INITS:
+            raise ValueError(f"TrainConfig.flow_init must be one of {list(FLOW_INITS)}, got {self.flow_init!r}")
         if self.bend_stretch_reduction not in REDUCTIONS:
             raise ValueError(f"TrainConfig.bend_stretch_reduction must be one of {list(REDUCTIONS)}, "
                              f"got {self.bend_stretch_reduction!r}")
@@ -214,7 +234,7 @@ AUTHORS_SCHEDULE: dict = dict(restart_at=0.8, restart_lr_factor=0.1, restart_bel
 TRAIN_PRESETS: dict[str, dict] = {
     "paper": dict(AUTHORS_SCHEDULE, steps=45001, batch_size=20000, lr=5e-5, weight_decay=1e-5, grad_clip=1.0,
                   flow_preset="paper", callback_every=500, regulariser_bound=3.0, equalise_volumes=True,
-                  checkpoint_every=1000),
+                  checkpoint_every=1000, flow_init="authors"),
     "laptop": dict(AUTHORS_SCHEDULE, num_threads=1),
     "ci": dict(AUTHORS_SCHEDULE, steps=100, batch_size=400, lr=1e-3, flow_preset="ci", callback_every=25,
                num_threads=1),
