@@ -21,6 +21,7 @@ key             Eq.    integrand                                                
 ``keyframes``   (14')  (phi((x_i,t_i),t_j-t_i) - x_j)_k^2, both ways, pairs i < j     mean per pair  keyframes
 ``bending``     (A7)   w |P (H_g~ - J_D^T H_g J_D) P|_F^2 from S0 ; the same from S1  mean + mean  x0 ; x1
 ``stretching``  (A8)   w |P (I - J_D^T J_D) P|_F^2 from S0 ; the same from S1          mean + mean  x0 ; x1
+                       (both: |.|_F^2 / d^2, a mean over the d x d entries, as editing)
 ``iso``         (15)   ((J_psi_t J_psi_t^T - I)_ij)^2                                mean + mean  (xr,tr) ; adv
 ``vol``         (16)   (log det J_psi_t(x))^2                                        mean         (xr,tr)
 ``time``        (17)   |d psi_t(x) / dt|^2                                           mean         (xr,tr)
