@@ -36,9 +36,10 @@ def test_handle_loss_is_eq14_both_ways():
     cfg = E.EditConfig(bending=0, stretching=0, time_weight=0)
     total, terms = E.edit_losses(flow, implicit.Torus(0.5, 0.2), _batch(_torus_points(4), x0, x1), cfg)
     assert set(terms) == {"handles"}
-    with torch.no_grad():
-        fw = ((flow(x0, 0.0, 1.0) - x1) ** 2).mean()
-        bw = ((flow(x1, 1.0, -1.0) - x0) ** 2).mean()
+    with torch.no_grad():        # the authors' (K, 4) space-time handles: (x0, 0) -> (x1, 1) and back, mean over K x 4
+        ones = torch.ones(len(x0), 1, dtype=DT)
+        fw = ((torch.cat([flow(x0, 0.0, 1.0), ones], 1) - torch.cat([x1, ones], 1)) ** 2).mean()
+        bw = ((torch.cat([flow(x1, 1.0, -1.0), 0 * ones], 1) - torch.cat([x0, 0 * ones], 1)) ** 2).mean()
     assert fw > 1e-4 and bw > 1e-4 and abs(float(fw - bw)) > 1e-6          # two different directions
     assert torch.allclose(terms["handles"], fw + bw, rtol=1e-12, atol=0)
     assert torch.allclose(total, 1e4 * (fw + bw), rtol=1e-12, atol=0)
@@ -125,6 +126,31 @@ def test_sample_edit_batch_counts_and_ranges():
     assert shape.implicit(b.y.double()).abs().max() < 1e-3                # on S
     final = E.sample_edit_batch(shape, h["handles"], h["targets"], 40, E.EditConfig(energy_times="final"))
     assert final.t == 1.0 and final.y.shape == (10, 3)
+
+
+def test_edit_batch_splits_follow_the_authors_code():
+    """The two named splits, counted here from the authors' code: train.py's ``dataset[e]`` is
+    ``_create_training_data(n, fraction_on_surface=0.45, fraction_off_surface=0.45)`` with one mesh,
+    n_on = ceil(0.45 n), n_off = floor(0.45 n), n_int = n - n_on - n_off, and the closure's energies take
+    ``trainingpts[:int(n_on / 2)]``; ``sample_edition`` is the same with 0.5 and 0."""
+    import math
+    for n in (3000, 400, 1001, 77):
+        n_on, n_off = math.ceil(n * 0.45), math.floor(n * 0.45)
+        assert E.edit_batch_counts(n, E.EditConfig(batch_split="authors")) == (int(n_on / 2), n - n_on - n_off)
+        n_on = math.ceil(n * 0.5)
+        assert E.edit_batch_counts(n, E.EditConfig()) == (int(n_on / 2), n - n_on)
+    assert E.edit_batch_counts(3000, {"batch_split": "authors"}) == (675, 300)          # 0.225 B and 0.1 B
+    assert E.edit_batch_counts(3000) == (750, 1500)                                      # B / 4 and B / 2
+    assert E.edit_batch_counts(1000, {"energy_share": 0.3, "time_share": 0.2}) == (300, 200)
+    shape = shapes.get("bar")
+    h = shapes.editing_handles("bar", "twist", 90)
+    b = E.sample_edit_batch(shape, h["handles"], h["targets"], 400, E.EditConfig(batch_split="authors"),
+                            device="cpu")
+    assert b.y.shape == (90, 3) and b.t.shape == (90,) and b.xr.shape == (40, 3) and b.tr.shape == (40,)
+    with pytest.raises(ValueError, match="batch_split"):
+        E.EditConfig(batch_split="dataset")
+    with pytest.raises(ValueError, match="together"):
+        E.EditConfig(energy_share=0.2)
 
 
 @pytest.mark.slow

@@ -127,13 +127,17 @@ def test_shared_passes_equal_per_term_evaluation():
 
 
 def test_reductions_are_the_authors():
-    """Landmarks: a mean over coordinates; isometry: a mean over the d x d entries; sign: one mean over
-    both halves. Checked against the per-element sums on a perturbed flow."""
+    """Landmarks: a mean over the K x (d + 1) space-time entries (the authors' (K, d + 1) tensors, time
+    column included); isometry: a mean over the d x d entries; sign: one mean over both halves. Checked
+    against the per-element sums on a perturbed flow."""
     flow, g0, g1, b = shifted_case()
     a, c = b.landmarks
     k, d = a.shape
     per_pair = ((flow(a, 0.0, 1.0) - c).pow(2).sum(1) + (flow(c, 1.0, -1.0) - a).pow(2).sum(1)).mean()
-    assert torch.allclose(landmark_loss(flow, a, c), per_pair / d, rtol=1e-12)
+    assert per_pair > 1e-4
+    assert torch.allclose(landmark_loss(flow, a, c), per_pair / (d + 1), rtol=1e-12)
+    # not the K x d mean (4/3 of it in 3D), which this test would tell apart
+    assert not torch.allclose(landmark_loss(flow, a, c), per_pair / d, rtol=1e-3)
     J = flow.jacobian(b.xr, b.tr)
     frob = (J.transpose(1, 2) @ J - torch.eye(d, dtype=D)).pow(2).sum((1, 2)).mean()
     assert torch.allclose(isometry_loss(flow, b.xr, b.tr), frob / d**2, rtol=1e-12)
@@ -354,9 +358,10 @@ def test_keyframe_loss_matches_pairwise_sum():
     flow, times, pts = _keyframe_case(F=4)
     F_ = len(times)
     pairs = [(i, j) for i in range(F_) for j in range(i + 1, F_)]
+    d = pts.shape[2]             # means over the K x (d + 1) space-time entries: the K x d mean times d / (d + 1)
     both = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean()
-               + ((flow(pts[j], times[j], times[i] - times[j]) - pts[i]) ** 2).mean() for i, j in pairs)
-    one = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean() for i, j in pairs)
+               + ((flow(pts[j], times[j], times[i] - times[j]) - pts[i]) ** 2).mean() for i, j in pairs) * d / (d + 1)
+    one = sum(((flow(pts[i], times[i], times[j] - times[i]) - pts[j]) ** 2).mean() for i, j in pairs) * d / (d + 1)
     assert torch.allclose(keyframe_loss(flow, times, pts), both / len(pairs), rtol=1e-10, atol=0)
     assert torch.allclose(keyframe_loss(flow, times, pts, both_ways=False), one / len(pairs), rtol=1e-10, atol=0)
 
@@ -435,7 +440,7 @@ def test_bend_stretch_sides_match_editing_and_a_direct_stretching():
     stretching of D(x) = phi((x, t), 1 - t) at x = phi((x1, 1), t - 1) computed here by plain autograd."""
     flow, g0, g1, b = _bend_case()
     n = 6
-    both = bend_stretch_terms(flow, g0, g1, b, n_points=n, weighting="none")
+    both = bend_stretch_terms(flow, g0, g1, b, n_points=n, weighting="none", reduction="frobenius")
     e0 = thin_shell.editing_energies(flow, g0, b.x0[:n], b.ts0[:n], weighting="none")
     direct = []
     for y, t in zip(b.x1[:n], b.ts1[:n]):
@@ -451,3 +456,30 @@ def test_bend_stretch_sides_match_editing_and_a_direct_stretching():
     assert torch.allclose(both["stretching"], e0["stretching_mean"] + s1, rtol=1e-8)
     with pytest.raises(ValueError, match="n_points"):
         bend_stretch_terms(flow, g0, g1, b, n_points=0)
+
+
+def test_bend_stretch_reduced_as_editing():
+    """One convention in morphing and editing, the authors': a mean over the N x d x d entries, i.e. the
+    per-point squared Frobenius norm over d^2; ``reduction="frobenius"`` is the per-point norm (9x in 3D)."""
+    flow, g0, g1, b = _bend_case()
+    n = 6
+    entries = bend_stretch_terms(flow, g0, g1, b, n_points=n)
+    frob = bend_stretch_terms(flow, g0, g1, b, n_points=n, reduction="frobenius")
+    # the authors' ((w M)**2).mean() over (N, 3, 3) matrices, from S0's side, written out here
+    geom = thin_shell.edit_geometry(flow, g0, b.x0[:n], b.ts0[:n], "advected")
+    w = thin_shell.change_of_variables_weight(geom, "paper")
+    P = geom.P
+    M = P @ (torch.eye(3, dtype=D) - geom.J_D.transpose(1, 2) @ geom.J_D) @ P          # (N, 3, 3)
+    side0 = (w[:, None, None] * M.pow(2)).mean()                                         # w L, mean over entries
+    assert side0 > 1e-8 and entries["stretching"] - side0 > 1e-8                         # both sides count
+    for k in ("bending", "stretching"):
+        assert entries[k] > 1e-10
+        assert torch.allclose(frob[k], 9.0 * entries[k], rtol=1e-12)
+    # S1's side equals the time-reversed S0 formula; S0's side is the written-out entries mean
+    s0_frob = thin_shell.editing_energies(flow, g0, b.x0[:n], b.ts0[:n])["stretching_mean"]
+    assert torch.allclose(side0, s0_frob / 9.0, rtol=1e-8)
+    # and the editing loss's convention is the same
+    from efis_nb.edit.task import EditConfig
+    assert EditConfig().reduction == "entries"
+    with pytest.raises(ValueError, match="reduction"):
+        bend_stretch_terms(flow, g0, g1, b, n_points=n, reduction="sum")

@@ -245,6 +245,10 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         model = EFISFlow(dim=shape0.dim, preset=cfg.flow_preset, **(flow or {}))
     trainer_device = check_device(cfg.device, "train.device") if cfg.device else default_device()
     dtype = _DTYPES[cfg.dtype]
+    if cfg.flow_init == "authors":             # their SIREN draw and 500-step init_id (a resume overwrites it)
+        from efis_nb.training.warmup import identity_warmup_
+        model = model.to(device=trainer_device, dtype=dtype)
+        identity_warmup_(model, "morph", generator=torch.Generator().manual_seed(cfg.seed))
     g0, g1 = _implicit_on(shape0.implicit, trainer_device), _implicit_on(shape1.implicit, trainer_device)
 
     def loss_fn(model, step, generator):
@@ -256,7 +260,8 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
         # floor is 0 instead of the batch's target entropy (0.39 nats x weight 1e2 for the demo shapes),
         # which would otherwise drown the other terms in the total that best-weights tracking and the guard compare
         return morph_losses(model, g0, g1, batch, w, sign_kl=True, bend_stretch_points=cfg.bend_stretch_points,
-                            bend_stretch_weighting=cfg.bend_stretch_weighting)
+                            bend_stretch_weighting=cfg.bend_stretch_weighting,
+                            bend_stretch_reduction=cfg.bend_stretch_reduction)
 
     meta = {"task": "morph", "source": ident0, "target": ident1,
             "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),
