@@ -8,12 +8,14 @@ What only a browser can show, on a 1280 x 800 screen:
   run here);
 * every widget output carries a static picture (``image/png``) and one plain line, and the notebook as
   GitHub / nbconvert show it (widget views stripped by the executor) has a picture for every widget;
-* the k3d views draw a shape; the time slider (jslinked to ``plot.time``, no kernel round trip) changes
-  the picture, and slider event -> k3d draw call stays under ``DRAW_CALL_BOUND_MS`` (what the package
-  controls; the software-WebGL compositing after it is reported separately, not bounded);
+* the k3d views draw a shape; the time slider (its frame index jslinked to ``plot.time``, no kernel round
+  trip; moved with the keyboard, its readout shows t) changes the picture, and slider event -> k3d draw
+  call stays under ``DRAW_CALL_BOUND_MS`` (what the package controls; the software-WebGL compositing after
+  it is reported separately, not bounded); Play runs in the browser: with the kernel asleep, a click on
+  Play moves the slider's t and changes the picture before the kernel wakes;
 * the live view agrees with itself: after ``live.update(0.25)`` its slider reads 0.250; a move shows
   "computing" until the new mesh arrives, a burst of moves is computed only in part (stale requests
-  dropped) and ends on the last one; the in-place updates (padded arrays, vertices sent before indices)
+  dropped) and ends on the last one; its mode buttons show their whole labels (none cut to "bac..."); the in-place updates (padded arrays, vertices sent before indices)
   draw the right mesh rather than new indices on old vertices. The time per move is reported (measured
   in the browser), not bounded: the machine may be shared.
 
@@ -264,7 +266,8 @@ JS_WATCH = """(mark) => {
                       return ctx.getImageData(0, 0, 128, 128).data; };
   const base = sig();
   const w = window.__efisWatch = {t0: null, tdraw: null, t1: null, frames: 0, changed: 0};
-  const onKey = (e) => { if (e.key === 'Enter' && w.t0 === null) w.t0 = performance.now(); };
+  const keys = ['Enter', 'Home', 'End', 'ArrowLeft', 'ArrowRight'];
+  const onKey = (e) => { if (keys.includes(e.key) && w.t0 === null) w.t0 = performance.now(); };
   document.addEventListener('keydown', onKey, true);
   const loop = () => {
     if (w.t0 !== null) {
@@ -282,6 +285,46 @@ JS_WATCH = """(mark) => {
   requestAnimationFrame(loop);
   return true;
 }"""
+
+
+# Watch the scrubber after a click on Play: the first animation frame whose slider readout differs from
+# the one before the click and whose pixels changed, and the kernel's status at that moment.
+JS_WATCH_PLAY = """(mark) => {
+  const canvas = document.querySelector(`[data-efis-canvas="${mark}"]`);
+  const box = document.querySelector('.efis-scrubber');
+  const readout = () => box.querySelector('.widget-readout').textContent.trim();
+  const kernel = () => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel.status;
+  const off = document.createElement('canvas'); off.width = 128; off.height = 128;
+  const ctx = off.getContext('2d', {willReadFrequently: true});
+  const sig = () => { ctx.clearRect(0, 0, 128, 128); ctx.drawImage(canvas, 0, 0, 128, 128);
+                      return ctx.getImageData(0, 0, 128, 128).data; };
+  const base = sig();
+  const w = window.__efisPlay = {r0: readout(), readout: null, kernel: null, changed: 0, done: false};
+  const loop = () => {
+    const s = sig(); let n = 0;
+    for (let i = 0; i < s.length; i += 4)
+      if (Math.abs(s[i] - base[i]) + Math.abs(s[i + 1] - base[i + 1]) + Math.abs(s[i + 2] - base[i + 2]) > 30) n++;
+    if (n > 30 && readout() !== w.r0) {
+      w.readout = readout(); w.kernel = kernel(); w.changed = n; w.done = true; return;
+    }
+    requestAnimationFrame(loop);
+  };
+  requestAnimationFrame(loop);
+  return w.r0;
+}"""
+
+JS_KERNEL_STATUS = "() => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel.status"
+
+# Keep the notebook's kernel busy for a while (an execute request of its own, no output in any cell).
+JS_SLEEP_KERNEL = """(seconds) => {
+  const kernel = window.jupyterapp.shell.currentWidget.sessionContext.session.kernel;
+  kernel.requestExecute({code: `import time; time.sleep(${seconds})`, silent: true, store_history: false});
+  return true;
+}"""
+
+# Each of the live view's mode buttons: its label and whether the label fits (no ellipsis).
+JS_MODE_BUTTONS = """() => [...document.querySelectorAll('.efis-live .widget-toggle-button')].map(b => (
+  {text: b.textContent.trim(), scroll: b.scrollWidth, client: b.clientWidth}))"""
 
 
 # Bounding boxes (viewport coordinates) of the first element matching each selector, after scrolling the
@@ -351,6 +394,15 @@ def _set_slider(page, box_selector: str, value: float) -> None:
     readout.click()
     readout.fill(f"{value:.3f}")
     readout.press("Enter")
+
+
+def _key_slider(page, box_selector: str, key: str, times: int = 1) -> str:
+    """Press ``key`` on the handle of a widget's (selection) slider ``times`` times, as a keyboard user
+    does (Home, End, arrows); returns the slider's readout after it."""
+    handle = page.locator(f"{box_selector} .noUi-handle").first
+    for _ in range(times):
+        handle.press(key)
+    return page.locator(f"{box_selector} .widget-readout").first.text_content().strip()
 
 
 def _shot(page, mark: str) -> np.ndarray:
@@ -499,9 +551,13 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                     f"the k3d canvas looks blank at t = 0 (pixel std {s0.std():.1f}, morph pixels {blue0:.3%})"
                 latencies, draws = [], []
                 shots = {0.0: s0}
-                for t in (1.0, 0.0, 1.0, 0.5):
+                last = int(page.locator(".efis-scrubber .noUi-handle").first.get_attribute("aria-valuemax"))
+                for t, key, times in ((1.0, "End", 1), (0.0, "Home", 1), (1.0, "End", 1),
+                                      (0.5, "ArrowLeft", last - last // 2)):
                     page.evaluate(JS_WATCH, "scrub")
-                    _set_slider(page, ".efis-scrubber", t)
+                    readout = _key_slider(page, ".efis-scrubber", key, times)
+                    if t in (0.0, 1.0):
+                        assert readout == f"{t:.3f}", f"the scrubber's readout shows {readout!r} at t = {t}"
                     page.wait_for_function("() => window.__efisWatch.t1 !== null", timeout=30_000)
                     w = page.evaluate("window.__efisWatch")
                     latencies.append(w["t1"] - w["t0"])
@@ -519,8 +575,28 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                 assert statistics.median(draws) < DRAW_CALL_BOUND_MS, \
                     f"slider Enter -> k3d draw call took {draws} ms (bound {DRAW_CALL_BOUND_MS} ms)"
 
+                # --- Play runs in the browser: with the kernel asleep, Play moves t and the picture
+                assert _key_slider(page, ".efis-scrubber", "Home") == "0.000"
+                _settle(page, "scrub")
+                page.evaluate(JS_SLEEP_KERNEL, 20)
+                page.wait_for_function(f"() => ({JS_KERNEL_STATUS})() === 'busy'", timeout=30_000)
+                page.evaluate(JS_WATCH_PLAY, "scrub")
+                page.locator(".efis-scrubber .widget-play button").first.click()
+                page.wait_for_function("() => window.__efisPlay.done", timeout=60_000)
+                played = page.evaluate("window.__efisPlay")
+                assert played["kernel"] == "busy", \
+                    f"Play moved the scrubber only once the kernel was {played['kernel']!r}: {played}"
+                report["play"] = (f"with the kernel asleep, Play moved t from {played['r0']} to {played['readout']} "
+                                  f"and changed {played['changed']} of 128x128 pixels")
+                page.wait_for_function(f"() => ({JS_KERNEL_STATUS})() === 'idle'", timeout=120_000)
+                _save(tmp_path, {"scrub_played": _settle(page, "scrub")})
+
                 # --- item 3: the live view agrees with itself
                 page.wait_for_selector(".efis-live canvas", state="attached")
+                buttons = page.evaluate(JS_MODE_BUTTONS)
+                assert [b["text"] for b in buttons] == ["forw", "backw", "meanw"], buttons
+                assert all(b["scroll"] <= b["client"] for b in buttons), f"a mode button's label is cut: {buttons}"
+                report["modes"] = ", ".join(f"{b['text']} {b['scroll']}/{b['client']} px" for b in buttons)
                 _check_fits(page, ".efis-live", "canvas", ".widget-hslider")
                 readout = page.locator(".efis-live .widget-readout").first.text_content().strip()
                 assert readout == "0.250", f"after live.update(0.25) the live view's slider reads {readout!r}"
@@ -577,6 +653,7 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                   f"[browser] scrub, slider Enter -> k3d draw call (asserted median < {DRAW_CALL_BOUND_MS} ms): "
                   f"{', '.join(f'{x:.0f}' for x in draws)} ms; software-WebGL compositing after it (not bounded): "
                   f"{', '.join(f'{x:.0f}' for x in composite)} ms; pixels changed 0 -> 1: {change:.0%}\n"
+                  f"[browser] {report['play']}; live view's mode buttons (label / button width): {report['modes']}\n"
                   f"[browser] live view at its default resolution, per move (Enter -> 'computing' / mesh sent / drawn): "
                   + "; ".join(f"{m['computing_ms']:.0f} / {m['mesh_ms']:.0f} / {m['drawn_ms']:.0f} ms" for m in per_move)
                   + f" (target <= 500 ms; reported, not asserted); live vs scrubber: {err0:.0%} (t = 0), "

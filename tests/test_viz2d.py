@@ -6,6 +6,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import ipywidgets as widgets
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -185,6 +186,9 @@ def test_scrubber_frames_are_the_field_on_the_grid():
     # forw at t = 0 is g0 exactly
     np.testing.assert_array_equal(w.frames[0], evaluate_grid(field.g0, 17, 1.2, dim=2, dtype=torch.float64))
     assert w.slider.max == 2
+    # Play drives the integer frame-index slider in the browser (jslink); the slider asks the kernel for the frame
+    assert isinstance(w.slider, widgets.IntSlider) and isinstance(w.play, widgets.Play) and w.play.max == 2
+    assert w.link.source == (w.play, "value") and w.link.target == (w.slider, "value")
     assert repr(w).startswith("Scrubber(3 frames, t = 0 .. 1, mode 'forw', 17x17 grid")
     first = w.image.value
     w.show(2)

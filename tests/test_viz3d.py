@@ -66,10 +66,11 @@ def test_scrubber_keyframes_are_the_meshing_output(field):
     assert sc.plot.time_interpolation is False
     assert list(sc.keyframes["morph"].vertices) == ["0.0000", "0.5000", "1.0000"]
     mesh = sc.plot.objects[0]
-    assert sorted(mesh.vertices) == sorted(mesh.indices) == ["0.0000", "0.5000", "1.0000"]
-    for t, m in zip(times, expected):
-        key = frames3d.time_key(t)
-        V, I = _k3d_array(mesh.vertices[key]), _k3d_array(mesh.indices[key])
+    # k3d's keys are the frame indices: plot.time is the frame index k, frame k the mesh at times[k]
+    assert sorted(mesh.vertices) == sorted(mesh.indices) == ["0", "1", "2"]
+    for k, (t, m) in enumerate(zip(times, expected)):
+        V, I = _k3d_array(mesh.vertices[str(k)]), _k3d_array(mesh.indices[str(k)])
+        assert V is sc.keyframes["morph"].vertices[frames3d.time_key(t)]
         assert V.dtype == np.float32 and I.dtype == np.uint32
         np.testing.assert_allclose(V, m.vertices, rtol=0, atol=1e-6)
         np.testing.assert_array_equal(I, m.faces)
@@ -82,8 +83,44 @@ def test_scrubber_keyframes_are_the_meshing_output(field):
     np.testing.assert_allclose(sc.meshes[0].vertices, m0.vertices, atol=1e-12)
     np.testing.assert_allclose(sc.meshes[2].vertices, m1.vertices, atol=1e-12)
     # the slider is linked to plot.time in the browser, over the frames' time range
-    assert sc.link.source == (sc.slider, "value") and sc.link.target == (sc.plot, "time")
-    assert (sc.slider.min, sc.slider.max, sc.slider.step) == (0.0, 1.0, 0.5)
+    assert sc.time_link.source == (sc.slider, "index") and sc.time_link.target == (sc.plot, "time")
+    assert sc.slider.options == (("0.000", 0.0), ("0.500", 0.5), ("1.000", 1.0)) and sc.plot.time == 0.0
+
+
+def _descendants(w):
+    yield w
+    for c in getattr(w, "children", ()):
+        yield from _descendants(c)
+
+
+def test_scrubber_plays_in_the_browser(field):
+    """Play -> slider -> plot.time are linked in the browser (jslink, jsdlink): the widget tree holds an
+    ipywidgets.Play and an integer frame-index slider (a SelectionSlider over the times: its readout is t)."""
+    import ipywidgets
+    import traitlets
+
+    times = [0.0, 0.25, 0.5, 1.0]
+    sc = scrub3d.scrub(field, times, res=RES, show_shapes=False, progress=False, time_speed=0.5)
+    tree = list(_descendants(sc))
+    plays = [w for w in tree if isinstance(w, ipywidgets.Play)]
+    sliders = [w for w in tree if isinstance(w, ipywidgets.SelectionSlider)]
+    assert plays == [sc.play] and sliders == [sc.slider]
+    assert not any(isinstance(w, (ipywidgets.FloatSlider, ipywidgets.ToggleButton)) for w in tree)
+    assert isinstance(sc.slider.traits()["index"], traitlets.Int) and isinstance(sc.play.traits()["value"],
+                                                                                 traitlets.Int)
+    assert sc.link._model_name == "LinkModel"                           # two-way, in the browser (jslink)
+    assert sc.link.source == (sc.play, "value") and sc.link.target == (sc.slider, "index")
+    assert sc.time_link._model_name == "DirectionalLinkModel"           # one-way (jsdlink)
+    assert (sc.play.min, sc.play.max, sc.play.step) == (0, 3, 1)
+    # the readout shows t; value is times[index]; frame k is what plot.time = k shows
+    assert [label for label, _ in sc.slider.options] == ["0.000", "0.250", "0.500", "1.000"]
+    assert sc.slider.index == 0 and sc.slider.value == 0.0 and sc.frame_index() == 0
+    assert sc.show(0.6) == 2 and sc.slider.value == 0.5 and sc.frame_index() == 2
+    # 0.5 model time per second over frames 1/3 apart on average: 667 ms a frame; k3d's own animation
+    # (its menu, a snapshot) runs at the same speed in frames per second
+    assert sc.play.interval == 667 and sc.plot.time_speed == pytest.approx(1.5)
+    # labels get a fourth digit only where three would repeat one
+    assert scrub3d._time_labels([0.0, 0.0004, 1.0]) == ["0.0000", "0.0004", "1.0000"]
 
 
 def test_scrub_modes_follow_f0_and_f1(field):
@@ -136,6 +173,9 @@ def test_trajectories_and_landmarks_follow_the_flow(field, flow):
         end = flow(torch.as_tensor(pts), 0.0, 1.0).numpy()
     np.testing.assert_allclose(moving["1.0000"], end, atol=1e-6)
     np.testing.assert_allclose(sc.keyframes["landmarks"].vertices["1.0000"], end, atol=1e-6)
+    on_screen = next(o for o in sc.plot.objects if o.name == "moving points")
+    assert sorted(on_screen.positions) == ["0", "1", "2", "3"]         # keyed by frame index, as plot.time
+    np.testing.assert_array_equal(on_screen.positions["3"], moving["1.0000"])
     lines = next(o for o in sc.plot.objects if o.name == "trajectories")
     assert _k3d_array(lines.vertices).shape == (3 * 4, 3)
     seg = _k3d_array(lines.indices).reshape(-1, 2)
@@ -156,7 +196,7 @@ def test_advected_mesh_keeps_connectivity(field, flow):
     assert np.abs(moved.vertices - src.vertices).max() > 1e-2      # the flow really moves it
     sc = scrub3d.scrub(field, times, res=RES, show_field=False, show_shapes=False, advected_mesh=src, progress=False)
     obj = next(o for o in sc.plot.objects if o.name == "advected mesh")
-    assert sorted(obj.vertices) == ["0.0000", "0.5000", "1.0000"]
+    assert sorted(obj.vertices) == ["0", "1", "2"]                  # frame indices, as plot.time
     np.testing.assert_array_equal(_k3d_array(obj.indices), src.faces)
     assert sc.meshes is None
 

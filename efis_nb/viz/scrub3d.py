@@ -13,10 +13,14 @@ The 3D views, from most to least interactive (this module: :func:`scrub`, :func:
 ------------------------------------------
 :func:`scrub`
     Precomputes meshes at a list of times (a progress bar) and sends them once to the browser as k3d
-    keyframes: ``mesh.vertices = {"0.0000": V0, "0.0500": V1, ...}`` and the same for ``indices``, in
-    a plot made with ``time_interpolation=False`` (interpolating index arrays garbles them). A
-    ``FloatSlider`` is ``jslink``-ed to ``plot.time``, so scrubbing runs in the browser without a kernel
-    round trip; the Play button starts k3d's own front-end animation, which moves the slider too. Options:
+    keyframes keyed by *frame index*: ``mesh.vertices = {"0": V0, "1": V1, ...}`` and the same for
+    ``indices``, in a plot made with ``time_interpolation=False`` (interpolating index arrays garbles
+    them), so ``plot.time`` is the frame index k and frame k is the mesh at ``times[k]``. The controls
+    live in the browser: an ``ipywidgets.Play`` is ``jslink``-ed to the slider's integer ``index`` (a
+    ``SelectionSlider`` whose labels are the times t, so the readout shows t), and the slider's index to
+    ``plot.time`` (``jsdlink``). Scrubbing and playing need no kernel round trip: Play's first frame
+    follows the click at once, even while the kernel is busy (tests/test_browser.py checks it with the
+    kernel asleep). Options:
     the field mode (``forw``/``backw``/``meanw``), source and target shown faintly, point trajectories (k3d
     lines and moving points), landmarks, and an advected mesh (the source mesh moved by the flow: vertices
     keyframes only, its connectivity is kept).
@@ -35,7 +39,8 @@ The 3D views, from most to least interactive (this module: :func:`scrub`, :func:
 :func:`~efis_nb.viz.stills3d.filmstrip`, :func:`~efis_nb.viz.stills3d.show_meshes`
     Static matplotlib renders (what a notebook viewer such as GitHub shows).
 :func:`save_snapshot`
-    k3d's self-contained HTML page (all keyframes and a working time control, offline).
+    k3d's self-contained HTML page (all keyframes and a working time control, offline; its time is the
+    frame index).
 :func:`~efis_nb.viz.stills3d.compare_modes`
     f0, f1 and the blend at one t, f0 and f1 coloured by their distance to each other.
 
@@ -157,49 +162,84 @@ def _as_points(x, name: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------- the scrubber
+def _time_labels(times) -> list[str]:
+    """The slider's labels of ``times``: t with 3 decimals, or 4 where 3 would repeat a label."""
+    for digits in (3, 4):
+        labels = [f"{float(t):.{digits}f}" for t in times]
+        if len(set(labels)) == len(labels):
+            return labels
+    return [time_key(t) for t in times]        # distinct: _check_times refuses equal keyframe keys
+
+
+def _play_interval_ms(times, time_speed: float) -> int:
+    """Milliseconds per frame of the Play button: ``time_speed`` model time per second (at least 20 ms)."""
+    if len(times) < 2:
+        return 200
+    if not time_speed > 0:
+        raise ValueError(f"time_speed must be positive, got {time_speed}")
+    return max(20, round(1000.0 * (float(times[-1]) - float(times[0])) / (len(times) - 1) / time_speed))
+
+
+def _by_frame(series: dict, times) -> dict:
+    """A time series keyed by :func:`time_key` of t, re-keyed by frame index ("0", "1", ...) for k3d."""
+    return {str(k): series[time_key(t)] for k, t in enumerate(times)}
+
+
 class Scrubber(StaticFallback, _widgets.VBox):
-    """The widget :func:`scrub` returns: a k3d plot, a time slider jslinked to ``plot.time``, Play.
+    """The widget :func:`scrub` returns: a k3d plot, a Play button and a time slider, all in the browser.
+
+    ``plot.time`` is the frame index k (the keyframes are keyed "0", "1", ...): the Play button's integer
+    value is ``jslink``-ed to the slider's ``index``, and the slider's ``index`` drives ``plot.time``
+    (``jsdlink``), so playing and scrubbing run in the browser without the kernel. The slider is a
+    ``SelectionSlider`` over the times (its options are ``(label, t)`` pairs): its readout shows t, its
+    ``value`` is ``times[index]``.
 
     Attributes
     ----------
     plot : k3d.Plot
-    slider : ipywidgets.FloatSlider  (jslinked to ``plot.time``: scrubbing needs no kernel)
-    play : ipywidgets.ToggleButton   (starts / stops k3d's front-end animation)
+    slider : ipywidgets.SelectionSlider  (``index``: the frame, ``value``: its time t, readout: t)
+    play : ipywidgets.Play               (integer frame index, ``jslink``-ed to ``slider.index``)
+    link : the Play <-> slider jslink; time_link : the slider -> ``plot.time`` jsdlink
     info : ipywidgets.HTML           (frames, resolution, payload, precompute time)
     times : (T,) ndarray
     meshes : list of T trimesh.Trimesh or None (marching-cubes frames; None with ``show_field=False``)
-    keyframes : dict name -> Keyframes of the objects with time series ("morph", "advected", ...)
+    keyframes : dict name -> Keyframes of the objects with time series ("morph", "advected", ...), keyed
+        by :func:`~efis_nb.viz.frames3d.time_key` of t (k3d gets the same arrays keyed by frame index)
     payload_bytes : int, bytes of all arrays sent to the browser
     precompute_s : float, seconds spent meshing (and advecting)
     """
 
-    def __init__(self, plot, times, meshes, keyframes, payload_bytes, precompute_s, res, bound, up="z"):
+    def __init__(self, plot, times, meshes, keyframes, payload_bytes, precompute_s, res, bound, up="z",
+                 time_speed: float = 0.25):
         self.plot, self.times, self.meshes, self.up = plot, times, meshes, _check_up(up)
         self.keyframes, self.payload_bytes, self.precompute_s = keyframes, payload_bytes, precompute_s
-        step = float(np.min(np.diff(times))) if len(times) > 1 else 1.0
-        uniform = len(times) > 1 and np.allclose(np.diff(times), step, rtol=1e-6, atol=1e-9)
-        self.slider = _widgets.FloatSlider(value=float(times[0]), min=float(times[0]),
-                                           max=float(times[-1]) if len(times) > 1 else float(times[0]) + 1.0,
-                                           step=step if uniform else 1e-3, description="t",
-                                           readout_format=".3f", continuous_update=True,
-                                           layout=_widgets.Layout(flex="1 1 auto", width="auto"))
-        self.link = _widgets.jslink((self.slider, "value"), (plot, "time"))
-        self.play = _widgets.ToggleButton(value=False, description="Play", icon="play",
-                                          tooltip="animate t in the browser (k3d time series)",
-                                          layout=_widgets.Layout(flex="0 0 auto", width="auto"))
-        self.play.observe(self._on_play, names="value")
+        n = len(times)
+        self.slider = _widgets.SelectionSlider(options=list(zip(_time_labels(times), (float(t) for t in times))),
+                                               index=0, description="t", continuous_update=True,
+                                               layout=_widgets.Layout(flex="1 1 auto", width="auto"))
+        self.play = _widgets.Play(value=0, min=0, max=n - 1, step=1, interval=_play_interval_ms(times, time_speed),
+                                  description="Play", tooltip="play t in the browser (no kernel round trip)",
+                                  layout=_widgets.Layout(flex="0 0 auto", width="auto"))
+        self.link = _widgets.jslink((self.play, "value"), (self.slider, "index"))
+        self.time_link = _widgets.jsdlink((self.slider, "index"), (plot, "time"))
         self.info = _widgets.HTML(
-            f"{len(times)} frames at {res}^3 over [-{bound}, {bound}]^3, t in [{times[0]:g}, {times[-1]:g}]: "
+            f"{n} frames at {res}^3 over [-{bound}, {bound}]^3, t in [{times[0]:g}, {times[-1]:g}]: "
             f"{payload_bytes / 1e6:.2f} MB sent once, precomputed in {precompute_s:.1f} s; "
-            "the slider runs in the browser.")
+            "the slider and Play run in the browser.")
         self.bound = float(bound)
         super().__init__([plot, _widgets.HBox([self.play, self.slider], layout=_widgets.Layout(width="100%")),
                           self.info])
         self.add_class("efis-scrubber")          # a handle for styling and for tests/test_browser.py
 
     def frame_index(self) -> int:
-        """Index of the precomputed time the slider is at (the frame k3d shows)."""
-        return int(np.argmin(np.abs(self.times - float(self.slider.value))))
+        """Index of the precomputed time the slider is at (the frame k3d shows, ``plot.time``)."""
+        return int(self.slider.index)
+
+    def show(self, t: float) -> int:
+        """Move the slider (and so the picture) to the precomputed time nearest ``t``; returns its index."""
+        k = int(np.argmin(np.abs(self.times - float(t))))
+        self.slider.index = k
+        return k
 
     def poster(self) -> bytes:
         """PNG of a contact sheet (the widget's static fallback): the first, middle and last frames and the
@@ -239,14 +279,6 @@ class Scrubber(StaticFallback, _widgets.VBox):
         caption_figure(fig)
         return figure_png(fig, dpi=80)
 
-    def _on_play(self, change) -> None:
-        if change["new"]:
-            self.play.description, self.play.icon = "Pause", "pause"
-            self.plot.start_auto_play()
-        else:
-            self.play.description, self.play.icon = "Play", "play"
-            self.plot.stop_auto_play()
-
 
 def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | None = "meanw",
           trajectories=None, landmarks=None, show_shapes: bool = True, progress: bool = True,
@@ -277,7 +309,8 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
     t0 : float, time at which trajectory points, landmarks and the advected mesh are given
     height : int, plot height in pixels
     menu : bool, k3d's settings panel
-    time_speed : float, model time per second of the Play animation
+    time_speed : float, model time per second of the Play button (its interval between frames is
+        ``(times[-1] - times[0]) / (T - 1) / time_speed`` seconds, at least 20 ms)
     band : bool, evaluate the field exactly only near the surface (:func:`band_grid`, the same meshes for
         Lipschitz fields, several times faster); False: the dense grid of :func:`efis_nb.morphing.fields.mesh_sequence`
     num_threads : int, optional, torch CPU threads while precomputing (None: unchanged; one is much faster
@@ -294,8 +327,10 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
     field = _with_mode(field, mode)
     flow = _flow_of(field, flow)
     plot = _new_plot(bound, height, menu, _check_up(up))
-    plot.time_speed = float(time_speed)
-    plot.time = float(times[0])
+    # k3d's own animation (its menu, a saved snapshot) in frames per second: plot.time is the frame index
+    span = float(times[-1] - times[0]) if len(times) > 1 else 1.0
+    plot.time_speed = float(time_speed) * max(len(times) - 1, 1) / (span if span > 0 else 1.0)
+    plot.time = 0.0
     k3d = _k3d()
     keyframes: dict[str, Keyframes] = {}
     extra_bytes = 0
@@ -307,14 +342,15 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
                              num_threads=num_threads)
         kf = mesh_keyframes(meshes, times)
         keyframes["morph"] = kf
-        plot += k3d.mesh(kf.vertices, kf.indices, color=COLORS["morph"], flat_shading=False, name="morph")
+        plot += k3d.mesh(_by_frame(kf.vertices, times), _by_frame(kf.indices, times), color=COLORS["morph"],
+                         flat_shading=False, name="morph")
     if advected_mesh is not None:
         if flow is None:
             raise ValueError("advected_mesh needs a flow: pass flow= or a field with a .flow (MorphField)")
         with _threads(num_threads):
             kf = advected_keyframes(advected_mesh, flow, times, t0=t0)
         keyframes["advected"] = kf
-        plot += k3d.mesh(kf.vertices, kf.indices, color=COLORS["advected"], flat_shading=False,
+        plot += k3d.mesh(_by_frame(kf.vertices, times), kf.indices, color=COLORS["advected"], flat_shading=False,
                          wireframe=show_field, name="advected mesh")
     if show_shapes:
         m0, m1 = _end_meshes(field, res, bound)
@@ -329,7 +365,7 @@ def scrub(field, times=None, *, res: int = 64, bound: float = 1.2, mode: str | N
         extra_bytes += _add_landmarks(plot, landmarks, flow, times, t0, keyframes)
     precompute_s = time.perf_counter() - start
     payload = extra_bytes + sum(kf.nbytes for kf in keyframes.values())
-    return Scrubber(plot, times, meshes, keyframes, payload, precompute_s, res, bound, up)
+    return Scrubber(plot, times, meshes, keyframes, payload, precompute_s, res, bound, up, time_speed)
 
 
 def _add_trajectories(plot, trajectories, flow, times, t0, keyframes) -> int:
@@ -356,7 +392,8 @@ def _add_trajectories(plot, trajectories, flow, times, t0, keyframes) -> int:
     if T == len(times):
         pos = {time_key(t): np.ascontiguousarray(p, dtype=np.float32) for t, p in zip(times, paths)}
         keyframes["trajectory points"] = Keyframes(times=times, vertices=pos, indices=np.zeros((0, 3), np.uint32))
-        plot += k3d.points(pos, color=COLORS["point"], point_size=0.035, shader="3d", name="moving points")
+        plot += k3d.points(_by_frame(pos, times), color=COLORS["point"], point_size=0.035, shader="3d",
+                           name="moving points")
     return n
 
 
@@ -373,7 +410,8 @@ def _add_landmarks(plot, landmarks, flow, times, t0, keyframes) -> int:
         paths = _fields.trajectories(x0, flow, times, t0=t0)
         pos = {time_key(t): np.ascontiguousarray(p, dtype=np.float32) for t, p in zip(times, paths)}
         keyframes["landmarks"] = Keyframes(times=times, vertices=pos, indices=np.zeros((0, 3), np.uint32))
-        plot += k3d.points(pos, color=COLORS["landmark0"], point_size=0.05, shader="3d", name="landmarks")
+        plot += k3d.points(_by_frame(pos, times), color=COLORS["landmark0"], point_size=0.05, shader="3d",
+                           name="landmarks")
         n += sum(p.nbytes for p in pos.values())
     else:
         plot += k3d.points(x0.astype(np.float32), color=COLORS["landmark0"], point_size=0.05, shader="3d",

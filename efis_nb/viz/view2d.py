@@ -770,7 +770,8 @@ class Scrubber(StaticFallback, widgets.VBox):
     trajectories : (T, N, 2) ndarray or None, positions of the tracked points at ``times``
     images : list of T PNG byte strings, the rendered frames (``size`` x ``size`` pixels)
     size : int, pixels of the picture
-    slider, play : the controls (an IntSlider over frame indices, jslinked to a Play button)
+    slider, play : the controls (an IntSlider over frame indices, jslinked to a Play button: ``link``); the
+        kernel answers a slider move with that frame's precomputed PNG and its time in ``label``
     image : the ipywidgets.Image showing the current frame
     """
 
@@ -789,7 +790,8 @@ class Scrubber(StaticFallback, widgets.VBox):
                                         layout=widgets.Layout(flex="1 1 auto", width="auto"))
         self.play = widgets.Play(value=0, min=0, max=len(times) - 1, step=1, interval=150,
                                  layout=widgets.Layout(flex="0 0 auto", width="auto"))
-        widgets.jslink((self.play, "value"), (self.slider, "value"))
+        # Play moves the slider in the browser; the picture is the kernel's (slider -> show -> image.value)
+        self.link = widgets.jslink((self.play, "value"), (self.slider, "value"))
         self.label = widgets.Label(value=self._label(0), layout=widgets.Layout(flex="0 0 auto"))
         self.slider.observe(self._on_change, names="value")
         controls = widgets.HBox([self.play, self.label, self.slider],
