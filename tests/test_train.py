@@ -95,6 +95,33 @@ def test_training_reduces_dirichlet_and_restores_best():
         assert float(dirichlet_loss(model, 0, gen)[0]) == pytest.approx(result.best_loss, rel=1e-12)
 
 
+def test_progress_bar_text_is_one_short_line(capsys, monkeypatch):
+    """The bar's text stays short enough for one line in a notebook (JupyterLab at 1280 px with the file
+    browser open has room for about 100 characters beside the bar): the postfix is the total loss only,
+    two digits; a timed bar adds the step and leaves out its rate in s/s."""
+    from efis_nb.training import trainer as tr
+
+    monkeypatch.setenv("EFIS_PROGRESS", "1")
+    terms = {"D0": 0.0123456, "D1": 1.23456e-05, "D2": 0.5, "D3": 3.4e-4, "D4": 0.0234, "D5": 1.1e-3}
+
+    def loss(model, step, generator):           # six named terms, as a morph's loss has
+        zero = model(torch.zeros(1, 2, dtype=torch.float64), 0.0, 1.0).pow(2).sum() * 0.0
+        return zero + sum(terms.values()), terms
+
+    capsys.readouterr()
+    Trainer(tiny_flow(), loss, cfg(steps=3)).fit()
+    lines = [seg.strip() for seg in capsys.readouterr().err.replace("\r", "\n").splitlines() if seg.strip()]
+    last = lines[-1]
+    assert last.startswith("train: 100%") and last.endswith(", loss=0.54]"), last
+    assert "D0" not in last and len(last) <= 80, (len(last), last)
+    assert tr._postfix({"step": 4, "total": 1.23456e-05, "D0": 3.0}) == {"loss": "1.2e-05"}
+    # a time-budgeted bar: seconds, the step in the postfix, no rate
+    from tqdm import tqdm
+    timed = tqdm.format_meter(90, 200, 90.3, prefix="train", unit="s", postfix="step=45000, loss=1.2e-05",
+                              bar_format=tr.TIMED_BAR_FORMAT, ncols=None)
+    assert "s/s" not in timed and "90/200 s" in timed and len(timed) <= 80, timed
+
+
 def test_restart_reloads_best_and_lowers_lr():
     model = tiny_flow()
     trainer = Trainer(model, dirichlet_loss, cfg(steps=20, restart_at=0.5, lr=2e-3))

@@ -181,7 +181,7 @@ def fit_siren_sdf(mesh, *, hidden: int = 128, layers: int = 6, w0: float = 60.0,
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        bar.set_postfix({k: f"{float(v.detach()):.2e}" for k, v in terms.items()}, refresh=False)
+        bar.set_postfix(loss=f"{float(loss.detach()):.2g}", refresh=False)      # one short field: one line
         if step % 25 == 24 or step == steps - 1:
             with torch.no_grad():
                 err = float(sdf(held_p).abs().mean())

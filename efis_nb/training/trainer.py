@@ -292,7 +292,7 @@ class Trainer:
         timed = cfg.time_budget_s is not None and cfg.steps - self.step > 1000
         bar = tqdm(total=round(cfg.time_budget_s) if timed else cfg.steps, initial=0 if timed else self.step,
                    desc="train", unit="s" if timed else "it", leave=True, dynamic_ncols=True,
-                   disable=progress_disabled())
+                   bar_format=TIMED_BAR_FORMAT if timed else None, disable=progress_disabled())
         postfix_every = 10 if timed else max(1, cfg.steps // 200)
         threads = torch.get_num_threads()
         if cfg.num_threads is not None:
@@ -568,9 +568,21 @@ _RUNTIME_KEYS = frozenset({"steps", "time_budget_s", "checkpoint_every", "checkp
                            "callback_every", "device", "num_threads"})
 
 
+#: The bar of a time-budgeted run counts seconds: its rate ("1.00s/s") says nothing and is left out.
+TIMED_BAR_FORMAT = "{l_bar}{bar}| {n_fmt}/{total_fmt} s [{elapsed}<{remaining}{postfix}]"
+
+
+def short_number(v: float) -> str:
+    """A loss value in at most 7 characters: two significant digits (``0.012``, ``1.2e-05``)."""
+    return f"{float(v):.2g}"
+
+
 def _postfix(record: dict) -> dict:
-    skip = {"step", "lr", "grad_norm", "time_s"}
-    return {k: f"{v:.3g}" for k, v in record.items() if k not in skip}
+    """The progress bar's postfix: the total loss only, two digits (every term is in the history).
+
+    One short field keeps the bar's text on one line in a notebook (JupyterLab at 1280 px with the file
+    browser open wrapped the old postfix of every loss term, mid-number)."""
+    return {"loss": short_number(record["total"])} if "total" in record else {}
 
 
 def _clone_state(state: dict) -> dict:
