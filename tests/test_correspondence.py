@@ -122,6 +122,33 @@ def test_keyframe_split_and_supervision(poses):
         table4.keyframe_split(10, 0)
 
 
+def test_bend_bulge_sequence_is_smooth_non_rigid_and_exact():
+    """The non-rigid Table 4 sequence: D_0 = id, D_t^{-1} o D_t = id, every frame's vertices on its own zero
+    set (exact correspondences, vertex i in every frame), and the motion stretches edges (not rigid)."""
+    from efis_nb.edit import arap
+    from efis_nb.surfaces import shapes
+
+    times = [0.0, 0.5, 1.0]
+    frames = table4.bend_bulge_sequence(times, "bar", res=32)
+    bar = shapes.get("bar", res=32)
+    assert all(np.array_equal(f.mesh.faces, bar.mesh.faces) for f in frames)
+    np.testing.assert_array_equal(frames[0].mesh.vertices, bar.mesh.vertices)
+    x = torch.rand(500, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    for f in frames:
+        g = f.implicit
+        np.testing.assert_allclose(g.inverse_map(g.forward_map(x)).numpy(), x.numpy(), atol=1e-12)
+        with torch.no_grad():
+            assert float(g(torch.as_tensor(f.mesh.vertices)).abs().max()) < 1e-6
+            np.testing.assert_allclose(g(g.forward_map(x)).numpy(), bar.implicit(x).numpy(), atol=1e-12)
+    # the middle swells by 1 + t * bulge across, the ends bend up: lengths change, well beyond a rigid motion
+    strain = arap.edge_strain(frames[0].mesh, frames[2].mesh)
+    assert np.median(strain) > 0.02 and strain.max() > 0.5, (np.median(strain), strain.max())
+    side = frames[2].implicit.forward_map(torch.tensor([[0.0, 0.1, 0.0], [0.8, 0.0, 0.0]], dtype=torch.float64))
+    assert side[0, 1] == pytest.approx(0.18) and side[1, 2] == pytest.approx(0.6 * (0.64 - 0.64 / 3))
+    with pytest.raises(ValueError, match="positive scale"):
+        table4.BendBulge(bar.implicit, 1.0, bulge=-1.5)
+
+
 # ------------------------------------------------------------------------------------ runners
 def test_table3_runner_same_held_out_set_and_landmarks_fitted(poses):
     tab = correspondence.table3(poses["rest"], [poses["walk"]], columns=["isometry", "isometry + landmarks"],

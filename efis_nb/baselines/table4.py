@@ -4,17 +4,27 @@ K tracked vertices every few frames (:func:`keyframe_split`, :func:`sequence_sup
 Hausdorff on the frames not supervised (:func:`sequence_experiment`) for EFIS with the keyframe loss,
 EFIS on the two end poses only, and ARAP in-betweens (:mod:`efis_nb.edit.arap`). The paper's numbers
 (:data:`PAPER_TABLE4`) are for the DeformingThings4D bear: only the ordering compares with ours.
+
+Two sequences with exact per-vertex ground truth stand in for the bear: the articulated figure
+(:func:`efis_nb.surfaces.figure.figure_path`, piecewise rigid: ARAP's best case) and
+:func:`bend_bulge_sequence`, a smooth non-rigid deformation of a built-in shape (the bar bends and swells
+in the middle: its edges stretch, which ARAP's rigidity prior resists).
 """
 from __future__ import annotations
 
 import time
 
 import numpy as np
+import torch
+import trimesh
 
 from efis_nb.morphing import metrics, task
 from efis_nb.morphing.correspondence import _mesh_of, split_vertices
+from efis_nb.surfaces import implicit as _imp
+from efis_nb.surfaces import shapes as _shapes
 
-__all__ = ['PAPER_TABLE4', 'format_table4', 'keyframe_split', 'sequence_experiment', 'sequence_supervision']
+__all__ = ['PAPER_TABLE4', 'BendBulge', 'bend_bulge_sequence', 'format_table4', 'keyframe_split',
+           'sequence_experiment', 'sequence_supervision']
 
 
 #: Table 4 of the paper (running bear, 100 vertices every 5 frames): Chamfer x1e3, Hausdorff x1e2.
@@ -24,6 +34,70 @@ PAPER_TABLE4: dict[str, tuple[float, float]] = {
 
 
 # ----------------------------------------------------------------------------------------- Table 4
+class BendBulge(_imp.Implicit):
+    """A shape g deformed by the smooth map D_t (3D), as an implicit: g_t(y) = g(D_t^{-1}(y)).
+
+    D_t(x) = (x1, s x2, s x3 + t a (x1^2 - m)), s = 1 + t b exp(-(x1 / w)^2): along x1 the shape bends
+    (a parabola of depth ``t a``, ``m`` keeps its mean height) and swells in the middle (by ``1 + t b``
+    across, over a width ``w``). D_t keeps x1, so its inverse is closed-form:
+    x = (y1, y2 / s, (y3 - t a (y1^2 - m)) / s). D_0 is the identity; every D_t is a diffeomorphism (s > 0)
+    and, for b != 0 or a != 0, not a rigid motion: lengths change (:func:`efis_nb.edit.arap.edge_strain`).
+    """
+
+    def __init__(self, g: _imp.Implicit, t: float, *, bend: float = 0.6, bulge: float = 0.8, width: float = 0.35,
+                 mean: float = 0.64 / 3):
+        super().__init__()
+        if g.dim != 3:
+            raise ValueError(f"BendBulge deforms 3D shapes, got dim {g.dim}")
+        if not width > 0 or 1.0 + float(t) * min(float(bulge), 0.0) <= 0:
+            raise ValueError(f"need width > 0 and a positive scale 1 + t bulge, got width {width}, t {t}, "
+                             f"bulge {bulge}")
+        self.g, self.dim = g, 3
+        self.t, self.bend, self.bulge, self.width, self.mean = (float(v) for v in (t, bend, bulge, width, mean))
+
+    def _scale(self, x1):
+        return 1.0 + self.t * self.bulge * torch.exp(-(x1 / self.width) ** 2)
+
+    def forward_map(self, x: torch.Tensor) -> torch.Tensor:
+        """D_t(x) for (N, 3) points."""
+        s = self._scale(x[:, 0])
+        return torch.stack([x[:, 0], s * x[:, 1], s * x[:, 2] + self.t * self.bend * (x[:, 0] ** 2 - self.mean)], 1)
+
+    def inverse_map(self, y: torch.Tensor) -> torch.Tensor:
+        """D_t^{-1}(y) for (N, 3) points."""
+        s = self._scale(y[:, 0])
+        return torch.stack([y[:, 0], y[:, 1] / s, (y[:, 2] - self.t * self.bend * (y[:, 0] ** 2 - self.mean)) / s], 1)
+
+    def _eval(self, y):
+        return self.g(self.inverse_map(y))
+
+    def extra_repr(self):
+        return f"t={self.t:g}, bend={self.bend:g}, bulge={self.bulge:g}, width={self.width:g}"
+
+
+def bend_bulge_sequence(times, base: str = "bar", *, res: int | None = None, **deformation) -> list:
+    """A smooth, non-rigid animated sequence with exact per-vertex correspondences: the built-in shape
+    ``base`` deformed by :class:`BendBulge` at each t in ``times`` (``deformation``: its ``bend``,
+    ``bulge``, ``width``, ``mean``). Frame k is a :class:`~efis_nb.surfaces.shapes.Shape` whose implicit is
+    g(D_t^{-1}(.)) and whose mesh is the base mesh with its vertices moved by D_t (the same faces: vertex i
+    corresponds to vertex i in every frame), so the vertices lie on the zero set to the base mesh's accuracy.
+    """
+    shape = _shapes.get(base, res=res)
+    if shape.dim != 3 or shape.mesh is None:
+        raise ValueError(f"bend_bulge_sequence needs a 3D shape with a mesh, got {base!r}")
+    V = torch.as_tensor(np.asarray(shape.mesh.vertices), dtype=torch.float64)
+    frames = []
+    for t in np.asarray(times, dtype=np.float64):
+        g = BendBulge(shape.implicit, float(t), **deformation)
+        with torch.no_grad():
+            moved = g.forward_map(V).numpy()
+        frames.append(_shapes.Shape(name=f"{base}_bend_bulge_t{t:.3f}", dim=3, implicit=g,
+                                    mesh=trimesh.Trimesh(moved, np.asarray(shape.mesh.faces), process=False),
+                                    genus=shape.genus, description=f"{base} bent and bulged ({g.extra_repr()})",
+                                    resolution=shape.resolution))
+    return frames
+
+
 def keyframe_split(n_frames: int, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """Frame indices supervised (0, every, 2 every, ..., and the last frame) and the others (Table 4)."""
     if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 2:
