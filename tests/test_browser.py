@@ -322,6 +322,19 @@ JS_SLEEP_KERNEL = """(seconds) => {
   return true;
 }"""
 
+# Type values into a slider's readout and press Enter after each, ``gap`` ms apart (a quick drag), inside the page.
+JS_TYPE_BURST = """async ([box, values, gap]) => {
+  const r = document.querySelector(`${box} .widget-readout`);
+  for (const v of values) {
+    r.textContent = v;
+    const e = new KeyboardEvent('keydown', {key: 'Enter', bubbles: true, cancelable: true});
+    Object.defineProperty(e, 'keyCode', {get: () => 13});      // what ipywidgets' readout handler reads
+    r.dispatchEvent(e);
+    await new Promise((done) => setTimeout(done, gap));
+  }
+  return r.textContent;
+}"""
+
 # Each of the live view's mode buttons: its label and whether the label fits (no ellipsis).
 JS_MODE_BUTTONS = """() => [...document.querySelectorAll('.efis-live .widget-toggle-button')].map(b => (
   {text: b.textContent.trim(), scroll: b.scrollWidth, client: b.clientWidth}))"""
@@ -551,7 +564,7 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                     f"the k3d canvas looks blank at t = 0 (pixel std {s0.std():.1f}, morph pixels {blue0:.3%})"
                 latencies, draws = [], []
                 shots = {0.0: s0}
-                last = int(page.locator(".efis-scrubber .noUi-handle").first.get_attribute("aria-valuemax"))
+                last = round(float(page.locator(".efis-scrubber .noUi-handle").first.get_attribute("aria-valuemax")))
                 for t, key, times in ((1.0, "End", 1), (0.0, "Home", 1), (1.0, "End", 1),
                                       (0.5, "ArrowLeft", last - last // 2)):
                     page.evaluate(JS_WATCH, "scrub")
@@ -622,22 +635,29 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                 assert max(err0, err1) < 0.5 * change, \
                     (f"the live view does not show the mesh of its t: {err1:.1%} (t = 1) and {err0:.1%} (t = 0) of "
                      f"the pixels differ from the scrubber's picture, against {change:.1%} between t = 0 and 1")
-                # a burst of 20 moves: stale requests are dropped, the view ends on the last one
-                burst = [round(0.05 * k, 3) for k in range(1, 21)]
+                # a burst of 20 moves: stale requests are dropped, the view ends on the last one. The moves are
+                # typed into the readout 20 ms apart inside the page, as a quick drag makes them (typed one by
+                # one through Playwright on a loaded machine they came 0.67 s apart, slower than a mesh is made,
+                # and then none is stale); ipywidgets may merge moves made while the kernel has not yet
+                # answered the previous one, so the kernel gets some of the 20, never fewer than two here
+                burst = [round(0.045 * k, 3) for k in range(1, 21)]          # 0.045 ... 0.9: ends off the last t
                 start = time.monotonic()
-                for t in burst:
-                    _set_slider(page, ".efis-live", t)
+                page.evaluate(JS_TYPE_BURST, [".efis-live", [f"{t:.3f}" for t in burst], 20])
                 typed_s = time.monotonic() - start
+                # done: moves of the burst arrived (the view counts them), none is computing, the last is shown
                 page.wait_for_function(
-                    f"() => !document.querySelector('.efis-live').classList.contains('efis-computing') && "
-                    f"document.querySelector('.efis-live').textContent.includes('t = {burst[-1]:.3f},')",
+                    "() => { const b = document.querySelector('.efis-live');"
+                    " const m = b.textContent.match(/(\\d+) of (\\d+) slider requests computed/);"
+                    f" return !b.classList.contains('efis-computing') && m !== null && +m[2] >= 5 &&"
+                    f" b.textContent.includes('t = {burst[-1]:.3f},'); }}",
                     timeout=60_000)
                 settled_s = time.monotonic() - start
                 text = page.locator(".efis-live").first.text_content()
                 m = re.search(r"(\d+) of (\d+) slider requests computed \((\d+) stale ones dropped\)", text)
                 assert m, f"the live view does not count its requests: {text!r}"
                 computed, requests, dropped = (int(g) for g in m.groups())
-                assert requests >= 3 + len(burst) and dropped > 0 and computed + dropped == requests, m.group(0)
+                assert requests >= 3 + 2 and dropped > 0 and computed + dropped == requests, \
+                    f"{m.group(0)}; the 20 moves were typed in {typed_s:.1f} s, the last mesh shown after {settled_s:.1f} s"
                 report["burst"] = (f"20 moves typed in {typed_s:.1f} s, last mesh shown {settled_s:.1f} s after the "
                                    f"first; {m.group(0)}")
             finally:
