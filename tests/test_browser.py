@@ -15,7 +15,9 @@ What only a browser can show, on a 1280 x 800 screen:
   Play moves the slider's t and changes the picture before the kernel wakes;
 * the live view agrees with itself: after ``live.update(0.25)`` its slider reads 0.250; a move shows
   "computing" until the new mesh arrives, a burst of moves is computed only in part (stale requests
-  dropped) and ends on the last one; its mode buttons show their whole labels (none cut to "bac..."); the in-place updates (padded arrays, vertices sent before indices)
+  dropped) and ends on the last one; its mode buttons show their whole labels (none cut to "bac...");
+* the training progress bars (shown: ``EFIS_PROGRESS=1`` for the lab) keep their text on one line, with the
+  file browser open; the in-place updates (padded arrays, vertices sent before indices)
   draw the right mesh rather than new indices on old vertices. The time per move is reported (measured
   in the browser), not bounded: the machine may be shared.
 
@@ -124,7 +126,7 @@ def _start_lab(tmp: Path, root: Path, port: int, token: str) -> subprocess.Popen
         f = settings / rel
         f.parent.mkdir(parents=True, exist_ok=True)
         f.write_text(json.dumps(value))
-    env = dict(os.environ, EFIS_PRESET="ci", JUPYTER_CONFIG_DIR=str(tmp / "jconfig"),
+    env = dict(os.environ, EFIS_PRESET="ci", EFIS_PROGRESS="1", JUPYTER_CONFIG_DIR=str(tmp / "jconfig"),
                JUPYTER_DATA_DIR=str(tmp / "jdata"), JUPYTER_RUNTIME_DIR=str(tmp / "jruntime"),
                JUPYTERLAB_SETTINGS_DIR=str(settings), JUPYTERLAB_WORKSPACES_DIR=str(tmp / "lab-workspaces"),
                IPYTHONDIR=str(tmp / "ipython"))
@@ -335,6 +337,17 @@ JS_TYPE_BURST = """async ([box, values, gap]) => {
   return r.textContent;
 }"""
 
+# Every progress bar (tqdm's widget: an HBox of a description, the bar and its text): its text and on how many lines
+# the text is laid out (distinct tops of its line boxes).
+JS_PROGRESS_LINES = """() => [...document.querySelectorAll('.widget-hprogress')].map(p => {
+  const texts = p.parentElement.querySelectorAll('.widget-html-content');
+  const html = texts[texts.length - 1];
+  if (!html) return {text: '', lines: 0};
+  const range = document.createRange(); range.selectNodeContents(html);
+  const tops = new Set([...range.getClientRects()].filter(r => r.width > 0).map(r => Math.round(r.top)));
+  return {text: html.textContent, lines: tops.size, width: html.getBoundingClientRect().width};
+})"""
+
 # Each of the live view's mode buttons: its label and whether the label fits (no ellipsis).
 JS_MODE_BUTTONS = """() => [...document.querySelectorAll('.efis-live .widget-toggle-button')].map(b => (
   {text: b.textContent.trim(), scroll: b.scrollWidth, client: b.clientWidth}))"""
@@ -524,6 +537,13 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                 page.goto(f"http://127.0.0.1:{port}/lab/tree/{NOTEBOOK.name}?token={token}")
                 run_s = _run_notebook(page, tmp_path / "lab.log")
 
+                # --- the training bars' text stays on one line (1280 px, the file browser open)
+                bars = [b for b in page.evaluate(JS_PROGRESS_LINES) if "loss=" in b["text"]]
+                assert bars, f"no training progress bar in the page: {page.evaluate(JS_PROGRESS_LINES)}"
+                assert all(b["lines"] == 1 for b in bars), f"a progress bar's text wraps: {[b for b in bars if b['lines'] != 1]}"
+                report["bars"] = (f"{len(bars)} training bars, each on one line, the longest text "
+                                  f"{max(len(b['text']) for b in bars)} characters")
+
                 # --- item 2: every widget output carries a picture and one line; so does the static notebook
                 outputs = page.evaluate(JS_OUTPUTS)
                 ours = [o for o in outputs if o["output"].get("data", {}).get("text/plain") == STATIC_LINE]
@@ -673,7 +693,8 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
                   f"[browser] scrub, slider Enter -> k3d draw call (asserted median < {DRAW_CALL_BOUND_MS} ms): "
                   f"{', '.join(f'{x:.0f}' for x in draws)} ms; software-WebGL compositing after it (not bounded): "
                   f"{', '.join(f'{x:.0f}' for x in composite)} ms; pixels changed 0 -> 1: {change:.0%}\n"
-                  f"[browser] {report['play']}; live view's mode buttons (label / button width): {report['modes']}\n"
+                  f"[browser] {report['play']}; live view's mode buttons (label / button width): {report['modes']}; "
+                  f"{report['bars']}\n"
                   f"[browser] live view at its default resolution, per move (Enter -> 'computing' / mesh sent / drawn): "
                   + "; ".join(f"{m['computing_ms']:.0f} / {m['mesh_ms']:.0f} / {m['drawn_ms']:.0f} ms" for m in per_move)
                   + f" (target <= 500 ms; reported, not asserted); live vs scrubber: {err0:.0%} (t = 0), "
