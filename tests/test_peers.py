@@ -332,6 +332,73 @@ def test_bench_peers_runs_end_to_end(tmp_path):
     assert rows["lipmlp"]["time_ratio"] > 0
 
 
+# ------------------------------------------------------------------------------------------ comparison table
+def test_paper_table1_is_the_papers_and_gives_ratios_to_efis():
+    from efis_nb.baselines.peers import PAPER_TABLE1, PAPER_TABLE1_SOURCE, paper_time_ratios
+
+    assert "Table 1" in PAPER_TABLE1_SOURCE and len(PAPER_TABLE1) == 6
+    assert PAPER_TABLE1["falcon-witch"] == {"efis": 8139, "nise": 3329, "lipmlp": 2576, "adadiv": 9279}
+    assert PAPER_TABLE1["Faust1-5"]["adadiv"] == 3329
+    nise = paper_time_ratios("NISE")
+    assert set(nise) == set(PAPER_TABLE1) and abs(nise["falcon-witch"] - 3329 / 8139) < 1e-12
+    assert all(r < 1 for r in nise.values())                     # NISE is faster than EFIS on every pair
+    assert paper_time_ratios("neural_flow") == {} and paper_time_ratios("node") == {}
+
+
+@functools.cache
+def _small_comparison():
+    from efis_nb.morphing.task import morph
+    return {"EFIS": morph(*PAIR, preset="ci", steps=3, batch_size=100),
+            "NeuralFlow*": fit_peer("neural_flow", *PAIR, preset="ci", steps=3, batch_size=100),
+            "LipMLP": fit_peer("lipmlp", *PAIR, preset="ci", steps=5)}
+
+
+def test_compare_methods_rows_and_their_table():
+    from efis_nb.baselines.peers import compare_methods, format_comparison, has_trajectories, motion_share
+
+    runs = _small_comparison()
+    assert has_trajectories(runs["EFIS"]) and has_trajectories(runs["NeuralFlow*"])
+    assert not has_trajectories(runs["LipMLP"])
+    with pytest.raises(TypeError, match="no trajectories"):
+        motion_share(runs["LipMLP"])
+    rows = {r["name"]: r for r in compare_methods(runs, res=48, n_samples=500, group_n=300)}
+    assert list(rows) == ["EFIS", "NeuralFlow*", "LipMLP"]
+    efis, nf, lip = rows["EFIS"], rows["NeuralFlow*"], rows["LipMLP"]
+    assert efis["method"] == "efis" and nf["method"] == "neural_flow" and lip["method"] == "lipmlp"
+    assert efis["time_ratio"] == 1.0 and efis["steps"] == 3 and lip["steps"] == 5
+    assert abs(lip["time_ratio"] - runs["LipMLP"].elapsed_s / runs["EFIS"].elapsed_s) < 1e-12
+    assert efis["group_law"] and efis["E_group"] < 1e-9          # a flow by construction: round-off
+    assert lip["group_law"] is False and lip["E_group"] is None and lip["motion_share"] is None
+    assert 0.0 < efis["motion_share"] < 1.5 and efis["motion_share"] == motion_share(runs["EFIS"])
+    assert nf["paper_ratio"] is None and nf["paper_ratio_range"] is None
+    assert abs(lip["paper_ratio"] - 2576 / 8139) < 1e-12 and lip["paper_ratio_range"][1] > 2
+    md = format_comparison(list(rows.values()))
+    lines = md.splitlines()
+    assert len(lines) == 5 and lines[0].startswith("| method |")
+    assert "not in Table 1" in lines[3] and "0.32 (falcon-witch)" in lines[4] and "no (no map)" in lines[4]
+    assert len(format_comparison(list(rows.values()), markdown=False).splitlines()) == 5
+    with pytest.raises(KeyError, match="reference"):
+        compare_methods(runs, reference="NISE")
+
+
+def test_filmstrips_draw_one_row_per_method():
+    import matplotlib.pyplot as plt
+
+    from efis_nb.viz import view2d
+
+    runs = _small_comparison()
+    fig = view2d.filmstrips(runs, (0.0, 0.5, 1.0), res=20, trajectories=runs["EFIS"].source.polyline[0][:4])
+    assert set(fig.frames) == set(runs) and all(v.shape == (3, 20, 20) for v in fig.frames.values())
+    assert len(fig.axes) == 3 * 3 + 3                              # panels and one colour bar per row
+    forw = view2d.filmstrip(runs["EFIS"], (0.0, 0.5, 1.0), res=20, mode="forw")
+    np.testing.assert_array_equal(fig.frames["EFIS"], forw.frames)
+    lip = view2d.filmstrip(runs["LipMLP"].field(), (0.0, 0.5, 1.0), res=20)
+    np.testing.assert_array_equal(fig.frames["LipMLP"], lip.frames)
+    plt.close("all")
+    with pytest.raises(ValueError, match="at least one entry"):
+        view2d.filmstrips({}, (0.0,))
+
+
 # ------------------------------------------------------------------------------------------ errors
 def test_bad_inputs_give_clear_errors():
     with pytest.raises(ValueError, match="unknown morphing method 'efis2'"):

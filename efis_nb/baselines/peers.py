@@ -49,7 +49,8 @@ from efis_nb.baselines.flow_peers import FLOW_BACKBONES, morph_backbone
 from efis_nb.morphing.fields import MODES, MorphField
 from efis_nb.training.trainer import Callback, Trainer
 
-__all__ = ["NOT_BUILT", "PEERS", "PeerResult", "end_chamfer", "fit_peer"]
+__all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerResult", "compare_methods", "end_chamfer",
+           "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios"]
 
 #: The methods :func:`fit_peer` trains.
 PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise", "adadiv")
@@ -67,6 +68,35 @@ NOT_BUILT = {
              "landmarks on FAUST); (2) the time to transcribe, run and check the two-phase schedule and the "
              "Hessian-based smoothing in this session. A version without correspondences would not be INSD."),
 }
+
+#: Where :data:`PAPER_TABLE1` comes from.
+PAPER_TABLE1_SOURCE = ("EFIS paper, Table 1, 'Computation times for the experiments of Figures 5 and 7' (3D pairs, "
+                       "each method at its own settings and step counts, measured on a Tesla V100)")
+
+#: The paper's Table 1, in seconds: pair -> method -> training time. It has EFIS, NISE, LipMLP and ADADIV only
+#: (no NeuralFlow*, NODE or NCF times). Typed from the paper (see :data:`PAPER_TABLE1_SOURCE`).
+PAPER_TABLE1 = {
+    "falcon-witch":    {"efis": 8139,  "nise": 3329,  "lipmlp": 2576, "adadiv": 9279},
+    "armadillo-blob":  {"efis": 6045,  "nise": 2304,  "lipmlp": 6757, "adadiv": 5294},
+    "bunny-fandisk":   {"efis": 23238, "nise": 10570, "lipmlp": 6160, "adadiv": 24425},
+    "owls-fandisk":    {"efis": 18336, "nise": 8256,  "lipmlp": 5091, "adadiv": 19055},
+    "submarine-horse": {"efis": 15287, "nise": 8163,  "lipmlp": 4518, "adadiv": 17746},
+    "Faust1-5":        {"efis": 1533,  "nise": 1335,  "lipmlp": 3113, "adadiv": 3329},
+}
+
+
+def paper_time_ratios(method: str) -> dict:
+    """The paper's Table 1 training time of ``method`` over EFIS's, per pair ({} where the table has no
+    column for it: NeuralFlow*, NODE, NCF).
+
+    >>> round(paper_time_ratios("nise")["falcon-witch"], 2)
+    0.41
+    >>> paper_time_ratios("ncf")
+    {}
+    """
+    key = str(method).lower()
+    return {pair: row[key] / row["efis"] for pair, row in PAPER_TABLE1.items() if key in row}
+
 
 #: Training-setting overrides per method at the ``paper`` preset (the authors' own settings).
 _PAPER_SETTINGS = {"lipmlp": {"steps": 200_000, "batch_size": 512, "lr": 1e-4},
@@ -309,3 +339,120 @@ def _shape_points(shape):
         return np.concatenate([np.asarray(c) for c in shape.polyline])
     return shape.mesh
 
+
+
+# ------------------------------------------------------------------------------------------- comparison
+def has_trajectories(result) -> bool:
+    """True when a result has a map x(t) (EFIS's :class:`~efis_nb.morphing.task.MorphResult` and the flow peers),
+    False for the field methods (LipMLP, NISE, ADADIV), which learn f(x, t) only."""
+    flag = getattr(result, "is_flow", None)
+    return hasattr(result, "flow") if flag is None else bool(flag)
+
+
+def motion_share(result, t: float = 0.5, *, n_times: int = 21) -> float:
+    """The share of the final displacement of S0's points reached at time t (Sec. 6.1, the Neural Flow's
+    inertia): S0's first boundary curve (2D) or its mesh vertices (3D) carried by the result's flow to
+    ``n_times`` times in [0, 1], :func:`efis_nb.viz.view2d.motion_profile` of those positions, read at t.
+    Constant speed along straight lines gives t; less means the shape stays back and moves late.
+
+    Only for results with trajectories (:func:`has_trajectories`); the field methods raise ``TypeError``.
+    """
+    from efis_nb.morphing.fields import trajectories
+    from efis_nb.viz.view2d import motion_profile
+
+    if not has_trajectories(result):
+        raise TypeError(f"{getattr(result, 'method', type(result).__name__)!r} has no trajectories, so no motion "
+                        "share: it learns f(x, t) without a map x(t)")
+    if not 0.0 <= float(t) <= 1.0:
+        raise ValueError(f"t must lie in [0, 1], got {t}")
+    shape = result.source
+    points = shape.polyline[0][:-1] if shape.dim == 2 else np.asarray(shape.mesh.vertices)
+    times = np.linspace(0.0, 1.0, int(n_times))
+    return float(np.interp(float(t), times, motion_profile(trajectories(points, result.flow, times))))
+
+
+def _method_key(result) -> str:
+    return getattr(result, "method", None) or "efis"
+
+
+def compare_methods(results: dict, *, reference: str | None = None, res: int = 128, bound: float = 1.2,
+                    n_samples: int = 10000, group_n: int = 2000, seed: int = 0, t_share: float = 0.5) -> list[dict]:
+    """One row per trained method of a comparison run (the table of notebook 06): quality, motion, flow laws
+    and training time.
+
+    Parameters
+    ----------
+    results : dict name -> result
+        EFIS's :class:`~efis_nb.morphing.task.MorphResult` and :class:`PeerResult` s, trained on the same pair.
+    reference : str, optional
+        The entry the training times are divided by (default: the first EFIS result, else the first entry).
+    res, bound, n_samples : as for :func:`end_chamfer`.
+    group_n, seed : points and seed of E_group (:func:`efis_nb.morphing.metrics.group_error`, Eq. 21).
+    t_share : the time of :func:`motion_share`.
+
+    Returns
+    -------
+    list of dict with ``name``, ``method`` (``"efis"`` or a :data:`PEERS` key), ``steps``, ``elapsed_s``,
+    ``time_ratio``, ``chamfer0``, ``chamfer1``, ``hausdorff0``, ``hausdorff1``, ``trajectories`` (bool),
+    ``motion_share`` (None without trajectories), ``group_law`` (bool: the method has a flow, so the group law
+    is defined), ``E_group`` (None without), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or
+    None), ``paper_ratio_range`` ((min, max) over Table 1's pairs, or None).
+    """
+    from efis_nb.morphing.metrics import group_error
+
+    if not results:
+        raise ValueError("compare_methods needs at least one result")
+    if reference is None:
+        reference = next((k for k, r in results.items() if _method_key(r) == "efis"), next(iter(results)))
+    if reference not in results:
+        raise KeyError(f"reference {reference!r} is not one of the results {list(results)}")
+    ref_s = float(results[reference].elapsed_s)
+    rows = []
+    for name, r in results.items():
+        key, traj = _method_key(r), has_trajectories(r)
+        paper = paper_time_ratios(key)
+        row = {"name": name, "method": key, "steps": len(r.history), "elapsed_s": float(r.elapsed_s),
+               "time_ratio": float(r.elapsed_s) / ref_s if ref_s > 0 else float("nan"),
+               **end_chamfer(r, res=res, bound=bound, n_samples=n_samples), "trajectories": traj,
+               "motion_share": motion_share(r, t_share) if traj else None, "group_law": traj,
+               "E_group": group_error(r.flow, n=group_n, dim=r.source.dim, seed=seed) if traj else None,
+               "paper_ratio": (1.0 if key == "efis" else paper.get("falcon-witch")),
+               "paper_ratio_range": ((min(paper.values()), max(paper.values())) if paper else
+                                     ((1.0, 1.0) if key == "efis" else None))}
+        rows.append(row)
+    return rows
+
+
+def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float = 0.5) -> str:
+    """The rows of :func:`compare_methods` as a Markdown table (``IPython.display.Markdown`` draws it) or, with
+    ``markdown=False``, as aligned plain text. A method without a zero set at an end shows "no zero set";
+    the paper's Table 1 ratio is given on falcon-witch, with its range over the table's six pairs."""
+    if not rows:
+        raise ValueError("format_comparison needs at least one row")
+    header = ["method", "steps", "training", "x ref.", "paper x EFIS (Table 1)", "Chamfer t=0", "Chamfer t=1",
+              "Hausdorff t=0", "Hausdorff t=1", f"motion share at t={t_share:g}", "trajectories",
+              "group law: E_group"]
+
+    def dist(v, fmt):
+        return "no zero set" if not np.isfinite(v) else format(v, fmt)
+
+    def paper(r):
+        if r["paper_ratio_range"] is None:
+            return "not in Table 1"
+        if r["method"] == "efis":
+            return "1"
+        lo, hi = r["paper_ratio_range"]
+        return f"{r['paper_ratio']:.2f} (falcon-witch); {lo:.2f}-{hi:.2f}"
+
+    body = [[r["name"], str(r["steps"]), f"{r['elapsed_s']:.1f} s", f"{r['time_ratio']:.2f}", paper(r),
+             dist(r["chamfer0"], ".2e"), dist(r["chamfer1"], ".2e"), dist(r["hausdorff0"], ".3f"),
+             dist(r["hausdorff1"], ".3f"), "-" if r["motion_share"] is None else f"{r['motion_share']:.2f}",
+             "yes" if r["trajectories"] else "no (f(x, t) only)",
+             f"yes: {r['E_group']:.1e}" if r["group_law"] else "no (no map)"] for r in rows]
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |" for cells in body]
+        return "\n".join(lines)
+    widths = [max(len(h), *(len(b[k]) for b in body)) for k, h in enumerate(header)]
+    fmt = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, body)])

@@ -13,6 +13,8 @@ What is here, and which part of the paper each picture illustrates:
 * :func:`scrub`, :func:`filmstrip`: the advected implicit value f(x, t) as an image with its zero level
   set, and point trajectories, over time (Fig. 22): a widget with a time slider (frames precomputed, so
   scrubbing only swaps images) and its static counterpart.
+* :func:`filmstrips`: several morphs of the same pair, one filmstrip row each, in one figure (the Fig. 6 and
+  Fig. 22 comparisons; notebook 06).
 * :func:`compare_modes`: f0 (forw, Eq. 18), f1 (backw, Eq. 19) and the blend (meanw, Sec. 5.2) at one t.
 * :func:`motion_profile`, :func:`plot_motion_profiles`, :func:`plot_advected_curves`: how a morph spreads
   its motion over time (the share of the final displacement reached at t; Neural Flows move late,
@@ -45,6 +47,7 @@ __all__ = [
     "Scrubber",
     "compare_modes",
     "filmstrip",
+    "filmstrips",
     "motion_profile",
     "plot_advected_curves",
     "plot_coupling_layer",
@@ -703,6 +706,56 @@ def filmstrip(field, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0), *, re
         im = _draw_frame(ax, frames[k], bound, lim, title=f"t = {t:g}", ref_curves=refs, traj=traj, k=k)
     fig.colorbar(im, ax=list(axes[0]), shrink=0.85, label=f"f(x, t) [{mode}]")
     fig.frames = frames
+    return fig
+
+
+def filmstrips(entries: dict, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 96,
+               bound: float = 1.2, mode: str | None = "forw", trajectories=None, show_shapes: bool = True,
+               panel_size: float = 1.7, progress: bool = False):
+    """Several morphs side by side, one row per entry, one panel per time (Fig. 6, Fig. 22): each row is
+    :func:`filmstrip` of that entry (the advected implicit value and its zero level set), with its own
+    colour scale and colour bar, and the entry's name on the left.
+
+    Parameters
+    ----------
+    entries : dict name -> MorphResult, PeerResult, MorphField or 2D space-time field
+    times, res, bound : as for :func:`filmstrip`.
+    mode : the mode of the entries with a flow (default ``"forw"``, f0 = g0(phi((x, t), -t)): the flow's own
+        output, whose zero set at t = 1 is S0 carried); entries with one field ignore it.
+    trajectories : (N, 2) start points, drawn advected in the rows of entries with a flow (the others
+        have no map to draw).
+    show_shapes : draw the zero sets of g0 (dashed) and g1 (dotted) in every panel, for entries that have
+        g0 and g1 (morph results and fields, :class:`efis_nb.baselines.peers.PeerResult` s).
+
+    Returns
+    -------
+    matplotlib.figure.Figure with a ``len(entries) x len(times)`` grid of image axes and one colour bar
+    per row; ``fig.frames`` maps each name to its (T, res, res) values.
+    """
+    import matplotlib.pyplot as plt
+
+    if not entries:
+        raise ValueError("filmstrips needs at least one entry")
+    times = _check_times(times)
+    rows = len(entries)
+    fig, axes = plt.subplots(rows, len(times), figsize=(panel_size * len(times) + 1.6, panel_size * rows + 0.3),
+                             squeeze=False, layout="constrained")
+    fig.frames = {}
+    for r, (name, entry) in enumerate(entries.items()):
+        f, flow, g0, g1 = _resolve_field(entry, mode)
+        if g0 is None:
+            g0, g1 = getattr(entry, "g0", None), getattr(entry, "g1", None)
+        frames = _frames(f, times, res, bound, progress)
+        traj = _trajectory_frames(trajectories, flow, times) if (trajectories is not None and flow is not None) else None
+        refs = _reference_curves(g0, g1, res, bound) if (show_shapes and g0 is not None and g1 is not None) else ()
+        lim = _colour_limit(frames)
+        im = None
+        for k, (ax, t) in enumerate(zip(axes[r], times)):
+            im = _draw_frame(ax, frames[k], bound, lim, title=f"t = {t:g}" if r == 0 else None, ref_curves=refs,
+                             traj=traj, k=k)
+        axes[r][0].set_ylabel(name, fontsize=9)
+        fig.colorbar(im, ax=list(axes[r]), shrink=0.85, pad=0.01)
+        fig.frames[name] = frames
     return fig
 
 
