@@ -372,13 +372,33 @@ def test_compare_methods_rows_and_their_table():
     assert 0.0 < efis["motion_share"] < 1.5 and efis["motion_share"] == motion_share(runs["EFIS"])
     assert nf["paper_ratio"] is None and nf["paper_ratio_range"] is None
     assert abs(lip["paper_ratio"] - 2576 / 8139) < 1e-12 and lip["paper_ratio_range"][1] > 2
+    assert efis["curves"] == [1, 1, 1, 1, 1]                   # a flow carries the circle: one curve at every t
+    assert all(isinstance(n, int) for n in lip["curves"]) and len(lip["curves"]) == 5
     md = format_comparison(list(rows.values()))
     lines = md.splitlines()
-    assert len(lines) == 5 and lines[0].startswith("| method |")
+    assert len(lines) == 5 and lines[0].startswith("| method |") and "| 1 1 1 1 1 |" in lines[2]
     assert "not in Table 1" in lines[3] and "0.32 (falcon-witch)" in lines[4] and "no (no map)" in lines[4]
     assert len(format_comparison(list(rows.values()), markdown=False).splitlines()) == 5
     with pytest.raises(KeyError, match="reference"):
         compare_methods(runs, reference="NISE")
+    halved = compare_methods(runs, reference_s=runs["EFIS"].elapsed_s / 2, res=32, n_samples=200, group_n=50)
+    assert abs(halved[0]["time_ratio"] - 2.0) < 1e-12
+
+
+def test_zero_level_curves_count_what_a_field_shows():
+    from efis_nb.baselines.peers import zero_level_curves
+
+    runs = _small_comparison()
+    assert zero_level_curves(runs["EFIS"], (0.0, 1.0), res=48) == [1, 1]
+
+    class Flat:                                         # a "field method" whose field has no zero set
+        source, method, is_flow = runs["LipMLP"].source, "lipmlp", False
+
+        @staticmethod
+        def field():
+            return type("F", (), {"at": staticmethod(lambda t: (lambda x: x[:, 0] * 0 + 1.0))})()
+
+    assert zero_level_curves(Flat(), (0.0, 0.5), res=16) == [0, 0]
 
 
 def test_filmstrips_draw_one_row_per_method():

@@ -50,7 +50,8 @@ from efis_nb.morphing.fields import MODES, MorphField
 from efis_nb.training.trainer import Callback, Trainer
 
 __all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerResult", "compare_methods", "end_chamfer",
-           "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios"]
+           "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios",
+           "zero_level_curves"]
 
 #: The methods :func:`fit_peer` trains.
 PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise", "adadiv")
@@ -375,8 +376,10 @@ def _method_key(result) -> str:
     return getattr(result, "method", None) or "efis"
 
 
-def compare_methods(results: dict, *, reference: str | None = None, res: int = 128, bound: float = 1.2,
-                    n_samples: int = 10000, group_n: int = 2000, seed: int = 0, t_share: float = 0.5) -> list[dict]:
+def compare_methods(results: dict, *, reference: str | None = None, reference_s: float | None = None,
+                    res: int = 128, bound: float = 1.2,
+                    n_samples: int = 10000, group_n: int = 2000, seed: int = 0, t_share: float = 0.5,
+                    topology_times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0)) -> list[dict]:
     """One row per trained method of a comparison run (the table of notebook 06): quality, motion, flow laws
     and training time.
 
@@ -386,16 +389,22 @@ def compare_methods(results: dict, *, reference: str | None = None, res: int = 1
         EFIS's :class:`~efis_nb.morphing.task.MorphResult` and :class:`PeerResult` s, trained on the same pair.
     reference : str, optional
         The entry the training times are divided by (default: the first EFIS result, else the first entry).
+    reference_s : float, optional
+        The reference time in seconds instead of that entry's ``elapsed_s`` (e.g. the mean of two EFIS runs,
+        one before and one after the others, on a machine whose speed drifts).
     res, bound, n_samples : as for :func:`end_chamfer`.
     group_n, seed : points and seed of E_group (:func:`efis_nb.morphing.metrics.group_error`, Eq. 21).
     t_share : the time of :func:`motion_share`.
+    topology_times : the times at which the zero-level curves of the method's own field are counted (the
+        topology over t: :func:`zero_level_curves`).
 
     Returns
     -------
     list of dict with ``name``, ``method`` (``"efis"`` or a :data:`PEERS` key), ``steps``, ``elapsed_s``,
     ``time_ratio``, ``chamfer0``, ``chamfer1``, ``hausdorff0``, ``hausdorff1``, ``trajectories`` (bool),
     ``motion_share`` (None without trajectories), ``group_law`` (bool: the method has a flow, so the group law
-    is defined), ``E_group`` (None without), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or
+    is defined), ``E_group`` (None without), ``curves`` (the number of zero-level curves at each of
+    ``topology_times``), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or
     None), ``paper_ratio_range`` ((min, max) over Table 1's pairs, or None).
     """
     from efis_nb.morphing.metrics import group_error
@@ -406,7 +415,7 @@ def compare_methods(results: dict, *, reference: str | None = None, res: int = 1
         reference = next((k for k, r in results.items() if _method_key(r) == "efis"), next(iter(results)))
     if reference not in results:
         raise KeyError(f"reference {reference!r} is not one of the results {list(results)}")
-    ref_s = float(results[reference].elapsed_s)
+    ref_s = float(results[reference].elapsed_s if reference_s is None else reference_s)
     rows = []
     for name, r in results.items():
         key, traj = _method_key(r), has_trajectories(r)
@@ -416,11 +425,39 @@ def compare_methods(results: dict, *, reference: str | None = None, res: int = 1
                **end_chamfer(r, res=res, bound=bound, n_samples=n_samples), "trajectories": traj,
                "motion_share": motion_share(r, t_share) if traj else None, "group_law": traj,
                "E_group": group_error(r.flow, n=group_n, dim=r.source.dim, seed=seed) if traj else None,
+               "curves": zero_level_curves(r, topology_times, res=res, bound=bound),
                "paper_ratio": (1.0 if key == "efis" else paper.get("falcon-witch")),
                "paper_ratio_range": ((min(paper.values()), max(paper.values())) if paper else
                                      ((1.0, 1.0) if key == "efis" else None))}
         rows.append(row)
     return rows
+
+
+def zero_level_curves(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 128,
+                      bound: float = 1.2) -> list[int]:
+    """How many zero-level curves (2D) the morph's own field has at each time: the topology over t.
+
+    The field is the one a method produces itself: for results with a flow ``forw``,
+    f0 = g0(phi((x, t), -t)) (Eq. 18; the source carried, one curve at every t for a flow of a one-curve
+    source, up to the grid), for the field methods their f(x, t). Contours by
+    :func:`efis_nb.surfaces.meshing.extract_contours` on a ``res`` grid over [-bound, bound]^2; a time
+    without a zero set counts 0, a curve cut by the box counts as one (neither prints a warning: the count is
+    the answer).
+    """
+    import warnings
+
+    from efis_nb.surfaces.meshing import extract_contours
+
+    if result.source.dim != 2:
+        raise ValueError("zero_level_curves counts 2D curves; for 3D meshes use efis_nb.morphing.topology")
+    f = result.field("forw") if has_trajectories(result) else result.field()
+    out = []
+    for t in times:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="level 0.0 is not crossed")
+            warnings.filterwarnings("ignore", message="the surface is cut by the grid box")
+            out.append(len(extract_contours(f.at(float(t)), res=res, bound=bound, allow_empty=True, progress=False)))
+    return out
 
 
 def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float = 0.5) -> str:
@@ -430,7 +467,7 @@ def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float
     if not rows:
         raise ValueError("format_comparison needs at least one row")
     header = ["method", "steps", "training", "x ref.", "paper x EFIS (Table 1)", "Chamfer t=0", "Chamfer t=1",
-              "Hausdorff t=0", "Hausdorff t=1", f"motion share at t={t_share:g}", "trajectories",
+              "Hausdorff t=0", "Hausdorff t=1", f"motion share at t={t_share:g}", "curves over t", "trajectories",
               "group law: E_group"]
 
     def dist(v, fmt):
@@ -447,6 +484,7 @@ def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float
     body = [[r["name"], str(r["steps"]), f"{r['elapsed_s']:.1f} s", f"{r['time_ratio']:.2f}", paper(r),
              dist(r["chamfer0"], ".2e"), dist(r["chamfer1"], ".2e"), dist(r["hausdorff0"], ".3f"),
              dist(r["hausdorff1"], ".3f"), "-" if r["motion_share"] is None else f"{r['motion_share']:.2f}",
+             " ".join(map(str, r["curves"])),
              "yes" if r["trajectories"] else "no (f(x, t) only)",
              f"yes: {r['E_group']:.1e}" if r["group_law"] else "no (no map)"] for r in rows]
     if markdown:
