@@ -31,6 +31,12 @@ volumes first, as its authors do (``equalise_volumes=False`` overrides it).
 Not built: INSD (Sang et al. 2025). :data:`NOT_BUILT` says why and what is missing;
 ``fit_peer("insd", ...)`` raises ``NotImplementedError`` with that text.
 
+Comparing them (notebook 06): :func:`compare_methods` gives one row per trained method (EFIS's
+:class:`~efis_nb.morphing.task.MorphResult` included) with :func:`end_chamfer`, :func:`motion_share` (the Neural
+Flow's inertia, Sec. 6.1), :func:`zero_level_curves` over t, whether trajectories and the group law exist and
+E_group (Eq. 21) where they do, and the training time over EFIS's beside the paper's Table 1 ratio
+(:data:`PAPER_TABLE1`, :func:`paper_time_ratios`); :func:`format_comparison` prints the rows as a table.
+
 Checkpoints and resuming are not supported for peers (the package's checkpoint format describes EFIS
 flows); everything else of the :class:`~efis_nb.training.trainer.Trainer` (guards, best weights, time
 budget, Ctrl-C) applies.
