@@ -359,13 +359,13 @@ def has_trajectories(result) -> bool:
 def motion_share(result, t: float = 0.5, *, n_times: int = 21) -> float:
     """The share of the final displacement of S0's points reached at time t (Sec. 6.1, the Neural Flow's
     inertia): S0's first boundary curve (2D) or its mesh vertices (3D) carried by the result's flow to
-    ``n_times`` times in [0, 1], :func:`efis_nb.viz.view2d.motion_profile` of those positions, read at t.
+    ``n_times`` times in [0, 1], :func:`efis_nb.morphing.metrics.motion_profile` of those positions, read at t.
     Constant speed along straight lines gives t; less means the shape stays back and moves late.
 
     Only for results with trajectories (:func:`has_trajectories`); the field methods raise ``TypeError``.
     """
     from efis_nb.morphing.fields import trajectories
-    from efis_nb.viz.view2d import motion_profile
+    from efis_nb.morphing.metrics import motion_profile
 
     if not has_trajectories(result):
         raise TypeError(f"{getattr(result, 'method', type(result).__name__)!r} has no trajectories, so no motion "

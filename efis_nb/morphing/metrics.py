@@ -18,7 +18,7 @@ import trimesh
 
 from efis_nb.surfaces.distances import _check_mesh, _nearest, _points
 
-__all__ = ['group_error', 'inversion_error', 'correspondence_error', 'sequence_distances', 'landmark_error', 'volume_over_time']
+__all__ = ['group_error', 'inversion_error', 'correspondence_error', 'sequence_distances', 'landmark_error', 'motion_profile', 'volume_over_time']
 
 
 # ---------------------------------------------------------------------------------------- flow errors
@@ -187,3 +187,33 @@ def _uniform(n: int, dim: int, bound: float, gen: torch.Generator) -> torch.Tens
     if isinstance(n, bool) or int(n) != n or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     return (2.0 * torch.rand(int(n), dim, generator=gen, dtype=torch.float64) - 1.0) * float(bound)
+
+
+def motion_profile(traj) -> np.ndarray:
+    """How the motion is spread over time: the share of the final displacement reached at each time.
+
+    m(t_k) = mean_n |x_n(t_k) - x_n(t_0)| / mean_n |x_n(t_{T-1}) - x_n(t_0)|, so m = 0 at the first time
+    and 1 at the last. Motion at constant speed along straight lines gives m(t) = t (on times from 0 to
+    1); m(0.5) < 0.5 means the points stay back and move late (the bias of Neural Flows towards t = 1,
+    Sec. 6.1 and App. E), m(0.5) > 0.5 that they move early.
+
+    Parameters
+    ----------
+    traj : (T, N, d) array-like, positions at increasing times (e.g. :func:`efis_nb.morphing.fields.trajectories`;
+        d = 2 or 3: the measure is the same for 3D morphs)
+
+    Returns
+    -------
+    (T,) ndarray
+    """
+    if isinstance(traj, torch.Tensor):
+        traj = traj.detach().cpu().numpy()
+    P = np.asarray(traj, dtype=np.float64)
+    if P.ndim != 3 or P.shape[2] not in (2, 3) or P.shape[0] == 0 or P.shape[1] == 0:
+        raise ValueError(f"trajectories must be a (T, N, 2) or (T, N, 3) array, got shape {P.shape}")
+    if not np.isfinite(P).all():
+        raise ValueError("trajectories contain NaN or infinite values")
+    d = np.linalg.norm(P - P[:1], axis=-1).mean(axis=1)               # (T,)
+    if not d[-1] > 0:
+        raise ValueError("the points do not move between the first and the last time: no profile to compute")
+    return d / d[-1]

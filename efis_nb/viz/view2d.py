@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from efis_nb.morphing.metrics import motion_profile  # noqa: F401  (a measure; re-exported: view2d.motion_profile)
 from efis_nb.util.device import progress_disabled
 from efis_nb.viz.poster import StaticFallback, figure_png, png_sheet, sheet_frames
 
@@ -442,30 +443,6 @@ def plot_trajectories(traj, *, times=None, ax=None, color=None, lw: float = 1.0,
         ax.plot(P[0, :, 0], P[0, :, 1], "o", color=c, ms=3, zorder=4)
         ax.plot(P[-1, :, 0], P[-1, :, 1], "x", color=c, ms=4, zorder=4)
     return ax
-
-
-def motion_profile(traj) -> np.ndarray:
-    """How the motion is spread over time: the share of the final displacement reached at each time.
-
-    m(t_k) = mean_n |x_n(t_k) - x_n(t_0)| / mean_n |x_n(t_{T-1}) - x_n(t_0)|, so m = 0 at the first time
-    and 1 at the last. Motion at constant speed along straight lines gives m(t) = t (on times from 0 to
-    1); m(0.5) < 0.5 means the points stay back and move late (the bias of Neural Flows towards t = 1,
-    Sec. 6.1 and App. E), m(0.5) > 0.5 that they move early.
-
-    Parameters
-    ----------
-    traj : (T, N, d) array-like, positions at increasing times (e.g. :func:`efis_nb.morphing.fields.trajectories`;
-        d = 2 or 3: the measure is the same for 3D morphs)
-
-    Returns
-    -------
-    (T,) ndarray
-    """
-    P = _trajectory_array(traj, dims=(2, 3))
-    d = np.linalg.norm(P - P[:1], axis=-1).mean(axis=1)               # (T,)
-    if not d[-1] > 0:
-        raise ValueError("the points do not move between the first and the last time: no profile to compute")
-    return d / d[-1]
 
 
 def plot_advected_curves(curves: dict, times: Sequence[float], *, reference=None, panel_size: float = 2.2,
