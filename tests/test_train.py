@@ -234,6 +234,17 @@ def test_every_preset_checkpoints_by_wall_time(tmp_path):
         train_config("ci", checkpoint_every_s=0.0)
 
 
+def _assert_resumes_like_an_uninterrupted_run(path, steps: int):
+    """The checkpoint at ``path`` resumed (into a flow of other weights) ends bit for bit as ``steps``
+    steps trained without a stop."""
+    resumed = Trainer(tiny_flow(seed=3), dirichlet_loss, cfg(steps=steps)).resume(path)
+    resumed.fit()
+    full = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=steps))
+    full.fit()
+    for k, v in full.state_dict()["model_state"].items():
+        assert torch.equal(v, resumed.state_dict()["model_state"][k]), k
+
+
 def test_sigterm_stops_between_steps_and_resumes_exactly(tmp_path):
     import os
     import signal
@@ -251,12 +262,7 @@ def test_sigterm_stops_between_steps_and_resumes_exactly(tmp_path):
     assert result.interrupted and result.steps == 7 and trainer.terminated_by == signal.SIGTERM
     ckpt = load_checkpoint(path)
     assert ckpt["step"] == 7 and ckpt["stop_reason"] == "stopped by SIGTERM after 7 of 15 steps"
-    resumed = Trainer(tiny_flow(seed=3), dirichlet_loss, cfg(steps=15)).resume(path)
-    resumed.fit()
-    full = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15))
-    full.fit()
-    for k, v in full.state_dict()["model_state"].items():
-        assert torch.equal(v, resumed.state_dict()["model_state"][k]), k
+    _assert_resumes_like_an_uninterrupted_run(path, steps=15)
 
 
 def test_a_stop_request_stops_a_fit_in_another_thread_and_resumes_exactly(tmp_path, monkeypatch):
@@ -294,12 +300,7 @@ def test_a_stop_request_stops_a_fit_in_another_thread_and_resumes_exactly(tmp_pa
     second, t2 = out["second"]
     assert second.steps == 0 and t2.terminated_by == signal.SIGINT
     assert out["left"] == []
-    resumed = Trainer(tiny_flow(seed=3), dirichlet_loss, cfg(steps=15)).resume(path)
-    resumed.fit()
-    full = Trainer(tiny_flow(), dirichlet_loss, cfg(steps=15))
-    full.fit()
-    for k, v in full.state_dict()["model_state"].items():
-        assert torch.equal(v, resumed.state_dict()["model_state"][k]), k
+    _assert_resumes_like_an_uninterrupted_run(path, steps=15)
     with pytest.raises(TypeError, match="expected a callable"):
         with trainer_module.stop_requests(3):
             pass
