@@ -189,7 +189,7 @@ def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path):
 
     from tests._cli import cli_env
     cfg = {"name": "stop", "canonical": "sphere", "shapes": ["rounded_box", "blob"], "preset": "ci",
-           "train": {"steps": 200, "checkpoint_every": 10, "stop_dirichlet": None},
+           "train": {"steps": 100, "checkpoint_every": 10, "stop_dirichlet": None},
            "reconstruction": {"times": [0.0, 1.0], "res": 16, "modes": ["forw"]}}
     cfg_file = tmp_path / "stop.yaml"
     cfg_file.write_text(yaml.safe_dump(cfg))
@@ -222,7 +222,7 @@ def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path):
     assert index["failed"] == [] and index["pending"] == [f"sphere_to_{s}" for s in cfg["shapes"]]
     tasks = {t["name"]: t for t in index["tasks"]}
     stopped = tasks[first]["stopped_at_step"]
-    assert 10 <= stopped < 200, tasks[first]
+    assert 10 <= stopped < 100, tasks[first]
     assert f"stop: {first}: pending (stopped at step {stopped}, checkpoint saved)" in lines
     assert f"stop: {queued}: pending (not started)" in lines
     assert not (out / queued).exists() and not (out / collection.STOP_FILE).exists()
@@ -234,4 +234,4 @@ def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path):
     tasks = {t["name"]: t for t in index["tasks"]}
     assert index["failed"] == [] and index["pending"] == []
     assert tasks[first]["resumed_from_step"] == stopped and tasks[queued]["resumed_from_step"] is None
-    assert all(t["state"] == "done" and t["metrics"]["steps"] == 200 for t in tasks.values()), tasks
+    assert all(t["state"] == "done" and t["metrics"]["steps"] == 100 for t in tasks.values()), tasks

@@ -194,7 +194,7 @@ def _morph_cmd(tmp_path, name):
     import yaml
     cfg = tmp_path / f"{name}.yaml"
     cfg.write_text(yaml.safe_dump({"source": "ball.ply", "target": "sphere", "preset": "ci", "train": {"steps": 3},
-                                   "sdf": {"res": 96}, "reconstruction": {"times": [1.0], "res": 16}}))
+                                   "sdf": {"res": 64}, "reconstruction": {"times": [1.0], "res": 16}}))
     return [sys.executable, "-m", "efis_nb", "morph", str(cfg), "--out", str(tmp_path / name)]
 
 
