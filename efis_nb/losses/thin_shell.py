@@ -78,7 +78,8 @@ import torch
 
 from efis_nb.surfaces.derivatives import _grad_hessian, _jacobian_rows
 
-__all__ = ['REDUCTIONS', 'EditGeometry', 'WEIGHTINGS', 'bending', 'change_of_variables_weight', 'edit_geometry', 'editing_energies', 'reduction_scale', 'stretching']
+__all__ = ['REDUCTIONS', 'EditGeometry', 'WEIGHTINGS', 'bending', 'change_of_variables_weight', 'edit_geometry',
+           'editing_energies', 'reduction_scale', 'stretching']
 
 
 #: How the change-of-variables weight w of Eq. (A9) enters the per-point energy L (see module docstring).

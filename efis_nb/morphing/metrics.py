@@ -18,7 +18,8 @@ import trimesh
 
 from efis_nb.surfaces.distances import _check_mesh, _nearest, _points
 
-__all__ = ['group_error', 'inversion_error', 'correspondence_error', 'sequence_distances', 'landmark_error', 'motion_profile', 'volume_over_time']
+__all__ = ['group_error', 'inversion_error', 'correspondence_error', 'sequence_distances', 'landmark_error',
+           'motion_profile', 'volume_over_time']
 
 
 # ---------------------------------------------------------------------------------------- flow errors

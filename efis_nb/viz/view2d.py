@@ -723,7 +723,8 @@ def filmstrips(entries: dict, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.
         if g0 is None:
             g0, g1 = getattr(entry, "g0", None), getattr(entry, "g1", None)
         frames = _frames(f, times, res, bound, progress)
-        traj = _trajectory_frames(trajectories, flow, times) if (trajectories is not None and flow is not None) else None
+        traj = (_trajectory_frames(trajectories, flow, times) if (trajectories is not None and flow is not None)
+                else None)
         refs = _reference_curves(g0, g1, res, bound) if (show_shapes and g0 is not None and g1 is not None) else ()
         lim = _colour_limit(frames)
         im = None
