@@ -183,26 +183,26 @@ def _train_task(task: str, run: dict, base_dir: str, out: str, threads: int | No
     stop_path = Path(stop_file) if stop_file else None
     ckpt_path = out_path / "checkpoint.pt"
 
-    def stopped_at() -> int | None:
+    def checkpoint_step() -> int | None:
         try:
             return int(load_checkpoint(ckpt_path)["step"]) if ckpt_path.is_file() else None
         except (ValueError, OSError, KeyError):
             return None
 
     if stop_path is not None and _stop_signal(stop_path) is not None:   # stopped before it started
-        entry.update(state="pending", stopped_at_step=stopped_at(), wall_s=0.0, log="")
+        entry.update(state="pending", stopped_at_step=checkpoint_step(), wall_s=0.0, log="")
         if not out_path.exists():
             entry["run"] = None
         return entry
     try:
-        entry["resumed_from_step"] = stopped_at()
+        entry["resumed_from_step"] = checkpoint_step()
         rc = RunConfig.from_dict(run, base_dir=base_dir, where=f"shape {run['target']!r}")
         check = (lambda: _stop_signal(stop_path)) if stop_path is not None else (lambda: None)
         with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log), stop_requests(check):
             run_morph(rc, out_path)                                          # (output returned, not printed)
         entry["state"] = "done"
     except RunInterrupted:   # the driver was stopped: the checkpoint is saved, the next command resumes it
-        entry["state"], entry["stopped_at_step"] = "pending", stopped_at()
+        entry["state"], entry["stopped_at_step"] = "pending", checkpoint_step()
     except (RunError, ValueError, TypeError, OSError) as e:   # the shape's problem: reported, not retried
         # refused: nothing was trained (the pair or a file was refused before any folder); failed: later
         entry["state"] = "refused" if not (out_path / "checkpoint.pt").is_file() else "failed"

@@ -214,7 +214,7 @@ class RunFolder:
         self.path = Path(path)
         self.create = create
         self.created = False          # this process made the folder (so may remove it when unused)
-        self._lock_fd: int | None = None
+        self._lock = FolderLock(self.path, "run folder")
         self.files: list[str] = []
 
     # ------------------------------------------------------------------ lock
@@ -230,7 +230,7 @@ class RunFolder:
                 self.created = True
             except FileExistsError:
                 pass
-        self._lock()
+        self._lock.acquire()
         try:
             self.files = self._read_manifest() or []
         except BaseException:
@@ -244,16 +244,9 @@ class RunFolder:
     def __exit__(self, *exc) -> None:
         self.release()
 
-    def _lock(self) -> None:
-        self._folder_lock = FolderLock(self.path, "run folder").acquire()
-        self._lock_fd = self._folder_lock.fd
-
     def release(self) -> None:
         """Remove the lock file and unlock (idempotent)."""
-        if self._lock_fd is None:
-            return
-        self._folder_lock.release()
-        self._lock_fd = None
+        self._lock.release()
 
     # ------------------------------------------------------------------ manifest
     def _read_manifest(self) -> list[str] | None:

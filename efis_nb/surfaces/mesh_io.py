@@ -443,16 +443,15 @@ def _check_nesting(mesh: trimesh.Trimesh, components: list, name: str) -> None:
     turned inside out as a whole (0 / -1) is left to the inward-normals warning."""
     faces = np.asarray(mesh.faces)
     areas, normals, centres = mesh.area_faces, mesh.face_normals, mesh.triangles_center
-    probes, sides = [], []
+    probes = []
     for comp in components[:_NESTING_PROBES]:
         f = comp[int(np.argmax(areas[comp]))]                                 # its largest face
         size = float(np.sqrt(areas[f]))
         probes += [centres[f] - 1e-3 * size * normals[f], centres[f] + 1e-3 * size * normals[f]]
-        sides.append(f)
     w = np.rint(winding_numbers(mesh, np.asarray(probes))).astype(int).reshape(-1, 2)
     if (w == [[0, -1]]).all(axis=1).all():
         return
-    for k, ((w_in, w_out), f) in enumerate(zip(w, sides)):
+    for k, (w_in, w_out) in enumerate(w):
         if (w_in, w_out) != (1, 0):
             n_vert = len(np.unique(faces[components[k]]))
             raise MeshError(f"{name}: component {k + 1} of {len(components)} ({n_vert} vertices) has winding number "
