@@ -260,3 +260,22 @@ def test_expected_errors_are_one_line_bugs_keep_their_traceback(tmp_path, capsys
     monkeypatch.setattr(cli, "run_morph", bug)
     with pytest.raises(RuntimeError, match="a bug in efis_nb"):   # not disguised as a user error
         main(["morph", str(bad)])
+
+
+def test_cli_run_that_equalised_volumes_is_meshed_and_judged_as_trained(tmp_path):
+    """train.equalise_volumes rescales the larger shape before training (the authors' scale_volume): the
+    frames, metrics and verdict must be of that rescaled pair, not of the shapes as named."""
+    from efis_nb.surfaces import shapes
+    cfg = write(tmp_path / "eq.yaml", {**TINY, "train": {**TINY["train"], "equalise_volumes": True}})
+    out = tmp_path / "run"
+    assert main(["morph", str(cfg), "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    vs = metrics["volume_scale"]
+    assert vs["scaled"] == 0 and 0.5 < vs["alpha"] < 0.7, vs     # the circle (inside 1.13) shrunk to the disc's 0.38
+    assert load_checkpoint(out / "checkpoint.pt")["meta"]["volume_scale"] == vs
+    radius = float(np.linalg.norm(np.concatenate(shapes.get("circle").polyline), axis=1).max())
+    frame = trimesh.load(out / "meshes" / "forw_t0.00.ply", process=False)
+    r0 = float(np.linalg.norm(np.asarray(frame.vertices)[:, :2], axis=1).max())
+    assert abs(r0 - vs["alpha"] * radius) < 0.02, (r0, vs["alpha"] * radius, radius)
+    # t = 0 of the forward field is g0 exactly: against the rescaled source it is the grid's floor
+    assert metrics["backw_t0_vs_source"]["chamfer"] < 1e-3 and metrics["verdict"]["checks"]

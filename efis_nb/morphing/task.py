@@ -10,6 +10,7 @@ and their blend). :func:`build_morph_trainer` stops before training (run folders
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -128,6 +129,23 @@ def equalise_volumes(shape0, shape1, *, res: int | None = None, tol: float = 1e-
     alpha = best[1]
     if alpha == 1.0:
         return shape0, shape1, 1.0, scaled
+    shape0, shape1 = apply_volume_scale(shape0, shape1, {"alpha": alpha, "scaled": scaled})
+    return shape0, shape1, alpha, scaled
+
+
+def apply_volume_scale(shape0, shape1, volume_scale: dict | None):
+    """The pair as a flow trained with :func:`equalise_volumes` saw it: ``volume_scale`` is what that run
+    recorded (``{"alpha": a, "scaled": 0 or 1}``, the checkpoint's ``meta["volume_scale"]``; None: no
+    rescaling). The scaled shape's implicit becomes g'(x) = a g(x / a), its mesh or polyline is scaled by a.
+    Used after training (``reconstruct``, collections) so that the frames and metrics are those of the
+    shapes the flow morphs. Returns ``(shape0, shape1)`` (new objects where rescaled)."""
+    from efis_nb.surfaces.implicit import Scale
+    if not volume_scale or float(volume_scale.get("alpha", 1.0)) == 1.0:
+        return shape0, shape1
+    alpha, which = float(volume_scale["alpha"]), volume_scale.get("scaled")
+    if which not in (0, 1) or not (alpha > 0 and math.isfinite(alpha)):
+        raise ValueError(f"volume_scale must be {{'alpha': a > 0, 'scaled': 0 or 1}}, got {volume_scale!r}")
+    big = shape0 if which == 0 else shape1
     mesh = None if big.mesh is None else big.mesh.copy()
     if mesh is not None:
         mesh.vertices = np.asarray(mesh.vertices) * alpha
@@ -135,7 +153,7 @@ def equalise_volumes(shape0, shape1, *, res: int | None = None, tol: float = 1e-
     new = dataclasses.replace(big, implicit=Scale(big.implicit, alpha).requires_grad_(False), mesh=mesh,
                               polyline=poly, description=f"{big.description} (scaled by {alpha:.4f} to "
                                                          f"equal volume)")
-    return (new, shape1, alpha, 0) if scaled == 0 else (shape0, new, alpha, 1)
+    return (new, shape1) if which == 0 else (shape0, new)
 
 
 def morph(source, target, preset: str = "laptop", *, flow: dict | None = None, weights=None,

@@ -556,22 +556,15 @@ class Collection:
     def shape(self, name: str):
         """The target Shape of the flow to ``name``, as its flow saw it (rescaled when its run equalised volumes)."""
         if name not in self._shapes:
-            import dataclasses as dc
-
-            import numpy as np
-
+            from efis_nb.morphing.task import apply_volume_scale
             from efis_nb.runs.config import RunConfig, read_yaml
-            from efis_nb.surfaces.implicit import Scale
             from efis_nb.surfaces.spec import load_shape
             run = self.run_dir(name)
             rc = RunConfig.from_dict(read_yaml(run / "config.yaml"), base_dir=run, where=str(run / "config.yaml"))
             shape = load_shape(rc.shape_args()[1], sdf=rc.sdf, preset=rc.preset)
             vs = self._entry(name).get("volume_scale")
-            if vs and vs.get("scaled") == 1 and vs["alpha"] != 1.0:
-                mesh = None if shape.mesh is None else shape.mesh.copy()
-                if mesh is not None:
-                    mesh.vertices = np.asarray(mesh.vertices) * vs["alpha"]
-                shape = dc.replace(shape, implicit=Scale(shape.implicit, vs["alpha"]), mesh=mesh)
+            if vs and vs.get("scaled") == 1:       # the canonical source's scale is handled by canonical_alpha
+                shape = apply_volume_scale(None, shape, vs)[1]
             self._shapes[name] = shape
         return self._shapes[name]
 

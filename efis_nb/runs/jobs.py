@@ -142,6 +142,7 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     import torch
 
     from efis_nb.morphing import fields
+    from efis_nb.morphing.task import apply_volume_scale
     from efis_nb.runs.config import MODES
     from efis_nb.training.checkpoint import load_checkpoint, load_flow
     from efis_nb.util.device import check_device, default_device
@@ -152,6 +153,9 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     source, target = rc.shape_args()
     s0 = _run_shape(source, rc.sdf, run_dir / "sdf_source.pt")
     s1 = _run_shape(target, rc.sdf, run_dir / "sdf_target.pt")
+    ckpt = load_checkpoint(ckpt_path)
+    # a run that equalised volumes (train.equalise_volumes) morphs the rescaled pair: mesh and judge that one
+    s0, s1 = apply_volume_scale(s0, s1, (ckpt.get("meta") or {}).get("volume_scale"))
     g0, g1 = s0.implicit.to(device), s1.implicit.to(device)
     run.claim("meshes", folder=True)
     written, frames, topology = [], {}, {}
@@ -182,7 +186,6 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
             written.append(path)
     _write_filmstrip(frames, rec, rc.dim, flow, g0, g1, run.claim("filmstrip.png"), shapes=(s0, s1))
     if write_metrics:
-        ckpt = load_checkpoint(ckpt_path)
         metrics = _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology)
         metrics["sdf_fit"] = {"source": s0.fit_report, "target": s1.fit_report}
         metrics["verdict"] = _judge(rc, rec, metrics, s0, s1, g0, g1, points, ckpt).to_dict()
@@ -204,7 +207,7 @@ def _judge(rc, rec, metrics, s0, s1, g0, g1, points, ckpt):
     return verdict.judge(ends, floors, sizes, metrics["topology"]["forw"], verdict.expected_topology(s0), run=run)
 
 
-def _landmark_metrics(rc, flow) -> dict | None:
+def _landmark_metrics(rc, flow, volume_scale: dict | None = None) -> dict | None:
     """Mean squared landmark error (Table 3) both ways, on the trained and the held-out pairs."""
     import torch
 
@@ -217,6 +220,8 @@ def _landmark_metrics(rc, flow) -> dict | None:
         if pairs is None:
             continue
         a, b = (torch.as_tensor(p, dtype=ref.dtype, device=ref.device) for p in pairs)
+        if volume_scale and float(volume_scale.get("alpha", 1.0)) != 1.0:   # as the flow was trained
+            a, b = (a * volume_scale["alpha"], b) if volume_scale["scaled"] == 0 else (a, b * volume_scale["alpha"])
         with torch.no_grad():
             fwd, bwd = flow(a, 0.0, 1.0), flow(b, 1.0, -1.0)
         out[which] = {"pairs": len(a), "forward": metrics.landmark_error(fwd, b),
@@ -240,7 +245,8 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
         "backw_t0_vs_source": distances_to(frames["backw"][0.0], s0),
         "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times,
                            "topology_refine": rec.topology_refine},
-        "landmarks": _landmark_metrics(rc, flow),
+        "landmarks": _landmark_metrics(rc, flow, (ckpt.get("meta") or {}).get("volume_scale")),
+        "volume_scale": (ckpt.get("meta") or {}).get("volume_scale"),
         "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or mesh_topology(fr, rc.dim))}
                             for t, fr in sorted(frames[mode].items())]
                      for mode in [*rec.modes, *(["forw"] if "forw" not in rec.modes else [])]},
