@@ -76,6 +76,19 @@ def test_advice_follows_how_the_run_stopped():
     assert not any("preset: paper" in a for a in topo_only.advice)
 
 
+def test_a_pair_with_handles_that_was_not_turned_is_told_to_turn_it():
+    ring = {"components": 1, "genus": [1]}
+    bad = [{**f, "genus_checked": [1] if f["t"] < 0.5 else [3]} for f in frames()]
+    for f in bad:
+        f["genus"] = [1, 0]
+    as_given = verdict.judge(ENDS_OK, FLOORS, SIZES, bad, ring, run={"preset": "laptop", "aligned": False})
+    assert not as_given.passed and "align: principal_axes" in as_given.advice[0]
+    turned = verdict.judge(ENDS_OK, FLOORS, SIZES, bad, ring, run={"preset": "laptop", "aligned": True})
+    assert not any("align" in a for a in turned.advice)
+    genus0 = verdict.judge(ENDS_OK, FLOORS, SIZES, frames(bad=(0.5,)), SPHERE, run={"aligned": False})
+    assert not any("align" in a for a in genus0.advice)
+
+
 def test_the_floor_raises_a_limit_and_nan_fails():
     floors = {**FLOORS, "forw_t1_vs_target": {"chamfer": 1.5e-3, "hausdorff": 0.08}}
     ends = {**ENDS_OK, "forw_t1_vs_target": {"chamfer": 1.9e-3, "hausdorff": 0.09}}

@@ -71,7 +71,8 @@ class MorphResult:
         from efis_nb.morphing.verdict import assess
         run = {"stop_reason": self.stop_reason, "steps": self.trainer.step, "steps_planned": self.config.steps,
                "preset": self.config.flow_preset,
-               "time_budget_s": self.config.time_budget_s, "training_time_s": self.elapsed_s}
+               "time_budget_s": self.config.time_budget_s, "training_time_s": self.elapsed_s,
+               "aligned": bool((self.trainer.meta or {}).get("alignment"))}
         v, v.details = assess(self.flow, self.source, self.target, times=times, res=res, bound=bound,
                               refine=refine, g0=self.trainer.g0, g1=self.trainer.g1, run=run)
         return v
@@ -239,6 +240,18 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
                          f"({getattr(shape0, 'name', source)}) and {shape1.dim}D ({getattr(shape1, 'name', target)})")
     real = any("path" in i or "prepared" in i for i in (ident0, ident1))    # mesh files: REAL_SHAPE_TRAINING
     cfg = train_config(preset, real_shapes=real, **overrides) if config is None else config.replace(**overrides)
+    alignment = None
+    if cfg.align != "none":                # the source's pose (a deliberate difference, morphing.alignment)
+        from efis_nb.morphing.alignment import alignment_for, apply_alignment
+        alignment = alignment_for(cfg.align, shape0, shape1)
+        if alignment is not None:
+            if keyframes is not None:
+                raise ValueError("keyframes with align: the keyframes are given in the source's pose; train "
+                                 "with align='none'")
+            shape0 = apply_alignment(shape0, alignment)
+            if landmarks is not None:
+                R, sc, c = (np.asarray(alignment[k], dtype=float) for k in ("rotation", "scale", "offset"))
+                landmarks = (sc * (np.asarray(landmarks[0], dtype=float) @ R.T) + c, landmarks[1])
     volume_scale = None
     if cfg.equalise_volumes:               # the authors' util.scale_volume, before training
         shape0, shape1, alpha, which = equalise_volumes(shape0, shape1)
@@ -284,6 +297,8 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     meta = {"task": "morph", "source": ident0, "target": ident1,
             "weights": _plain(dataclasses.asdict(w)), "flow_overrides": _plain(dict(flow or {})),
             "landmarks": landmarks is not None, "keyframes": keyframes is not None}
+    if alignment is not None:
+        meta["alignment"] = alignment
     if volume_scale is not None:
         meta["volume_scale"] = volume_scale
     trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, checkpoint_path=checkpoint, meta=meta)

@@ -231,7 +231,7 @@ def judge(ends: dict, floors: dict, sizes: dict, frames: list, expected: dict, *
                    f"checked times)")
         return Verdict(True, checks, message, [])
     return Verdict(False, checks, "verdict: FAILED: " + "; ".join(failed),
-                   _advice(checks, bad, run or {}))
+                   _advice(checks, bad, {**(run or {}), "handles": max(expected.get("genus") or [0]) >= 1}))
 
 
 def _advice(checks, bad_topology, run) -> list:
@@ -254,6 +254,9 @@ def _advice(checks, bad_topology, run) -> list:
         tips.append("a bigger flow (flow: {width: 128, n_layers: 12})")
         if run.get("preset") != "paper":
             tips.append("the paper preset on a GPU (preset: paper; hours)")
+    if bad_topology and run.get("handles") and run.get("aligned") is False:
+        tips.insert(0, "the source turned onto the target's principal axes first (train: {align: principal_axes}):"
+                       " a flow cannot turn a handle across, and a pair with handles morphs far better aligned")
     if any(c["name"].startswith("topology_g") for c in checks):
         tips.insert(0, "a finer reconstruction grid (reconstruction: {res: 128}): a part of the shapes is thinner "
                        "than its cells")

@@ -142,6 +142,7 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     import torch
 
     from efis_nb.morphing import fields
+    from efis_nb.morphing.alignment import apply_alignment
     from efis_nb.morphing.task import apply_volume_scale
     from efis_nb.runs.config import MODES
     from efis_nb.training.checkpoint import load_checkpoint, load_flow
@@ -154,8 +155,10 @@ def _reconstruct(run: RunFolder, rc, rec, write_metrics: bool) -> list[Path]:
     s0 = _run_shape(source, rc.sdf, run_dir / "sdf_source.pt")
     s1 = _run_shape(target, rc.sdf, run_dir / "sdf_target.pt")
     ckpt = load_checkpoint(ckpt_path)
-    # a run that equalised volumes (train.equalise_volumes) morphs the rescaled pair: mesh and judge that one
-    s0, s1 = apply_volume_scale(s0, s1, (ckpt.get("meta") or {}).get("volume_scale"))
+    # a run that turned its source (train.align) or equalised volumes (train.equalise_volumes) morphs that
+    # pair: mesh and judge that one
+    meta = ckpt.get("meta") or {}
+    s0, s1 = apply_volume_scale(apply_alignment(s0, meta.get("alignment")), s1, meta.get("volume_scale"))
     g0, g1 = s0.implicit.to(device), s1.implicit.to(device)
     run.claim("meshes", folder=True)
     written, frames, topology = [], {}, {}
@@ -202,12 +205,13 @@ def _judge(rc, rec, metrics, s0, s1, g0, g1, points, ckpt):
     from efis_nb.morphing import verdict
     floors, sizes = verdict.floors(g0, g1, s0, s1, res=rec.res, bound=rec.bound, points=points)
     run = {"stop_reason": ckpt.get("stop_reason"), "steps": ckpt.get("step"), "steps_planned": rc.train.steps,
-           "preset": rc.preset, "time_budget_s": rc.train.time_budget_s, "training_time_s": ckpt.get("elapsed_s")}
+           "preset": rc.preset, "time_budget_s": rc.train.time_budget_s, "training_time_s": ckpt.get("elapsed_s"),
+           "aligned": bool((ckpt.get("meta") or {}).get("alignment"))}
     ends = {k: metrics[k] for k in ("forw_t1_vs_target", "backw_t0_vs_source")}
     return verdict.judge(ends, floors, sizes, metrics["topology"]["forw"], verdict.expected_topology(s0), run=run)
 
 
-def _landmark_metrics(rc, flow, volume_scale: dict | None = None) -> dict | None:
+def _landmark_metrics(rc, flow, volume_scale: dict | None = None, alignment: dict | None = None) -> dict | None:
     """Mean squared landmark error (Table 3) both ways, on the trained and the held-out pairs."""
     import torch
 
@@ -219,6 +223,9 @@ def _landmark_metrics(rc, flow, volume_scale: dict | None = None) -> dict | None
         pairs = rc.landmark_pairs(which)
         if pairs is None:
             continue
+        if alignment:                                                      # the source's pose as trained
+            R, sc, c = (np.asarray(alignment[k], dtype=float) for k in ("rotation", "scale", "offset"))
+            pairs = (sc * (np.asarray(pairs[0], dtype=float) @ R.T) + c, pairs[1])
         a, b = (torch.as_tensor(p, dtype=ref.dtype, device=ref.device) for p in pairs)
         if volume_scale and float(volume_scale.get("alpha", 1.0)) != 1.0:   # as the flow was trained
             a, b = (a * volume_scale["alpha"], b) if volume_scale["scaled"] == 0 else (a, b * volume_scale["alpha"])
@@ -245,8 +252,10 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
         "backw_t0_vs_source": distances_to(frames["backw"][0.0], s0),
         "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times,
                            "topology_refine": rec.topology_refine},
-        "landmarks": _landmark_metrics(rc, flow, (ckpt.get("meta") or {}).get("volume_scale")),
+        "landmarks": _landmark_metrics(rc, flow, (ckpt.get("meta") or {}).get("volume_scale"),
+                                       (ckpt.get("meta") or {}).get("alignment")),
         "volume_scale": (ckpt.get("meta") or {}).get("volume_scale"),
+        "alignment": (ckpt.get("meta") or {}).get("alignment"),
         "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or mesh_topology(fr, rc.dim))}
                             for t, fr in sorted(frames[mode].items())]
                      for mode in [*rec.modes, *(["forw"] if "forw" not in rec.modes else [])]},

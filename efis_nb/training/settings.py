@@ -82,6 +82,14 @@ class TrainConfig:
                                 9.41e-5, 0.0221; all passed their verdicts. The warm-up itself: 7.5 s (ci)
                                 and 12.6 s (laptop flow) on this CPU; after it mean |phi - x| = 5.7e-5 and
                                 3.2e-5 but mean |psi_t - x| = 0.22 and 0.21 (ci, laptop flows, seed 0).
+    align : str                 the source's pose before a morph (:data:`efis_nb.morphing.alignment.ALIGNMENTS`, a
+                                deliberate difference from the paper, which morphs the shapes as given):
+                                ``"none"`` (default), ``"principal_axes"`` (S0 turned onto S1's principal axes of
+                                inertia), ``"auto"`` (those axes for a pair with handles, genus >= 1, when that brings
+                                the shapes closer; the default for mesh files, :data:`REAL_SHAPE_TRAINING`).
+                                Measured on a rocker arm (genus 1) -> the torus, 1500 steps: as given, Chamfer
+                                2.1e-3 / 1.2e-3, Hausdorff 0.33 / 0.22, checked genus 2-13 at t = 0.25-1;
+                                aligned, 1.4e-4 / 1.2e-4, 0.041 / 0.029, genus 1 at 4 of 5 times.
     equalise_volumes : bool     before a morph, rescale the larger shape about the origin until both
                                 insides have the same volume (:func:`equalise_volumes`; the authors always do
                                 it for morphing, ``util.scale_volume``).
@@ -128,6 +136,7 @@ class TrainConfig:
     bend_stretch_weighting: str = "paper"
     bend_stretch_reduction: str = "entries"
     flow_init: str = "exact"
+    align: str = "none"
     equalise_volumes: bool = False
     seed: int = 0
     flow_preset: str = "laptop"
@@ -189,6 +198,9 @@ class TrainConfig:
         if self.bend_stretch_reduction not in REDUCTIONS:
             raise ValueError(f"TrainConfig.bend_stretch_reduction must be one of {list(REDUCTIONS)}, "
                              f"got {self.bend_stretch_reduction!r}")
+        from efis_nb.morphing.alignment import ALIGNMENTS
+        if self.align not in ALIGNMENTS:
+            raise ValueError(f"TrainConfig.align must be one of {list(ALIGNMENTS)}, got {self.align!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"TrainConfig.dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
         from efis_nb.flow.efis_flow import PRESETS as _FLOW_PRESETS
@@ -249,8 +261,12 @@ TRAIN_PRESETS: dict[str, dict] = {
 #: the budget. ``steps`` and ``time_budget_s`` go together: a config that gives either keeps its own.
 #: ``lr`` 3e-4 instead of the built-in shapes' 1e-3: on fandisk -> homer at 1500 steps it gave Chamfer
 #: 2.7e-4 / 6.0e-4 and Hausdorff 0.081 / 0.133 against 4.8e-4 / 7.0e-4 and 0.114 / 0.133 (BENCHMARKS.md).
+#: ``align`` "auto" (every preset): a pair with handles is turned onto the target's principal axes first
+#: (:mod:`efis_nb.morphing.alignment`; a genus-1 part whose hole lies across the torus's did not morph as given).
 REAL_SHAPE_TRAINING: dict[str, dict] = {
-    "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4),
+    "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4, align="auto"),
+    "ci": dict(align="auto"),
+    "paper": dict(align="auto"),
 }
 
 

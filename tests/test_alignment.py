@@ -1,0 +1,67 @@
+"""The source's pose before a morph (efis_nb.morphing.alignment, TrainConfig.align)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from efis_nb.morphing.alignment import alignment_for, apply_alignment, principal_alignment
+from efis_nb.surfaces import shapes
+from efis_nb.surfaces.implicit import Rotate
+from efis_nb.training.settings import train_config
+
+
+def _turned(shape, R):
+    import dataclasses
+    mesh = shape.mesh.copy()
+    mesh.vertices = np.asarray(mesh.vertices) @ R.T
+    return dataclasses.replace(shape, implicit=Rotate(shape.implicit, R), mesh=mesh)
+
+
+def _rot(axis, angle):
+    return trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
+
+
+def test_a_turned_torus_is_turned_back_onto_the_torus():
+    torus = shapes.get("torus")
+    R = _rot([1, 0.3, 0], np.pi / 2 - 0.2) @ _rot([0, 0, 1], 0.7)        # hole axis far from z
+    src = _turned(torus, R)
+    a = principal_alignment(src.mesh, torus.mesh)
+    assert a["chamfer_as_given"] > 1e-2                                    # as given: far apart
+    assert a["chamfer_aligned"] < 2e-3, a        # aligned: the same torus again (to the samples, 5000 each)
+    Q = np.asarray(a["rotation"])
+    assert np.allclose(Q.T @ Q, np.eye(3), atol=1e-9) and np.linalg.det(Q) > 0
+    # the hole axis (z of the torus) is back along z
+    assert abs((Q @ R @ np.array([0.0, 0.0, 1.0]))[2]) > 0.99
+    # "auto" turns a pair with handles when that brings them closer, never a genus-0 pair
+    assert alignment_for("auto", src, torus)["how"] == "auto"
+    sphere, box = shapes.get("sphere"), shapes.get("rounded_box")
+    assert alignment_for("auto", _turned(box, R), sphere) is None
+    assert alignment_for("none", src, torus) is None
+    assert alignment_for("principal_axes", _turned(box, R), box)["chamfer_aligned"] < 1e-3
+
+
+def test_the_aligned_shape_is_one_shape_implicit_and_mesh_and_fits_the_box():
+    bar = shapes.get("bar")                                                # long: turned, it sticks out
+    R = _rot([1, 1, 1], 0.9)
+    a = {"rotation": R.tolist(), "scale": 0.8, "offset": [0.05, -0.02, 0.1]}
+    moved = apply_alignment(bar, a)
+    v = torch.as_tensor(np.asarray(moved.mesh.vertices), dtype=torch.float32)
+    assert moved.implicit(v).abs().max().item() < 2e-3                    # the mesh lies on the new zero set
+    assert moved.implicit(torch.tensor([[0.05, -0.02, 0.1]])).item() < 0   # the centre moved with it
+    assert apply_alignment(bar, None) is bar
+    out = principal_alignment(_turned(bar, R).mesh, shapes.get("torus").mesh)
+    turned = out["scale"] * (np.asarray(bar.mesh.vertices) @ R.T @ np.asarray(out["rotation"]).T) + out["offset"]
+    assert np.abs(turned).max() <= 0.9 + 1e-9
+
+
+def test_align_is_a_named_option_on_for_mesh_files_only():
+    assert train_config("laptop").align == "none" and train_config("ci").align == "none"
+    assert train_config("laptop", real_shapes=True).align == "auto"
+    assert train_config("ci", real_shapes=True).align == "auto"
+    assert train_config("laptop", real_shapes=True, align="none").align == "none"
+    with pytest.raises(ValueError, match=r"TrainConfig.align must be one of \['none', 'principal_axes', 'auto'\]"):
+        train_config("laptop", align="pca")
+    with pytest.raises(ValueError, match="needs two 3D shapes"):
+        alignment_for("principal_axes", shapes.get("circle"), shapes.get("star"))
