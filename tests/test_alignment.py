@@ -65,3 +65,37 @@ def test_align_is_a_named_option_on_for_mesh_files_only():
         train_config("laptop", align="pca")
     with pytest.raises(ValueError, match="needs two 3D shapes"):
         alignment_for("principal_axes", shapes.get("circle"), shapes.get("star"))
+
+
+@pytest.mark.slow
+def test_a_morph_of_a_turned_ring_file_is_turned_recorded_and_rebuilt(tmp_path):
+    """A genus-1 mesh file whose hole lies across the torus's: the run turns it ("auto" for mesh files),
+    records the turn, and meshes and judges the turned source (its t = 0 frame lies flat, as the torus)."""
+    import json
+
+    import yaml
+
+    from efis_nb.runs.cli import main
+    from efis_nb.training.checkpoint import load_checkpoint
+    torus = shapes.get("torus")
+    ring = torus.mesh.copy()
+    ring.vertices = np.asarray(ring.vertices) @ _rot([1, 0, 0], np.pi / 2).T        # hole axis along y
+    ring.export(tmp_path / "ring.ply")
+    cfg = {"source": "ring.ply", "target": "torus", "preset": "ci", "sdf": {"res": 64, "check_res": 64},
+           "train": {"steps": 20, "batch_size": 200},
+           "reconstruction": {"times": [0, 1], "res": 48, "modes": ["forw"]}}
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(cfg))
+    assert main(["morph", str(tmp_path / "r.yaml"), "--out", str(tmp_path / "run")]) == 0
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    a = metrics["alignment"]
+    assert a["how"] == "auto" and a["chamfer_aligned"] < 0.1 * a["chamfer_as_given"]
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["meta"]["alignment"] == a
+    frame = trimesh.load(tmp_path / "run" / "meshes" / "forw_t0.00.ply", process=False)
+    extent = np.ptp(np.asarray(frame.vertices), axis=0)
+    assert extent[2] < 0.6 and extent[1] > 1.2, extent             # flat in z like the torus, not standing in y
+    # with align: none the same file keeps its pose
+    (tmp_path / "n.yaml").write_text(yaml.safe_dump({**cfg, "train": {**cfg["train"], "align": "none"}}))
+    assert main(["morph", str(tmp_path / "n.yaml"), "--out", str(tmp_path / "run_n")]) == 0
+    assert json.loads((tmp_path / "run_n" / "metrics.json").read_text())["alignment"] is None
+    frame = trimesh.load(tmp_path / "run_n" / "meshes" / "forw_t0.00.ply", process=False)
+    assert np.ptp(np.asarray(frame.vertices), axis=0)[1] < 0.6

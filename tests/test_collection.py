@@ -112,6 +112,12 @@ def test_collection_config_errors_are_one_line(tmp_path, capsys):
     assert list(cc.tasks) == ["sphere_to_blob"] and "no_such_shape" in cc.refused["sphere_to_no_such_shape"]
     with pytest.raises(ValueError, match="same run folder name"):
         collection.load_collection_config({"canonical": "sphere", "shapes": ["blob", "blob"]})
+    # every flow starts from the canonical shape in one pose: never turned per target (train.align)
+    with pytest.raises(ValueError, match="train.align must be 'none' in a collection"):
+        collection.load_collection_config({"canonical": "sphere", "shapes": ["blob"],
+                                           "train": {"align": "principal_axes"}})
+    cc = collection.load_collection_config({"canonical": "sphere", "shapes": ["blob"], "train": {"steps": 5}})
+    assert cc.tasks["sphere_to_blob"]["train"] == {"steps": 5, "align": "none"}
 
 
 def test_shipped_collection_configs_validate():
