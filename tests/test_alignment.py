@@ -68,7 +68,7 @@ def test_align_is_a_named_option_on_for_mesh_files_only():
 
 
 @pytest.mark.slow
-def test_a_morph_of_a_turned_ring_file_is_turned_recorded_and_rebuilt(tmp_path):
+def test_a_morph_of_a_turned_ring_file_is_turned_recorded_and_rebuilt(tmp_path, capsys):
     """A genus-1 mesh file whose hole lies across the torus's: the run turns it ("auto" for mesh files),
     records the turn, and meshes and judges the turned source (its t = 0 frame lies flat, as the torus)."""
     import json
@@ -86,6 +86,7 @@ def test_a_morph_of_a_turned_ring_file_is_turned_recorded_and_rebuilt(tmp_path):
            "reconstruction": {"times": [0, 1], "res": 48, "modes": ["forw"]}}
     (tmp_path / "r.yaml").write_text(yaml.safe_dump(cfg))
     assert main(["morph", str(tmp_path / "r.yaml"), "--out", str(tmp_path / "run")]) == 0
+    assert "the source is turned onto the target's principal axes first (train.align: auto" in capsys.readouterr().out
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     a = metrics["alignment"]
     assert a["how"] == "auto" and a["chamfer_aligned"] < 0.1 * a["chamfer_as_given"]
@@ -97,5 +98,6 @@ def test_a_morph_of_a_turned_ring_file_is_turned_recorded_and_rebuilt(tmp_path):
     (tmp_path / "n.yaml").write_text(yaml.safe_dump({**cfg, "train": {**cfg["train"], "align": "none"}}))
     assert main(["morph", str(tmp_path / "n.yaml"), "--out", str(tmp_path / "run_n")]) == 0
     assert json.loads((tmp_path / "run_n" / "metrics.json").read_text())["alignment"] is None
+    assert "principal axes first" not in capsys.readouterr().out
     frame = trimesh.load(tmp_path / "run_n" / "meshes" / "forw_t0.00.ply", process=False)
     assert np.ptp(np.asarray(frame.vertices), axis=0)[1] < 0.6

@@ -454,6 +454,11 @@ def _train_in_folder(run_dir: Path, resolved: dict, *, force: bool, build, claim
             raise
         if state == "resume":
             print(f"{run_dir}: resuming from step {trainer.step} of {steps}")
+        turn = (getattr(trainer, "meta", None) or {}).get("alignment")
+        if turn:          # train.align: the morph starts from the turned source (efis_nb.morphing.alignment)
+            print(f"{run_dir}: the source is turned onto the target's principal axes first (train.align: "
+                  f"{turn['how']}; Chamfer {turn['chamfer_as_given']:.3g} as given, {turn['chamfer_aligned']:.3g} "
+                  "turned); train.align: none keeps its pose")
         try:
             result = trainer.fit()
         except TrainingDiverged as e:
