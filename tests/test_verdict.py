@@ -82,7 +82,7 @@ def test_a_pair_with_handles_that_was_not_turned_is_told_to_turn_it():
     for f in bad:
         f["genus"] = [1, 0]
     as_given = verdict.judge(ENDS_OK, FLOORS, SIZES, bad, ring, run={"preset": "laptop", "aligned": False})
-    assert not as_given.passed and "align: principal_axes" in as_given.advice[0]
+    assert not as_given.passed and any("align: principal_axes" in a for a in as_given.advice)
     turned = verdict.judge(ENDS_OK, FLOORS, SIZES, bad, ring, run={"preset": "laptop", "aligned": True})
     assert not any("align" in a for a in turned.advice)
     genus0 = verdict.judge(ENDS_OK, FLOORS, SIZES, frames(bad=(0.5,)), SPHERE, run={"aligned": False})

@@ -11,14 +11,18 @@ Chamfer 1.4e-4 and Hausdorff 0.041 in the same 1500 steps).
 Neither the paper nor the authors' code turns the shapes: they morph them in the pose they are given
 (their data are pre-aligned). This module is a named, deliberate difference, ``TrainConfig.align``:
 
-* ``"none"``: the pose as given (the paper; built-in shapes, notebooks);
+* ``"none"`` (the default everywhere, as the paper): the pose as given;
 * ``"principal_axes"``: S0 turned by the rotation R (det +1) that maps its principal axes of inertia onto
   S1's, the signs of the axes chosen among the four proper rotations by the smallest Chamfer distance of
   surface samples; then re-centred and, if it sticks out, scaled into the [-0.9, 0.9]^3 of every loaded
-  mesh: x -> s R x + c (:func:`principal_alignment`);
-* ``"auto"`` (the default for mesh files): ``"principal_axes"`` for a pair with handles (genus >= 1), when
-  it brings the shapes closer (smaller Chamfer than as given); the pose as given otherwise: a genus-0
-  pair (two figures, two parts) is usually given upright, and a user expects the morph to start from it.
+  mesh: x -> s R x + c (:func:`principal_alignment`).
+
+It is not a default, because the whole shape's inertia does not say where its handles are: measured with
+the default command (6-minute budget), a rocker arm -> the torus went from Hausdorff 0.33 (as given) to
+0.026 turned, but a cow with a tilted hole drilled through it -> the torus went from 0.032 (as given) to
+0.29 turned (BENCHMARKS.md). A rule that picks the pose from the shapes' Chamfer chose the turn in both
+cases (0.216 -> 0.047 and 0.168 -> 0.055) and was dropped. The verdict of a failed pair with handles
+suggests trying it.
 
 The morph is then of the turned source: its frames, metrics and verdict are of that pose, which the run
 records (``meta["alignment"]``: R, s, c), and :func:`apply_alignment` rebuilds it after training.
@@ -34,7 +38,7 @@ import trimesh
 __all__ = ["ALIGNMENTS", "alignment_for", "apply_alignment", "principal_alignment"]
 
 #: Values of ``TrainConfig.align`` (module docstring).
-ALIGNMENTS = ("none", "principal_axes", "auto")
+ALIGNMENTS = ("none", "principal_axes")
 
 #: Half-width of the box every loaded mesh is normalised into (efis_nb.surfaces.mesh_io.normalise).
 _BOX = 0.9
@@ -96,24 +100,16 @@ def principal_alignment(mesh0: trimesh.Trimesh, mesh1: trimesh.Trimesh, *, n_sam
 
 def alignment_for(how: str, shape0, shape1) -> dict | None:
     """What ``TrainConfig.align`` = ``how`` does to this pair: the :func:`principal_alignment` dict (with
-    ``"how"`` added) or None (the pose as given). ``"auto"``: aligned when the pair has a handle (genus
-    >= 1) and the aligned Chamfer is the smaller. 2D shapes and shapes without a mesh are left as given."""
+    ``"how"`` added) or None (the pose as given)."""
     if how not in ALIGNMENTS:
         raise ValueError(f"align must be one of {ALIGNMENTS}, got {how!r}")
     if how == "none":
         return None
     if shape0.dim != 3 or shape0.mesh is None or shape1.mesh is None:
-        if how == "principal_axes":
-            raise ValueError(f"align: principal_axes needs two 3D shapes with meshes, got a {shape0.dim}D "
-                             f"{getattr(shape0, 'name', 'shape')!r}" + ("" if shape0.mesh is not None else
-                                                                         " without a mesh"))
-        return None
-    if how == "auto" and max(int(getattr(shape0, "genus", 0) or 0), int(getattr(shape1, "genus", 0) or 0)) < 1:
-        return None
-    out = principal_alignment(shape0.mesh, shape1.mesh)
-    if how == "auto" and not out["chamfer_aligned"] < out["chamfer_as_given"]:
-        return None
-    return {"how": how, **out}
+        raise ValueError(f"align: principal_axes needs two 3D shapes with meshes, got a {shape0.dim}D "
+                         f"{getattr(shape0, 'name', 'shape')!r}" + ("" if shape0.mesh is not None else
+                                                                     " without a mesh"))
+    return {"how": how, **principal_alignment(shape0.mesh, shape1.mesh)}
 
 
 def apply_alignment(shape0, alignment: dict | None):

@@ -255,8 +255,9 @@ def _advice(checks, bad_topology, run) -> list:
         if run.get("preset") != "paper":
             tips.append("the paper preset on a GPU (preset: paper; hours)")
     if bad_topology and run.get("handles") and run.get("aligned") is False:
-        tips.insert(0, "the source turned onto the target's principal axes first (train: {align: principal_axes}):"
-                       " a flow cannot turn a handle across, and a pair with handles morphs far better aligned")
+        tips.append("the source turned onto the target's principal axes first (train: {align: principal_axes}):"
+                    " it helps when the handles lie across each other (a rocker arm -> torus: Hausdorff 0.33 -> "
+                    "0.026), and it can hurt (a holed cow -> torus: 0.032 -> 0.29), so compare both")
     if any(c["name"].startswith("topology_g") for c in checks):
         tips.insert(0, "a finer reconstruction grid (reconstruction: {res: 128}): a part of the shapes is thinner "
                        "than its cells")

@@ -85,11 +85,9 @@ class TrainConfig:
     align : str                 the source's pose before a morph (:data:`efis_nb.morphing.alignment.ALIGNMENTS`, a
                                 deliberate difference from the paper, which morphs the shapes as given):
                                 ``"none"`` (default), ``"principal_axes"`` (S0 turned onto S1's principal axes of
-                                inertia), ``"auto"`` (those axes for a pair with handles, genus >= 1, when that brings
-                                the shapes closer; the default for mesh files, :data:`REAL_SHAPE_TRAINING`).
-                                Measured on a rocker arm (genus 1) -> the torus, 1500 steps: as given, Chamfer
-                                2.1e-3 / 1.2e-3, Hausdorff 0.33 / 0.22, checked genus 2-13 at t = 0.25-1;
-                                aligned, 1.4e-4 / 1.2e-4, 0.041 / 0.029, genus 1 at 4 of 5 times.
+                                inertia). Not a default: with the default command, a rocker arm -> the torus
+                                went from Hausdorff 0.33 to 0.026 turned, a cow with a tilted hole -> the torus
+                                from 0.032 to 0.29 (:mod:`efis_nb.morphing.alignment`).
     equalise_volumes : bool     before a morph, rescale the larger shape about the origin until both
                                 insides have the same volume (:func:`equalise_volumes`; the authors always do
                                 it for morphing, ``util.scale_volume``).
@@ -261,12 +259,8 @@ TRAIN_PRESETS: dict[str, dict] = {
 #: the budget. ``steps`` and ``time_budget_s`` go together: a config that gives either keeps its own.
 #: ``lr`` 3e-4 instead of the built-in shapes' 1e-3: on fandisk -> homer at 1500 steps it gave Chamfer
 #: 2.7e-4 / 6.0e-4 and Hausdorff 0.081 / 0.133 against 4.8e-4 / 7.0e-4 and 0.114 / 0.133 (BENCHMARKS.md).
-#: ``align`` "auto" (every preset): a pair with handles is turned onto the target's principal axes first
-#: (:mod:`efis_nb.morphing.alignment`; a genus-1 part whose hole lies across the torus's did not morph as given).
 REAL_SHAPE_TRAINING: dict[str, dict] = {
-    "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4, align="auto"),
-    "ci": dict(align="auto"),
-    "paper": dict(align="auto"),
+    "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4),
 }
 
 
