@@ -348,3 +348,35 @@ def test_check_pair():
 def test_names_list_every_pose_of_the_figure():
     from efis_nb.surfaces import figure
     assert [n for n in shapes.names(3) if n.startswith("figure_")] == [f"figure_{p}" for p in figure.POSES]
+
+
+# ------------------------------------------------------------------ shapes of any implicit (Fig. 25)
+def test_from_implicit_rbf_sphere_and_circle():
+    # one Gaussian, w = 1, level 0.5: exp(-r^2 / (2 sigma^2)) = 0.5 at r = sigma sqrt(2 ln 2), a sphere / circle
+    from efis_nb.surfaces import implicit as imp
+    sigma = 0.3
+    radius = sigma * math.sqrt(2 * math.log(2))
+    s3 = shapes.from_implicit(imp.RBFImplicit([[0.1, 0.0, -0.1]], [1.0], sigma=sigma, level=0.5), "rbf3", res=48)
+    assert s3.dim == 3 and s3.genus == 0 and s3.mesh.is_watertight and s3.resolution == 48
+    r = np.linalg.norm(np.asarray(s3.mesh.vertices) - [0.1, 0.0, -0.1], axis=1)
+    assert np.abs(r - radius).max() < 1e-5 and s3.mesh.volume > 0
+    s2 = shapes.from_implicit(imp.RBFImplicit([[0.0, 0.2]], [1.0], sigma=sigma, level=0.5), "rbf2", res=64)
+    assert s2.dim == 2 and s2.genus == 0 and len(s2.polyline) == 1
+    c = s2.polyline[0]
+    assert np.array_equal(c[0], c[-1]) and shapes._signed_area(c) > 0          # closed, inside on the left
+    assert np.abs(np.linalg.norm(c - [0.0, 0.2], axis=1) - radius).max() < 1e-5
+
+
+def test_from_implicit_measures_genus_and_refuses_what_no_flow_can_morph():
+    from efis_nb.surfaces import implicit as imp
+    torus = shapes.from_implicit(imp.Torus(0.5, 0.2), "t", res=48)
+    assert torus.genus == 1
+    with pytest.raises(ValueError, match="genus 1, expected 0"):
+        shapes.from_implicit(imp.Torus(0.5, 0.2), "t", res=48, genus=0)
+    apart = imp.RBFImplicit([[-0.6, 0, 0], [0.6, 0, 0]], [1.0, 1.0], sigma=0.15, level=0.5)
+    with pytest.raises(ValueError, match="2 separate parts"):
+        shapes.from_implicit(apart, "two", res=48)
+    with pytest.warns(UserWarning, match="cut by the grid box"), pytest.raises(ValueError, match="not closed"):
+        shapes.from_implicit(imp.Sphere(1.3), "big", res=32)       # cut by the box
+    with pytest.raises(ValueError, match="res must be"):
+        shapes.from_implicit(imp.Sphere(0.5), "s", res=8)

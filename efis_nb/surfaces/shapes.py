@@ -53,6 +53,7 @@ __all__ = [
     "check_mesh",
     "check_pair",
     "editing_handles",
+    "from_implicit",
     "get",
     "load_mesh",
     "load_prepared",
@@ -279,6 +280,57 @@ def get(name: str, res: int | None = None) -> Shape:
         mesh=None if shape.mesh is None else shape.mesh.copy(),
         polyline=None if shape.polyline is None else [c.copy() for c in shape.polyline],
     )
+
+
+def from_implicit(g: imp.Implicit, name: str, *, res: int = 96, genus: int | None = None,
+                  description: str = "") -> Shape:
+    """A :class:`Shape` of any implicit g (negative inside), its surface made as the built-in shapes' are.
+
+    EFIS needs only a Lipschitz implicit that can be queried and differentiated anywhere (Sec. 9, Fig. 25:
+    Gaussian RBF sums, :class:`efis_nb.surfaces.implicit.RBFImplicit`); this gives such a g the surface
+    samples and the mesh (3D) or closed curves (2D) that a morph, its metrics and its views take: marching
+    cubes / squares of g at ``res`` over [-1, 1]^d, vertices Newton-projected onto g = 0.
+
+    Parameters
+    ----------
+    g : Implicit with ``dim`` 2 or 3, g : (N, dim) -> (N,).
+    name : str.  description : str.
+    res : int, the meshing resolution over [-1, 1]^dim (>= 16).
+    genus : int, optional; the genus (3D) or number of holes (2D) the surface must have: ValueError if the
+        surface made has another one. None: measured (:func:`efis_nb.surfaces.topology.surface_topology`).
+
+    Raises
+    ------
+    ValueError when the zero set is empty, leaves the box [-1, 1]^d, has more than one component (a flow
+    cannot split or merge parts), or has another genus than ``genus``.
+    """
+    from efis_nb.surfaces.topology import surface_topology
+    dim = getattr(g, "dim", None)
+    if dim not in (2, 3):
+        raise ValueError(f"from_implicit: g must be an Implicit of dim 2 or 3, got dim={dim!r}")
+    if isinstance(res, bool) or int(res) != res or res < 16:
+        raise ValueError(f"from_implicit: res must be an integer >= 16, got {res!r}")
+    res = int(res)
+    if dim == 3:
+        mesh = _mesh_of(g, res)
+        if len(mesh.faces) == 0:
+            raise ValueError(f"from_implicit: the zero set of {name!r} is empty in [-1, 1]^3")
+        topo = surface_topology(mesh)
+        if not topo["closed"]:
+            raise ValueError(f"from_implicit: the surface of {name!r} is not closed in [-1, 1]^3 "
+                             f"({topo['boundary_edges']} boundary edges): does the shape fit in the box?")
+        solids, found = topo["components"], topo["genus"][0]
+        out = Shape(name, 3, g, mesh=mesh, genus=found, description=description, resolution=res)
+    else:
+        curves = _curves_of(g, res)
+        solids, found = _count_regions(curves)
+        out = Shape(name, 2, g, polyline=curves, genus=found, description=description, resolution=res)
+    if solids != 1:
+        raise ValueError(f"from_implicit: {name!r} has {solids} separate parts; expected one piece "
+                         "(a flow cannot split or merge parts)")
+    if genus is not None and found != genus:
+        raise ValueError(f"from_implicit: {name!r} has genus {found}, expected {genus}")
+    return out
 
 
 #: Shape families defined by modules that build on this one, ``prefix -> make(rest_of_name, res)``:
