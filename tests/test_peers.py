@@ -451,3 +451,58 @@ def test_bad_inputs_give_clear_errors():
         f(torch.zeros(4, 2), torch.zeros(5))
     with pytest.raises(ValueError, match="activation"):
         LipMLPField(2, 8, 2, activation="gelu")
+
+
+def test_zero_set_over_t_topology_and_enclosed_area():
+    from efis_nb.baselines.peers import zero_level_curves, zero_set_over_t
+
+    runs = _small_comparison()
+    zs = zero_set_over_t(runs["EFIS"], (0.0, 1.0), res=96)
+    assert zs["topology"] == [1, 1] and zs["measure"].shape == (2,)
+    # at t = 0, f0 = g0 exactly (phi((x, 0), 0) = x): the circle of radius 0.6, area pi 0.36
+    assert abs(zs["measure"][0] / (math.pi * 0.36) - 1) < 0.01
+    lip = zero_set_over_t(runs["LipMLP"], (0.0, 0.5, 1.0), res=48)
+    assert lip["topology"] == zero_level_curves(runs["LipMLP"], (0.0, 0.5, 1.0), res=48)
+
+    class Flat:                                         # a field method whose field has no zero set
+        source, method, is_flow = runs["LipMLP"].source, "lipmlp", False
+
+        @staticmethod
+        def field():
+            return type("F", (), {"dim": 2, "__call__": lambda self, x, t: x[:, 0] * 0 + 1.0,
+                                  "at": lambda self, t: (lambda x: x[:, 0] * 0 + 1.0)})()
+
+    flat = zero_set_over_t(Flat(), (0.0, 0.5), res=16)
+    assert flat["topology"] == [0, 0] and np.array_equal(flat["measure"], [0.0, 0.0])
+
+
+@functools.cache
+def _small_comparison_3d():
+    from efis_nb.morphing.task import morph
+    return {"EFIS": morph("sphere", "rounded_box", preset="ci", steps=3, batch_size=100),
+            "LipMLP": fit_peer("lipmlp", "sphere", "rounded_box", preset="ci", steps=3, batch_size=100)}
+
+
+def test_zero_set_over_t_and_the_table_in_3d():
+    from efis_nb.baselines.peers import compare_methods, format_comparison, zero_set_over_t
+    from efis_nb.surfaces import implicit
+
+    runs = _small_comparison_3d()
+    zs = zero_set_over_t(runs["EFIS"], (0.0, 1.0), res=40)
+    assert zs["topology"] == [(1, 0), (1, 0)]                       # a sphere carried by a flow
+    assert abs(zs["measure"][0] / (4 / 3 * math.pi * 0.6 ** 3) - 1) < 0.03     # f0(., 0) = g0: the sphere's volume
+
+    class Big:                                          # a field whose zero set (radius 1.5) is cut by the box
+        source, method, is_flow = runs["LipMLP"].source, "lipmlp", False
+
+        @staticmethod
+        def field():
+            s = implicit.Sphere(1.5)
+            return type("F", (), {"dim": 3, "__call__": lambda self, x, t: s(x), "at": lambda self, t: s})()
+
+    big = zero_set_over_t(Big(), (0.5,), res=16)                   # (the meshing's warning is the answer: silenced)
+    assert big["topology"] == [None] and np.isnan(big["measure"][0])
+    rows = compare_methods(runs, res=32, n_samples=300, group_n=100, topology_times=(0.0, 0.5, 1.0))
+    assert rows[0]["curves"] == [(1, 0)] * 3 and len(rows[0]["volume"]) == 3 and rows[0]["volume"][0] > 0.8
+    lines = format_comparison(rows).splitlines()
+    assert "| components/genus over t | volume over t |" in lines[0] and "| 1/0 1/0 1/0 |" in lines[2]

@@ -33,9 +33,10 @@ Not built: INSD (Sang et al. 2025). :data:`NOT_BUILT` says why and what is missi
 
 Comparing them (notebook 06): :func:`compare_methods` gives one row per trained method (EFIS's
 :class:`~efis_nb.morphing.task.MorphResult` included) with :func:`end_chamfer`, :func:`motion_share` (the Neural
-Flow's inertia, Sec. 6.1), :func:`zero_level_curves` over t, whether trajectories and the group law exist and
-E_group (Eq. 21) where they do, and the training time over EFIS's beside the paper's Table 1 ratio
-(:data:`PAPER_TABLE1`, :func:`paper_time_ratios`); :func:`format_comparison` prints the rows as a table.
+Flow's inertia, Sec. 6.1), :func:`zero_set_over_t` (the topology of the method's own zero set and the area or
+volume it encloses, over t), whether trajectories and the group law exist and E_group (Eq. 21) where they do,
+and the training time over EFIS's beside the paper's Table 1 ratio (:data:`PAPER_TABLE1`,
+:func:`paper_time_ratios`); :func:`format_comparison` prints the rows as a table. 2D and 3D pairs alike.
 
 Checkpoints and resuming are not supported for peers (the package's checkpoint format describes EFIS
 flows); everything else of the :class:`~efis_nb.training.trainer.Trainer` (guards, best weights, time
@@ -57,7 +58,7 @@ from efis_nb.training.trainer import Callback, Trainer
 
 __all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerResult", "compare_methods", "end_chamfer",
            "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios",
-           "zero_level_curves"]
+           "zero_level_curves", "zero_set_over_t"]
 
 #: The methods :func:`fit_peer` trains.
 PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise", "adadiv")
@@ -401,16 +402,17 @@ def compare_methods(results: dict, *, reference: str | None = None, reference_s:
     res, bound, n_samples : as for :func:`end_chamfer`.
     group_n, seed : points and seed of E_group (:func:`efis_nb.morphing.metrics.group_error`, Eq. 21).
     t_share : the time of :func:`motion_share`.
-    topology_times : the times at which the zero-level curves of the method's own field are counted (the
-        topology over t: :func:`zero_level_curves`).
+    topology_times : the times at which the method's own zero set is measured (:func:`zero_set_over_t`: its
+        topology and the area (2D) or volume (3D) it encloses, over t).
 
     Returns
     -------
     list of dict with ``name``, ``method`` (``"efis"`` or a :data:`PEERS` key), ``steps``, ``elapsed_s``,
     ``time_ratio``, ``chamfer0``, ``chamfer1``, ``hausdorff0``, ``hausdorff1``, ``trajectories`` (bool),
     ``motion_share`` (None without trajectories), ``group_law`` (bool: the method has a flow, so the group law
-    is defined), ``E_group`` (None without), ``curves`` (the number of zero-level curves at each of
-    ``topology_times``), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or
+    is defined), ``E_group`` (None without), ``curves`` (at each of ``topology_times``, the zero set's topology:
+    the number of curves in 2D, (components, genus) in 3D), ``volume`` (at each of ``topology_times``, the area
+    (2D) or volume (3D) it encloses), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or
     None), ``paper_ratio_range`` ((min, max) over Table 1's pairs, or None).
     """
     from efis_nb.morphing.metrics import group_error
@@ -426,12 +428,13 @@ def compare_methods(results: dict, *, reference: str | None = None, reference_s:
     for name, r in results.items():
         key, traj = _method_key(r), has_trajectories(r)
         paper = paper_time_ratios(key)
+        zs = zero_set_over_t(r, topology_times, res=res, bound=bound)
         row = {"name": name, "method": key, "steps": len(r.history), "elapsed_s": float(r.elapsed_s),
                "time_ratio": float(r.elapsed_s) / ref_s if ref_s > 0 else float("nan"),
                **end_chamfer(r, res=res, bound=bound, n_samples=n_samples), "trajectories": traj,
                "motion_share": motion_share(r, t_share) if traj else None, "group_law": traj,
                "E_group": group_error(r.flow, n=group_n, dim=r.source.dim, seed=seed) if traj else None,
-               "curves": zero_level_curves(r, topology_times, res=res, bound=bound),
+               "curves": zs["topology"], "volume": [float(v) for v in zs["measure"]],
                "paper_ratio": (1.0 if key == "efis" else paper.get("falcon-witch")),
                "paper_ratio_range": ((min(paper.values()), max(paper.values())) if paper else
                                      ((1.0, 1.0) if key == "efis" else None))}
@@ -466,15 +469,65 @@ def zero_level_curves(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.
     return out
 
 
+def zero_set_over_t(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 128,
+                    bound: float = 1.2) -> dict:
+    """The morph's own zero set at each time, in 2D or 3D: its topology and the area or volume it encloses.
+
+    The field is the one the method produces itself (as in :func:`zero_level_curves`): ``forw`` for results
+    with a flow, f0 = g0(phi((x, t), -t)) (Eq. 18), the network f(x, t) for the field methods; its zero set by
+    :func:`efis_nb.morphing.fields.mesh_sequence` on a ``res`` grid over [-bound, bound]^d.
+
+    Returns
+    -------
+    dict with
+    ``topology`` : list, one per time: 2D the number of curves (as :func:`zero_level_curves`), 3D
+        ``(components, genus)`` (:func:`efis_nb.surfaces.topology.topology_over_time`); ``(0, 0)`` / 0 for an
+        empty zero set; 3D ``None`` where the mesh is not closed (cut by the box), whose genus is undefined.
+    ``measure`` : (T,) float array, the enclosed area (2D: the sum of the curves' signed areas, inside on the
+        left, so holes subtract) or volume (3D: the mesh's, NaN where it is not closed); 0 for an empty zero set.
+    """
+    import warnings
+
+    from efis_nb.morphing.fields import mesh_sequence
+    from efis_nb.surfaces.topology import topology_over_time
+
+    f = result.field("forw") if has_trajectories(result) else result.field()
+    dim = result.source.dim
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="level 0.0 is not crossed")
+        warnings.filterwarnings("ignore", message="the surface is cut by the grid box")
+        frames = mesh_sequence(f, [float(t) for t in times], res=res, bound=bound, progress=False, allow_empty=True)
+    topo, measure = [], []
+    for frame in frames:
+        if dim == 2:
+            topo.append(len(frame))
+            measure.append(sum(0.5 * float(np.sum(c[:-1, 0] * c[1:, 1] - c[1:, 0] * c[:-1, 1])) for c in frame))
+            continue
+        if len(frame.faces) == 0:
+            topo.append((0, 0))
+            measure.append(0.0)
+        elif frame.is_watertight:
+            topo.append(topology_over_time([frame])[0])
+            measure.append(float(frame.volume))
+        else:
+            topo.append(None)
+            measure.append(float("nan"))
+    return {"topology": topo, "measure": np.asarray(measure, dtype=float)}
+
+
 def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float = 0.5) -> str:
     """The rows of :func:`compare_methods` as a Markdown table (``IPython.display.Markdown`` draws it) or, with
     ``markdown=False``, as aligned plain text. A method without a zero set at an end shows "no zero set";
-    the paper's Table 1 ratio is given on falcon-witch, with its range over the table's six pairs."""
+    the paper's Table 1 ratio is given on falcon-witch, with its range over the table's six pairs. The zero set
+    over t reads as the number of curves (2D) or components/genus (3D, "open" where a mesh is cut by the box),
+    beside the area (2D) or volume (3D) it encloses."""
     if not rows:
         raise ValueError("format_comparison needs at least one row")
+    is_3d = any(c is None or isinstance(c, tuple) for r in rows for c in r["curves"])
     header = ["method", "steps", "training", "x ref.", "paper x EFIS (Table 1)", "Chamfer t=0", "Chamfer t=1",
-              "Hausdorff t=0", "Hausdorff t=1", f"motion share at t={t_share:g}", "curves over t", "trajectories",
-              "group law: E_group"]
+              "Hausdorff t=0", "Hausdorff t=1", f"motion share at t={t_share:g}",
+              "components/genus over t" if is_3d else "curves over t", "volume over t" if is_3d else "area over t",
+              "trajectories", "group law: E_group"]
 
     def dist(v, fmt):
         return "no zero set" if not np.isfinite(v) else format(v, fmt)
@@ -490,7 +543,8 @@ def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float
     body = [[r["name"], str(r["steps"]), f"{r['elapsed_s']:.1f} s", f"{r['time_ratio']:.2f}", paper(r),
              dist(r["chamfer0"], ".2e"), dist(r["chamfer1"], ".2e"), dist(r["hausdorff0"], ".3f"),
              dist(r["hausdorff1"], ".3f"), "-" if r["motion_share"] is None else f"{r['motion_share']:.2f}",
-             " ".join(map(str, r["curves"])),
+             " ".join(_topology_text(c) for c in r["curves"]),
+             " ".join("-" if not np.isfinite(v) else f"{v:.3f}" for v in r["volume"]),
              "yes" if r["trajectories"] else "no (f(x, t) only)",
              f"yes: {r['E_group']:.1e}" if r["group_law"] else "no (no map)"] for r in rows]
     if markdown:
@@ -501,3 +555,9 @@ def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float
     def fmt(cells):
         return "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, body)])
+
+
+def _topology_text(c) -> str:
+    if c is None:
+        return "open"
+    return f"{c[0]}/{c[1]}" if isinstance(c, tuple) else str(c)
