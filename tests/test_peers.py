@@ -490,6 +490,7 @@ def test_zero_set_over_t_and_the_table_in_3d():
     runs = _small_comparison_3d()
     zs = zero_set_over_t(runs["EFIS"], (0.0, 1.0), res=40)
     assert zs["topology"] == [(1, 0), (1, 0)]                       # a sphere carried by a flow
+    assert len(zs["frames"]) == 2 and abs(zs["frames"][0].volume - zs["measure"][0]) < 1e-12
     assert abs(zs["measure"][0] / (4 / 3 * math.pi * 0.6 ** 3) - 1) < 0.03     # f0(., 0) = g0: the sphere's volume
 
     class Big:                                          # a field whose zero set (radius 1.5) is cut by the box

@@ -485,6 +485,8 @@ def zero_set_over_t(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0)
         empty zero set; 3D ``None`` where the mesh is not closed (cut by the box), whose genus is undefined.
     ``measure`` : (T,) float array, the enclosed area (2D: the sum of the curves' signed areas, inside on the
         left, so holes subtract) or volume (3D: the mesh's, NaN where it is not closed); 0 for an empty zero set.
+    ``frames`` : list, one per time: the zero set itself (2D a list of (M, 2) curves, 3D a trimesh.Trimesh,
+        empty where there is none), for drawing.
     """
     import warnings
 
@@ -512,7 +514,7 @@ def zero_set_over_t(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0)
         else:
             topo.append(None)
             measure.append(float("nan"))
-    return {"topology": topo, "measure": np.asarray(measure, dtype=float)}
+    return {"topology": topo, "measure": np.asarray(measure, dtype=float), "frames": frames}
 
 
 def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float = 0.5) -> str:
