@@ -2,6 +2,7 @@
 
 What only a browser can show, on a 1280 x 800 screen:
 
+* (the ablation sections, :data:`ABLATION_SECTIONS`, static figures only, are left out of the copy)
 * the widgets fit: the 2D scrubber's picture (shown at the size it was rendered, not stretched) and its
   slider, above it, are both on screen at once, and so are the 3D scrubber's and live view's canvas and
   slider (a cell appended to the copy of the notebook builds a 2D scrubber: notebook 01 is too long to
@@ -503,6 +504,25 @@ def _static_html(nb_json: dict, tmp: Path) -> tuple[str, Path]:
     return html, path
 
 
+#: The sections of notebook 02 left out of the browser's copy: the ablations (Figs. 23-25) draw static figures
+#: only, no widget, and nbval runs them in the same ``make test``; they would add about 30 s here.
+ABLATION_SECTIONS = ("## 6 · ", "## 7 · ", "## 8 · ")
+
+
+def _without_ablations(cells):
+    """The cells of the notebook but those of :data:`ABLATION_SECTIONS` (each up to the next ``## `` heading)."""
+    kept, skipping, dropped = [], False, 0
+    for cell in cells:
+        src = cell.source if isinstance(cell.source, str) else "".join(cell.source)
+        if cell.cell_type == "markdown" and src.startswith("## "):
+            skipping = src.startswith(ABLATION_SECTIONS)
+            dropped += skipping
+        if not skipping:
+            kept.append(cell)
+    assert dropped == len(ABLATION_SECTIONS), f"expected the sections {ABLATION_SECTIONS} in {NOTEBOOK.name}"
+    return kept
+
+
 def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
     _requirements()
     import nbformat
@@ -514,6 +534,7 @@ def test_notebook_02_in_a_real_browser(tmp_path, capsys, record_property):
     for cell in nb.cells:                          # a clean copy: the repository's file is never touched
         if cell.cell_type == "code":
             cell.outputs, cell.execution_count = [], None
+    nb.cells = _without_ablations(nb.cells)
     nb.cells.append(nbformat.v4.new_code_cell(EXTRA_CELL))
     nbformat.write(nb, root / NOTEBOOK.name)
 

@@ -35,10 +35,10 @@ import itertools
 import numpy as np
 import trimesh
 
+from efis_nb.training.settings import ALIGNMENTS
+
 __all__ = ["ALIGNMENTS", "alignment_for", "apply_alignment", "principal_alignment"]
 
-#: Values of ``TrainConfig.align`` (module docstring).
-ALIGNMENTS = ("none", "principal_axes")
 
 #: Half-width of the box every loaded mesh is normalised into (efis_nb.surfaces.mesh_io.normalise).
 _BOX = 0.9

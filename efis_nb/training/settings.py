@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ['FLOW_INITS', 'LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig', 'train_config']
+__all__ = ['ALIGNMENTS', 'FLOW_INITS', 'LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig', 'train_config']
 
 #: Upper bounds of the work one config may ask for (about 20 and 50 times the paper's 45001 steps and
 #: batch 20000): a typo such as ``steps: 100000000000`` is refused instead of training until killed.
@@ -196,7 +196,6 @@ class TrainConfig:
         if self.bend_stretch_reduction not in REDUCTIONS:
             raise ValueError(f"TrainConfig.bend_stretch_reduction must be one of {list(REDUCTIONS)}, "
                              f"got {self.bend_stretch_reduction!r}")
-        from efis_nb.morphing.alignment import ALIGNMENTS
         if self.align not in ALIGNMENTS:
             raise ValueError(f"TrainConfig.align must be one of {list(ALIGNMENTS)}, got {self.align!r}")
         if self.dtype not in _DTYPES:
@@ -259,6 +258,9 @@ TRAIN_PRESETS: dict[str, dict] = {
 #: the budget. ``steps`` and ``time_budget_s`` go together: a config that gives either keeps its own.
 #: ``lr`` 3e-4 instead of the built-in shapes' 1e-3: on fandisk -> homer at 1500 steps it gave Chamfer
 #: 2.7e-4 / 6.0e-4 and Hausdorff 0.081 / 0.133 against 4.8e-4 / 7.0e-4 and 0.114 / 0.133 (BENCHMARKS.md).
+#: Values of ``TrainConfig.align``, the source's pose before a morph (:mod:`efis_nb.morphing.alignment`).
+ALIGNMENTS = ("none", "principal_axes")
+
 REAL_SHAPE_TRAINING: dict[str, dict] = {
     "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4),
 }
