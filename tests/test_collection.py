@@ -116,8 +116,9 @@ def test_collection_config_errors_are_one_line(tmp_path, capsys):
     with pytest.raises(ValueError, match="train.align must be 'none' in a collection"):
         collection.load_collection_config({"canonical": "sphere", "shapes": ["blob"],
                                            "train": {"align": "principal_axes"}})
-    cc = collection.load_collection_config({"canonical": "sphere", "shapes": ["blob"], "train": {"steps": 5}})
-    assert cc.tasks["sphere_to_blob"]["train"] == {"steps": 5, "align": "none"}
+    cc = collection.load_collection_config({"canonical": "sphere", "shapes": ["blob"],
+                                            "train": {"steps": 5, "align": "none"}})
+    assert list(cc.tasks) == ["sphere_to_blob"]
 
 
 def test_shipped_collection_configs_validate():
@@ -185,7 +186,7 @@ def _wait_for(paths, proc, seconds=300):
 
 
 @pytest.mark.slow
-def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path):
+def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path, capsys):
     """SIGTERM of the driver (a real process): the running flow saves its checkpoint, the queued ones do not
     start, index.json lists them all as pending (none failed), one line says how to resume, exit 143 and no
     traceback or engine noise; a second driver on the same folder meanwhile gets the lock error; the same
@@ -206,9 +207,11 @@ def test_collection_stops_cleanly_on_sigterm_is_locked_and_resumes(tmp_path):
     try:
         first = _wait_for([out / f"sphere_to_{s}" / "checkpoint.pt" for s in cfg["shapes"]], driver).parent.name
         queued = next(f"sphere_to_{s}" for s in cfg["shapes"] if f"sphere_to_{s}" != first)   # one worker
-        second = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
-        assert second.returncode == 2, second
-        assert second.stderr.splitlines() == [
+        # the second driver in this process (the CLI's own main): a subprocess needs seconds to import torch,
+        # in which the first flow could finish its steps on a loaded machine and leave nothing to stop
+        capsys.readouterr()
+        assert main(cmd[3:]) == 2
+        assert capsys.readouterr().err.splitlines() == [
             f"efis-nb: error: {out} is locked by pid {driver.pid}, another efis_nb process working in this "
             "collection folder; wait for it to finish (or stop it), or choose another --out"]
         driver.send_signal(signal.SIGTERM)

@@ -396,7 +396,7 @@ def test_zero_level_curves_count_what_a_field_shows():
 
         @staticmethod
         def field():
-            return type("F", (), {"at": staticmethod(lambda t: (lambda x: x[:, 0] * 0 + 1.0))})()
+            return type("F", (), {"dim": 2, "at": staticmethod(lambda t: (lambda x: x[:, 0] * 0 + 1.0))})()
 
     assert zero_level_curves(Flat(), (0.0, 0.5), res=16) == [0, 0]
 

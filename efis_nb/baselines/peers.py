@@ -449,24 +449,14 @@ def zero_level_curves(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.
     The field is the one a method produces itself: for results with a flow ``forw``,
     f0 = g0(phi((x, t), -t)) (Eq. 18; the source carried, one curve at every t for a flow of a one-curve
     source, up to the grid), for the field methods their f(x, t). Contours by
-    :func:`efis_nb.surfaces.meshing.extract_contours` on a ``res`` grid over [-bound, bound]^2; a time
+    :func:`efis_nb.surfaces.meshing.extract_contours` on a ``res`` grid over [-bound, bound]^2, through
+    :func:`zero_set_over_t` (the field must have ``dim`` 2, as every SpaceTimeField has); a time
     without a zero set counts 0, a curve cut by the box counts as one (neither prints a warning: the count is
     the answer).
     """
-    import warnings
-
-    from efis_nb.surfaces.meshing import extract_contours
-
     if result.source.dim != 2:
-        raise ValueError("zero_level_curves counts 2D curves; for 3D meshes use efis_nb.morphing.topology")
-    f = result.field("forw") if has_trajectories(result) else result.field()
-    out = []
-    for t in times:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="level 0.0 is not crossed")
-            warnings.filterwarnings("ignore", message="the surface is cut by the grid box")
-            out.append(len(extract_contours(f.at(float(t)), res=res, bound=bound, allow_empty=True, progress=False)))
-    return out
+        raise ValueError("zero_level_curves counts 2D curves; for 3D meshes use zero_set_over_t")
+    return zero_set_over_t(result, times, res=res, bound=bound)["topology"]
 
 
 def zero_set_over_t(result, times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0), *, res: int = 128,

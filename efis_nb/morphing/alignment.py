@@ -37,7 +37,7 @@ import trimesh
 
 from efis_nb.training.settings import ALIGNMENTS
 
-__all__ = ["ALIGNMENTS", "alignment_for", "apply_alignment", "principal_alignment"]
+__all__ = ["ALIGNMENTS", "alignment_for", "apply_alignment", "move_points", "principal_alignment"]
 
 
 #: Half-width of the box every loaded mesh is normalised into (efis_nb.surfaces.mesh_io.normalise).
@@ -105,11 +105,22 @@ def alignment_for(how: str, shape0, shape1) -> dict | None:
         raise ValueError(f"align must be one of {ALIGNMENTS}, got {how!r}")
     if how == "none":
         return None
-    if shape0.dim != 3 or shape0.mesh is None or shape1.mesh is None:
-        raise ValueError(f"align: principal_axes needs two 3D shapes with meshes, got a {shape0.dim}D "
-                         f"{getattr(shape0, 'name', 'shape')!r}" + ("" if shape0.mesh is not None else
-                                                                     " without a mesh"))
+    for who, shape in (("source", shape0), ("target", shape1)):
+        if shape.dim != 3 or shape.mesh is None:
+            raise ValueError(f"align: principal_axes needs two 3D shapes with meshes; the {who} "
+                             f"{getattr(shape, 'name', '')!r} is {shape.dim}D"
+                             + ("" if shape.mesh is not None else ", without a mesh"))
     return {"how": how, **principal_alignment(shape0.mesh, shape1.mesh)}
+
+
+def move_points(points, alignment: dict | None) -> np.ndarray:
+    """Points of the source (N, 3), e.g. its landmarks, moved with it by a recorded alignment (x -> s R x + c);
+    unchanged (as an array) for None."""
+    p = np.asarray(points, dtype=np.float64)
+    if not alignment:
+        return p
+    R, s, c = (np.asarray(alignment[k], dtype=np.float64) for k in ("rotation", "scale", "offset"))
+    return _similarity(p, R, float(s), c)
 
 
 def apply_alignment(shape0, alignment: dict | None):
@@ -124,6 +135,6 @@ def apply_alignment(shape0, alignment: dict | None):
     mesh = None
     if shape0.mesh is not None:
         mesh = shape0.mesh.copy()
-        mesh.vertices = _similarity(np.asarray(mesh.vertices), R, s, c)
+        mesh.vertices = move_points(mesh.vertices, alignment)
     desc = f"{shape0.description} (turned onto the target's principal axes)"
     return dataclasses.replace(shape0, implicit=g, mesh=mesh, description=desc)

@@ -242,16 +242,14 @@ def build_morph_trainer(source, target, preset: str = "laptop", *, flow: dict | 
     cfg = train_config(preset, real_shapes=real, **overrides) if config is None else config.replace(**overrides)
     alignment = None
     if cfg.align != "none":                # the source's pose (a deliberate difference, morphing.alignment)
-        from efis_nb.morphing.alignment import alignment_for, apply_alignment
+        from efis_nb.morphing.alignment import alignment_for, apply_alignment, move_points
         alignment = alignment_for(cfg.align, shape0, shape1)
-        if alignment is not None:
-            if keyframes is not None:
-                raise ValueError("keyframes with align: the keyframes are given in the source's pose; train "
-                                 "with align='none'")
-            shape0 = apply_alignment(shape0, alignment)
-            if landmarks is not None:
-                R, sc, c = (np.asarray(alignment[k], dtype=float) for k in ("rotation", "scale", "offset"))
-                landmarks = (sc * (np.asarray(landmarks[0], dtype=float) @ R.T) + c, landmarks[1])
+        if keyframes is not None:
+            raise ValueError("keyframes with align: the keyframes are given in the source's pose; train "
+                             "with align='none'")
+        shape0 = apply_alignment(shape0, alignment)
+        if landmarks is not None:
+            landmarks = (move_points(landmarks[0], alignment), landmarks[1])
     volume_scale = None
     if cfg.equalise_volumes:               # the authors' util.scale_volume, before training
         shape0, shape1, alpha, which = equalise_volumes(shape0, shape1)

@@ -122,14 +122,10 @@ def load_collection_config(path_or_dict, *, base_dir=None, preset: str | None = 
     name = data.get("name", path.stem if path is not None else "collection")
     name = safe_name(name, f"{where}: name (the collection folder's name under out/)")
     shared = {k: data[k] for k in _SHARED if k in data}
-    train = dict(shared.get("train") or {}) if isinstance(shared.get("train") or {}, dict) else shared.get("train")
-    if isinstance(train, dict):
-        # every flow starts from the one canonical shape in one pose (Sec. 7): never turned per target
-        if train.get("align", "none") != "none":
-            raise ValueError(f"{where}: train.align must be 'none' in a collection (every flow starts from the "
-                             f"canonical shape in one pose, Sec. 7), got {train['align']!r}")
-        train["align"] = "none"
-        shared["train"] = train
+    align = shared.get("train", {}).get("align", "none") if isinstance(shared.get("train"), dict) else "none"
+    if align != "none":       # every flow starts from the one canonical shape in one pose (Sec. 7)
+        raise ValueError(f"{where}: train.align must be 'none' in a collection (every flow starts from the "
+                         f"canonical shape in one pose, Sec. 7), got {align!r}")
     if preset is not None:
         shared["preset"] = preset
     c_label = _label(canonical)

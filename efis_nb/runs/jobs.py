@@ -212,8 +212,11 @@ def _judge(rc, rec, metrics, s0, s1, g0, g1, points, ckpt):
 
 
 def _landmark_metrics(rc, flow, volume_scale: dict | None = None, alignment: dict | None = None) -> dict | None:
-    """Mean squared landmark error (Table 3) both ways, on the trained and the held-out pairs."""
+    """Mean squared landmark error (Table 3) both ways, on the trained and the held-out pairs, placed as the
+    flow was trained (the run's ``alignment`` and ``volume_scale``)."""
     import torch
+
+    from efis_nb.morphing.alignment import move_points
 
     if rc.landmarks is None:
         return None
@@ -223,9 +226,7 @@ def _landmark_metrics(rc, flow, volume_scale: dict | None = None, alignment: dic
         pairs = rc.landmark_pairs(which)
         if pairs is None:
             continue
-        if alignment:                                                      # the source's pose as trained
-            R, sc, c = (np.asarray(alignment[k], dtype=float) for k in ("rotation", "scale", "offset"))
-            pairs = (sc * (np.asarray(pairs[0], dtype=float) @ R.T) + c, pairs[1])
+        pairs = (move_points(pairs[0], alignment), pairs[1])                # the source's pose as trained
         a, b = (torch.as_tensor(p, dtype=ref.dtype, device=ref.device) for p in pairs)
         if volume_scale and float(volume_scale.get("alpha", 1.0)) != 1.0:   # as the flow was trained
             a, b = (a * volume_scale["alpha"], b) if volume_scale["scaled"] == 0 else (a, b * volume_scale["alpha"])
@@ -237,6 +238,7 @@ def _landmark_metrics(rc, flow, volume_scale: dict | None = None, alignment: dic
 
 
 def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
+    meta = ckpt.get("meta") or {}
     history = ckpt["history"]
     last = history[-1] if history else {}
     return {
@@ -252,10 +254,9 @@ def _metrics(rc, rec, flow, s0, s1, frames, ckpt, topology=None) -> dict:
         "backw_t0_vs_source": distances_to(frames["backw"][0.0], s0),
         "reconstruction": {"res": rec.res, "bound": rec.bound, "modes": rec.modes, "times": rec.times,
                            "topology_refine": rec.topology_refine},
-        "landmarks": _landmark_metrics(rc, flow, (ckpt.get("meta") or {}).get("volume_scale"),
-                                       (ckpt.get("meta") or {}).get("alignment")),
-        "volume_scale": (ckpt.get("meta") or {}).get("volume_scale"),
-        "alignment": (ckpt.get("meta") or {}).get("alignment"),
+        "landmarks": _landmark_metrics(rc, flow, meta.get("volume_scale"), meta.get("alignment")),
+        "volume_scale": meta.get("volume_scale"),
+        "alignment": meta.get("alignment"),
         "topology": {mode: [{"t": t, **((topology or {}).get(mode, {}).get(t) or mesh_topology(fr, rc.dim))}
                             for t, fr in sorted(frames[mode].items())]
                      for mode in [*rec.modes, *(["forw"] if "forw" not in rec.modes else [])]},

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ['ALIGNMENTS', 'FLOW_INITS', 'LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig', 'train_config']
+__all__ = ['ALIGNMENTS', 'FLOW_INITS', 'LIMITS', 'REAL_SHAPE_TRAINING', 'TRAIN_PRESETS', 'TrainConfig',
+           'train_config']
 
 #: Upper bounds of the work one config may ask for (about 20 and 50 times the paper's 45001 steps and
 #: batch 20000): a typo such as ``steps: 100000000000`` is refused instead of training until killed.
@@ -27,6 +28,9 @@ LIMITS = {"steps": 1_000_000, "batch_size": 1_000_000}
 # ---------------------------------------------------------------------------------------------------- config
 #: How a flow starts (:attr:`TrainConfig.flow_init`).
 FLOW_INITS = ("exact", "authors")
+
+#: The source's pose before a morph (:attr:`TrainConfig.align`, :mod:`efis_nb.morphing.alignment`).
+ALIGNMENTS = ("none", "principal_axes")
 
 
 @dataclass
@@ -82,7 +86,7 @@ class TrainConfig:
                                 9.41e-5, 0.0221; all passed their verdicts. The warm-up itself: 7.5 s (ci)
                                 and 12.6 s (laptop flow) on this CPU; after it mean |phi - x| = 5.7e-5 and
                                 3.2e-5 but mean |psi_t - x| = 0.22 and 0.21 (ci, laptop flows, seed 0).
-    align : str                 the source's pose before a morph (:data:`efis_nb.morphing.alignment.ALIGNMENTS`, a
+    align : str                 the source's pose before a morph (:data:`ALIGNMENTS`, a
                                 deliberate difference from the paper, which morphs the shapes as given):
                                 ``"none"`` (default), ``"principal_axes"`` (S0 turned onto S1's principal axes of
                                 inertia). Not a default: with the default command, a rocker arm -> the torus
@@ -258,9 +262,6 @@ TRAIN_PRESETS: dict[str, dict] = {
 #: the budget. ``steps`` and ``time_budget_s`` go together: a config that gives either keeps its own.
 #: ``lr`` 3e-4 instead of the built-in shapes' 1e-3: on fandisk -> homer at 1500 steps it gave Chamfer
 #: 2.7e-4 / 6.0e-4 and Hausdorff 0.081 / 0.133 against 4.8e-4 / 7.0e-4 and 0.114 / 0.133 (BENCHMARKS.md).
-#: Values of ``TrainConfig.align``, the source's pose before a morph (:mod:`efis_nb.morphing.alignment`).
-ALIGNMENTS = ("none", "principal_axes")
-
 REAL_SHAPE_TRAINING: dict[str, dict] = {
     "laptop": dict(steps=50000, time_budget_s=360.0, lr=3e-4),
 }
