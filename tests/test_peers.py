@@ -30,6 +30,17 @@ PAIR = ("circle", "star")
 pytestmark = [pytest.mark.filterwarnings("ignore:level 0.0 is not crossed:UserWarning"),
               pytest.mark.filterwarnings("ignore:the surface is cut by the grid box:UserWarning")]
 
+def radial_pairs(source: str, target: str, k: int = 64):
+    """k correspondences of two star-shaped 2D shapes: target vertices and the source's points on their rays
+    (the source a circle about the origin)."""
+    from efis_nb.surfaces import shapes
+
+    tgt = shapes.get(target).polyline[0][:-1]
+    tgt = tgt[:: max(1, len(tgt) // k)]
+    r = np.linalg.norm(shapes.get(source).polyline[0][:-1], axis=1).mean()
+    return r * tgt / np.linalg.norm(tgt, axis=1, keepdims=True), tgt
+
+
 #: method -> (training overrides, options, Chamfer threshold at each end)
 TARGETS = {
     "lipmlp": ({"steps": 300}, {}, 0.012),
@@ -40,6 +51,8 @@ TARGETS = {
     # ADADIV does not reach a target at test sizes (benchmarks/bench_peers.py: no zero set after 150 steps at
     # the ci rate, Chamfer above the identity's at the authors' 5e-5): only its interface and its maths here
     "adadiv": ({"steps": 30, "lr": 5e-5}, {"warm_start": 100}, None),
+    # INSD needs correspondences: the star's vertices and the circle's points on the same rays
+    "insd": ({"steps": 300, "landmarks": radial_pairs(*PAIR)}, {}, 0.01),
 }
 SLOW = {"ncf", "node"}
 
@@ -157,7 +170,7 @@ def test_flow_methods_have_trajectories_flow_laws_and_modes(method):
     assert e_inv < tol and e_group < tol, (e_inv, e_group)
 
 
-@pytest.mark.parametrize("method", ["lipmlp", "nise", "adadiv"])
+@pytest.mark.parametrize("method", ["lipmlp", "nise", "adadiv", "insd"])
 def test_field_methods_have_one_field_and_no_trajectories(method):
     res = trained(method)
     assert not res.is_flow and not hasattr(res, "flow")

@@ -16,6 +16,8 @@ method                  what is trained (module)                                
 ``"lipmlp"``            LipMLP (Liu et al. 2022) (:mod:`~efis_nb.baselines.lipmlp`)  the network   no
 ``"nise"``              NISE, vanilla (Novello et al. 2023) (:mod:`~efis_nb.baselines.nise`)  the network   no
 ``"adadiv"``            ADADIV (Buonomo et al. 2025) (:mod:`~efis_nb.baselines.adadiv`)  the implicit  no
+``"insd"``              INSD (Sang et al. 2025) (:mod:`~efis_nb.baselines.insd`),    the implicit  no (Euler
+                        needs correspondences                                                     path only)
 ======================  ==========================================================  ============  ============
 
 The flow methods are built exactly as :func:`efis_nb.morphing.task.morph` builds EFIS
@@ -28,8 +30,14 @@ the same training preset (steps, batch, learning rate, seed; at ``paper`` their 
 EFIS's schedule; their field is the implicit network itself (one mode). ADADIV equalises the two shapes'
 volumes first, as its authors do (``equalise_volumes=False`` overrides it).
 
-Not built: INSD (Sang et al. 2025). :data:`NOT_BUILT` says why and what is missing;
-``fit_peer("insd", ...)`` raises ``NotImplementedError`` with that text.
+Correspondences (``landmarks=`` a pair of point sets, or ``keyframes=`` tracked points at times from 0 to 1)
+are used as the EFIS paper says each method uses them (Table 4): the flow methods with EFIS's landmark or
+keyframe term (Eq. 14, explicit); LipMLP, NISE and ADADIV implicitly, only through "corresponding points
+should remain on the 0 level set" (a term w f(p, t)^2 at every point p of time t, w the method's own data
+weight); INSD both ways (its match term and its on-surface term). INSD cannot run without them.
+
+:data:`NOT_BUILT` lists methods of the paper's comparisons that are not built (none now);
+``fit_peer`` raises ``NotImplementedError`` with its text for them.
 
 Comparing them (notebook 06): :func:`compare_methods` gives one row per trained method (EFIS's
 :class:`~efis_nb.morphing.task.MorphResult` included) with :func:`end_chamfer`, :func:`motion_share` (the Neural
@@ -61,21 +69,10 @@ __all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerRes
            "zero_level_curves", "zero_set_over_t"]
 
 #: The methods :func:`fit_peer` trains.
-PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise", "adadiv")
+PEERS = ("neural_flow", "node", "ncf", "lipmlp", "nise", "adadiv", "insd")
 
 #: Methods of the paper's comparisons that are not built here, and why.
-NOT_BUILT = {
-    "insd": ("INSD (Sang et al. 2025) is not built. Its released code (read for this note) trains an implicit "
-             "f(x, t) and a velocity network V(x) together: points of S0 moved by T = 8 explicit Euler steps "
-             "x <- x + V(x), a level-set term df/dt + <grad f, V> = 0 along the moved points, a matching term "
-             "(weight 200) between the moved source vertices and their corresponding target vertices, a "
-             "divergence penalty (10) and a Laplacian smoothing V - 0.05 lap V (10, Hessians of V), Eikonal, "
-             "surface and normal terms, and a two-phase schedule (velocity first, then both). What is missing "
-             "for a faithful version here: (1) its matching term needs per-vertex correspondences between the "
-             "two shapes, which the built-in 2D pairs of the tests do not have (the paper uses 1% to 50% "
-             "landmarks on FAUST); (2) the time to transcribe, run and check the two-phase schedule and the "
-             "Hessian-based smoothing in this session. A version without correspondences would not be INSD."),
-}
+NOT_BUILT: dict[str, str] = {}
 
 #: Where :data:`PAPER_TABLE1` comes from.
 PAPER_TABLE1_SOURCE = ("EFIS paper, Table 1, 'Computation times for the experiments of Figures 5 and 7' (3D pairs, "
@@ -117,7 +114,11 @@ _PLAIN_ADAM = {"restart_at": None, "restart_below": None, "best_improvement": 0.
 _FLOW_OPTIONS = {"neural_flow": ("time_embedding",), "ncf": (), "node": ("node_solver", "node_steps")}
 _FIELD_OPTIONS = {"lipmlp": ("hidden", "layers", "alpha", "box", "activation"),
                   "nise": ("hidden", "layers", "w0", "speed", "time_range", "box"),
-                  "adadiv": ("hidden", "layers", "w0", "band", "time_range", "box", "warm_start")}
+                  "adadiv": ("hidden", "layers", "w0", "band", "time_range", "box", "warm_start"),
+                  "insd": ("hidden", "layers", "steps", "phases", "lr_halving", "near_sigma", "box", "consistent_lse")}
+
+#: The weight of the implicit use of correspondences, w f(p, t)^2 (the method's own data weight).
+_ZERO_LEVEL_WEIGHT = {"lipmlp": 1.0, "nise": 1e4, "adadiv": 1e4}
 
 
 @dataclass
@@ -209,14 +210,15 @@ class PeerResult:
 
 
 def fit_peer(method: str, source, target, preset: str = "laptop", *, options: dict | None = None,
-             weights=None, callbacks: Sequence[Callback] = (), topology: str = "auto", sdf: dict | None = None,
-             **overrides) -> PeerResult:
+             weights=None, landmarks=None, keyframes=None, callbacks: Sequence[Callback] = (),
+             topology: str = "auto", sdf: dict | None = None, **overrides) -> PeerResult:
     """Train morphing method ``method`` from ``source`` (S0, t = 0) to ``target`` (S1, t = 1).
 
     Parameters
     ----------
     method : str
-        One of :data:`PEERS` (``"neural_flow"``, ``"node"``, ``"ncf"``, ``"lipmlp"``, ``"nise"``, ``"adadiv"``).
+        One of :data:`PEERS` (``"neural_flow"``, ``"node"``, ``"ncf"``, ``"lipmlp"``, ``"nise"``, ``"adadiv"``,
+        ``"insd"``).
     source, target : str or Shape
         As for :func:`efis_nb.morphing.task.morph` (built-in names, mesh paths, Shape objects).
     preset : ``"ci"``, ``"laptop"`` (default) or ``"paper"``
@@ -227,9 +229,14 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
         The method's options: NeuralFlow* ``time_embedding``; NODE ``node_solver``, ``node_steps``;
         LipMLP ``hidden``, ``layers``, ``alpha``, ``box``, ``activation``; NISE ``hidden``, ``layers``,
         ``w0``, ``speed``, ``time_range``, ``box``; ADADIV ``hidden``, ``layers``, ``w0``, ``band``,
-        ``time_range``, ``box``, ``warm_start`` (see each module's docstring).
+        ``time_range``, ``box``, ``warm_start``; INSD ``hidden``, ``layers``, ``steps``, ``phases``,
+        ``lr_halving``, ``near_sigma``, ``box``, ``consistent_lse`` (see each module's docstring).
     weights : LossWeights or dict, optional
         EFIS's loss weights, for the flow methods (default the paper's).
+    landmarks : (x0 (K, d), x1 (K, d)), optional
+        Corresponding points on S0 and S1 (module docstring: how each method uses them).
+    keyframes : (times (F,), points (F, K, d)), optional
+        Tracked points at times from 0 to 1 (Table 4). INSD needs ``landmarks`` or ``keyframes``.
     callbacks : sequence of ``fn(step, trainer)``
     topology, sdf : as for :func:`efis_nb.morphing.task.morph`.
     **overrides
@@ -269,8 +276,16 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
     if key == "adadiv":                    # the authors rescale the shapes to equal volumes before ADADIV
         settings["equalise_volumes"] = True
     settings.update(overrides)
+    if key == "insd" and landmarks is None and keyframes is None:
+        raise ValueError("INSD needs correspondences: give landmarks=(x0 (K, d) on S0, x1 (K, d) on S1) or "
+                         "keyframes=(times (F,), points (F, K, d)) (its velocity is trained to carry them)")
+    if not is_flow and (landmarks is not None or keyframes is not None) and (
+            settings.get("equalise_volumes") or settings.get("align", "none") != "none"):
+        raise ValueError(f"{key!r} with correspondences needs the shapes as given: pass equalise_volumes=False "
+                         "and align='none' (the points are given in the shapes' frame)")
+    flow_kw = {"landmarks": landmarks, "keyframes": keyframes} if is_flow else {}
     trainer0, shape0, shape1, w = build_morph_trainer(source, target, preset, weights=weights, sdf=sdf,
-                                                      topology=topology, **settings)
+                                                      topology=topology, **flow_kw, **settings)
     cfg, g0, g1 = trainer0.config, trainer0.g0, trainer0.g1
     meta = {"task": "peer", "method": key, "source": trainer0.meta["source"], "target": trainer0.meta["target"],
             "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()}}
@@ -287,10 +302,21 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
     elif key == "nise":
         from efis_nb.baselines.nise import build_nise
         model, loss_fn, resolved = build_nise(shape0, shape1, g0, g1, cfg, preset=preset, **options)
-    else:
+    elif key == "adadiv":
         from efis_nb.baselines.adadiv import build_adadiv
         model, loss_fn, resolved = build_adadiv(shape0, shape1, g0, g1, cfg, preset=preset, **options)
+    else:
+        from efis_nb.baselines.insd import build_insd
+        model, loss_fn, resolved = build_insd(shape0, shape1, g0, g1, cfg, preset=preset, landmarks=landmarks,
+                                              keyframes=keyframes, **options)
+    if key in _ZERO_LEVEL_WEIGHT and (landmarks is not None or keyframes is not None):
+        loss_fn = _with_zero_level(loss_fn, landmarks, keyframes, _ZERO_LEVEL_WEIGHT[key], shape0.dim, cfg.dtype)
+        resolved = {**resolved, "correspondences": "implicit (f = 0 at the points)"}
+    meta["correspondences"] = (None if landmarks is None and keyframes is None
+                               else "landmarks" if landmarks is not None else "keyframes")
     trainer = Trainer(model, loss_fn, cfg, callbacks=callbacks, meta=meta)
+    if hasattr(loss_fn, "bind"):                          # INSD's phases
+        loss_fn.bind(trainer)
     if is_flow:
         trainer.schedule.weights = w.as_dict()            # the authors' early stop, as for EFIS
     trainer.source, trainer.target, trainer.g0, trainer.g1 = shape0, shape1, g0, g1
@@ -300,6 +326,26 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
                       best_step=res.best_step, stop_reason=res.stop_reason, interrupted=res.interrupted,
                       elapsed_s=elapsed, events=res.events, source=shape0, target=shape1, g0=g0, g1=g1,
                       options=resolved, weights=w if is_flow else None, trainer=trainer)
+
+
+def _with_zero_level(loss_fn, landmarks, keyframes, weight: float, dim: int, dtype: str):
+    """A field method's loss plus ``weight`` mean f(p, t)^2 over the corresponding points p of time t: the
+    EFIS paper's implicit use of correspondences ("corresponding points should remain on the 0 level set")."""
+    from efis_nb.baselines.insd import insd_keyframes
+    from efis_nb.training.settings import _DTYPES
+
+    times, points = insd_keyframes(landmarks, keyframes, dim=dim)
+    F_, K = points.shape[:2]
+    p = torch.as_tensor(points.reshape(F_ * K, dim), dtype=_DTYPES[dtype])
+    t = torch.as_tensor(np.repeat(times, K), dtype=_DTYPES[dtype])
+
+    def wrapped(model, step, generator):
+        total, terms = loss_fn(model, step, generator)
+        dev = next(model.parameters()).device
+        zero = model(p.to(dev), t.to(dev)).pow(2).mean()
+        return total + weight * zero, {**terms, "correspondences": zero}
+
+    return wrapped
 
 
 def end_chamfer(result, *, res: int = 128, bound: float = 1.2, n_samples: int = 10000) -> dict:

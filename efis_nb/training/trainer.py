@@ -418,6 +418,17 @@ class Trainer:
             tqdm.write(message)
         return self.result()
 
+    def begin_phase(self, name: str, lr: float | None = None) -> None:
+        """The loss changes its definition from the next step on (a method trained in phases, e.g. INSD's
+        velocity, then implicit, then fine-tuning): forget the best weights and the guard's running median
+        (a loss of another phase is neither better nor an explosion), and set the learning rate to ``lr``
+        if given. Recorded in ``events`` (kind ``"phase"``)."""
+        self.best_loss, self.best_step, self.best_state = math.inf, None, None
+        self._recent.clear()
+        if lr is not None:
+            self._set_lr(float(lr))
+        self._event("phase", f"phase {name!r} from step {self.step}" + ("" if lr is None else f", lr {float(lr):.3g}"))
+
     def result(self) -> TrainResult:
         """The current :class:`TrainResult` (model, history, best loss, stop reason...)."""
         return TrainResult(model=self.model, history=self.history, best_loss=self.best_loss,
