@@ -28,7 +28,8 @@ def test_networks_are_the_authors():
     # (x, t) in; the input joins again before the 4th hidden layer, which is narrower by the input's width
     assert widths == [(4, 256), (256, 256), (256, 256), (260, 252), (252, 256), (256, 256), (256, 256),
                       (256, 256), (256, 1)]
-    assert [(lin.in_features, lin.out_features) for lin in f.velocity_net.linears] == [(3, 256)] + [(256, 256)] * 7 + [(256, 3)]
+    vel = [(lin.in_features, lin.out_features) for lin in f.velocity_net.linears]
+    assert vel == [(3, 256)] + [(256, 256)] * 7 + [(256, 3)]
     # geometric initialisation: a rough distance to the unit sphere (negative inside, positive outside, growing
     # with |x|); the first layer does not see t (its time column is zero; the skip layer does)
     x = torch.rand(2000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1

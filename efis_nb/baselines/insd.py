@@ -261,7 +261,8 @@ def build_insd(shape0, shape1, g0, g1, cfg, *, preset: str = "laptop", landmarks
     from efis_nb.training.settings import _DTYPES
 
     base = INSD_PRESETS[preset]
-    opts = {"hidden": base["hidden"] if hidden is None else hidden, "layers": base["layers"] if layers is None else layers,
+    opts = {"hidden": base["hidden"] if hidden is None else hidden,
+            "layers": base["layers"] if layers is None else layers,
             "steps": base["steps"] if steps is None else steps, "phases": tuple(phases), "lr_halving": bool(lr_halving),
             "near_sigma": near_sigma, "box": box, "consistent_lse": bool(consistent_lse)}
     if len(opts["phases"]) != 3 or any(isinstance(p, bool) or not isinstance(p, (int, float)) or p < 0
@@ -277,7 +278,7 @@ def build_insd(shape0, shape1, g0, g1, cfg, *, preset: str = "laptop", landmarks
     dtype = _DTYPES[cfg.dtype]
     gen = torch.Generator().manual_seed(cfg.seed)
     field = INSDField(shape0.dim, opts["hidden"], opts["layers"], opts["steps"], generator=gen)
-    W, T, d = INSD_WEIGHTS, field.T, shape0.dim
+    W, d = INSD_WEIGHTS, shape0.dim
     kt, kp = torch.as_tensor(kt_np, dtype=dtype), torch.as_tensor(kp_np, dtype=dtype)
     n = int(cfg.batch_size)
     n_c = min(kp.shape[1], n // 4)                   # corresponded points per step
