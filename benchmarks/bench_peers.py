@@ -13,6 +13,10 @@ Trains EFIS (``efis_nb.morph``) and every method of :func:`efis_nb.baselines.pee
   t = 0.5 (:func:`efis_nb.viz.view2d.motion_profile`; constant speed gives 0.5, Sec. 6.1's inertia less);
 * the identity (untrained) flow's end Chamfer, the scale the others are read against.
 
+INSD needs correspondences; this pair has none, so it gets
+:func:`efis_nb.morphing.correspondence.radial_correspondences` (64 points of the target and the source's on
+the same rays), information the other methods do not have.
+
 Writes benchmarks/results/peers.json and prints a markdown table.
 
     python benchmarks/bench_peers.py --preset ci --steps 150
@@ -28,6 +32,7 @@ from _common import machine_info, save
 
 from efis_nb.baselines.peers import PEERS, end_chamfer, fit_peer
 from efis_nb.morphing import fields
+from efis_nb.morphing.correspondence import radial_correspondences
 from efis_nb.morphing.task import morph
 
 
@@ -75,6 +80,8 @@ def main():
         m, _, lr = spec.partition("@")
         first = efis_run(f"EFIS (before {spec})")
         kw = {**over, **({"lr": float(lr)} if lr else {})}
+        if m == "insd":                     # INSD needs correspondences: the target's points and the source's on their rays
+            kw["landmarks"] = radial_correspondences(*args.pair)
         t = time.perf_counter()
         r = fit_peer(m, *args.pair, preset=args.preset, **kw)
         wall = time.perf_counter() - t

@@ -177,6 +177,30 @@ def test_sequence_runner(poses):
     assert "ARAP" in table4.format_table4(out)
 
 
+@pytest.mark.filterwarnings("ignore:level 0.0 is not crossed:UserWarning")
+@pytest.mark.filterwarnings("ignore:the surface is cut by the grid box:UserWarning")
+def test_sequence_runner_with_the_field_methods():
+    """The peers of Table 4 train on the ends with the keyframes and are measured on their zero sets; an
+    untrained field's empty frames count as infinitely far and the table says how many."""
+    times = np.linspace(0.0, 1.0, 6)
+    frames = figure.figure_path(["rest", "arms_up"], times, res=RES)
+    out = table4.sequence_experiment(frames, times, every=5, n_tracked=30, preset="ci", steps=5, n_samples=1000,
+                                     progress=False, arap=False, peers=("lipmlp", "insd"), mesh_res=32,
+                                     peer_overrides={"lipmlp": {"steps": 1, "lr": 1e-12}, "insd": {"steps": 40}})
+    assert list(out["methods"]) == ["EFIS (keyframes)", "EFIS (end poses)", "LipMLP (keyframes)", "INSD (keyframes)"]
+    insd = out["runs"]["INSD (keyframes)"]
+    assert insd.method == "insd" and len(insd.history) == 40
+    assert insd.options["keyframe_times"] == [0.0, 1.0] and insd.options["n_correspondences"] == 30
+    lip = out["methods"]["LipMLP (keyframes)"]
+    if lip["empty_frames"]:        # an untrained LipMLP has no zero set in the box
+        assert np.isinf(lip["chamfer_x1e3"]) and "no zero set at" in table4.format_table4(out)
+    assert out["runs"]["LipMLP (keyframes)"].options["correspondences"].startswith("implicit")
+    with pytest.raises(ValueError, match="unknown peers"):
+        table4.sequence_experiment(frames, times, peers=("arap",), preset="ci", steps=1)
+    with pytest.raises(ValueError, match="not among the peers"):
+        table4.sequence_experiment(frames, times, peers=("nise",), peer_overrides={"insd": {}}, preset="ci", steps=1)
+
+
 # ------------------------------------------------------------------------------------ config / CLI
 def test_vertex_landmark_config_validation(tmp_path):
     from efis_nb.runs.config import RunConfig

@@ -9,6 +9,7 @@ import torch
 from efis_nb.baselines import insd
 from efis_nb.baselines.insd import INSD_WEIGHTS, INSDField, insd_keyframes
 from efis_nb.baselines.peers import fit_peer
+from efis_nb.morphing.correspondence import radial_correspondences
 
 pytestmark = [pytest.mark.filterwarnings("ignore:level 0.0 is not crossed:UserWarning"),
               pytest.mark.filterwarnings("ignore:the surface is cut by the grid box:UserWarning")]
@@ -115,9 +116,7 @@ def test_level_set_residual_vanishes_for_a_field_advected_by_the_velocity():
 
 
 def test_fit_runs_three_phases_and_carries_the_landmarks():
-    from tests.test_peers import radial_pairs
-
-    a, b = radial_pairs("circle", "star")
+    a, b = radial_correspondences("circle", "star")
     res = fit_peer("insd", "circle", "star", preset="ci", landmarks=(a, b), steps=60, batch_size=200)
     phases = [e for e in res.events if e["event"] == "phase"]
     assert [e["message"].split("'")[1] for e in phases] == ["velocity", "implicit", "fine_tune"]
@@ -170,3 +169,18 @@ def test_field_methods_use_correspondences_implicitly():
         with torch.no_grad():
             direct = res.model(torch.as_tensor(pts[1], dtype=torch.float32), 0.5).pow(2).mean()
         assert float(direct) < res.history[0]["correspondences"]
+
+
+def test_radial_correspondences_lie_on_both_shapes_on_one_ray():
+    from efis_nb.surfaces import shapes
+
+    for pair in (("circle", "star"), ("sphere", "rounded_box")):
+        a, b = radial_correspondences(*pair, k=50)
+        s0 = shapes.get(pair[0])
+        with torch.no_grad():
+            assert float(s0.implicit(torch.as_tensor(a)).abs().max()) < 1e-12      # on S0's zero set
+        cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+        np.testing.assert_allclose(cos, 1.0, atol=1e-12)                              # on the same ray
+        assert 45 <= len(a) <= 60
+    with pytest.raises(ValueError, match="star-shaped about the origin"):
+        radial_correspondences("annulus", "star")

@@ -20,6 +20,7 @@ from efis_nb.baselines.ncf import NeuralConjugateFlow
 from efis_nb.baselines.node import NODEFlow
 from efis_nb.baselines.peers import NOT_BUILT, PEERS, end_chamfer, fit_peer
 from efis_nb.morphing import fields, metrics
+from efis_nb.morphing.correspondence import radial_correspondences
 from efis_nb.morphing.fields import MorphField, SpaceTimeField
 from efis_nb.surfaces import meshing
 
@@ -29,17 +30,6 @@ PAIR = ("circle", "star")
 # briefly trained NISE field is still negative on the box's edge at in-between times: meshing says so.
 pytestmark = [pytest.mark.filterwarnings("ignore:level 0.0 is not crossed:UserWarning"),
               pytest.mark.filterwarnings("ignore:the surface is cut by the grid box:UserWarning")]
-
-def radial_pairs(source: str, target: str, k: int = 64):
-    """k correspondences of two star-shaped 2D shapes: target vertices and the source's points on their rays
-    (the source a circle about the origin)."""
-    from efis_nb.surfaces import shapes
-
-    tgt = shapes.get(target).polyline[0][:-1]
-    tgt = tgt[:: max(1, len(tgt) // k)]
-    r = np.linalg.norm(shapes.get(source).polyline[0][:-1], axis=1).mean()
-    return r * tgt / np.linalg.norm(tgt, axis=1, keepdims=True), tgt
-
 
 #: method -> (training overrides, options, Chamfer threshold at each end)
 TARGETS = {
@@ -52,7 +42,7 @@ TARGETS = {
     # the ci rate, Chamfer above the identity's at the authors' 5e-5): only its interface and its maths here
     "adadiv": ({"steps": 30, "lr": 5e-5}, {"warm_start": 100}, None),
     # INSD needs correspondences: the star's vertices and the circle's points on the same rays
-    "insd": ({"steps": 300, "landmarks": radial_pairs(*PAIR)}, {}, 0.01),
+    "insd": ({"steps": 300, "landmarks": radial_correspondences(*PAIR)}, {}, 0.01),
 }
 SLOW = {"ncf", "node"}
 

@@ -23,7 +23,7 @@ from efis_nb.morphing.correspondence import _mesh_of, split_vertices
 from efis_nb.surfaces import implicit as _imp
 from efis_nb.surfaces import shapes as _shapes
 
-__all__ = ['PAPER_TABLE4', 'BendBulge', 'bend_bulge_sequence', 'format_table4', 'keyframe_split',
+__all__ = ['PAPER_TABLE4', 'PEER_NAMES', 'BendBulge', 'bend_bulge_sequence', 'format_table4', 'keyframe_split',
            'sequence_experiment', 'sequence_supervision']
 
 
@@ -126,9 +126,15 @@ def sequence_supervision(frames, times, tracked_idx, key_frames) -> tuple[np.nda
             np.stack([np.asarray(meshes[k].vertices)[idx] for k in kf]))
 
 
+#: The field methods that :func:`sequence_experiment` can add, and their names in the table.
+PEER_NAMES = {"nise": "NISE (keyframes)", "lipmlp": "LipMLP (keyframes)", "insd": "INSD (keyframes)",
+              "adadiv": "ADADIV (keyframes)"}
+
+
 def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, method: str = "fps",
                         seed: int = 0, preset: str = "laptop", arap: bool = True, n_samples: int = 5000,
-                        progress: bool = True, **overrides) -> dict:
+                        progress: bool = True, peers=(), peer_overrides: dict | None = None,
+                        mesh_res: int = 64, **overrides) -> dict:
     """Table 4 analog on a sequence with per-vertex ground truth.
 
     ``n_tracked`` vertices (:func:`split_vertices`) are supervised at every ``every``-th frame
@@ -141,7 +147,14 @@ def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, 
     * ``"EFIS (end poses)"``: the same flow trained on the two end frames only, the tracked vertices as
       landmarks there (Eq. 14);
     * ``"ARAP (keyframes)"``: :func:`efis_nb.edit.arap.arap_sequence` of the first mesh with the same
-      constraints (tracked vertices at the keyframes, linearly interpolated in between).
+      constraints (tracked vertices at the keyframes, linearly interpolated in between);
+    * each of ``peers`` (keys of :data:`PEER_NAMES`: ``"nise"``, ``"lipmlp"``, ``"insd"``, ``"adadiv"``),
+      :func:`efis_nb.baselines.peers.fit_peer` on the first and last frames with the same keyframes, used as
+      the paper says (Table 4): NISE, LipMLP and ADADIV "implicitly", the tracked points on the zero level
+      set at their times; INSD also explicitly (its velocity carries them). Their frames are the zero sets of
+      f(., t) (marching cubes at ``mesh_res`` over [-1.2, 1.2]^3), an empty one counted as infinitely far.
+      ``peer_overrides``: {method: training settings} (a method not named there trains with ``overrides``,
+      EFIS's; each method has its own cost per step, so a comparison at equal steps is not one at equal time).
 
     The frames are used as given: ``equalise_volumes`` is off (rescaling one end would contradict the
     keyframes in between), whatever the preset says.
@@ -149,8 +162,8 @@ def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, 
     Returns
     -------
     dict with ``methods`` ({name: sequence_distances dict, plus ``seconds``}), ``key_frames``,
-    ``other_frames``, ``tracked_idx``, ``runs`` ({name: MorphResult}), ``frames`` ({name: list of meshes
-    at the other frames})
+    ``other_frames``, ``tracked_idx``, ``runs`` ({name: MorphResult or PeerResult}), ``frames`` ({name: list
+    of meshes at the other frames})
     """
     from efis_nb.edit import arap as _arap
     from efis_nb.morphing import fields
@@ -167,7 +180,16 @@ def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, 
     out = {"methods": {}, "runs": {}, "frames": {}, "key_frames": key, "other_frames": other,
            "tracked_idx": tracked}
     s0, s1 = frames[0], frames[-1]
-    jobs = ["EFIS (keyframes)", "EFIS (end poses)"] + (["ARAP (keyframes)"] if arap else [])
+    unknown = sorted(set(peers) - set(PEER_NAMES))
+    if unknown:
+        raise ValueError(f"unknown peers {unknown}; expected some of {sorted(PEER_NAMES)}")
+    jobs = (["EFIS (keyframes)", "EFIS (end poses)"] + (["ARAP (keyframes)"] if arap else [])
+            + [PEER_NAMES[p] for p in peers])
+    by_name = {v: k for k, v in PEER_NAMES.items()}
+    peer_overrides = dict(peer_overrides or {})
+    extra = sorted(set(peer_overrides) - set(peers))
+    if extra:
+        raise ValueError(f"peer_overrides names {extra}, which are not among the peers {list(peers)}")
     for name in bar(jobs, desc="Table 4 methods", disable=not progress):
         t = time.perf_counter()
         if name.startswith("EFIS"):
@@ -176,20 +198,44 @@ def sequence_experiment(frames, times, *, every: int = 5, n_tracked: int = 100, 
             res = task.morph(s0, s1, preset=preset, **kw, **{"equalise_volumes": False, **overrides})
             pred = [fields.advect(meshes[0], res.flow, float(times[i]), 0.0) for i in other]
             out["runs"][name] = res
+        elif name in by_name:
+            from efis_nb.baselines.peers import fit_peer
+            kw = peer_overrides.get(by_name[name], overrides)
+            res = fit_peer(by_name[name], s0, s1, preset=preset, keyframes=(kt, kp),
+                           **{"equalise_volumes": False, **kw})
+            pred = fields.mesh_sequence(res.field(), [float(times[i]) for i in other], res=mesh_res, bound=1.2,
+                                        progress=False, allow_empty=True)
+            out["runs"][name] = res
         else:
             pred = _arap.arap_sequence(meshes[0], tracked, kt, kp, times[other])
         seconds = time.perf_counter() - t
         out["frames"][name] = pred
-        out["methods"][name] = {**metrics.sequence_distances(pred, gt, n_samples=n_samples, seed=seed),
-                                "seconds": seconds}
+        empty = [len(p.vertices) == 0 for p in pred]
+        if any(empty):          # a field without a zero set at some frame: infinitely far there
+            full = [i for i, e in enumerate(empty) if not e]
+            part = (metrics.sequence_distances([pred[i] for i in full], [gt[i] for i in full], n_samples=n_samples,
+                                               seed=seed) if full else {"chamfer": [], "hausdorff": []})
+            ch, hd = np.full(len(pred), np.inf), np.full(len(pred), np.inf)
+            ch[full], hd[full] = part["chamfer"], part["hausdorff"]
+            dist = {"chamfer": ch, "hausdorff": hd, "chamfer_mean": np.inf, "hausdorff_mean": np.inf,
+                    "chamfer_x1e3": np.inf, "hausdorff_x1e2": np.inf}
+        else:
+            dist = metrics.sequence_distances(pred, gt, n_samples=n_samples, seed=seed)
+        out["methods"][name] = {**dist, "seconds": seconds, "empty_frames": int(sum(empty))}
     return out
 
 
 def format_table4(result: dict, *, paper: bool = True) -> str:
-    """Text table of :func:`sequence_experiment`'s Chamfer x1e3 and Hausdorff x1e2, the paper's beside."""
-    lines = [f"{'method':<20}{'Chamfer x1e3':>14}{'Hausdorff x1e2':>16}"]
+    """Text table of :func:`sequence_experiment`'s Chamfer x1e3 and Hausdorff x1e2 and each method's seconds
+    (training and its frames), the paper's values beside; a method with empty frames says how many."""
+    lines = [f"{'method':<20}{'Chamfer x1e3':>14}{'Hausdorff x1e2':>16}{'training':>10}"]
     for name, m in result["methods"].items():
-        lines.append(f"{name:<20}{m['chamfer_x1e3']:>14.3g}{m['hausdorff_x1e2']:>16.3g}")
+        if m.get("empty_frames"):
+            n = len(m["chamfer"])
+            cells = f"{'no zero set at ' + str(m['empty_frames']) + ' of ' + str(n) + ' frames':>30}"
+        else:
+            cells = f"{m['chamfer_x1e3']:>14.3g}{m['hausdorff_x1e2']:>16.3g}"
+        lines.append(f"{name:<20}{cells}{m['seconds']:>9.0f}s")
     if paper:
         lines.append("")
         lines.append("paper, Table 4 (DeformingThings4D bear; its own normalisation):")

@@ -9,6 +9,8 @@ sequence can be supervised at a few keyframes and measured on the others (Table 
 * :func:`split_vertices`: trained / held-out vertex indices (farthest-point sampling by default, or the
   authors' "first entries of the correspondence list", or random).
 * :func:`held_out_error`: the squared error of the advected held-out vertices (mean and deviation).
+* :func:`radial_correspondences`: made-up correspondences for two shapes without any, star-shaped about the
+  origin (circle -> star): the target's points and the source's on the same rays (for INSD, which needs them).
 * :func:`morph_pair` and :func:`table3`: one morph per column of Table 3 (isometry or bending-stretching
   regulariser, with or without 1% landmarks) for each pair, errors on the held-out vertices.
 
@@ -26,7 +28,8 @@ import trimesh
 from efis_nb.morphing import metrics, task
 from efis_nb.surfaces import sampling
 
-__all__ = ['PAPER_TABLE3', 'TABLE3_COLUMNS', 'PairRun', 'format_table3', 'held_out_error', 'morph_pair', 'split_vertices', 'table3', 'vertex_pairs']
+__all__ = ['PAPER_TABLE3', 'TABLE3_COLUMNS', 'PairRun', 'format_table3', 'held_out_error', 'morph_pair',
+           'radial_correspondences', 'split_vertices', 'table3', 'vertex_pairs']
 
 
 #: Table 3 of the paper (FAUST 1 -> k, held-out correspondences): (mean, deviation) per column.
@@ -63,6 +66,42 @@ def _mesh_of(shape_or_mesh) -> trimesh.Trimesh:
     if not isinstance(mesh, trimesh.Trimesh):
         raise TypeError(f"expected a trimesh.Trimesh or a Shape with a mesh, got {type(shape_or_mesh).__name__}")
     return mesh
+
+
+def radial_correspondences(source, target, k: int = 64, *, radius: float = 1.5, iters: int = 60):
+    """Correspondences of two shapes that are star-shaped about the origin: k points of the target's surface
+    (its polyline vertices in 2D, mesh vertices in 3D, evenly strided) and, on the same rays from the origin,
+    the points of the source's zero set (bisection of g0 along each ray over [0, ``radius``], ``iters`` halvings).
+
+    A construction for pairs with no correspondences of their own (the built-in circle -> star), for the
+    methods that need them (INSD): not a ground truth. Returns (x0 (k', d) on S0, x1 (k', d) on S1), float64.
+    Raises ValueError if g0 is not negative at the origin and positive at ``radius`` along every ray (the source
+    is then not star-shaped about the origin, or not inside the ball).
+    """
+    import torch
+
+    from efis_nb.surfaces import shapes as _shapes
+
+    s0 = _shapes.get(source) if isinstance(source, str) else source
+    s1 = _shapes.get(target) if isinstance(target, str) else target
+    pts = (np.concatenate([np.asarray(c)[:-1] for c in s1.polyline]) if s1.dim == 2
+           else np.asarray(s1.mesh.vertices))
+    x1 = pts[:: max(1, len(pts) // int(k))].astype(np.float64)
+    u = x1 / np.linalg.norm(x1, axis=1, keepdims=True)
+    lo, hi = np.zeros(len(u)), np.full(len(u), float(radius))
+
+    def g0(r):
+        with torch.no_grad():
+            return s0.implicit(torch.as_tensor(r[:, None] * u, dtype=torch.float64)).numpy()
+
+    if np.any(g0(lo) >= 0) or np.any(g0(hi) <= 0):
+        raise ValueError(f"radial_correspondences: the source must be star-shaped about the origin, inside the ball "
+                         f"of radius {radius} (g0 < 0 at 0 and > 0 at that radius on every ray)")
+    for _ in range(int(iters)):
+        mid = 0.5 * (lo + hi)
+        inside = g0(mid) < 0
+        lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+    return 0.5 * (lo + hi)[:, None] * u, x1
 
 
 def split_vertices(shape_or_mesh, fraction: float, *, method: str = "fps", seed: int = 0):
