@@ -80,7 +80,7 @@ def main():
         m, _, lr = spec.partition("@")
         first = efis_run(f"EFIS (before {spec})")
         kw = {**over, **({"lr": float(lr)} if lr else {})}
-        if m == "insd":                     # INSD needs correspondences: the target's points and the source's on their rays
+        if m == "insd":                     # INSD needs correspondences: made up along rays
             kw["landmarks"] = radial_correspondences(*args.pair)
         t = time.perf_counter()
         r = fit_peer(m, *args.pair, preset=args.preset, **kw)
