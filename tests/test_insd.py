@@ -184,3 +184,21 @@ def test_radial_correspondences_lie_on_both_shapes_on_one_ray():
         assert 45 <= len(a) <= 60
     with pytest.raises(ValueError, match="star-shaped about the origin"):
         radial_correspondences("annulus", "star")
+
+
+def test_insd_pair_measures_held_out_and_landmark_errors():
+    from efis_nb.morphing import correspondence
+    from efis_nb.surfaces import figure
+
+    rest, walk = figure.figure_pose("rest", res=40), figure.figure_pose("walk", res=40)
+    run = insd.insd_pair(rest, walk, fraction=0.02, preset="ci", steps=30, batch_size=200)
+    assert run.column == "INSD" and run.result.method == "insd" and len(run.result.history) == 30
+    assert len(run.train_idx) + len(run.held_idx) == len(rest.mesh.vertices)
+    a, b = correspondence.vertex_pairs(rest, walk, run.held_idx)
+    want = float(np.mean(np.sum((run.result.model.carry(a, [1.0])[0] - b) ** 2, axis=1)))
+    assert run.error["mean"] == pytest.approx(want, rel=1e-9)
+    assert run.extra["landmark_error"]["n"] == len(run.train_idx)
+    text = correspondence.format_table3({walk.name: {"INSD": run}})
+    assert "INSD" in text
+    with pytest.raises(ValueError, match="INSD needs landmarks"):
+        insd.insd_pair(rest, walk, fraction=0.0, preset="ci", steps=1)
