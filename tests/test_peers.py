@@ -507,3 +507,89 @@ def test_zero_set_over_t_and_the_table_in_3d():
     assert rows[0]["curves"] == [(1, 0)] * 3 and len(rows[0]["volume"]) == 3 and rows[0]["volume"][0] > 0.8
     lines = format_comparison(rows).splitlines()
     assert "| components/genus over t | volume over t |" in lines[0] and "| 1/0 1/0 1/0 |" in lines[2]
+
+
+# ------------------------------------------------------------------------------------------ advected distortion
+class _ExactFlow(torch.nn.Module):
+    """A hand-made flow x(t) = (1 + (s - 1) t) R(t) x with R(t) the rotation by t * degrees about the last axis:
+    its strain and area change are known exactly (|s(t) - 1| and 2 |log s(t)| in 3D, whatever the rotation)."""
+
+    def __init__(self, dim, s=1.0, degrees=0.0):
+        super().__init__()
+        self.dim, self.s, self.degrees = dim, float(s), float(degrees)
+        self.dummy = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))     # the dtype trajectories reads
+
+    def _matrix(self, t):
+        a = math.radians(self.degrees) * float(t)
+        r = torch.eye(self.dim, dtype=torch.float64)
+        r[:2, :2] = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=torch.float64)
+        return (1.0 + (self.s - 1.0) * float(t)) * r
+
+    def psi(self, z, t):
+        return z @ self._matrix(t).T, None
+
+    def psi_inv(self, x, t):
+        return x @ torch.linalg.inv(self._matrix(t)).T, None
+
+
+def _exact_result(shape_name, **kw):
+    from efis_nb.surfaces import shapes
+    shape = shapes.get(shape_name)
+    return type("Exact", (), {"source": shape, "is_flow": True, "method": "exact",
+                              "flow": _ExactFlow(shape.dim, **kw)})()
+
+
+@pytest.mark.parametrize("shape_name", ["sphere", "circle"])
+def test_advected_distortion_of_exact_maps(shape_name):
+    from efis_nb.baselines.peers import advected_distortion
+
+    three_d = shape_name == "sphere"
+    scaled = advected_distortion(_exact_result(shape_name, s=1.3), (0.0, 0.5, 1.0))
+    assert scaled["times"] == [0.0, 0.5, 1.0] and scaled["n_edges"] > 100
+    # a uniform scaling by s(t) = 1 + 0.3 t stretches every edge by |s(t) - 1|: 0, 0.15, 0.3
+    np.testing.assert_allclose(scaled["strain_median"], [0.0, 0.15, 0.3], atol=1e-9)
+    np.testing.assert_allclose(scaled["strain_p90"], [0.0, 0.15, 0.3], atol=1e-9)
+    if three_d:                                    # and every triangle's area by s(t)^2
+        assert scaled["n_faces"] > 100
+        np.testing.assert_allclose(scaled["log_area_median"], [0.0, 2 * math.log(1.15), 2 * math.log(1.3)],
+                                   atol=1e-9)
+    else:
+        assert scaled["log_area_median"] is None and scaled["n_faces"] == 0
+    rigid = advected_distortion(_exact_result(shape_name, degrees=120.0))
+    assert max(rigid["strain_median"] + rigid["strain_p90"]) < 1e-9                   # a rotation keeps lengths
+    assert rigid["log_area_median"] is None or max(rigid["log_area_median"]) < 1e-9   # and areas
+    both = advected_distortion(_exact_result(shape_name, s=0.8, degrees=90.0), (1.0,))
+    np.testing.assert_allclose(both["strain_median"] + both["strain_p90"], [0.2, 0.2], atol=1e-9)
+
+
+def test_advected_distortion_of_a_stretch_spreads_between_its_edges():
+    from efis_nb.baselines.peers import advected_distortion
+
+    res = _exact_result("sphere")
+    res.flow.psi = lambda z, t: (z * torch.tensor([1.0 + t, 1.0, 1.0], dtype=torch.float64), None)
+    res.flow.psi_inv = lambda x, t: (x / torch.tensor([1.0 + t, 1.0, 1.0], dtype=torch.float64), None)
+    d = advected_distortion(res, (1.0,))       # x doubled: an edge along x strains by 1, across x by 0
+    assert 0.05 < d["strain_median"][0] < d["strain_p90"][0] < 1.0
+    assert 0.05 < d["log_area_median"][0] < math.log(2) + 1e-9          # no triangle more than doubles
+
+
+def test_advected_distortion_is_none_for_field_methods_and_a_column_of_the_table():
+    from efis_nb.baselines.peers import advected_distortion, compare_methods, format_comparison
+
+    runs = _small_comparison()
+    assert advected_distortion(runs["LipMLP"]) is None
+    with pytest.raises(ValueError, match=r"times must be a non-empty sequence of times in \[0, 1\], got \[1.5\]"):
+        advected_distortion(runs["EFIS"], (1.5,))
+    rows = compare_methods(runs, res=32, n_samples=200, group_n=50, distortion_times=(1.0,))
+    efis, lip = rows[0]["distortion"], rows[2]["distortion"]
+    assert lip is None and efis == advected_distortion(runs["EFIS"], (1.0,))
+    assert efis["times"] == [1.0] and 0.0 < efis["strain_median"][0] <= efis["strain_p90"][0] < 1.0
+    lines = format_comparison(rows).splitlines()
+    assert "| advected curve: segment strain median/p90 |" in lines[0]
+    assert f"| t=1: {efis['strain_median'][0]:.3f}/{efis['strain_p90'][0]:.3f} |" in lines[2]
+    assert "| no map | no (f(x, t) only) |" in lines[4]
+    rows3 = compare_methods(_small_comparison_3d(), res=32, n_samples=200, group_n=50, topology_times=(0.0, 1.0))
+    d3 = rows3[0]["distortion"]
+    assert d3["times"] == [0.5, 1.0] and all(np.isfinite(d3["log_area_median"])) and rows3[1]["distortion"] is None
+    assert 0.0 < d3["strain_median"][0] <= d3["strain_p90"][0] < 0.5         # 3 steps from the initial flow
+    assert "| advected mesh: edge strain median/p90, \\|log(A'/A)\\| median |" in format_comparison(rows3).splitlines()[0]

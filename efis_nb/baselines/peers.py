@@ -386,7 +386,8 @@ def _method_key(result) -> str:
 def compare_methods(results: dict, *, reference: str | None = None, reference_s: float | None = None,
                     res: int = 128, bound: float = 1.2,
                     n_samples: int = 10000, group_n: int = 2000, seed: int = 0, t_share: float = 0.5,
-                    topology_times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0)) -> list[dict]:
+                    topology_times: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0),
+                    distortion_times: Sequence[float] = (0.5, 1.0)) -> list[dict]:
     """One row per trained method of a comparison run (the table of notebook 06): quality, motion, flow laws
     and training time.
 
@@ -404,6 +405,8 @@ def compare_methods(results: dict, *, reference: str | None = None, reference_s:
     t_share : the time of :func:`motion_share`.
     topology_times : the times at which the method's own zero set is measured (:func:`zero_set_over_t`: its
         topology and the area (2D) or volume (3D) it encloses, over t).
+    distortion_times : the times at which S0's mesh (3D) or first boundary curve (2D), carried by the flow, is
+        measured against itself at t = 0 (:func:`advected_distortion`).
 
     Returns
     -------
@@ -412,8 +415,10 @@ def compare_methods(results: dict, *, reference: str | None = None, reference_s:
     ``motion_share`` (None without trajectories), ``group_law`` (bool: the method has a flow, so the group law
     is defined), ``E_group`` (None without), ``curves`` (at each of ``topology_times``, the zero set's topology:
     the number of curves in 2D, (components, genus) in 3D), ``volume`` (at each of ``topology_times``, the area
-    (2D) or volume (3D) it encloses), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or
-    None), ``paper_ratio_range`` ((min, max) over Table 1's pairs, or None).
+    (2D) or volume (3D) it encloses), ``distortion`` (:func:`advected_distortion` at ``distortion_times``: the
+    edge strain of the advected mesh or curve and, in 3D, its triangles' area change; None without
+    trajectories), ``paper_ratio`` (the paper's Table 1 ratio on falcon-witch, or None), ``paper_ratio_range``
+    ((min, max) over Table 1's pairs, or None).
     """
     from efis_nb.morphing.metrics import group_error
 
@@ -435,6 +440,7 @@ def compare_methods(results: dict, *, reference: str | None = None, reference_s:
                "motion_share": motion_share(r, t_share) if traj else None, "group_law": traj,
                "E_group": group_error(r.flow, n=group_n, dim=r.source.dim, seed=seed) if traj else None,
                "curves": zs["topology"], "volume": [float(v) for v in zs["measure"]],
+               "distortion": advected_distortion(r, distortion_times) if traj else None,
                "paper_ratio": (1.0 if key == "efis" else paper.get("falcon-witch")),
                "paper_ratio_range": ((min(paper.values()), max(paper.values())) if paper else
                                      ((1.0, 1.0) if key == "efis" else None))}
@@ -512,13 +518,17 @@ def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float
     ``markdown=False``, as aligned plain text. A method without a zero set at an end shows "no zero set";
     the paper's Table 1 ratio is given on falcon-witch, with its range over the table's six pairs. The zero set
     over t reads as the number of curves (2D) or components/genus (3D, "open" where a mesh is cut by the box),
-    beside the area (2D) or volume (3D) it encloses."""
+    beside the area (2D) or volume (3D) it encloses. The advected mesh (3D) or curve (2D) of
+    :func:`advected_distortion` reads, at each of its times, as "t=...: median/p90 edge strain" and in 3D ", median
+    |log(A'/A)|"; "no map" for the field methods."""
     if not rows:
         raise ValueError("format_comparison needs at least one row")
     is_3d = any(c is None or isinstance(c, tuple) for r in rows for c in r["curves"])
     header = ["method", "steps", "training", "x ref.", "paper x EFIS (Table 1)", "Chamfer t=0", "Chamfer t=1",
               "Hausdorff t=0", "Hausdorff t=1", f"motion share at t={t_share:g}",
               "components/genus over t" if is_3d else "curves over t", "volume over t" if is_3d else "area over t",
+              ("advected mesh: edge strain median/p90, |log(A'/A)| median" if is_3d else
+               "advected curve: segment strain median/p90"),
               "trajectories", "group law: E_group"]
 
     def dist(v, fmt):
@@ -537,10 +547,11 @@ def format_comparison(rows: list[dict], *, markdown: bool = True, t_share: float
              dist(r["hausdorff1"], ".3f"), "-" if r["motion_share"] is None else f"{r['motion_share']:.2f}",
              " ".join(_topology_text(c) for c in r["curves"]),
              " ".join("-" if not np.isfinite(v) else f"{v:.3f}" for v in r["volume"]),
+             _distortion_text(r.get("distortion")),
              "yes" if r["trajectories"] else "no (f(x, t) only)",
              f"yes: {r['E_group']:.1e}" if r["group_law"] else "no (no map)"] for r in rows]
     if markdown:
-        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines = ["| " + " | ".join(h.replace("|", "\\|") for h in header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |" for cells in body]
         return "\n".join(lines)
     widths = [max(len(h), *(len(b[k]) for b in body)) for k, h in enumerate(header)]
@@ -553,3 +564,89 @@ def _topology_text(c) -> str:
     if c is None:
         return "open"
     return f"{c[0]}/{c[1]}" if isinstance(c, tuple) else str(c)
+
+
+def advected_distortion(result, times: Sequence[float] = (0.5, 1.0)) -> dict | None:
+    """How much the flow distorts S0's own discretisation: its mesh (3D) or first boundary curve (2D) carried to
+    each of ``times`` and compared, edge by edge and triangle by triangle, with itself at t = 0 (Sec. 6.2: the
+    advected mesh is the morph's correspondence).
+
+    The vertices x are carried by :func:`efis_nb.morphing.fields.trajectories`, x(t) = phi((x, 0), t), and the
+    moved mesh keeps S0's faces. Measured against the rest mesh:
+
+    * edge strain |l'/l - 1| of every edge (:func:`efis_nb.edit.arap.edge_strain`; in 2D of every segment of
+      the closed curve), summarised by its median and 90th percentile: 0 for a rigid motion, |s - 1| for a
+      scaling by s;
+    * in 3D, the area change |log(A'/A)| of every triangle, summarised by its median: 0 for a rigid motion,
+      2 |log s| for a scaling by s, whatever the edges do (a shear that keeps areas gives 0).
+
+    Edges and triangles of zero rest length or area (none in the built-in meshes) are left out. Only for results
+    with trajectories (:func:`has_trajectories`): the field methods have no map, and give None.
+
+    Parameters
+    ----------
+    result : EFIS's :class:`~efis_nb.morphing.task.MorphResult` or a :class:`PeerResult`
+    times : T floats in [0, 1]
+
+    Returns
+    -------
+    None without trajectories, else a dict with ``times`` (T floats), ``strain_median``, ``strain_p90`` (T floats
+    each), ``log_area_median`` (T floats in 3D, None in 2D) and ``n_edges``, ``n_faces`` (how many were
+    measured; ``n_faces`` 0 in 2D).
+    """
+    from efis_nb.edit.arap import edge_strain
+    from efis_nb.morphing.fields import trajectories
+
+    if not has_trajectories(result):
+        return None
+    times = [float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1)]
+    if not times or not all(0.0 <= t <= 1.0 for t in times):
+        raise ValueError(f"times must be a non-empty sequence of times in [0, 1], got {times}")
+    shape = result.source
+    if shape.dim == 2:
+        points = np.asarray(shape.polyline[0][:-1], dtype=np.float64)          # the closed curve, (M, 2)
+        edges = np.stack([np.arange(len(points)), np.roll(np.arange(len(points)), -1)], axis=1)
+        faces = None
+    else:
+        mesh = shape.mesh
+        points, faces = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
+        edges = np.asarray(mesh.edges_unique)
+    rest_len = np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)
+    keep_e = rest_len > 0
+    if faces is not None:
+        rest_area = _triangle_areas(points, faces)
+        keep_f = rest_area > 0
+    moved = trajectories(points, result.flow, times)                            # (T, V, d)
+    out = {"times": times, "strain_median": [], "strain_p90": [], "log_area_median": [] if faces is not None else None,
+           "n_edges": int(keep_e.sum()), "n_faces": 0 if faces is None else int(keep_f.sum())}
+    for x in moved:
+        x = np.asarray(x, dtype=np.float64)
+        if faces is None:
+            strain = np.abs(np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1) / np.where(keep_e, rest_len, 1.0)
+                            - 1.0)[keep_e]
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                strain = edge_strain(mesh, x)[keep_e]
+            ratio = _triangle_areas(x, faces)[keep_f] / rest_area[keep_f]
+            with np.errstate(divide="ignore"):
+                out["log_area_median"].append(float(np.median(np.abs(np.log(ratio)))))
+        out["strain_median"].append(float(np.median(strain)))
+        out["strain_p90"].append(float(np.percentile(strain, 90)))
+    return out
+
+
+def _triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def _distortion_text(d) -> str:
+    if d is None:
+        return "no map"
+    parts = []
+    for k, t in enumerate(d["times"]):
+        text = f"t={t:g}: {d['strain_median'][k]:.3f}/{d['strain_p90'][k]:.3f}"
+        if d["log_area_median"] is not None:
+            text += f", {d['log_area_median'][k]:.3f}"
+        parts.append(text)
+    return "; ".join(parts)
