@@ -16,6 +16,15 @@ Trains EFIS (``efis_nb.morph``) and every method of :func:`efis_nb.baselines.pee
 Writes benchmarks/results/peers.json and prints a markdown table.
 
     python benchmarks/bench_peers.py --preset ci --steps 150
+
+With ``--compare SOURCE TARGET`` it instead runs notebook 06's 3D table on any pair (built-in names or mesh
+files, loaded by the package as ``efis_nb.morph`` loads them, with its real-shape settings where a mesh file is
+given): EFIS once, then NeuralFlow*, LipMLP and NISE (``--methods`` to change them), through
+:func:`efis_nb.baselines.peers.compare_methods` (end Chamfer / Hausdorff, topology and volume over t, motion
+share, E_group, the advected mesh's distortion) and :func:`~efis_nb.baselines.peers.format_comparison`; writes
+benchmarks/results/peers_compare.json.
+
+    python benchmarks/bench_peers.py --compare my_source.obj sphere --preset laptop --steps 600
 """
 from __future__ import annotations
 
@@ -47,8 +56,12 @@ def main():
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--pair", nargs=2, default=("circle", "star"))
-    ap.add_argument("--methods", nargs="*", default=[*PEERS, "adadiv@5e-5"],
-                    help="methods of fit_peer; 'name@lr' trains it at that learning rate")
+    ap.add_argument("--methods", nargs="*", default=None,
+                    help="methods of fit_peer; 'name@lr' trains it at that learning rate (default: all of them "
+                         "and adadiv@5e-5; with --compare: NeuralFlow*, LipMLP, NISE)")
+    ap.add_argument("--compare", nargs=2, metavar=("SOURCE", "TARGET"), default=None,
+                    help="run notebook 06's 3D comparison table on this pair instead (names or mesh files)")
+    ap.add_argument("--res", type=int, default=64, help="--compare: the meshing grid of the table")
     args = ap.parse_args()
     torch.set_num_threads(1)
     over = {"seed": args.seed}
@@ -56,6 +69,9 @@ def main():
         over["steps"] = args.steps
     if args.batch is not None:
         over["batch_size"] = args.batch
+    if args.compare is not None:
+        methods = list(COMPARE_METHODS) if args.methods is None else args.methods
+        return compare_pair(*args.compare, preset=args.preset, methods=methods, res=args.res, **over)
 
     rows = {}
 
@@ -71,7 +87,8 @@ def main():
     ident = fit_peer("neural_flow", *args.pair, preset=args.preset, **{**over, "steps": 1, "lr": 1e-12})
     rows["identity flow"] = dict(end_chamfer(ident))
     first = None
-    for spec in args.methods:               # EFIS is trained again right before each method: same conditions
+    # EFIS is trained again right before each method: same conditions
+    for spec in (args.methods or [*PEERS, "adadiv@5e-5"]):
         m, _, lr = spec.partition("@")
         first = efis_run(f"EFIS (before {spec})")
         kw = {**over, **({"lr": float(lr)} if lr else {})}
@@ -102,6 +119,40 @@ def main():
         print(f"| {k} | {row['steps']} | {row['elapsed_s']:.1f} s | {row['time_ratio']:.2f} | {row['chamfer0']:.2e} "
               f"| {row['chamfer1']:.2e} | {row['hausdorff0']:.3f} | {row['hausdorff1']:.3f} | {mh} |")
     print(f"written to {path}")
+
+
+#: The methods of ``--compare``: notebook 06's 3D section (name -> fit_peer method).
+COMPARE_METHODS = {"NeuralFlow*": "neural_flow", "LipMLP": "lipmlp", "NISE": "nise"}
+
+
+def compare_pair(source, target, *, preset="laptop", methods=tuple(COMPARE_METHODS), res=64, **over):
+    """EFIS and ``methods`` (names of COMPARE_METHODS or fit_peer methods, 'name@lr' for a learning rate) on one
+    pair, measured by peers.compare_methods; prints the table and writes results/peers_compare.json."""
+    from efis_nb.baselines.peers import compare_methods, format_comparison
+
+    t_all = time.perf_counter()
+    results = {"EFIS": morph(source, target, preset=preset, **over)}
+    print(f"EFIS: {len(results['EFIS'].history)} steps in {results['EFIS'].elapsed_s:.1f} s "
+          f"({results['EFIS'].stop_reason})", flush=True)
+    for spec in methods:
+        name, _, lr = spec.partition("@")
+        method = COMPARE_METHODS.get(name, name)
+        r = fit_peer(method, source, target, preset=preset, **{**over, **({"lr": float(lr)} if lr else {})})
+        results[spec] = r
+        print(f"{spec}: {len(r.history)} steps in {r.elapsed_s:.1f} s ({r.stop_reason})", flush=True)
+    t_cmp = time.perf_counter()
+    rows = compare_methods(results, res=res, topology_times=(0.0, 0.25, 0.5, 0.75, 1.0))
+    cmp_s = time.perf_counter() - t_cmp
+    cfg = results["EFIS"].config
+    payload = {"machine": machine_info(), "preset": preset, "overrides": over, "pair": [str(source), str(target)],
+               "res": res, "config": dataclass_dict(cfg), "compare_s": cmp_s, "wall_s": time.perf_counter() - t_all,
+               "rows": rows}
+    path = save("peers_compare", payload)
+    print(f"\n{source} -> {target}, preset {preset}, overrides {over}, EFIS lr {cfg.lr:g}, batch {cfg.batch_size}; "
+          f"meshes at res {res}; comparison {cmp_s:.0f} s, whole run {payload['wall_s']:.0f} s\n")
+    print(format_comparison(rows))
+    print(f"written to {path}")
+    return rows
 
 
 def dataclass_dict(cfg):

@@ -332,6 +332,24 @@ def test_bench_peers_runs_end_to_end(tmp_path):
     assert rows["lipmlp"]["time_ratio"] > 0
 
 
+def test_bench_peers_compares_a_pair_with_notebook_06s_table(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    env = {**os.environ, "EFIS_BENCH_RESULTS": str(tmp_path), "EFIS_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "bench_peers.py", "--compare", "sphere", "rounded_box", "--steps", "2",
+                          "--batch", "100", "--res", "20", "--methods", "lipmlp"], cwd=bench, env=env, check=True,
+                         capture_output=True, text=True).stdout
+    rows = json.loads((tmp_path / "peers_compare.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["EFIS", "lipmlp"] and rows[0]["steps"] == 2
+    assert rows[0]["distortion"]["times"] == [0.5, 1.0] and rows[1]["distortion"] is None
+    assert "| method |" in out and "| no map |" in out
+
+
 # ------------------------------------------------------------------------------------------ comparison table
 def test_paper_table1_is_the_papers_and_gives_ratios_to_efis():
     from efis_nb.baselines.peers import PAPER_TABLE1, PAPER_TABLE1_SOURCE, paper_time_ratios
@@ -592,4 +610,5 @@ def test_advected_distortion_is_none_for_field_methods_and_a_column_of_the_table
     d3 = rows3[0]["distortion"]
     assert d3["times"] == [0.5, 1.0] and all(np.isfinite(d3["log_area_median"])) and rows3[1]["distortion"] is None
     assert 0.0 < d3["strain_median"][0] <= d3["strain_p90"][0] < 0.5         # 3 steps from the initial flow
-    assert "| advected mesh: edge strain median/p90, \\|log(A'/A)\\| median |" in format_comparison(rows3).splitlines()[0]
+    header3 = format_comparison(rows3).splitlines()[0]
+    assert "| advected mesh: edge strain median/p90, \\|log(A'/A)\\| median |" in header3       # "|" escaped
