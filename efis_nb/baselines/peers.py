@@ -42,7 +42,8 @@ weight); INSD both ways (its match term and its on-surface term). INSD cannot ru
 Comparing them (notebook 06): :func:`compare_methods` gives one row per trained method (EFIS's
 :class:`~efis_nb.morphing.task.MorphResult` included) with :func:`end_chamfer`, :func:`motion_share` (the Neural
 Flow's inertia, Sec. 6.1), :func:`zero_set_over_t` (the topology of the method's own zero set and the area or
-volume it encloses, over t), whether trajectories and the group law exist and E_group (Eq. 21) where they do,
+volume it encloses, over t), :func:`advected_distortion` (the strain of S0's mesh or curve carried by a flow),
+whether trajectories and the group law exist and E_group (Eq. 21) where they do,
 and the training time over EFIS's beside the paper's Table 1 ratio (:data:`PAPER_TABLE1`,
 :func:`paper_time_ratios`); :func:`format_comparison` prints the rows as a table. 2D and 3D pairs alike.
 
@@ -64,8 +65,8 @@ from efis_nb.baselines.flow_peers import FLOW_BACKBONES, morph_backbone
 from efis_nb.morphing.fields import MODES, MorphField
 from efis_nb.training.trainer import Callback, Trainer
 
-__all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerResult", "compare_methods", "end_chamfer",
-           "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios",
+__all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerResult", "advected_distortion",
+           "compare_methods", "end_chamfer", "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios",
            "zero_level_curves", "zero_set_over_t"]
 
 #: The methods :func:`fit_peer` trains.
