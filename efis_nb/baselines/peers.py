@@ -66,7 +66,8 @@ from efis_nb.morphing.fields import MODES, MorphField
 from efis_nb.training.trainer import Callback, Trainer
 
 __all__ = ["NOT_BUILT", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "PEERS", "PeerResult", "advected_distortion",
-           "compare_methods", "end_chamfer", "fit_peer", "format_comparison", "has_trajectories", "motion_share", "paper_time_ratios",
+           "compare_methods", "end_chamfer", "fit_peer", "format_comparison", "has_trajectories", "motion_share",
+           "paper_time_ratios",
            "zero_level_curves", "zero_set_over_t"]
 
 #: The methods :func:`fit_peer` trains.
