@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from efis_nb.baselines import insd
+from efis_nb.baselines import insd, table4
 from efis_nb.baselines.insd import INSD_WEIGHTS, INSDField, insd_keyframes
 from efis_nb.baselines.peers import fit_peer
 from efis_nb.morphing.correspondence import radial_correspondences
@@ -191,7 +191,7 @@ def test_insd_pair_measures_held_out_and_landmark_errors():
     from efis_nb.surfaces import figure
 
     rest, walk = figure.figure_pose("rest", res=40), figure.figure_pose("walk", res=40)
-    run = insd.insd_pair(rest, walk, fraction=0.02, preset="ci", steps=30, batch_size=200)
+    run = table4.insd_pair(rest, walk, fraction=0.02, preset="ci", steps=30, batch_size=200)
     assert run.column == "INSD" and run.result.method == "insd" and len(run.result.history) == 30
     assert len(run.train_idx) + len(run.held_idx) == len(rest.mesh.vertices)
     a, b = correspondence.vertex_pairs(rest, walk, run.held_idx)
@@ -201,4 +201,4 @@ def test_insd_pair_measures_held_out_and_landmark_errors():
     text = correspondence.format_table3({walk.name: {"INSD": run}})
     assert "INSD" in text
     with pytest.raises(ValueError, match="INSD needs landmarks"):
-        insd.insd_pair(rest, walk, fraction=0.0, preset="ci", steps=1)
+        table4.insd_pair(rest, walk, fraction=0.0, preset="ci", steps=1)

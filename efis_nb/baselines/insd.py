@@ -86,7 +86,7 @@ from torch import nn
 from efis_nb.baselines.lipmlp import _check_points, _time_column
 from efis_nb.morphing.fields import SpaceTimeField
 
-__all__ = ["INSD_PRESETS", "INSD_WEIGHTS", "INSDField", "build_insd", "insd_keyframes", "insd_pair"]
+__all__ = ["INSD_PRESETS", "INSD_WEIGHTS", "INSDField", "build_insd", "insd_keyframes"]
 
 #: Network settings per preset (``paper``: the FAUST config).
 INSD_PRESETS = {
@@ -483,39 +483,3 @@ def _fine_tune_loss(model: INSDField, g0, g1, track, x0, n0, y1, n1, near, uni, 
              + W["surf_area"] * area / m)
     return total, {"onsurf": surf / m, "normal": normal / m, "eikonal": eik / m, "surf_area": area / m}
 
-
-def insd_pair(source, target, *, fraction: float = 0.01, method: str = "fps", seed: int = 0,
-              preset: str = "laptop", held_idx=None, options: dict | None = None, **overrides):
-    """The INSD column of Table 3: INSD trained with ``fraction`` of the vertices as landmarks (its match
-    term), the held-out vertices carried by its Euler path (:meth:`INSDField.carry`) to t = 1 and compared
-    with their counterparts, as :func:`efis_nb.morphing.correspondence.morph_pair` does for EFIS.
-
-    Returns a :class:`~efis_nb.morphing.correspondence.PairRun` (``result`` a PeerResult, ``error`` on the
-    held-out vertices, ``extra["landmark_error"]`` the same error on the trained landmarks: the gap between
-    the two is what the paper calls overfitting "on the integration scheme", Sec. 6.2). The shapes are used as
-    given (``equalise_volumes`` off).
-    """
-    import time
-
-    from efis_nb.baselines.peers import fit_peer
-    from efis_nb.morphing import correspondence as corr
-    from efis_nb.morphing import metrics
-    from efis_nb.surfaces import shapes
-
-    s0 = shapes.get(source) if isinstance(source, str) else source
-    s1 = shapes.get(target) if isinstance(target, str) else target
-    if not fraction > 0:
-        raise ValueError(f"INSD needs landmarks: fraction must be > 0, got {fraction!r}")
-    tr, held = corr.split_vertices(s0, fraction, method=method, seed=seed)
-    held = held if held_idx is None else np.asarray(held_idx, dtype=np.int64)
-    if np.intersect1d(held, tr).size:
-        raise ValueError("held_idx overlaps the trained landmarks")
-    a, b = corr.vertex_pairs(s0, s1, tr)
-    t = time.perf_counter()
-    res = fit_peer("insd", s0, s1, preset=preset, landmarks=(a, b), options=options,
-                   **{"equalise_volumes": False, **overrides})
-    seconds = time.perf_counter() - t
-    ha, hb = corr.vertex_pairs(s0, s1, held)
-    err = metrics.correspondence_error(res.model.carry(ha, [1.0])[0], hb)
-    own = metrics.correspondence_error(res.model.carry(a, [1.0])[0], b)
-    return corr.PairRun(res, tr, held, err, column="INSD", seconds=seconds, extra={"landmark_error": own})

@@ -1,4 +1,5 @@
-"""The Table 4 protocol: an animated sequence supervised at keyframes, against end poses and ARAP.
+"""The Table 4 protocol: an animated sequence supervised at keyframes, against end poses, ARAP and the field
+methods; and :func:`insd_pair`, the INSD column of Table 3 (INSD needs the same vertex correspondences).
 
 K tracked vertices every few frames (:func:`keyframe_split`, :func:`sequence_supervision`); Chamfer and
 Hausdorff on the frames not supervised (:func:`sequence_experiment`) for EFIS with the keyframe loss,
@@ -23,8 +24,8 @@ from efis_nb.morphing.correspondence import _mesh_of, split_vertices
 from efis_nb.surfaces import implicit as _imp
 from efis_nb.surfaces import shapes as _shapes
 
-__all__ = ['PAPER_TABLE4', 'PEER_NAMES', 'BendBulge', 'bend_bulge_sequence', 'format_table4', 'keyframe_split',
-           'sequence_experiment', 'sequence_supervision']
+__all__ = ['PAPER_TABLE4', 'PEER_NAMES', 'BendBulge', 'insd_pair', 'bend_bulge_sequence',
+           'format_table4', 'keyframe_split', 'sequence_experiment', 'sequence_supervision']
 
 
 #: Table 4 of the paper (running bear, 100 vertices every 5 frames): Chamfer x1e3, Hausdorff x1e2.
@@ -242,3 +243,36 @@ def format_table4(result: dict, *, paper: bool = True) -> str:
         for name, (c, h) in PAPER_TABLE4.items():
             lines.append(f"{name:<20}{c:>14.3g}{h:>16.3g}")
     return "\n".join(lines)
+
+
+def insd_pair(source, target, *, fraction: float = 0.01, method: str = "fps", seed: int = 0,
+              preset: str = "laptop", held_idx=None, options: dict | None = None, **overrides):
+    """The INSD column of Table 3: INSD trained with ``fraction`` of the vertices as landmarks (its match
+    term), the held-out vertices carried by its Euler path (:meth:`efis_nb.baselines.insd.INSDField.carry`)
+    to t = 1 and compared with their counterparts, as :func:`efis_nb.morphing.correspondence.morph_pair` does for EFIS.
+
+    Returns a :class:`~efis_nb.morphing.correspondence.PairRun` (``result`` a PeerResult, ``error`` on the
+    held-out vertices, ``extra["landmark_error"]`` the same error on the trained landmarks: the gap between
+    the two is what the paper calls overfitting "on the integration scheme", Sec. 6.2). The shapes are used as
+    given (``equalise_volumes`` off).
+    """
+    from efis_nb.baselines.peers import fit_peer
+    from efis_nb.morphing import correspondence as corr
+
+    s0 = _shapes.get(source) if isinstance(source, str) else source
+    s1 = _shapes.get(target) if isinstance(target, str) else target
+    if not fraction > 0:
+        raise ValueError(f"INSD needs landmarks: fraction must be > 0, got {fraction!r}")
+    tr, held = corr.split_vertices(s0, fraction, method=method, seed=seed)
+    held = held if held_idx is None else np.asarray(held_idx, dtype=np.int64)
+    if np.intersect1d(held, tr).size:
+        raise ValueError("held_idx overlaps the trained landmarks")
+    a, b = corr.vertex_pairs(s0, s1, tr)
+    t = time.perf_counter()
+    res = fit_peer("insd", s0, s1, preset=preset, landmarks=(a, b), options=options,
+                   **{"equalise_volumes": False, **overrides})
+    seconds = time.perf_counter() - t
+    ha, hb = corr.vertex_pairs(s0, s1, held)
+    err = metrics.correspondence_error(res.model.carry(ha, [1.0])[0], hb)
+    own = metrics.correspondence_error(res.model.carry(a, [1.0])[0], b)
+    return corr.PairRun(res, tr, held, err, column="INSD", seconds=seconds, extra={"landmark_error": own})
