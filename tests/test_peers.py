@@ -38,8 +38,8 @@ TARGETS = {
     "neural_flow": ({"steps": 60, "batch_size": 200}, {}, 1e-3),
     "ncf": ({"steps": 60, "batch_size": 200}, {}, 0.014),
     "node": ({"steps": 30, "batch_size": 100}, {"node_steps": 4}, 0.01),
-    # ADADIV does not reach a target at test sizes (benchmarks/bench_peers.py: no zero set after 150 steps at
-    # the ci rate, Chamfer above the identity's at the authors' 5e-5): only its interface and its maths here
+    # ADADIV needs the authors' training length (about 20,000 steps, 133 s at ci: BENCHMARKS.md) to reach the
+    # star; not at test sizes: only its interface and its maths here
     "adadiv": ({"steps": 30, "lr": 5e-5}, {"warm_start": 100}, None),
     # INSD needs correspondences: the star's vertices and the circle's points on the same rays
     "insd": ({"steps": 300, "landmarks": radial_correspondences(*PAIR)}, {}, 0.01),

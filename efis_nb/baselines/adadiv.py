@@ -30,11 +30,12 @@ volume preservation needs equal volumes). SIRENs: their configs' 6 hidden layers
 source's neural SDF copied into f, so f(., t) = g0 at every t before training). No trajectories are
 returned (the velocity could be integrated; the paper: "the trajectories of points are not explicit").
 
-Status (measured, BENCHMARKS.md): on circle -> star at the ``ci`` size, 150 to 1000 steps, this transcription
-does not produce a morph (at lr 1e-3 the level-set term flattens f and no zero set is left; at the authors'
-5e-5 the start is lost and not recovered). Whether the cause is the set-up (their SIREN-copy start, 6 x 128
-networks at w0 = 60, thousands of epochs) or this transcription is not settled; the tests check its
-velocity's divergence, its start and its interface, not a morph.
+Status (measured, BENCHMARKS.md): it morphs, given the authors' training length. On circle -> star at the
+``ci`` size with the authors' lr 5e-5, 150 to 3000 steps do not reach the star (Chamfer at t = 1 1.6e-2 after
+3000 steps, the untrained identity 2.3e-2; at lr 1e-3 the level-set term flattens f until no zero set is left);
+20,000 steps (133 s here; the authors train thousands of epochs) give Chamfer 7.9e-5 / 6.8e-4 at t = 0 / 1,
+Hausdorff 0.015 / 0.092 and one curve at every checked time. The notebooks and tests run it far shorter, so
+they check its velocity's divergence, its start and its interface, and show the short runs for what they are.
 
 Deliberate differences, each an option of :func:`build_adadiv` / ``fit_peer("adadiv", ..., options=...)``
 ------------------------------------------------------------------------------------------------------
