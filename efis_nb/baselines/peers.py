@@ -281,14 +281,15 @@ def fit_peer(method: str, source, target, preset: str = "laptop", *, options: di
     if key == "insd" and landmarks is None and keyframes is None:
         raise ValueError("INSD needs correspondences: give landmarks=(x0 (K, d) on S0, x1 (K, d) on S1) or "
                          "keyframes=(times (F,), points (F, K, d)) (its velocity is trained to carry them)")
-    if not is_flow and (landmarks is not None or keyframes is not None) and (
-            settings.get("equalise_volumes") or settings.get("align", "none") != "none"):
-        raise ValueError(f"{key!r} with correspondences needs the shapes as given: pass equalise_volumes=False "
-                         "and align='none' (the points are given in the shapes' frame)")
     flow_kw = {"landmarks": landmarks, "keyframes": keyframes} if is_flow else {}
     trainer0, shape0, shape1, w = build_morph_trainer(source, target, preset, weights=weights, sdf=sdf,
                                                       topology=topology, **flow_kw, **settings)
     cfg, g0, g1 = trainer0.config, trainer0.g0, trainer0.g1
+    if not is_flow and (landmarks is not None or keyframes is not None) and (
+            cfg.equalise_volumes or cfg.align != "none"):
+        raise ValueError(f"{key!r} with correspondences needs the shapes as given (equalise_volumes "
+                         f"{cfg.equalise_volumes}, align {cfg.align!r}): pass equalise_volumes=False and "
+                         "align='none' (the points are given in the shapes' frame)")
     meta = {"task": "peer", "method": key, "source": trainer0.meta["source"], "target": trainer0.meta["target"],
             "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()}}
     if is_flow:
