@@ -192,13 +192,38 @@ def test_sequence_runner_with_the_field_methods():
     assert insd.method == "insd" and len(insd.history) == 40
     assert insd.options["keyframe_times"] == [0.0, 1.0] and insd.options["n_correspondences"] == 30
     lip = out["methods"]["LipMLP (keyframes)"]
-    if lip["empty_frames"]:        # an untrained LipMLP has no zero set in the box
-        assert np.isinf(lip["chamfer_x1e3"]) and "no zero set at" in table4.format_table4(out)
+    assert lip["empty_frames"] == 0 and np.isfinite(lip["chamfer"]).all() and len(lip["chamfer"]) == 4
     assert out["runs"]["LipMLP (keyframes)"].options["correspondences"].startswith("implicit")
     with pytest.raises(ValueError, match="unknown peers"):
         table4.sequence_experiment(frames, times, peers=("arap",), preset="ci", steps=1)
     with pytest.raises(ValueError, match="not among the peers"):
         table4.sequence_experiment(frames, times, peers=("nise",), peer_overrides={"insd": {}}, preset="ci", steps=1)
+
+
+def test_sequence_runner_counts_a_frame_without_zero_set_as_infinitely_far(monkeypatch):
+    """A field whose zero set is empty at a frame: that frame is infinitely far, the others are measured, the
+    mean is inf and the table says how many frames had none."""
+    import trimesh
+
+    from efis_nb.morphing import fields
+
+    times = np.linspace(0.0, 1.0, 6)
+    frames = figure.figure_path(["rest", "arms_up"], times, res=RES)
+    real = fields.mesh_sequence
+
+    def first_empty(*args, **kwargs):
+        out = real(*args, **kwargs)
+        return [trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))] + out[1:]
+
+    monkeypatch.setattr(fields, "mesh_sequence", first_empty)
+    out = table4.sequence_experiment(frames, times, every=5, n_tracked=30, preset="ci", steps=2, n_samples=500,
+                                     progress=False, arap=False, peers=("lipmlp",), mesh_res=32,
+                                     peer_overrides={"lipmlp": {"steps": 5}})
+    lip = out["methods"]["LipMLP (keyframes)"]
+    assert lip["empty_frames"] == 1 and np.isinf(lip["chamfer"][0]) and np.isfinite(lip["chamfer"][1:]).all()
+    assert np.isinf(lip["chamfer_x1e3"]) and np.isinf(lip["hausdorff_x1e2"])
+    assert "no zero set at 1 of 4 frames" in table4.format_table4(out, paper=False)
+    assert out["methods"]["EFIS (keyframes)"]["empty_frames"] == 0
 
 
 # ------------------------------------------------------------------------------------ config / CLI

@@ -467,8 +467,8 @@ def _fine_tune_loss(model: INSDField, g0, g1, track, x0, n0, y1, n1, near, uni, 
     nx = torch.cat([_unit_grad(g0, track[0]), n0])
     ys = torch.cat([track[-1], y1])
     ny = torch.cat([_unit_grad(g1, track[-1]), n1])
-    xs, _, _ = _carried(model, pts)
-    zs, _, _ = _carried(model, near)
+    with torch.no_grad():                   # the frozen velocity's paths; no Jacobians needed here
+        xs, zs = model.euler_path(pts.detach()), model.euler_path(near.detach())
     surf = normal = eik = area = pts.new_zeros(())
     for k in range(T + 1):
         t = k / T

@@ -685,8 +685,9 @@ def advected_distortion(result, times: Sequence[float] = (0.5, 1.0)) -> dict | N
 
 
 def _triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    import trimesh
+
+    return trimesh.triangles.area(vertices[faces])          # (F,) per-triangle areas
 
 
 def _distortion_text(d) -> str:
