@@ -200,6 +200,8 @@ def test_sequence_runner_with_the_field_methods():
         table4.sequence_experiment(frames, times, peers=("nise",), peer_overrides={"insd": {}}, preset="ci", steps=1)
 
 
+@pytest.mark.filterwarnings("ignore:the surface is cut by the grid box:UserWarning")
+@pytest.mark.filterwarnings("ignore:level 0.0 is not crossed:UserWarning")
 def test_sequence_runner_counts_a_frame_without_zero_set_as_infinitely_far(monkeypatch):
     """A field whose zero set is empty at a frame: that frame is infinitely far, the others are measured, the
     mean is inf and the table says how many frames had none."""
